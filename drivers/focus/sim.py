@@ -1,0 +1,44 @@
+"""The simulated room's HIFU focus driver (electronic steering offset)."""
+
+from __future__ import annotations
+
+import math
+
+from ..base import DeviceState
+from ..lifecycle import LifecycleMixin
+from niuts_daemon.errors import DeviceError
+
+
+class SimFocusDriver(LifecycleMixin):
+    """Sends the steering offset; the room confirms it."""
+
+    def __init__(self, *, ctx):
+        self.name = "focus:sim"
+        self._ctx = ctx
+        self._room = None
+
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        self._room = await self._ctx.room()
+        self._room.on_lost(self._fault)
+        self._set_state(DeviceState.INACTIVE)
+
+    async def set_focus(self, offset_mm: tuple[float, float, float]) -> None:
+        self._require(DeviceState.ACTIVE)
+        if len(offset_mm) != 3 or not all(math.isfinite(x) for x in offset_mm):
+            raise DeviceError(self.name, f"bad focus offset {offset_mm!r}")
+        reply = await self._room.request({"op": "focus", "offset_mm": list(offset_mm)}, timeout=0.1)
+        if reply.get("focus") != list(offset_mm):
+            raise DeviceError(self.name, f"focus read-back {reply.get('focus')!r} != {list(offset_mm)!r}")
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        self._set_state(DeviceState.ACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        self._set_state(DeviceState.CLOSED)

@@ -1,0 +1,41 @@
+"""A small base class holding the lifecycle bookkeeping every backend shares."""
+
+from __future__ import annotations
+
+import structlog
+
+from niuts_daemon.errors import DeviceError, DeviceNotConnected
+
+from .base import DeviceState
+
+log = structlog.get_logger("device")
+
+
+class LifecycleMixin:
+    """Tracks :class:`DeviceState` and logs its changes; subclasses do the I/O."""
+
+    name: str
+    _state: DeviceState = DeviceState.UNCONFIGURED
+    fault_reason: str | None = None
+
+    @property
+    def state(self) -> DeviceState:
+        return self._state
+
+    def _set_state(self, new: DeviceState, **why) -> None:
+        if new is not self._state:
+            log.info("device_state", device=self.name, old=self._state.value, new=new.value, **why)
+            self._state = new
+
+    def _fault(self, reason: str) -> None:
+        if self._state not in (DeviceState.FAULT, DeviceState.CLOSED):
+            self.fault_reason = reason
+            log.error("device_fault", device=self.name, reason=reason)
+            self._state = DeviceState.FAULT
+
+    def _require(self, *states: DeviceState) -> None:
+        if self._state not in states:
+            if self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
+                raise DeviceNotConnected(self.name, f"is {self._state.value}")
+            why = f": {self.fault_reason}" if self._state is DeviceState.FAULT else ""
+            raise DeviceError(self.name, f"is {self._state.value}{why}, needs {'/'.join(s.value for s in states)}")

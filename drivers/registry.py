@@ -1,0 +1,57 @@
+"""Backends by name, imported lazily, plus the context shared by the backends of one daemon.
+
+A backend module is imported only when a configuration names it, so a machine without a
+vendor library (python-can's PCAN DLL, a V4L2 device) still runs everything else.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from niuts_daemon.config import Config
+
+#: kind -> backend name -> "module:Class"
+BACKENDS: dict[str, dict[str, str]] = {
+    "frames": {"sim": "drivers.imaging.sim:SimFrameSource"},
+    "axis": {"sim": "drivers.motion.sim:SimAxis"},
+    "power": {"sim": "drivers.power.sim:SimPowerOutput"},
+    "focus": {"sim": "drivers.focus.sim:SimFocusDriver"},
+}
+
+
+class DeviceContext:
+    """Resources shared by the backends of one daemon (the simulated room's link)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self._room = None
+
+    async def room(self):
+        """The simulated room, started on first use."""
+        if self._room is None:
+            from drivers.simroom.link import RoomLink
+
+            self._room = RoomLink(self.cfg)
+            await self._room.start()
+        return self._room
+
+    async def close(self) -> None:
+        if self._room is not None:
+            room, self._room = self._room, None
+            await room.close()
+
+
+def backend_class(kind: str, name: str):
+    """Import and return the class implementing backend ``name`` of device ``kind``."""
+    try:
+        target = BACKENDS[kind][name]
+    except KeyError:
+        known = ", ".join(sorted(BACKENDS.get(kind, {})))
+        raise LookupError(f"no {kind} backend named {name!r} (known: {known})") from None
+    module, _, cls = target.partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def create(kind: str, name: str, ctx: DeviceContext, **kwargs):
+    """Instantiate backend ``name`` of ``kind``; ``kwargs`` go to its constructor."""
+    return backend_class(kind, name)(ctx=ctx, **kwargs)

@@ -1,0 +1,78 @@
+"""The ``niuts`` command line.
+
+    niuts run [--config FILE] [--duration S]     run the controller in the foreground
+    niuts config check [FILE]                    validate a configuration file and exit
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from .config import DEFAULT_CONFIG_PATH, load_config
+from .errors import ConfigError
+
+
+def _run(args: argparse.Namespace) -> int:
+    from . import logs
+    from .service import Service
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
+        return 2
+    logs.configure(cfg.log.format, cfg.log.level)
+    if args.duration is not None and args.duration <= 0:
+        print("niuts: --duration must be positive", file=sys.stderr)
+        return 2
+
+    async def main() -> int:
+        return await Service(cfg).run(duration=args.duration, handle_signals=True)
+
+    try:
+        import uvloop  # optional: lower timer lateness (0.6-0.8 ms p99 vs 1.1 ms)
+
+        return uvloop.run(main())
+    except ImportError:
+        return asyncio.run(main())
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    path = args.file
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    planes = ", ".join(f"{p.name} ({p.source.backend})" for p in cfg.imaging.planes)
+    print(f"{path or DEFAULT_CONFIG_PATH}: OK: {len(cfg.imaging.planes)} plane(s): {planes}; "
+          f"robot {cfg.robot.model}; target {cfg.target.kind} (limit {cfg.target.limit_mm} mm)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="niuts", description="NIUTS HIFU tracking controller")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run the controller in the foreground")
+    run.add_argument("--config", metavar="FILE", help="configuration file (default: the built-in simulator config)")
+    run.add_argument("--duration", type=float, metavar="S", help="stop cleanly after S seconds")
+    run.set_defaults(func=_run)
+
+    cfg = sub.add_parser("config", help="configuration tools")
+    csub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    chk = csub.add_parser("check", help="validate a configuration file without running")
+    chk.add_argument("file", nargs="?", help="file to check (default: the built-in config)")
+    chk.set_defaults(func=_config_check)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,340 @@
+"""Configuration: one TOML file, loaded once at start-up, validated into typed models.
+
+Every model forbids unknown keys (a misspelled key is an error, not a silent default),
+every number carries its unit in its name or description, and ranges are checked. The
+default ``config.toml`` at the repository root is the documented reference; it runs the
+whole system on the built-in simulator.
+
+:func:`load_config` raises :class:`~niuts_daemon.errors.ConfigError` listing *every*
+problem found, each naming the key path (``imaging.planes[1].spacing_mm``).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import ConfigError
+
+#: The servo-error limits of the NIUTS paper (eq. 4 and 5), in mm. A configured limit may
+#: be tighter, never looser.
+ERROR_LIMIT_MM = {"stone": 1.5, "tumour": 2.5}
+
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_config.toml")
+
+
+class Model(BaseModel):
+    """Base of all configuration models: frozen, strict about unknown keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
+
+
+def _check_rigid(m: list[list[float]], what: str) -> list[list[float]]:
+    a = np.asarray(m, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} has a non-finite entry")
+    if not np.allclose(a[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what}: last row must be [0, 0, 0, 1]")
+    r = a[:3, :3]
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or not math.isclose(np.linalg.det(r), 1.0, abs_tol=1e-6):
+        raise ValueError(f"{what}: the 3x3 rotation part is not a proper rotation")
+    return m
+
+
+class ServiceConfig(Model):
+    """Timing of the per-frame cycle and of the service."""
+
+    frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
+    cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
+    stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
+    pair_tolerance_ms: float = Field(8.0, gt=0, le=100, description="max capture-time skew between the planes of one cycle, ms")
+    summary_interval_s: float = Field(1.0, gt=0, le=60, description="period of the summary log line, s")
+    auto_track: bool = Field(True, description="start tracking as soon as the first frame arrives")
+    auto_follow: bool = Field(True, description="start following (moving the robot) once tracking is trusted")
+    startup_timeout_s: float = Field(20.0, gt=0, le=600, description="time allowed to connect every device, s")
+
+    @property
+    def frame_period_s(self) -> float:
+        return 1.0 / self.frame_rate_hz
+
+
+class LogConfig(Model):
+    """Logging: JSON lines for the journal, readable console output on a terminal."""
+
+    format: Literal["auto", "json", "console"] = "auto"
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+class TargetConfig(Model):
+    """What is being treated; sets the servo-error limit beyond which power is zero."""
+
+    kind: Literal["stone", "tumour"] = "stone"
+    error_limit_mm: float | None = Field(None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)")
+    min_correlation: float = Field(0.6, gt=0, lt=1, description="correlation below which tracking is not trusted")
+
+    @model_validator(mode="after")
+    def _limit_not_above_paper(self) -> "TargetConfig":
+        cap = ERROR_LIMIT_MM[self.kind]
+        if self.error_limit_mm is not None and self.error_limit_mm > cap:
+            raise ValueError(f"error_limit_mm {self.error_limit_mm} exceeds the {cap} mm limit for a {self.kind}")
+        return self
+
+    @property
+    def limit_mm(self) -> float:
+        return self.error_limit_mm if self.error_limit_mm is not None else ERROR_LIMIT_MM[self.kind]
+
+
+class JointLimit(Model):
+    """Range and speed of one joint (mm or degrees, per second)."""
+
+    name: str = Field(min_length=1)
+    min: float
+    max: float
+    max_speed: float = Field(gt=0, description="joint speed limit, mm/s (linear) or deg/s (rotary)")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "JointLimit":
+        if not self.min < self.max:
+            raise ValueError(f"joint {self.name}: min {self.min} must be below max {self.max}")
+        return self
+
+
+class RobotConfig(Model):
+    """Kinematic model and joint limits."""
+
+    model: Literal["xyz_stage"] = "xyz_stage"
+    joints: list[JointLimit] = Field(min_length=1)
+    home: list[float] = Field(description="joint values at start-up and after homing (mm / deg)")
+    focus_in_ee_mm: list[float] = Field(min_length=3, max_length=3, description="HIFU focus in the end-effector frame, mm")
+
+    @model_validator(mode="after")
+    def _home_inside(self) -> "RobotConfig":
+        if len(self.home) != len(self.joints):
+            raise ValueError(f"home has {len(self.home)} values for {len(self.joints)} joints")
+        for j, h in zip(self.joints, self.home):
+            if not j.min <= h <= j.max:
+                raise ValueError(f"home value {h} of joint {j.name} is outside [{j.min}, {j.max}]")
+        return self
+
+
+class SimFramesBackend(Model):
+    """Frames rendered by the simulated treatment room (a separate process)."""
+
+    backend: Literal["sim"] = "sim"
+
+
+FramesBackend = Annotated[SimFramesBackend, Field(discriminator="backend")]
+
+
+class PlaneConfig(Model):
+    """One imaging plane: its frame source, geometry and tracking ROI."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
+    source: FramesBackend
+    width_px: int = Field(400, ge=32, le=4096)
+    height_px: int = Field(300, ge=32, le=4096)
+    spacing_mm: list[Annotated[float, Field(gt=0, le=5)]] = Field(min_length=2, max_length=2, description="pixel size (u, v), mm/px")
+    image_to_probe: Matrix4 = Field(description="pose of the image frame (mm, origin at the top-left pixel) in the probe frame")
+    roi_px: list[Annotated[int, Field(ge=0)]] = Field(min_length=4, max_length=4, description="template ROI x, y, w, h in px")
+
+    @field_validator("image_to_probe")
+    @classmethod
+    def _rigid(cls, m: list[list[float]]) -> list[list[float]]:
+        return _check_rigid(m, "image_to_probe")
+
+    @model_validator(mode="after")
+    def _roi_inside(self) -> "PlaneConfig":
+        x, y, w, h = self.roi_px
+        if w < 8 or h < 8:
+            raise ValueError(f"roi_px {self.roi_px}: template must be at least 8x8 px")
+        if x + w > self.width_px or y + h > self.height_px:
+            raise ValueError(f"roi_px {self.roi_px} does not fit a {self.width_px}x{self.height_px} image")
+        return self
+
+
+class ImagingConfig(Model):
+    """Imaging planes (one probe or two perpendicular probes) and calibration."""
+
+    planes: list[PlaneConfig] = Field(min_length=1, max_length=2)
+    probe_to_ee: Matrix4 = Field(description="pose of the probe frame in the end-effector frame (calibration, eq. 7)")
+
+    @field_validator("probe_to_ee")
+    @classmethod
+    def _rigid(cls, m: list[list[float]]) -> list[list[float]]:
+        return _check_rigid(m, "probe_to_ee")
+
+    @model_validator(mode="after")
+    def _unique(self) -> "ImagingConfig":
+        names = [p.name for p in self.planes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"plane names must be unique, got {names}")
+        return self
+
+
+class TrackingConfig(Model):
+    """Template tracking."""
+
+    method: Literal["plain"] = Field("plain", description="plain: the paper's original template (eq. 1-3)")
+    search_radius_px: int = Field(40, ge=2, le=400, description="search window half-size around the last position, px")
+    reacquire_frames: int = Field(3, ge=1, le=100, description="consistent frames needed before a re-acquired target is trusted")
+    max_jump_px: float = Field(12.0, gt=0, description="a frame-to-frame jump larger than this is a loss, px")
+    max_depth_disagreement_mm: float = Field(1.5, gt=0, description="two planes disagreeing on depth by more is a loss, mm")
+
+
+class ServoConfig(Model):
+    """Visual servo: focus follows the target."""
+
+    gain: float = Field(0.7, gt=0, le=1, description="fraction of the remaining error corrected per cycle")
+
+
+class SimAxisBackend(Model):
+    """An axis of the simulated room: follows its setpoint at once, within its speed limit."""
+
+    backend: Literal["sim"] = "sim"
+
+
+AxisBackend = Annotated[SimAxisBackend, Field(discriminator="backend")]
+
+
+class AxisConfig(Model):
+    """A motor axis driving one joint of the robot model."""
+
+    joint: str = Field(min_length=1)
+    drive: AxisBackend
+    max_status_age_ms: float = Field(100.0, gt=0, description="actual position older than this is a fault, ms")
+
+
+class MotionConfig(Model):
+    """The motor axes, one per robot joint."""
+
+    axes: list[AxisConfig] = Field(min_length=1)
+
+
+class SimPowerBackend(Model):
+    """The simulated HIFU output unit in the simulated room."""
+
+    backend: Literal["sim"] = "sim"
+
+
+class HifuConfig(Model):
+    """HIFU output: the amplifier drive level (fraction of the calibrated full scale)."""
+
+    output: Annotated[SimPowerBackend, Field(discriminator="backend")]
+    planned_level: float = Field(0.5, ge=0, le=1, description="planned drive level, fraction of full scale")
+    write_timeout_ms: float = Field(20.0, gt=0, le=1000, description="a power write slower than this is a fault, ms")
+
+
+class SimFocusBackend(Model):
+    """The simulated HIFU focus driver (electronic steering)."""
+
+    backend: Literal["sim"] = "sim"
+
+
+class FocusConfig(Model):
+    """Focus data to the HIFU driver."""
+
+    driver: Annotated[SimFocusBackend, Field(discriminator="backend")]
+
+
+class SimConfig(Model):
+    """The simulated patient and treatment room (used by every ``sim`` backend)."""
+
+    seed: int = Field(1, ge=0)
+    breathing_pp_mm: list[Annotated[float, Field(ge=0, le=60)]] = Field(
+        [15.0, 3.0, 6.0], min_length=3, max_length=3, description="peak-to-peak respiratory motion along robot x, y, z, mm"
+    )
+    breathing_period_s: float = Field(4.0, ge=1.0, le=20.0, description="mean respiratory period, s")
+    breathing_shape_n: int = Field(2, ge=1, le=6, description="Lujan cos^2n exponent n (larger: longer exhale pause)")
+    period_jitter: float = Field(0.1, ge=0, le=0.5, description="cycle-to-cycle relative variation of period and amplitude")
+    speckle_noise: float = Field(0.08, ge=0, le=1, description="per-frame multiplicative noise (NF1), relative")
+
+
+class Config(Model):
+    """The whole configuration file."""
+
+    service: ServiceConfig = ServiceConfig()
+    log: LogConfig = LogConfig()
+    target: TargetConfig = TargetConfig()
+    robot: RobotConfig
+    imaging: ImagingConfig
+    tracking: TrackingConfig = TrackingConfig()
+    servo: ServoConfig = ServoConfig()
+    motion: MotionConfig
+    hifu: HifuConfig
+    focus: FocusConfig
+    sim: SimConfig = SimConfig()
+
+    @model_validator(mode="after")
+    def _axes_cover_joints(self) -> "Config":
+        joints = [j.name for j in self.robot.joints]
+        axes = [a.joint for a in self.motion.axes]
+        missing = [j for j in joints if j not in axes]
+        unknown = [a for a in axes if a not in joints]
+        dup = sorted({a for a in axes if axes.count(a) > 1})
+        problems = []
+        if missing:
+            problems.append(f"joints without an axis: {missing}")
+        if unknown:
+            problems.append(f"axes for unknown joints: {unknown} (robot joints are {joints})")
+        if dup:
+            problems.append(f"joints with more than one axis: {dup}")
+        if problems:
+            raise ValueError("motion.axes: " + "; ".join(problems))
+        return self
+
+
+def _format_loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("sim",):  # discriminator tags are not keys of the file
+            continue
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _describe(err: dict) -> str:
+    key = _format_loc(err["loc"])
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        return f"{key}: unknown key (misspelled?)"
+    if kind == "missing":
+        return f"{key}: required key is missing"
+    msg = err["msg"]
+    if kind.endswith("_type") or kind.endswith("_parsing"):
+        return f"{key}: wrong type: {msg} (got {err.get('input')!r})"
+    return f"{key}: {msg}" + (f" (got {err['input']!r})" if kind not in ("value_error", "assertion_error") and "input" in err else "")
+
+
+def parse_config(data: dict, path: str = "<config>") -> Config:
+    """Validate already-parsed TOML data; raise ConfigError naming every bad key."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(path, [_describe(e) for e in exc.errors()]) from None
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a configuration file (the packaged default when ``path`` is None)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(p), [f"cannot read file: {exc.strerror}"]) from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(p), [f"not UTF-8 text: {exc}"]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(p), [f"not valid TOML: {exc}"]) from None
+    return parse_config(data, str(p))

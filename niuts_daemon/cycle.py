@@ -1,0 +1,305 @@
+"""The per-frame cycle: the only place that does device I/O between the pure stages.
+
+    acquire (await frames) -> track -> locate -> servo -> safety verdict -> write
+
+One cycle per frame (per frame pair with two probes). The cycle never waits for a frame
+longer than ``stale_frame_periods`` frame periods: a slow or missing frame is a fault, and
+power goes off. Frames that queued up while a cycle ran are dropped by the sources (only the
+newest is processed), so a late cycle never causes a burst of catch-up cycles. Every stage is
+timed; a cycle longer than its budget is a deadline miss, counted and latched as a fault.
+Each outcome is published (``latest``) for the watchdog and the status readers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
+from safety.interlocks import InterlockInputs, Verdict, evaluate
+from safety.supervisor import Supervisor
+
+from . import tracking
+from .config import Config
+from .errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
+from .geometry import image_to_ee
+from .kinematics import Kinematics
+from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, locate, power_request, servo
+
+log = structlog.get_logger("cycle")
+
+STAGES = ("acquire", "track", "locate", "servo", "safety", "write")
+
+
+@dataclass(frozen=True, slots=True)
+class CycleOutcome:
+    """What one cycle saw, decided and wrote; published for the watchdog and for status."""
+
+    seq: int
+    t_start: float  # CLOCK_MONOTONIC when the cycle's frames were all in
+    t_end: float
+    stage_ms: dict[str, float]
+    cycle_ms: float
+    deadline_met: bool
+    planes: tuple[tracking.PlaneTrack, ...]
+    estimate: TargetEstimate | None
+    command: MotionCommand
+    verdict: Verdict
+    true_error_mm: float | None = None
+    speed_limited: bool = False
+
+
+@dataclass
+class CycleCounters:
+    """Running counts, for the summary line and the benchmarks."""
+
+    cycles: int = 0
+    deadline_misses: int = 0
+    stale: int = 0
+    faults: int = 0
+
+
+@dataclass
+class Controls:
+    """Operator intent the cycle obeys (set by the service / control socket)."""
+
+    tracking: bool = False
+    following: bool = False
+    planned_level: float = 0.0
+
+
+class Cycle:
+    """Runs the cycle over the given devices. Construct, then ``await run(stop)``."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        sources: Sequence[FrameSource],
+        axes: Sequence[MotorAxis],
+        power: PowerOutput,
+        kin: Kinematics,
+        supervisor: Supervisor,
+        controls: Controls,
+        on_outcome: Callable[[CycleOutcome], None] | None = None,
+    ):
+        self.cfg = cfg
+        self.sources = list(sources)
+        self.axes = list(axes)
+        self.power = power
+        self.kin = kin
+        self.supervisor = supervisor
+        self.controls = controls
+        self.on_outcome = on_outcome
+        s = cfg.service
+        self.period = s.frame_period_s
+        self.budget = s.cycle_budget_ms / 1000.0
+        self.stale_after = s.stale_frame_periods * self.period
+        self.pair_tol = s.pair_tolerance_ms / 1000.0
+        self.geoms = tuple(
+            PlaneGeom(image_to_ee(cfg, i), tuple(p.spacing_mm)) for i, p in enumerate(cfg.imaging.planes)
+        )
+        self.rois = [tuple(p.roi_px) for p in cfg.imaging.planes]
+        self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
+        self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
+        self.max_age = [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes]
+        t = cfg.tracking
+        self.track_params = tracking.TrackParams(t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames)
+        self.templates: tuple[tracking.Template, ...] | None = None
+        self.tracks: tuple[tracking.PlaneTrack, ...] = ()
+        self.servo_state = ServoState()
+        self.last_deadline_met = True
+        self.latest: CycleOutcome | None = None
+        self.counters = CycleCounters()
+        self._seq = 0
+        self._last_capture: float | None = None
+
+    def warm_up(self) -> None:
+        """Run every pure stage once on synthetic data, so that the first real cycle does
+        not pay for first-call costs (LAPACK and OpenCV initialisation) and miss its deadline."""
+        rng = np.random.default_rng(0)
+        for p in self.cfg.imaging.planes:
+            img = rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8)
+            tpl = tracking.Template.from_roi(img, tuple(p.roi_px))
+            tracking.step(tracking.start(tpl), img, tpl, self.track_params)
+            tracking.search_frame(img, tpl)
+        tpls = tuple(tracking.Template.from_roi(
+            rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8), tuple(p.roi_px))
+            for p in self.cfg.imaging.planes)
+        q = np.asarray(self.cfg.robot.home, dtype=float)
+        locate(tuple(tracking.start(t) for t in tpls), tpls, self.geoms, self.kin.forward(q), self.focus_in_ee, 1e9)
+
+    # -- faults -----------------------------------------------------------------------
+    async def _trip(self, kind: str, detail: str) -> None:
+        """Latch a fault and turn power off now (shielded from cancellation)."""
+        self.counters.faults += 1
+        self.supervisor.fault(kind, detail)
+        self.servo_state = ServoState()  # restart from the measured position
+        await asyncio.shield(self.power.safe_off())
+
+    # -- acquire ----------------------------------------------------------------------
+    async def _acquire(self) -> list[Frame] | None:
+        try:
+            async with asyncio.timeout(self.stale_after):
+                return list(await asyncio.gather(*(s.next_frame() for s in self.sources)))
+        except TimeoutError:
+            self.counters.stale += 1
+            await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
+        except FrameError as exc:
+            await self._trip("frame_error", str(exc))
+        except DeviceNotConnected as exc:
+            await self._trip("frame_source_lost", str(exc))
+            await asyncio.sleep(self.period)  # the source is gone: do not spin
+        return None
+
+    # -- one cycle --------------------------------------------------------------------
+    async def once(self) -> CycleOutcome | None:
+        """Wait for the next frame(s) and run one cycle. None when no frames came."""
+        frames = await self._acquire()
+        if frames is None:
+            return None
+        t0 = time.monotonic()
+        p0 = time.perf_counter()
+        self._seq += 1
+        stage_ms: dict[str, float] = {}
+        caps = [f.t_capture for f in frames]
+        stage_ms["acquire"] = (t0 - min(caps)) * 1e3
+        fresh = True
+        if max(caps) - min(caps) > self.pair_tol:
+            await self._trip("planes_out_of_sync", f"capture skew {(max(caps) - min(caps)) * 1e3:.1f} ms")
+            fresh = False
+        if t0 - min(caps) > self.stale_after:
+            await self._trip("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival")
+            fresh = False
+        if self._last_capture is not None and min(caps) < self._last_capture:
+            await self._trip("frame_error", "capture timestamps went backwards")
+            fresh = False
+        dt = self.period if self._last_capture is None else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
+        self._last_capture = min(caps)
+
+        # track
+        p1 = time.perf_counter()
+        if self.controls.tracking:
+            if self.templates is None:
+                try:
+                    self.templates = tuple(tracking.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois))
+                except ValueError as exc:
+                    await self._trip("template", str(exc))
+                    self.controls.tracking = False
+                else:
+                    self.tracks = tuple(tracking.start(t) for t in self.templates)
+                    log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
+            else:
+                self.tracks = tuple(
+                    tracking.step(tr, f.image, tpl, self.track_params) for tr, f, tpl in zip(self.tracks, frames, self.templates)
+                )
+        p2 = time.perf_counter()
+        stage_ms["track"] = (p2 - p1) * 1e3
+
+        # locate: robot pose from the drives' own reports
+        q, drives_ok, why = self._read_axes(t0)
+        base_from_ee = self.kin.forward(q)
+        if self.templates is not None and self.tracks:
+            est = locate(self.tracks, self.templates, self.geoms, base_from_ee, self.focus_in_ee,
+                         self.cfg.tracking.max_depth_disagreement_mm)
+        else:
+            focus = (base_from_ee @ np.append(self.focus_in_ee, 1.0))[:3]
+            est = TargetEstimate(False, None, None, focus, math.nan, math.nan, "not tracking")
+        p3 = time.perf_counter()
+        stage_ms["locate"] = (p3 - p2) * 1e3
+
+        # servo
+        following = self.controls.following and drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
+        try:
+            self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, self.cfg.servo.gain, dt, following)
+        except Unreachable as exc:
+            await self._trip("unreachable", str(exc))
+            cmd = MotionCommand(None)
+        level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm)
+        p4 = time.perf_counter()
+        stage_ms["servo"] = (p4 - p3) * 1e3
+
+        # safety verdict: the last stage before any write
+        self.supervisor.tick(t0)
+        if not drives_ok:
+            await self._trip("drive_fault", why)
+        within_budget = (time.monotonic() - t0) <= self.budget
+        verdict = evaluate(
+            InterlockInputs(
+                irradiating=self.supervisor.irradiating,
+                requested_level=level,
+                planes_trusted=tuple(t.trusted for t in self.tracks) if self.tracks else (),
+                min_correlation=est.min_score,
+                correlation_threshold=self.cfg.target.min_correlation,
+                servo_error_mm=est.error_norm,
+                error_limit_mm=self.cfg.target.limit_mm,
+                frames_fresh=fresh,
+                last_deadline_met=self.last_deadline_met and within_budget,
+                drives_ok=drives_ok,
+                latched_faults=tuple(self.supervisor.faults),
+            )
+        )
+        p5 = time.perf_counter()
+        stage_ms["safety"] = (p5 - p4) * 1e3
+
+        # write
+        if cmd.setpoint is not None:
+            try:
+                for axis, value in zip(self.axes, cmd.setpoint):
+                    axis.command(float(value))
+            except DeviceError as exc:
+                await self._trip("drive_fault", str(exc))
+        await self._write_power(verdict)
+        p6 = time.perf_counter()
+        stage_ms["write"] = (p6 - p5) * 1e3
+
+        cycle_s = p6 - p0
+        met = cycle_s <= self.budget
+        self.counters.cycles += 1
+        if not met:
+            self.counters.deadline_misses += 1
+            await self._trip("deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms")
+        self.last_deadline_met = met
+        truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
+        true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
+        out = CycleOutcome(self._seq, t0, time.monotonic(), stage_ms, cycle_s * 1e3, met, self.tracks, est, cmd,
+                           verdict, true_err, cmd.speed_limited)
+        self.latest = out
+        if self.on_outcome is not None:
+            self.on_outcome(out)
+        return out
+
+    def _read_axes(self, now: float) -> tuple[np.ndarray, bool, str]:
+        q = np.empty(len(self.axes))
+        ok, why = True, ""
+        for i, (axis, max_age) in enumerate(zip(self.axes, self.max_age)):
+            try:
+                q[i], t = axis.actual()
+            except DeviceError as exc:
+                q[i], ok, why = math.nan, False, str(exc)
+                continue
+            healthy, reason = axis.healthy
+            if not healthy:
+                ok, why = False, f"{axis.name}: {reason}"
+            elif now - t > max_age:
+                ok, why = False, f"{axis.name}: position report {(now - t) * 1e3:.0f} ms old"
+        if not np.all(np.isfinite(q)):
+            q = np.where(np.isfinite(q), q, np.asarray(self.cfg.robot.home, dtype=float))
+        return q, ok, why
+
+    async def _write_power(self, verdict: Verdict) -> None:
+        try:
+            async with asyncio.timeout(self.cfg.hifu.write_timeout_ms / 1000.0):
+                await self.power.set_output(verdict.level, verdict.enable)
+        except (TimeoutError, DeviceError) as exc:
+            await self._trip("power_output", str(exc) or "write timed out")
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Cycle until ``stop`` is set."""
+        while not stop.is_set():
+            await self.once()

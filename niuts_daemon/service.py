@@ -1,0 +1,189 @@
+"""The controller service: device lifecycle, the cycle task, the summary line, shutdown.
+
+Start-up connects every device (INACTIVE: readable, nothing moves or energises), writes the
+safe state to the power output, and comes up DISARMED. SIGTERM / SIGINT / the end of
+``duration``: power off first, then stop motion, then close devices, exit 0. An unhandled
+exception in any task: power off, log it, exit non-zero.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+from collections.abc import Callable
+
+import numpy as np
+import structlog
+
+from drivers import registry
+from drivers.base import DeviceState
+from safety.supervisor import Supervisor
+
+from . import kinematics
+from .config import Config
+from .cycle import Controls, Cycle, CycleOutcome
+from .errors import NiutsError
+from .stats import summarize
+
+log = structlog.get_logger("service")
+
+SHUTDOWN_STEP_TIMEOUT_S = 2.0
+
+
+class Service:
+    """One controller daemon over the devices its configuration names."""
+
+    def __init__(self, cfg: Config, on_outcome: Callable[[CycleOutcome], None] | None = None):
+        self.cfg = cfg
+        self.ctx = registry.DeviceContext(cfg)
+        self.kin = kinematics.build(cfg.robot)
+        self.supervisor = Supervisor()
+        self.controls = Controls()
+        self._on_outcome = on_outcome
+        self._window: list[CycleOutcome] = []
+        self.sources = [
+            registry.create("frames", p.source.backend, self.ctx, plane=p, index=i) for i, p in enumerate(cfg.imaging.planes)
+        ]
+        by_joint = {a.joint: a for a in cfg.motion.axes}
+        self.axes = [registry.create("axis", by_joint[j].drive.backend, self.ctx, axis=by_joint[j]) for j in self.kin.joint_names]
+        self.power = registry.create("power", cfg.hifu.output.backend, self.ctx, hifu=cfg.hifu)
+        self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
+        self.cycle = Cycle(cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome)
+        self.stop_event = asyncio.Event()
+
+    @property
+    def devices(self) -> list:
+        return [self.power, *self.axes, self.focus, *self.sources]
+
+    def _outcome(self, out: CycleOutcome) -> None:
+        self._window.append(out)
+        if self._on_outcome is not None:
+            self._on_outcome(out)
+
+    async def start(self) -> None:
+        """Connect and verify every device; come up DISARMED with power off."""
+        async with asyncio.timeout(self.cfg.service.startup_timeout_s):
+            await self.power.connect()  # first: so that power is known off before anything else
+            await self.power.safe_off()
+            for dev in self.devices[1:]:
+                await dev.connect()
+        self.cycle.warm_up()
+        for s in self.sources:
+            await s.activate()
+        await self.focus.activate()
+        self.controls.tracking = self.cfg.service.auto_track
+        self.controls.planned_level = self.cfg.hifu.planned_level
+        if self.cfg.service.auto_follow:
+            for a in self.axes:
+                await a.activate()
+            self.controls.following = True
+        log.info("ready", mode=self.supervisor.mode.value, planes=[p.name for p in self.cfg.imaging.planes],
+                 joints=list(self.kin.joint_names), following=self.controls.following)
+
+    async def shutdown(self) -> None:
+        """Power off first, then stop motion, then close every device. Never raises."""
+        await _bounded(self.power.safe_off(), "power_off")
+        self.supervisor.stop(who="service", reason="shutdown")
+        self.controls.following = False
+        for a in self.axes:
+            await _bounded(a.deactivate(), f"stop {a.name}")
+        for dev in self.devices:
+            await _bounded(dev.close(), f"close {dev.name}")
+        await _bounded(self.ctx.close(), "close simulated room")
+
+    async def _summary_loop(self) -> None:
+        every = self.cfg.service.summary_interval_s
+        while True:
+            await asyncio.sleep(every)
+            window, self._window = self._window, []
+            log.info("summary", **self.summary(window))
+
+    def summary(self, window: list[CycleOutcome]) -> dict:
+        """The once-a-second status line: frames, tracking, correlation, servo error, power, timing."""
+        last = window[-1] if window else self.cycle.latest
+        cyc = summarize(o.cycle_ms for o in window)
+        d: dict = {
+            "frames": len(window),
+            "mode": self.supervisor.mode.value,
+            "faults": sorted(self.supervisor.faults),
+            "cycle_p99_ms": round(cyc["p99"], 3) if window else None,
+            "cycle_max_ms": round(cyc["max"], 3) if window else None,
+            "deadline_misses": self.cycle.counters.deadline_misses,
+            "dropped_frames": sum(s.dropped for s in self.sources),
+            "power": self.power.output[0],
+        }
+        if last is not None:
+            for p, tr in zip(self.cfg.imaging.planes, last.planes):
+                d[f"{p.name}_state"] = tr.state
+                d[f"{p.name}_corr"] = round(tr.score, 3) if np.isfinite(tr.score) else None
+            e = last.estimate.error_norm if last.estimate else None
+            d["servo_error_mm"] = round(e, 3) if e is not None else None
+            if last.true_error_mm is not None:
+                d["true_error_mm"] = round(last.true_error_mm, 3)
+            d["speed_limited"] = any(o.speed_limited for o in window)
+        return d
+
+    async def run(self, duration: float | None = None, handle_signals: bool = False) -> int:
+        """Run until stopped (signal, ``stop_event``, or ``duration`` seconds). Returns the exit code."""
+        loop = asyncio.get_running_loop()
+        if handle_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self._signal, sig)
+        rc = 0
+        tasks: list[asyncio.Task] = []
+        try:
+            try:
+                await self.start()
+            except (NiutsError, OSError, TimeoutError) as exc:
+                log.error("startup_failed", error=str(exc) or type(exc).__name__)
+                rc = 1
+                return rc
+            t_end = None if duration is None else time.monotonic() + duration
+            tasks = [
+                asyncio.create_task(self.cycle.run(self.stop_event), name="cycle"),
+                asyncio.create_task(self._summary_loop(), name="summary"),
+            ]
+            stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
+            tasks.append(stopper)
+            timeout = None if t_end is None else max(0.0, t_end - time.monotonic())
+            done, _ = await asyncio.wait(tasks, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                if t is not stopper and not t.cancelled() and t.exception() is not None:
+                    exc = t.exception()
+                    await _bounded(self.power.safe_off(), "power_off")  # off first, then talk
+                    log.critical("task_crashed", task=t.get_name(), error=repr(exc), exc_info=exc)
+                    rc = 1
+            if not done:
+                log.info("duration_elapsed", seconds=duration)
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                try:
+                    await t
+                except (asyncio.CancelledError, Exception):
+                    pass
+            await self.shutdown()
+            if handle_signals:
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    loop.remove_signal_handler(sig)
+            c = self.cycle.counters
+            log.info("stopped", rc=rc, cycles=c.cycles, deadline_misses=c.deadline_misses, faults=c.faults)
+        return rc
+
+    def _signal(self, sig: signal.Signals) -> None:
+        log.warning("signal", signal=sig.name)
+        self.stop_event.set()
+
+
+async def _bounded(aw, what: str) -> None:
+    """Await a shutdown step, shielded from cancellation and bounded in time; log failures."""
+    try:
+        async with asyncio.timeout(SHUTDOWN_STEP_TIMEOUT_S):
+            await asyncio.shield(aw)
+    except Exception as exc:
+        log.error("shutdown_step_failed", step=what, error=repr(exc))
+
+
+__all__ = ["Service", "DeviceState"]

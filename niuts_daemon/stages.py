@@ -1,0 +1,148 @@
+"""The pure stages of the per-frame cycle, over frozen dataclasses.
+
+    frames --track--> PlaneTrack per plane --locate--> TargetEstimate
+           --servo--> ServoState, MotionCommand --power--> requested level
+           --safety.interlocks.evaluate--> Verdict --(the loop writes)--> devices
+
+Nothing here does I/O or reads a clock; the loop passes time in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import Unreachable
+from .kinematics import Kinematics
+from .tracking import PlaneTrack, Template
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneGeom:
+    """What the locate stage needs of one plane: E_xi_I (image mm -> ee) and pixel size."""
+
+    ee_from_image: np.ndarray
+    spacing: tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class TargetEstimate:
+    """The target and the servo error in the base frame (mm).
+
+    ``error_mm`` (target minus focus) is None unless every plane is trusted and the planes
+    agree; ``disagreement_mm`` is how far the planes disagree on the shared axis (depth).
+    """
+
+    trusted: bool
+    error_mm: np.ndarray | None
+    target_mm: np.ndarray | None
+    focus_mm: np.ndarray
+    disagreement_mm: float
+    min_score: float
+    why: str = ""
+
+    @property
+    def error_norm(self) -> float | None:
+        return None if self.error_mm is None else float(np.linalg.norm(self.error_mm))
+
+
+def locate(
+    tracks: tuple[PlaneTrack, ...],
+    templates: tuple[Template, ...],
+    geoms: tuple[PlaneGeom, ...],
+    base_from_ee: np.ndarray,
+    focus_in_ee: np.ndarray,
+    max_disagreement_mm: float,
+) -> TargetEstimate:
+    """Combine the in-plane matches into one target position and the servo error.
+
+    Each plane constrains the target to the line through its match along the plane's
+    normal: ``P_i (t - p_i) = 0`` with ``P_i = I - n_i n_i^T``. The least-squares (minimum
+    norm) solution for ``e = t - f`` is exact for two perpendicular planes (depth measured
+    twice and averaged) and, for one plane, leaves the unobserved out-of-plane error at 0.
+    """
+    focus = (base_from_ee @ np.append(focus_in_ee, 1.0))[:3]
+    scores = [t.score for t in tracks]
+    min_score = float(min(scores)) if scores else float("nan")
+    if not all(t.trusted for t in tracks):
+        lost = [i for i, t in enumerate(tracks) if not t.trusted]
+        return TargetEstimate(False, None, None, focus, float("nan"), min_score, f"planes not trusted: {lost}")
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    projs, points = [], []
+    for tr, tpl, g in zip(tracks, templates, geoms):
+        u, v = tr.center(tpl)
+        m = base_from_ee @ g.ee_from_image
+        p = (m @ np.array([u * g.spacing[0], v * g.spacing[1], 0.0, 1.0]))[:3]
+        n = m[:3, 2]
+        proj = np.eye(3) - np.outer(n, n)
+        a += proj
+        b += proj @ (p - focus)
+        projs.append(proj)
+        points.append(p)
+    e, *_ = np.linalg.lstsq(a, b, rcond=None)
+    disagreement = float(sum(np.linalg.norm(P @ (p - focus - e)) for P, p in zip(projs, points)))
+    if not np.all(np.isfinite(e)):
+        return TargetEstimate(False, None, None, focus, disagreement, min_score, "non-finite estimate")
+    if disagreement > max_disagreement_mm:
+        return TargetEstimate(False, None, None, focus, disagreement, min_score,
+                              f"planes disagree by {disagreement:.2f} mm")
+    return TargetEstimate(True, e, focus + e, focus, disagreement, min_score)
+
+
+@dataclass(frozen=True, slots=True)
+class ServoState:
+    """The servo's memory: the last joint setpoint, or None to restart from the measured position."""
+
+    setpoint: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class MotionCommand:
+    """Joint setpoints for this cycle (None: hold, send nothing) and whether speed limited them."""
+
+    setpoint: np.ndarray | None
+    speed_limited: bool = False
+
+
+def servo(
+    state: ServoState,
+    est: TargetEstimate,
+    q_actual: np.ndarray,
+    kin: Kinematics,
+    vmax: np.ndarray,
+    gain: float,
+    dt: float,
+    following: bool,
+) -> tuple[ServoState, MotionCommand]:
+    """One step of the visual servo: move the focus toward the target.
+
+    The setpoint moves a fraction ``gain`` of the way to the joint solution for the target
+    each cycle, never faster than each joint's speed limit (a fast breath can outrun the
+    axes: the servo then lags and says so rather than command the impossible). Whenever it
+    is not following a trusted target it forgets its setpoint, so it restarts from the
+    measured position. Raises Unreachable if the target needs a joint outside its range.
+    """
+    if not following or not est.trusted or est.target_mm is None:
+        return ServoState(None), MotionCommand(None)
+    base = state.setpoint if state.setpoint is not None else np.asarray(q_actual, dtype=float)
+    q_goal = kin.solve_focus(est.target_mm, base)
+    step = gain * (q_goal - base)
+    lim = vmax * dt
+    limited = bool(np.any(np.abs(step) > lim))
+    q = base + np.clip(step, -lim, lim)
+    kin.check(q)
+    return ServoState(q), MotionCommand(q, limited)
+
+
+def power_request(planned_level: float, est: TargetEstimate, limit_mm: float) -> float:
+    """The level asked of safety: the plan's, or 0 when the servo error is unknown or over
+    the limit. (Issue 6 scales it down with the error, the paper's solution 2-1.)"""
+    e = est.error_norm
+    if e is None or not np.isfinite(e) or e > limit_mm:
+        return 0.0
+    return planned_level
+
+
+__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable"]

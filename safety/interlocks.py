@@ -1,0 +1,69 @@
+"""The interlock verdict: a pure function of the facts of one cycle.
+
+Power may be above zero only if every condition holds. The verdict lists every condition
+that failed, so the audit log says exactly why power is off.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class InterlockInputs:
+    """Everything the verdict depends on, for one cycle."""
+
+    irradiating: bool  # the operator armed and fired, and nothing has stopped it since
+    requested_level: float  # what the power stage asks for, fraction of full scale
+    planes_trusted: tuple[bool, ...]
+    min_correlation: float  # lowest peak correlation over the planes (NaN when unknown)
+    correlation_threshold: float
+    servo_error_mm: float | None
+    error_limit_mm: float
+    frames_fresh: bool
+    last_deadline_met: bool
+    drives_ok: bool
+    latched_faults: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """What the power output may do this cycle."""
+
+    level: float
+    enable: bool
+    reasons: tuple[str, ...]  # every failed condition; empty when power is allowed
+
+    @property
+    def allowed(self) -> bool:
+        return not self.reasons
+
+
+OFF = Verdict(0.0, False, ("off",))
+
+
+def evaluate(i: InterlockInputs) -> Verdict:
+    """Power level and enable allowed for this cycle, with the reasons when it is zero."""
+    r = []
+    if not i.irradiating:
+        r.append("not_irradiating")
+    if not (math.isfinite(i.requested_level) and 0.0 < i.requested_level <= 1.0):
+        r.append("no_power_requested" if i.requested_level == 0.0 else "level_out_of_range")
+    if not i.planes_trusted or not all(i.planes_trusted):
+        r.append("tracking_not_trusted")
+    if not (math.isfinite(i.min_correlation) and i.min_correlation >= i.correlation_threshold):
+        r.append("correlation_low")
+    if i.servo_error_mm is None or not math.isfinite(i.servo_error_mm) or i.servo_error_mm > i.error_limit_mm:
+        r.append("servo_error_over_limit")
+    if not i.frames_fresh:
+        r.append("frames_stale")
+    if not i.last_deadline_met:
+        r.append("deadline_missed")
+    if not i.drives_ok:
+        r.append("drive_not_ok")
+    if i.latched_faults:
+        r.append("fault_latched")
+    if r:
+        return Verdict(0.0, False, tuple(r))
+    return Verdict(float(i.requested_level), True, ())

@@ -1,0 +1,84 @@
+"""The operator state machine: DISARMED -> ARMED -> IRRADIATING, with latched faults.
+
+* arm: DISARMED -> ARMED, refused while a fault is latched; expires after ``arm_timeout_s``.
+* fire: ARMED -> IRRADIATING (two-step arming: fire is refused unless armed and unexpired).
+* stop: any state -> DISARMED, always accepted.
+* fault: any state -> DISARMED, and the fault latches.
+* acknowledge: clears latched faults; never re-energises (the state stays DISARMED).
+
+The service always starts DISARMED. Pure state and arithmetic; the clock is passed in.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import structlog
+
+log = structlog.get_logger("safety")
+
+
+class Mode(enum.Enum):
+    DISARMED = "DISARMED"
+    ARMED = "ARMED"
+    IRRADIATING = "IRRADIATING"
+
+
+@dataclass
+class Supervisor:
+    """Holds the mode and the latched faults. Every change is logged (the audit trail)."""
+
+    arm_timeout_s: float = 30.0
+    mode: Mode = Mode.DISARMED
+    faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
+    armed_at: float | None = None
+
+    def _to(self, mode: Mode, **why) -> None:
+        if mode is not self.mode:
+            log.warning("safety_mode", old=self.mode.value, new=mode.value, **why)
+            self.mode = mode
+        if mode is not Mode.ARMED:
+            self.armed_at = None
+
+    def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        if self.faults:
+            return False, f"faults latched: {sorted(self.faults)}; acknowledge first"
+        if self.mode is not Mode.DISARMED:
+            return False, f"cannot arm from {self.mode.value}"
+        self._to(Mode.ARMED, by=who)
+        self.armed_at = now
+        return True, ""
+
+    def fire(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        self.tick(now)
+        if self.mode is not Mode.ARMED:
+            return False, f"cannot fire from {self.mode.value}: arm first"
+        self._to(Mode.IRRADIATING, by=who)
+        return True, ""
+
+    def stop(self, who: str = "operator", reason: str = "stop") -> None:
+        self._to(Mode.DISARMED, by=who, reason=reason)
+
+    def fault(self, kind: str, detail: str = "") -> None:
+        """Latch a fault and disarm. Repeats of a latched kind are not logged again."""
+        if kind not in self.faults:
+            self.faults[kind] = detail
+            log.error("fault_latched", fault=kind, detail=detail)
+        self._to(Mode.DISARMED, reason=kind)
+
+    def acknowledge(self, who: str = "operator") -> list[str]:
+        cleared = sorted(self.faults)
+        if cleared:
+            log.warning("faults_acknowledged", faults=cleared, by=who)
+        self.faults.clear()
+        return cleared
+
+    def tick(self, now: float) -> None:
+        """Let an unfired arming expire."""
+        if self.mode is Mode.ARMED and self.armed_at is not None and now - self.armed_at > self.arm_timeout_s:
+            self._to(Mode.DISARMED, reason="arming_expired")
+
+    @property
+    def irradiating(self) -> bool:
+        return self.mode is Mode.IRRADIATING and not self.faults
