@@ -1,0 +1,79 @@
+#!/usr/bin/env python3
+"""Per-stage and whole-cycle latency of the controller on the simulator.
+
+Runs the service with the given configuration (default: the built-in two-probe, 30 fps
+simulator) for ``--minutes`` and prints median, p99 and max of every stage and of the whole
+cycle (frame arrival to the end of the device writes), the deadline-miss count and the
+frame count. ``acquire`` is the frame's age when its cycle started (capture to arrival).
+
+    python bench/cycle.py --minutes 10 --json bench/out/cycle.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import platform
+import sys
+from pathlib import Path
+
+from niuts_daemon import logs
+from niuts_daemon.config import load_config
+from niuts_daemon.cycle import STAGES
+from niuts_daemon.service import Service
+from niuts_daemon.stats import summarize
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--config", default=None, help="configuration file (default: the built-in simulator)")
+    ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    args = ap.parse_args()
+    cfg = load_config(args.config)
+    logs.configure("json", "error")
+    outs = []
+
+    async def run() -> int:
+        return await Service(cfg, on_outcome=outs.append).run(duration=args.minutes * 60)
+
+    try:
+        import uvloop
+
+        rc = uvloop.run(run())
+        loop_kind = "uvloop"
+    except ImportError:
+        rc = asyncio.run(run())
+        loop_kind = "asyncio"
+    if rc != 0 or not outs:
+        print(f"service exited {rc} after {len(outs)} cycles", file=sys.stderr)
+        return 1
+    misses = sum(not o.deadline_met for o in outs)
+    res = {
+        "cycle_ms": summarize(o.cycle_ms for o in outs),
+        "stages_ms": {s: summarize(o.stage_ms[s] for o in outs) for s in STAGES},
+        "deadline_misses": misses,
+        "frames": len(outs),
+        "planes": len(cfg.imaging.planes),
+        "frame_rate_hz": cfg.service.frame_rate_hz,
+        "budget_ms": cfg.service.cycle_budget_ms,
+        "minutes": args.minutes,
+        "tracked_fraction": sum(all(p.trusted for p in o.planes) for o in outs) / len(outs),
+        "event_loop": loop_kind,
+        "python": platform.python_version(),
+    }
+    print(f"{len(outs)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
+          f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind})")
+    print(f"{'stage':<10}{'median ms':>11}{'p99 ms':>10}{'max ms':>10}")
+    for name, s in [*res["stages_ms"].items(), ("cycle", res["cycle_ms"])]:
+        print(f"{name:<10}{s['median']:>11.3f}{s['p99']:>10.3f}{s['max']:>10.3f}")
+    print(f"deadline misses: {misses}   tracked: {res['tracked_fraction'] * 100:.1f} % of cycles")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""The service end to end on the simulated room (a separate process behind a Unix socket)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from niuts_daemon import tracking
+from niuts_daemon.config import load_config
+from niuts_daemon.service import Service
+
+from .conftest import DEFAULT_CONFIG
+
+
+@pytest.fixture
+def cfg():
+    return load_config(DEFAULT_CONFIG)
+
+
+async def _run_for(svc: Service, seconds: float, during=None):
+    task = asyncio.create_task(svc.run(duration=seconds))
+    if during is not None:
+        await during(svc)
+    return await task
+
+
+async def test_tracks_follows_and_keeps_power_off_while_disarmed(cfg):
+    outs = []
+    svc = Service(cfg, on_outcome=outs.append)
+    rc = await _run_for(svc, 4.0)
+    assert rc == 0
+    assert len(outs) >= 90, "about 30 cycles per second"
+    tracked = [o for o in outs if all(p.trusted for p in o.planes)]
+    assert len(tracked) > 0.9 * len(outs)
+    true_err = np.array([o.true_error_mm for o in outs[30:]])
+    assert np.median(true_err) < 1.5, "the servo follows the breathing target"
+    assert max(o.true_error_mm for o in outs) < 5.0
+    assert all(o.verdict.level == 0.0 and not o.verdict.enable for o in outs)
+    assert all("not_irradiating" in o.verdict.reasons for o in outs)
+    assert svc.power.output == (0.0, False)
+
+
+async def test_power_goes_on_only_with_every_condition_met(cfg):
+    outs = []
+    svc = Service(cfg, on_outcome=outs.append)
+
+    async def arm_and_fire(s: Service):
+        await asyncio.sleep(1.0)
+        s.supervisor.acknowledge()  # a warm-up deadline miss may have latched
+        assert s.supervisor.arm(time.monotonic())[0]
+        assert s.supervisor.fire(time.monotonic())[0]
+        await s.power.activate()
+
+    rc = await _run_for(svc, 3.0, arm_and_fire)
+    assert rc == 0
+    on = [o for o in outs if o.verdict.enable]
+    assert on, "power was allowed on at some point"
+    for o in on:
+        assert all(p.trusted for p in o.planes)
+        assert o.estimate.error_norm <= cfg.target.limit_mm
+        assert o.verdict.level == cfg.hifu.planned_level
+    assert svc.power.output == (0.0, False), "shutdown turned power off"
+
+
+async def test_room_death_is_a_fault_not_a_crash(cfg):
+    svc = Service(cfg)
+
+    async def kill_room(s: Service):
+        await asyncio.sleep(1.0)
+        room = await s.ctx.room()
+        room._proc.kill()
+        await asyncio.sleep(0.5)
+        assert "frame_source_lost" in s.supervisor.faults or "stale_frames" in s.supervisor.faults
+
+    assert await _run_for(svc, 2.0, kill_room) == 0
+
+
+async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
+    svc = Service(cfg)
+    seen = {}
+
+    async def freeze(s: Service):
+        await asyncio.sleep(1.0)
+        room = await s.ctx.room()
+        s.supervisor.faults.clear()
+        t0 = time.monotonic()
+        os.kill(room._proc.pid, signal.SIGSTOP)
+        try:
+            while "stale_frames" not in s.supervisor.faults and time.monotonic() - t0 < 1.0:
+                await asyncio.sleep(0.001)
+            seen["dt"] = time.monotonic() - t0
+        finally:
+            os.kill(room._proc.pid, signal.SIGCONT)
+
+    assert await _run_for(svc, 2.0, freeze) == 0
+    # the last frame may have been sent just before the freeze: 2 periods plus one more
+    assert seen["dt"] < 3 * cfg.service.frame_period_s + 0.02
+
+
+async def test_unhandled_exception_powers_off_and_exits_nonzero(cfg, monkeypatch):
+    calls = {"n": 0}
+    real = tracking.step
+
+    def exploding(*a, **k):
+        calls["n"] += 1
+        if calls["n"] > 20:
+            raise RuntimeError("boom")
+        return real(*a, **k)
+
+    monkeypatch.setattr(tracking, "step", exploding)
+    svc = Service(cfg)
+    rc = await _run_for(svc, 5.0)
+    assert rc == 1
+    assert svc.power.output == (0.0, False)
+
+
+def _niuts(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_cli_run_duration_logs_cycles_and_exits_zero():
+    p = _niuts("run", "--duration", "3")
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err[-2000:]
+    lines = [json.loads(x) for x in err.splitlines() if x.startswith("{")]
+    summaries = [x for x in lines if x.get("event") == "summary"]
+    assert len(summaries) >= 2
+    last = summaries[-1]
+    for key in ("center_state", "lateral_state", "servo_error_mm", "cycle_p99_ms", "frames", "power"):
+        assert key in last, key
+    assert last["center_state"] == "tracking"
+    assert any(x.get("event") == "stopped" and x.get("rc") == 0 for x in lines)
+
+
+def test_sigterm_powers_off_and_exits_zero():
+    p = _niuts("run")
+    time.sleep(3.0)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err[-2000:]
+    events = [json.loads(x).get("event") for x in err.splitlines() if x.startswith("{")]
+    assert "signal" in events and events[-1] == "stopped"
+    # power off comes before motion stops and devices close
+    i_sig = events.index("signal")
+    states = [json.loads(x) for x in err.splitlines() if x.startswith("{")][i_sig:]
+    closes = [s for s in states if s.get("event") == "device_state" and s.get("new") == "closed"]
+    assert closes and closes[0]["device"] == "power:sim"
+
+
+def test_bad_config_refuses_to_run(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(DEFAULT_CONFIG.read_text().replace("cycle_budget_ms = 10.0", "cycle_budget_ms = -1"))
+    p = _niuts("run", "--config", str(bad), "--duration", "1")
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 2
+    assert "service.cycle_budget_ms" in err and str(bad) in err

@@ -1,0 +1,106 @@
+"""Pure stages: locating the target from two planes, the servo step, the power request."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from niuts_daemon import kinematics, stages, tracking
+from niuts_daemon.config import load_config
+from niuts_daemon.errors import Unreachable
+from niuts_daemon.geometry import image_to_ee
+
+from .conftest import DEFAULT_CONFIG
+
+CFG = load_config(DEFAULT_CONFIG)
+KIN = kinematics.build(CFG.robot)
+GEOMS = tuple(stages.PlaneGeom(image_to_ee(CFG, i), tuple(p.spacing_mm)) for i, p in enumerate(CFG.imaging.planes))
+FOCUS = np.asarray(CFG.robot.focus_in_ee_mm)
+TPL = tracking.Template(np.zeros((64, 64), np.uint8), (168, 168))
+
+
+def _track(x, y, score=0.9):
+    return tracking.PlaneTrack("tracking", (x, y), score, (x, y))
+
+
+def _focus_pixel_topleft():
+    # template centre (top-left + 31.5) on the focus pixel (200, 200)
+    return 200 - 31.5
+
+
+@settings(max_examples=60, deadline=None)
+@given(e=st.tuples(*(st.floats(-10, 10) for _ in range(3))), q=st.tuples(*(st.floats(-40, 40) for _ in range(3))))
+def test_two_perpendicular_planes_recover_the_3d_error(e, q):
+    e = np.asarray(e)
+    f0 = _focus_pixel_topleft()
+    # center plane: u along x, v along z; lateral plane: u along y, v along z (0.3 mm/px)
+    tracks = (_track(f0 + e[0] / 0.3, f0 + e[2] / 0.3), _track(f0 + e[1] / 0.3, f0 + e[2] / 0.3))
+    est = stages.locate(tracks, (TPL, TPL), GEOMS, KIN.forward(np.asarray(q)), FOCUS, 1.5)
+    assert est.trusted
+    np.testing.assert_allclose(est.error_mm, e, atol=1e-9)
+    np.testing.assert_allclose(est.focus_mm, np.asarray(q) + FOCUS, atol=1e-9)
+    assert est.disagreement_mm == pytest.approx(0.0, abs=1e-9)
+
+
+def test_depth_disagreement_is_measured_and_limits_trust():
+    f0 = _focus_pixel_topleft()
+    tracks = (_track(f0, f0 + 1.0 / 0.3), _track(f0, f0 - 1.0 / 0.3))  # depths +1 and -1 mm
+    est = stages.locate(tracks, (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    assert not est.trusted and est.error_mm is None
+    assert est.disagreement_mm == pytest.approx(2.0)
+    est = stages.locate(tracks, (TPL, TPL), GEOMS, np.eye(4), FOCUS, 2.5)
+    assert est.trusted and est.error_mm[2] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_one_plane_leaves_the_out_of_plane_error_at_zero():
+    f0 = _focus_pixel_topleft()
+    est = stages.locate((_track(f0 + 3 / 0.3, f0 - 2 / 0.3),), (TPL,), GEOMS[:1], np.eye(4), FOCUS, 1.5)
+    np.testing.assert_allclose(est.error_mm, [3.0, 0.0, -2.0], atol=1e-9)
+
+
+def test_an_untrusted_plane_gives_no_position():
+    lost = tracking.PlaneTrack("lost", None, 0.2, (168.0, 168.0))
+    est = stages.locate((_track(168.5, 168.5), lost), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    assert not est.trusted and est.error_mm is None and est.error_norm is None
+    assert stages.power_request(0.5, est, 1.5) == 0.0
+
+
+def _est(err):
+    err = np.asarray(err, dtype=float)
+    focus = FOCUS.copy()
+    return stages.TargetEstimate(True, err, focus + err, focus, 0.0, 0.9)
+
+
+def test_servo_moves_toward_the_target_within_speed_limits():
+    vmax = np.array([45.2, 45.2, 45.2])
+    st0 = stages.ServoState()
+    st1, cmd = stages.servo(st0, _est([10.0, 0.1, 0.0]), np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
+    assert cmd.speed_limited
+    np.testing.assert_allclose(cmd.setpoint, [45.2 / 30, 0.07, 0.0])
+    st2, cmd2 = stages.servo(st1, _est([0.0, 0.0, 0.0]), np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
+    # continues from its own setpoint, not from the measured position, while following
+    assert cmd2.setpoint[0] < cmd.setpoint[0]
+
+
+def test_servo_restarts_from_the_measured_position_after_losing_the_target():
+    vmax = np.array([45.2] * 3)
+    st1, _ = stages.servo(stages.ServoState(np.array([5.0, 5.0, 5.0])), _est([0, 0, 0]), np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
+    lost = stages.TargetEstimate(False, None, None, FOCUS, np.nan, 0.1)
+    st2, cmd = stages.servo(st1, lost, np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
+    assert cmd.setpoint is None and st2.setpoint is None
+    _, cmd3 = stages.servo(st2, _est([0.3, 0, 0]), np.array([1.0, 2.0, 3.0]), KIN, vmax, 1.0, 1 / 30, True)
+    lim = 45.2 / 30  # started from the measured (1, 2, 3), toward the goal (0.3, 0, 0), speed-limited
+    np.testing.assert_allclose(cmd3.setpoint, [0.3, 2.0 - lim, 3.0 - lim])
+
+
+def test_servo_refuses_a_target_outside_the_joint_range():
+    vmax = np.array([45.2] * 3)
+    with pytest.raises(Unreachable, match="joint Z"):
+        stages.servo(stages.ServoState(), _est([0, 0, 80.0]), np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
+
+
+@pytest.mark.parametrize("err, level", [([0.5, 0, 0], 0.5), ([1.6, 0, 0], 0.0), ([np.nan, 0, 0], 0.0)])
+def test_power_request_is_zero_beyond_the_limit(err, level):
+    assert stages.power_request(0.5, _est(err), 1.5) == level
