@@ -12,7 +12,12 @@ from niuts_daemon.config import Config
 
 #: kind -> backend name -> "module:Class"
 BACKENDS: dict[str, dict[str, str]] = {
-    "frames": {"sim": "drivers.imaging.sim:SimFrameSource"},
+    "frames": {
+        "sim": "drivers.imaging.sim:SimFrameSource",
+        "replay": "drivers.imaging.replay:ReplaySource",
+        "v4l2": "drivers.imaging.v4l2:V4l2Source",
+        "igtl": "drivers.imaging.igtl:IgtlSource",
+    },
     "axis": {"sim": "drivers.motion.sim:SimAxis"},
     "power": {"sim": "drivers.power.sim:SimPowerOutput"},
     "focus": {"sim": "drivers.focus.sim:SimFocusDriver"},

@@ -151,7 +151,7 @@ class Cycle:
             self.counters.stale += 1
             await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
         except FrameError as exc:
-            await self._trip("frame_error", str(exc))
+            await self._trip(exc.kind, str(exc))
         except DeviceNotConnected as exc:
             await self._trip("frame_source_lost", str(exc))
             await asyncio.sleep(self.period)  # the source is gone: do not spin

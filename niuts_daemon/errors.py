@@ -60,9 +60,10 @@ class DeviceProtocolError(DeviceError):
 class FrameError(NiutsError):
     """A frame is missing, late, corrupt or inconsistent with its stream."""
 
-    def __init__(self, source: str, message: str, seq: int | None = None):
+    def __init__(self, source: str, message: str, seq: int | None = None, kind: str = "frame_error"):
         self.source = source
         self.seq = seq
+        self.kind = kind  # the fault kind the cycle latches (frozen_stream, black_frame, ...)
         where = f"{source}" if seq is None else f"{source} frame {seq}"
         super().__init__(f"{where}: {message}")
 

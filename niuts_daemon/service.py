@@ -9,6 +9,7 @@ exception in any task: power off, log it, exit non-zero.
 from __future__ import annotations
 
 import asyncio
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -18,9 +19,10 @@ import structlog
 
 from drivers import registry
 from drivers.base import DeviceState
+from drivers.imaging.health import MonitoredSource
 from safety.supervisor import Supervisor
 
-from . import kinematics
+from . import kinematics, sdnotify
 from .config import Config
 from .cycle import Controls, Cycle, CycleOutcome
 from .errors import NiutsError
@@ -43,7 +45,8 @@ class Service:
         self._on_outcome = on_outcome
         self._window: list[CycleOutcome] = []
         self.sources = [
-            registry.create("frames", p.source.backend, self.ctx, plane=p, index=i) for i, p in enumerate(cfg.imaging.planes)
+            MonitoredSource(registry.create("frames", p.source.backend, self.ctx, plane=p, index=i))
+            for i, p in enumerate(cfg.imaging.planes)
         ]
         by_joint = {a.joint: a for a in cfg.motion.axes}
         self.axes = [registry.create("axis", by_joint[j].drive.backend, self.ctx, axis=by_joint[j]) for j in self.kin.joint_names]
@@ -78,12 +81,14 @@ class Service:
             for a in self.axes:
                 await a.activate()
             self.controls.following = True
+        sdnotify.notify("READY=1")  # only now: every device is connected and verified
         log.info("ready", mode=self.supervisor.mode.value, planes=[p.name for p in self.cfg.imaging.planes],
                  joints=list(self.kin.joint_names), following=self.controls.following)
 
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
         await _bounded(self.power.safe_off(), "power_off")
+        sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
         self.controls.following = False
         for a in self.axes:
@@ -98,6 +103,16 @@ class Service:
             await asyncio.sleep(every)
             window, self._window = self._window, []
             log.info("summary", **self.summary(window))
+
+    async def _watchdog_ping_loop(self) -> None:
+        """Ping systemd's watchdog only while the cycle is healthy: a recent cycle that met
+        its deadline. A hung or dead cycle stops the pings and systemd restarts the service."""
+        period = self.cfg.service.frame_period_s
+        while True:
+            await asyncio.sleep(0.25)
+            last = self.cycle.latest
+            if last is not None and time.monotonic() - last.t_end < 2 * period + self.cycle.budget and last.deadline_met:
+                sdnotify.notify("WATCHDOG=1")
 
     def summary(self, window: list[CycleOutcome]) -> dict:
         """The once-a-second status line: frames, tracking, correlation, servo error, power, timing."""
@@ -144,6 +159,8 @@ class Service:
                 asyncio.create_task(self.cycle.run(self.stop_event), name="cycle"),
                 asyncio.create_task(self._summary_loop(), name="summary"),
             ]
+            if "WATCHDOG_USEC" in os.environ:
+                tasks.append(asyncio.create_task(self._watchdog_ping_loop(), name="sd-watchdog"))
             stopper = asyncio.create_task(self.stop_event.wait(), name="stop")
             tasks.append(stopper)
             timeout = None if t_end is None else max(0.0, t_end - time.monotonic())

@@ -1,0 +1,165 @@
+"""OpenIGTLink IMAGE client (PlusServer, scanners' research interfaces).
+
+The protocol is pyigtl's (``MessageBase.parse_header``, ``ImageMessage.unpack``); the
+transport is an asyncio stream, not pyigtl's client thread (a pure-Python thread that polls
+every 10 ms: it would hold the daemon's GIL). Only IMAGE messages from the configured device
+name are used; others are skipped. When the server goes away the source keeps reconnecting
+every ``reconnect_s`` and logs the loss and the recovery.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import cv2
+import numpy as np
+import pyigtl
+import structlog
+
+from niuts_daemon.config import PlaneConfig
+from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
+
+from ..base import DeviceState, Frame
+from ..lifecycle import LifecycleMixin
+
+log = structlog.get_logger("igtl")
+
+HEADER = pyigtl.MessageBase.IGTL_HEADER_SIZE
+MAX_BODY = 64 * 1024 * 1024
+
+
+def image_to_grey(img: np.ndarray) -> np.ndarray:
+    """A 2-D uint8 image from an IMAGE message's (k, j, i[, c]) array."""
+    if img.ndim == 4:
+        img = img[0]
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY) if img.shape[-1] == 3 else img[..., 0]
+    elif img.ndim == 3:
+        img = img[0]
+    if img.dtype != np.uint8:
+        lo, hi = float(img.min()), float(img.max())
+        img = np.zeros(img.shape, np.uint8) if hi <= lo else ((img - lo) * (255.0 / (hi - lo))).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+async def read_image(reader: asyncio.StreamReader, device: str | None):
+    """Read messages until an IMAGE (of ``device``, when given) arrives; return (name, image)."""
+    while True:
+        header = await reader.readexactly(HEADER)
+        try:
+            fields = pyigtl.MessageBase.parse_header(header)
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from None
+        size = fields["body_size"]
+        if size > MAX_BODY:
+            raise DeviceProtocolError("igtl", f"message body of {size} bytes is beyond {MAX_BODY}")
+        body = await reader.readexactly(size)
+        if fields["message_type"] != "IMAGE" or (device and fields["device_name"] != device):
+            continue
+        msg = pyigtl.ImageMessage()
+        try:
+            msg.unpack(fields, body)
+        except Exception as exc:  # pyigtl raises struct.error, ValueError, NotImplementedError, ...
+            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from None
+        return fields["device_name"], image_to_grey(msg.image)
+
+
+class IgtlSource(LifecycleMixin):
+    """IMAGE messages from one OpenIGTLink server = one imaging plane."""
+
+    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
+        self.name = f"frames:{plane.name}"
+        self._plane = plane
+        self._o = plane.source
+        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
+        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
+        self._i2p.flags.writeable = False
+        self._latest: Frame | None = None
+        self._event = asyncio.Event()
+        self._dropped = 0
+        self._seq = 0
+        self._task: asyncio.Task | None = None
+        self._writer: asyncio.StreamWriter | None = None
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    async def _open(self):
+        where = f"{self._o.host}:{self._o.port}"
+        try:
+            async with asyncio.timeout(self._o.connect_timeout_s):
+                return await asyncio.open_connection(self._o.host, self._o.port)
+        except (OSError, TimeoutError) as exc:
+            raise DeviceNotConnected(self.name, f"cannot connect to OpenIGTLink server {where}: {exc or 'timeout'}") from None
+
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        reader, self._writer = await self._open()
+        self._task = asyncio.create_task(self._run(reader), name=f"igtl-{self._plane.name}")
+        self._set_state(DeviceState.INACTIVE, server=f"{self._o.host}:{self._o.port}")
+
+    async def _run(self, reader: asyncio.StreamReader | None) -> None:
+        lost = False
+        while True:
+            if reader is None:
+                try:
+                    reader, self._writer = await self._open()
+                except DeviceNotConnected:
+                    await asyncio.sleep(self._o.reconnect_s)
+                    continue
+                log.warning("igtl_recovered", plane=self._plane.name)
+                lost = False
+            try:
+                _, img = await read_image(reader, self._o.device_name)
+            except (asyncio.IncompleteReadError, ConnectionError, OSError, DeviceProtocolError) as exc:
+                if not lost:
+                    log.error("igtl_lost", plane=self._plane.name, error=str(exc) or type(exc).__name__)
+                    lost = True
+                self._close_writer()
+                reader = None
+                continue
+            img.flags.writeable = False
+            now = time.monotonic()
+            if self._latest is not None:
+                self._dropped += 1
+            self._seq += 1
+            self._latest = Frame(self._plane.name, self._seq, now, img, self._spacing, self._i2p, now)
+            self._event.set()
+
+    def _close_writer(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    async def next_frame(self) -> Frame:
+        while True:
+            if self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
+                raise DeviceNotConnected(self.name, f"is {self._state.value}")
+            if self._latest is not None:
+                f, self._latest = self._latest, None
+                self._event.clear()
+                return f
+            self._event.clear()
+            await self._event.wait()
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        self._set_state(DeviceState.ACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._task = None
+        self._close_writer()
+        self._set_state(DeviceState.CLOSED)
+        self._event.set()

@@ -1,0 +1,135 @@
+"""Replay of a recording as a live frame source, paced at its own timestamps or as fast as read."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from niuts_daemon.config import PlaneConfig
+from niuts_daemon.errors import DeviceNotConnected, FrameError
+
+from ..base import DeviceState, Frame
+from ..lifecycle import LifecycleMixin
+from .recording import open_recording
+
+
+class ReplaySource(LifecycleMixin):
+    """Frames of a recording. ``pace="timestamps"`` plays in real time (times ``speed``);
+    ``pace="fast"`` hands out the next frame whenever one is asked for. At the end it loops
+    or, without ``loop``, stops sending (the cycle then sees stale frames, as for a dead
+    grabber)."""
+
+    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
+        self.name = f"frames:{plane.name}"
+        self._plane = plane
+        self._opts = plane.source
+        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
+        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
+        self._i2p.flags.writeable = False
+        self._rec = None
+        self._it = None
+        self._seq = 0
+        self._latest: Frame | None = None
+        self._event = asyncio.Event()
+        self._task: asyncio.Task | None = None
+        self._dropped = 0
+        self._error: Exception | None = None
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        self._rec = open_recording(self._opts.path, fps=self._opts.fps)
+        self._it = self._rec.frames()
+        self._set_state(DeviceState.INACTIVE, recording=str(self._rec.path), kind=self._rec.kind, frames=self._rec.length)
+
+    def _next_raw(self) -> tuple[float, np.ndarray] | None:
+        try:
+            _, t, img = next(self._it)
+        except StopIteration:
+            if not self._opts.loop:
+                return None
+            self._it = self._rec.frames()
+            _, t, img = next(self._it)
+        if img.shape != (self._plane.height_px, self._plane.width_px):
+            raise FrameError(str(self._rec.path), f"frame size {img.shape[1]}x{img.shape[0]} != configured "
+                             f"{self._plane.width_px}x{self._plane.height_px}", self._seq, kind="frame_size_change")
+        return t, img
+
+    def _make(self, img: np.ndarray) -> Frame:
+        img = np.ascontiguousarray(img)
+        img.flags.writeable = False
+        now = time.monotonic()
+        self._seq += 1
+        return Frame(self._plane.name, self._seq, now, img, self._spacing, self._i2p, now)
+
+    async def _pace(self) -> None:
+        t_wall0 = None
+        t_rec0 = 0.0
+        while True:
+            try:
+                item = self._next_raw()
+            except FrameError as exc:
+                self._error = exc
+                self._event.set()
+                return
+            if item is None:
+                return
+            t_rec, img = item
+            if t_wall0 is None or t_rec < t_rec0:  # start, or the loop wrapped around
+                t_wall0, t_rec0 = time.monotonic(), t_rec
+            delay = t_wall0 + (t_rec - t_rec0) / self._opts.speed - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            if self._latest is not None:
+                self._dropped += 1
+            self._latest = self._make(img)
+            self._event.set()
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        if self._opts.pace == "timestamps" and self._task is None:
+            self._task = asyncio.create_task(self._pace(), name=f"replay-{self._plane.name}")
+        self._set_state(DeviceState.ACTIVE)
+
+    async def next_frame(self) -> Frame:
+        if self._state is not DeviceState.ACTIVE:
+            raise DeviceNotConnected(self.name, f"is {self._state.value}")
+        if self._opts.pace == "fast":
+            item = self._next_raw()
+            if item is None:
+                await asyncio.Event().wait()  # the recording is over: no more frames, ever
+            return self._make(item[1])
+        while True:
+            if self._error is not None:
+                err, self._error = self._error, None
+                raise err
+            if self._latest is not None:
+                f, self._latest = self._latest, None
+                self._event.clear()
+                return f
+            self._event.clear()
+            await self._event.wait()
+
+    async def deactivate(self) -> None:
+        await self._stop_task()
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def _stop_task(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+
+    async def close(self) -> None:
+        await self._stop_task()
+        self._set_state(DeviceState.CLOSED)

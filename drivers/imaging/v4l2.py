@@ -1,0 +1,195 @@
+"""UVC / V4L2 frame grabbers (the Epiphan DVI2USB 3.0 of the breast paper) through OpenCV.
+
+The grabber sees the scanner's whole screen; we convert to 8-bit grey, crop the image area
+(``clip_px``) and optionally undo studio-swing (16-235) levels. The device is chosen by path
+or by USB vendor / product / serial, resolved through sysfs at every (re)connect, so a replug
+into another port still finds the right probe's grabber.
+
+Capture runs on one thread per grabber that spends its time inside OpenCV (which releases the
+GIL), handing frames to the event loop with ``call_soon_threadsafe``. When the device goes away
+the thread reports it, keeps retrying every ``reconnect_s``, and reports recovery; unplugging
+never raises into the daemon.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import structlog
+
+from niuts_daemon.config import PlaneConfig
+from niuts_daemon.errors import DeviceNotConnected
+
+from ..base import DeviceState, Frame
+from ..lifecycle import LifecycleMixin
+
+log = structlog.get_logger("v4l2")
+
+
+def resolve_device(opts, sysfs: Path = Path("/sys")) -> str:
+    """The /dev/videoN path for the configured device (by path, or by USB ids and serial)."""
+    if opts.usb_vendor is None:
+        return opts.device
+    want = (opts.usb_vendor.lower(), (opts.usb_product or "").lower(), opts.usb_serial)
+    found = []
+    for node in sorted((sysfs / "class" / "video4linux").glob("video*")):
+        dev = (node / "device").resolve()
+        usb = dev.parent  # the interface's parent is the USB device
+        try:
+            vid = (usb / "idVendor").read_text().strip().lower()
+            pid = (usb / "idProduct").read_text().strip().lower()
+        except OSError:
+            continue
+        serial = (usb / "serial").read_text().strip() if (usb / "serial").exists() else None
+        index = (node / "index").read_text().strip() if (node / "index").exists() else "0"
+        if vid == want[0] and (not want[1] or pid == want[1]) and (want[2] is None or serial == want[2]) and index == "0":
+            found.append(f"/dev/{node.name}")
+    if not found:
+        ids = f"{opts.usb_vendor}:{opts.usb_product or '*'}" + (f" serial {opts.usb_serial}" if opts.usb_serial else "")
+        raise DeviceNotConnected("v4l2", f"no video capture device with USB id {ids}")
+    if len(found) > 1:
+        raise DeviceNotConnected("v4l2", f"USB id matches several grabbers {found}: add usb_serial")
+    return found[0]
+
+
+def studio_swing_lut() -> np.ndarray:
+    """Map 16..235 (limited range) to 0..255."""
+    x = np.arange(256, dtype=np.float32)
+    return np.clip(np.round((x - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
+
+
+def process(img: np.ndarray, clip: tuple[int, int, int, int] | None, lut: np.ndarray | None) -> np.ndarray:
+    """Grey, cropped, range-fixed 8-bit frame from what the grabber delivered."""
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if clip is not None:
+        x, y, w, h = clip
+        if x + w > img.shape[1] or y + h > img.shape[0]:
+            raise ValueError(f"clip {clip} outside the {img.shape[1]}x{img.shape[0]} capture")
+        img = img[y : y + h, x : x + w]
+    if lut is not None:
+        img = cv2.LUT(img, lut)
+    return np.ascontiguousarray(img)
+
+
+class V4l2Source(LifecycleMixin):
+    """One grabber = one imaging plane."""
+
+    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
+        self.name = f"frames:{plane.name}"
+        self._plane = plane
+        self._o = plane.source
+        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
+        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
+        self._i2p.flags.writeable = False
+        self._lut = studio_swing_lut() if self._o.studio_swing else None
+        self._clip = tuple(self._o.clip_px) if self._o.clip_px else None
+        self._latest: Frame | None = None
+        self._event = asyncio.Event()
+        self._dropped = 0
+        self._seq = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.path: str | None = None
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def _open(self) -> cv2.VideoCapture:
+        path = resolve_device(self._o)
+        if not Path(path).exists():
+            raise DeviceNotConnected(self.name, f"{path} does not exist (grabber unplugged?)")
+        cap = cv2.VideoCapture(path, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            cap.release()
+            raise DeviceNotConnected(self.name, f"cannot open {path} with V4L2 (busy, or no permission: group video?)")
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self._o.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self._o.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self._o.height)
+        cap.set(cv2.CAP_PROP_FPS, self._o.fps)
+        self.path = path
+        return cap
+
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        cap = self._open()  # raises DeviceNotConnected with the reason; nothing is left open
+        self._loop = asyncio.get_running_loop()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, args=(cap,), name=f"v4l2-{self._plane.name}", daemon=True)
+        self._thread.start()
+        self._set_state(DeviceState.INACTIVE, device=self.path)
+
+    def _run(self, cap: cv2.VideoCapture | None) -> None:
+        lost = False
+        while not self._stop.is_set():
+            if cap is None:
+                try:
+                    cap = self._open()
+                    if lost:
+                        log.warning("grabber_recovered", device=self.path, plane=self._plane.name)
+                        lost = False
+                except DeviceNotConnected:
+                    self._stop.wait(self._o.reconnect_s)
+                    continue
+            ok, img = cap.read()
+            t = time.monotonic()
+            if not ok or img is None:
+                cap.release()
+                cap = None
+                if not lost:
+                    lost = True
+                    log.error("grabber_lost", device=self.path, plane=self._plane.name)
+                continue
+            try:
+                frame = process(img, self._clip, self._lut)
+            except ValueError as exc:
+                log.error("grabber_bad_frame", device=self.path, error=str(exc))
+                continue
+            frame.flags.writeable = False
+            self._loop.call_soon_threadsafe(self._push, frame, t)
+        if cap is not None:
+            cap.release()
+
+    def _push(self, img: np.ndarray, t: float) -> None:
+        if self._latest is not None:
+            self._dropped += 1
+        self._seq += 1
+        self._latest = Frame(self._plane.name, self._seq, t, img, self._spacing, self._i2p, time.monotonic())
+        self._event.set()
+
+    async def next_frame(self) -> Frame:
+        while True:
+            if self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
+                raise DeviceNotConnected(self.name, f"is {self._state.value}")
+            if self._latest is not None:
+                f, self._latest = self._latest, None
+                self._event.clear()
+                return f
+            self._event.clear()
+            await self._event.wait()
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        self._set_state(DeviceState.ACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            t, self._thread = self._thread, None
+            deadline = time.monotonic() + 3.0
+            while t.is_alive() and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+        self._set_state(DeviceState.CLOSED)
+        self._event.set()
