@@ -6,6 +6,7 @@ vendor library (python-can's PCAN DLL, a V4L2 device) still runs everything else
 
 from __future__ import annotations
 
+import asyncio
 import importlib
 
 from niuts_daemon.config import Config
@@ -30,14 +31,17 @@ class DeviceContext:
     def __init__(self, cfg: Config):
         self.cfg = cfg
         self._room = None
+        self._room_lock = asyncio.Lock()
 
     async def room(self):
-        """The simulated room, started on first use."""
-        if self._room is None:
-            from drivers.simroom.link import RoomLink
+        """The simulated room, started once on first use (concurrent callers wait for it)."""
+        async with self._room_lock:
+            if self._room is None:
+                from drivers.simroom.link import RoomLink
 
-            self._room = RoomLink(self.cfg)
-            await self._room.start()
+                room = RoomLink(self.cfg)
+                await room.start()
+                self._room = room
         return self._room
 
     async def close(self) -> None:

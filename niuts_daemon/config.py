@@ -234,6 +234,8 @@ class ServoConfig(Model):
     """Visual servo: focus follows the target."""
 
     gain: float = Field(0.7, gt=0, le=1, description="fraction of the remaining error corrected per cycle")
+    lead_s: float = Field(0.05, ge=0, le=0.5, description="feed-forward horizon beyond the frame's age: command-to-motion latency, s")
+    velocity_smoothing: float = Field(0.3, gt=0, le=1, description="weight of the newest velocity sample (exponential smoothing)")
 
 
 class SimAxisBackend(Model):
@@ -285,6 +287,26 @@ class FocusConfig(Model):
     driver: Annotated[SimFocusBackend, Field(discriminator="backend")]
 
 
+class NoiseConfig(Model):
+    """Standing level (0 = off .. 1 = strong) of each noise factor of the NIUTS paper."""
+
+    nf1: float = Field(0.05, ge=0, le=1, description="NF1 thermal/electronic noise (speckle is always present)")
+    nf2: float = Field(1.0, ge=0, le=1, description="NF2 acoustic shadows of the stone and the rib, when present")
+    nf3: float = Field(0.0, ge=0, le=1, description="NF3 texture change: out-of-plane decorrelation")
+    nf4: float = Field(0.0, ge=0, le=1, description="NF4 confusing bubbles around the focus")
+    nf5: float = Field(0.0, ge=0, le=1, description="NF5 blur from mechanical oscillation")
+    nf6: float = Field(0.0, ge=0, le=1, description="NF6 loss of acoustic contact (fraction of the aperture)")
+
+
+class NoiseEvent(Model):
+    """A noise factor set to ``level`` from ``start_s`` for ``duration_s`` (room time)."""
+
+    factor: Literal["nf1", "nf2", "nf3", "nf4", "nf5", "nf6"]
+    start_s: float = Field(ge=0)
+    duration_s: float = Field(gt=0)
+    level: float = Field(ge=0, le=1)
+
+
 class SimConfig(Model):
     """The simulated patient and treatment room (used by every ``sim`` backend)."""
 
@@ -295,7 +317,10 @@ class SimConfig(Model):
     breathing_period_s: float = Field(4.0, ge=1.0, le=20.0, description="mean respiratory period, s")
     breathing_shape_n: int = Field(2, ge=1, le=6, description="Lujan cos^2n exponent n (larger: longer exhale pause)")
     period_jitter: float = Field(0.1, ge=0, le=0.5, description="cycle-to-cycle relative variation of period and amplitude")
-    speckle_noise: float = Field(0.08, ge=0, le=1, description="per-frame multiplicative noise (NF1), relative")
+    stone: bool = Field(False, description="a 3 mm kidney stone at the focus, casting an acoustic shadow")
+    rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
+    noise: "NoiseConfig" = Field(default_factory=lambda: NoiseConfig())
+    events: list["NoiseEvent"] = Field(default_factory=list, description="timed noise-factor changes")
 
 
 class Config(Model):

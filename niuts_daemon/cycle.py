@@ -216,7 +216,9 @@ class Cycle:
         # servo
         following = self.controls.following and drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
         try:
-            self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, self.cfg.servo.gain, dt, following)
+            sv = self.cfg.servo
+            self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, sv.gain, dt, following,
+                                          t=min(caps), lead_s=(t0 - min(caps)) + sv.lead_s, smoothing=sv.velocity_smoothing)
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)

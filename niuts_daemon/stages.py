@@ -93,9 +93,13 @@ def locate(
 
 @dataclass(frozen=True, slots=True)
 class ServoState:
-    """The servo's memory: the last joint setpoint, or None to restart from the measured position."""
+    """The servo's memory: the last joint setpoint (None: restart from the measured position)
+    and the target's last position, time and smoothed velocity (for the feed-forward)."""
 
     setpoint: np.ndarray | None = None
+    last_target: np.ndarray | None = None
+    last_t: float = 0.0
+    velocity: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,25 +119,37 @@ def servo(
     gain: float,
     dt: float,
     following: bool,
+    t: float = 0.0,
+    lead_s: float = 0.0,
+    smoothing: float = 0.3,
 ) -> tuple[ServoState, MotionCommand]:
     """One step of the visual servo: move the focus toward the target.
 
-    The setpoint moves a fraction ``gain`` of the way to the joint solution for the target
-    each cycle, never faster than each joint's speed limit (a fast breath can outrun the
-    axes: the servo then lags and says so rather than command the impossible). Whenever it
-    is not following a trusted target it forgets its setpoint, so it restarts from the
-    measured position. Raises Unreachable if the target needs a joint outside its range.
+    The goal is the target's position ``lead_s`` ahead, from its smoothed velocity (a
+    velocity feed-forward across the latency from capture to motion; issue 4 replaces it
+    with the breathing-pattern prediction). The setpoint moves a fraction ``gain`` of the way
+    to the goal's joint solution each cycle, never faster than each joint's speed limit (a
+    fast breath can outrun the axes: the servo then lags and says so rather than command the
+    impossible). Whenever it is not following a trusted target it forgets everything, so it
+    restarts from the measured position. Raises Unreachable if the goal needs a joint
+    outside its range.
     """
     if not following or not est.trusted or est.target_mm is None:
-        return ServoState(None), MotionCommand(None)
+        return ServoState(), MotionCommand(None)
+    target = np.asarray(est.target_mm, dtype=float)
+    vel = state.velocity
+    if state.last_target is not None and t > state.last_t:
+        raw = (target - state.last_target) / (t - state.last_t)
+        vel = raw if vel is None else (1 - smoothing) * vel + smoothing * raw
+    goal = target + (vel * lead_s if vel is not None else 0.0)
     base = state.setpoint if state.setpoint is not None else np.asarray(q_actual, dtype=float)
-    q_goal = kin.solve_focus(est.target_mm, base)
+    q_goal = kin.solve_focus(goal, base)
     step = gain * (q_goal - base)
     lim = vmax * dt
     limited = bool(np.any(np.abs(step) > lim))
     q = base + np.clip(step, -lim, lim)
     kin.check(q)
-    return ServoState(q), MotionCommand(q, limited)
+    return ServoState(q, target, t, vel), MotionCommand(q, limited)
 
 
 def power_request(planned_level: float, est: TargetEstimate, limit_mm: float) -> float:

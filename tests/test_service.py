@@ -26,8 +26,13 @@ def cfg():
 
 
 async def _run_for(svc: Service, seconds: float, during=None):
+    """Run the service for ``seconds`` after start-up; ``during`` runs once it is cycling."""
     task = asyncio.create_task(svc.run(duration=seconds))
     if during is not None:
+        t0 = time.monotonic()
+        while svc.cycle.latest is None:
+            assert not task.done() and time.monotonic() - t0 < 60, "service did not start cycling"
+            await asyncio.sleep(0.05)
         await during(svc)
     return await task
 
@@ -53,7 +58,7 @@ async def test_power_goes_on_only_with_every_condition_met(cfg):
     svc = Service(cfg, on_outcome=outs.append)
 
     async def arm_and_fire(s: Service):
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(0.5)
         s.supervisor.acknowledge()  # a warm-up deadline miss may have latched
         assert s.supervisor.arm(time.monotonic())[0]
         assert s.supervisor.fire(time.monotonic())[0]
@@ -74,7 +79,7 @@ async def test_room_death_is_a_fault_not_a_crash(cfg):
     svc = Service(cfg)
 
     async def kill_room(s: Service):
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(0.3)
         room = await s.ctx.room()
         room._proc.kill()
         await asyncio.sleep(0.5)
@@ -88,7 +93,7 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
     seen = {}
 
     async def freeze(s: Service):
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(0.3)
         room = await s.ctx.room()
         s.supervisor.faults.clear()
         t0 = time.monotonic()
@@ -143,7 +148,10 @@ def test_cli_run_duration_logs_cycles_and_exits_zero():
 
 def test_sigterm_powers_off_and_exits_zero():
     p = _niuts("run")
-    time.sleep(3.0)
+    deadline = time.monotonic() + 60
+    for line in p.stderr:  # wait until it is cycling
+        if '"summary"' in line or time.monotonic() > deadline:
+            break
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err[-2000:]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 from niuts_daemon.config import AxisConfig
 from niuts_daemon.errors import DeviceError
@@ -19,6 +20,7 @@ class SimAxis(LifecycleMixin):
         self.joint = axis.joint
         self._ctx = ctx
         self._room = None
+        self._active_since = 0.0
 
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -38,7 +40,8 @@ class SimAxis(LifecycleMixin):
     def healthy(self) -> tuple[bool, str]:
         if self._state is DeviceState.FAULT:
             return False, self.fault_reason or "fault"
-        if self._state is DeviceState.ACTIVE and not self._room.status["axes"][self.joint][1]:
+        fresh = self._room.status_time > self._active_since  # a report from before enabling says nothing
+        if self._state is DeviceState.ACTIVE and fresh and not self._room.status["axes"][self.joint][1]:
             return False, "drive reports disabled"
         return True, ""
 
@@ -51,6 +54,7 @@ class SimAxis(LifecycleMixin):
     async def activate(self) -> None:
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
         await self._room.request({"op": "axis", "joint": self.joint, "enable": True}, timeout=1.0)
+        self._active_since = time.monotonic()
         self._set_state(DeviceState.ACTIVE)
 
     async def deactivate(self) -> None:
