@@ -2,6 +2,7 @@
 
     niuts run [--config FILE] [--duration S]     run the controller in the foreground
     niuts config check [FILE]                    validate a configuration file and exit
+    niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
 """
 
 from __future__ import annotations
@@ -52,6 +53,31 @@ def _config_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sim_record(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from drivers.simroom.record import record
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
+        return 2
+    if args.seconds <= 0:
+        print("niuts: --seconds must be positive", file=sys.stderr)
+        return 2
+
+    def progress(k: int, n: int) -> None:
+        if sys.stderr.isatty() and (k % 10 == 0 or k == n):
+            print(f"\rrendering frame {k}/{n}", end="" if k < n else "\n", file=sys.stderr, flush=True)
+
+    meta = record(cfg, args.seconds, Path(args.out), fps=args.fps, follow=args.follow, lag_s=args.lag, progress=progress)
+    r = meta["render_ms_per_frame"]
+    print(f"{args.out}: {meta['frames']} frames x {len(meta['planes'])} planes at {meta['fps']:g} fps; "
+          f"render {r['median']:.1f} ms/frame median; ROI {meta['suggested_roi_px']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="niuts", description="NIUTS HIFU tracking controller")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -66,6 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
     chk = csub.add_parser("check", help="validate a configuration file without running")
     chk.add_argument("file", nargs="?", help="file to check (default: the built-in config)")
     chk.set_defaults(func=_config_check)
+    sim = sub.add_parser("sim", help="the simulated patient and treatment room")
+    ssub = sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
+    rec = ssub.add_parser("record", help="render a sequence (lossless video per plane + ground truth)")
+    rec.add_argument("--seconds", type=float, required=True, metavar="S")
+    rec.add_argument("--out", required=True, metavar="DIR")
+    rec.add_argument("--fps", type=float, default=None, help="frame rate (default: service.frame_rate_hz)")
+    rec.add_argument("--follow", choices=("none", "truth"), default="none",
+                     help="keep the probes still, or move them with the target (lagging by --lag)")
+    rec.add_argument("--lag", type=float, default=0.1, metavar="S")
+    rec.add_argument("--config", metavar="FILE")
+    rec.set_defaults(func=_sim_record)
     return ap
 
 

@@ -290,7 +290,7 @@ class FocusConfig(Model):
 class NoiseConfig(Model):
     """Standing level (0 = off .. 1 = strong) of each noise factor of the NIUTS paper."""
 
-    nf1: float = Field(0.05, ge=0, le=1, description="NF1 thermal/electronic noise (speckle is always present)")
+    nf1: float = Field(0.1, ge=0, le=1, description="NF1 thermal/electronic noise (speckle is always present)")
     nf2: float = Field(1.0, ge=0, le=1, description="NF2 acoustic shadows of the stone and the rib, when present")
     nf3: float = Field(0.0, ge=0, le=1, description="NF3 texture change: out-of-plane decorrelation")
     nf4: float = Field(0.0, ge=0, le=1, description="NF4 confusing bubbles around the focus")

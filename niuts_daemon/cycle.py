@@ -148,6 +148,8 @@ class Cycle:
             async with asyncio.timeout(self.stale_after):
                 return list(await asyncio.gather(*(s.next_frame() for s in self.sources)))
         except TimeoutError:
+            if _being_cancelled():  # Python 3.11: a cancel racing the timeout surfaces as TimeoutError
+                raise asyncio.CancelledError() from None
             self.counters.stale += 1
             await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
         except FrameError as exc:
@@ -302,6 +304,13 @@ class Cycle:
             await self._trip("power_output", str(exc) or "write timed out")
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Cycle until ``stop`` is set."""
+        """Cycle until ``stop`` is set or the task is cancelled."""
         while not stop.is_set():
             await self.once()
+            if _being_cancelled():
+                raise asyncio.CancelledError()
+
+
+def _being_cancelled() -> bool:
+    task = asyncio.current_task()
+    return task is not None and task.cancelling() > 0

@@ -95,7 +95,7 @@ class Service:
             await _bounded(a.deactivate(), f"stop {a.name}")
         for dev in self.devices:
             await _bounded(dev.close(), f"close {dev.name}")
-        await _bounded(self.ctx.close(), "close simulated room")
+        await _bounded(self.ctx.close(), "close simulated room", timeout=4.0)
 
     async def _summary_loop(self) -> None:
         every = self.cfg.service.summary_interval_s
@@ -174,13 +174,14 @@ class Service:
             if not done:
                 log.info("duration_elapsed", seconds=duration)
         finally:
+            self.stop_event.set()  # the cycle also stops by itself, should a cancel get lost
             for t in tasks:
                 t.cancel()
-            for t in tasks:
-                try:
-                    await t
-                except (asyncio.CancelledError, Exception):
-                    pass
+            if tasks:
+                _, stuck = await asyncio.wait(tasks, timeout=SHUTDOWN_STEP_TIMEOUT_S)
+                for t in stuck:
+                    log.error("task_did_not_stop", task=t.get_name())
+                    rc = rc or 1
             await self.shutdown()
             if handle_signals:
                 for sig in (signal.SIGTERM, signal.SIGINT):
@@ -194,10 +195,10 @@ class Service:
         self.stop_event.set()
 
 
-async def _bounded(aw, what: str) -> None:
+async def _bounded(aw, what: str, timeout: float = SHUTDOWN_STEP_TIMEOUT_S) -> None:
     """Await a shutdown step, shielded from cancellation and bounded in time; log failures."""
     try:
-        async with asyncio.timeout(SHUTDOWN_STEP_TIMEOUT_S):
+        async with asyncio.timeout(timeout):
             await asyncio.shield(aw)
     except Exception as exc:
         log.error("shutdown_step_failed", step=what, error=repr(exc))

@@ -156,9 +156,12 @@ class RoomLink:
             self._writer = None
         if self._proc is not None:
             proc, self._proc = self._proc, None
-            if not await _wait_exit(proc, 3.0):
-                proc.kill()
-                await _wait_exit(proc, 3.0)
+            # it exits on the socket's EOF; if not, terminate, then kill (all within ~2 s)
+            if not await _wait_exit(proc, 1.0):
+                proc.terminate()
+                if not await _wait_exit(proc, 0.5):
+                    proc.kill()
+                    await _wait_exit(proc, 0.5)
         self.lost_reason = self.lost_reason or "closed"
 
 

@@ -1,8 +1,9 @@
 """Respiratory motion of the target: a Lujan-type cos^2n model with cycle-to-cycle variation.
 
-Lujan et al. (1999) model organ position as ``z(t) = z0 - b cos^2n(pi t / tau - phi)``. We use
-the same shape per breath, ``s(phase) = 1 - cos^2n(pi * phase)`` (0 at end-exhale, 1 at
-end-inhale), with each breath drawing its own period and amplitude so that the motion is
+Lujan et al. (1999) model organ position as ``z(t) = z0 - b cos^2n(pi t / tau - phi)``: a long
+rest at end-exhale and a shorter excursion to end-inhale. We use the same shape per breath,
+``s(phase) = sin^2n(pi * phase)`` (0 at end-exhale, 1 at end-inhale; phase 0 is end-exhale),
+with each breath drawing its own period and amplitude so that the motion is
 quasi-periodic like a real patient's, and continuous with a continuous velocity at every
 breath boundary (s and ds/dphase are both 0 there). A slow baseline drift (``drift_mm`` along a
 random direction, period ``drift_period_s``) is added.
@@ -69,8 +70,8 @@ class Breathing:
         return lo, (t - self._starts[lo]) / self._periods[lo]
 
     def shape(self, phase: float) -> float:
-        """s(phase) = 1 - cos^2n(pi phase)."""
-        return 1.0 - math.cos(math.pi * phase) ** (2 * self.p.shape_n)
+        """s(phase) = sin^2n(pi phase): Lujan's cos^2n shifted so a breath starts at end-exhale."""
+        return math.sin(math.pi * phase) ** (2 * self.p.shape_n)
 
     def displacement(self, t: float) -> np.ndarray:
         """Displacement of the target from its start position at time t (s), mm."""

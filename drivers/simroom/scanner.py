@@ -35,7 +35,7 @@ N_BINS = 16
 class NoiseLevels:
     """Level of each noise factor, 0 (off) .. 1 (strong)."""
 
-    nf1: float = 0.05
+    nf1: float = 0.1
     nf2: float = 1.0
     nf3: float = 0.0
     nf4: float = 0.0
@@ -142,7 +142,7 @@ class PlaneScanner:
             env0 = cv2.magnitude(grid_re, grid_im)
             self.ref = float(np.median(env0[env0 > 0])) if np.any(env0 > 0) else 1.0
         if nl.nf1 > 0:  # thermal noise: windows of a pre-drawn bank (drawing it per frame costs 2 ms)
-            s = np.float32(nl.nf1 * self.ref * 2.0)
+            s = np.float32(nl.nf1 * self.ref * 0.5)  # nf1 = 1: noise 6 dB below the mean echo
             k, oy, ox = self.rng.integers(0, 4), self.rng.integers(0, 32), self.rng.integers(0, 32)
             grid_re += self.noise_bank[k, oy : oy + self.H, ox : ox + self.W] * s
             k, oy, ox = self.rng.integers(0, 4), self.rng.integers(0, 32), self.rng.integers(0, 32)
@@ -181,7 +181,7 @@ class PlaneScanner:
         u_mm = np.arange(self.W) * self.su
         dist = np.abs(u_mm - c[0])
         col = np.clip((chord - dist) / (0.5 * radius) + 0.5, 0, 1)  # 1 inside the chord, soft edge
-        v_px = int(np.clip((c[1] + 0.3 * radius) / self.sv, 0, self.H))
+        v_px = int(np.clip((c[1] + 0.9 * radius) / self.sv, 0, self.H))  # from its far side down
         trans[v_px:, :] *= (1 - strength * col)[None, :].astype(np.float32)
 
     def _transmission(self, image_to_base, d, nl: NoiseLevels):
@@ -215,6 +215,6 @@ class PlaneScanner:
         for (x, y) in pts:
             iu, iv = int(x / self.su), int(y / self.sv)
             if 1 <= iu < self.W - 2 and 1 <= iv < self.H - 2:
-                a = float(level * (self.ref or 1.0) * 40 * rng.uniform(0.5, 1.0))
-                gre[iv - 1 : iv + 2, iu - 1 : iu + 2] += a
-                gim[iv - 1 : iv + 2, iu - 1 : iu + 2] += a * 0.3
+                a = float(level * (self.ref or 1.0) * 60 * rng.uniform(0.5, 1.0))
+                gre[iv - 2 : iv + 3, iu - 2 : iu + 3] += a
+                gim[iv - 2 : iv + 3, iu - 2 : iu + 3] += a * 0.3
