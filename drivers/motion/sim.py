@@ -40,7 +40,8 @@ class SimAxis(LifecycleMixin):
     def healthy(self) -> tuple[bool, str]:
         if self._state is DeviceState.FAULT:
             return False, self.fault_reason or "fault"
-        fresh = self._room.status_time > self._active_since  # a report from before enabling says nothing
+        # a report snapshotted before the enable was sent says nothing about the enabled drive
+        fresh = self._room.status.get("t", 0.0) > self._active_since
         if self._state is DeviceState.ACTIVE and fresh and not self._room.status["axes"][self.joint][1]:
             return False, "drive reports disabled"
         return True, ""
@@ -53,8 +54,8 @@ class SimAxis(LifecycleMixin):
 
     async def activate(self) -> None:
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        await self._room.request({"op": "axis", "joint": self.joint, "enable": True}, timeout=1.0)
         self._active_since = time.monotonic()
+        await self._room.request({"op": "axis", "joint": self.joint, "enable": True}, timeout=1.0)
         self._set_state(DeviceState.ACTIVE)
 
     async def deactivate(self) -> None:
