@@ -18,6 +18,8 @@ import platform
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from niuts_daemon import logs
 from niuts_daemon.config import load_config
 from niuts_daemon.cycle import STAGES
@@ -33,10 +35,20 @@ def main() -> int:
     args = ap.parse_args()
     cfg = load_config(args.config)
     logs.configure("json", "error")
-    outs = []
+    # keep plain numbers only: holding every CycleOutcome object would grow the heap and make
+    # the garbage collector's full passes stall the loop, measuring the harness, not the daemon
+    cap = int(args.minutes * 60 * cfg.service.frame_rate_hz * 1.2) + 100
+    rec = np.full((cap, len(STAGES) + 3), np.nan)
+    n = [0]
+
+    def keep(o) -> None:
+        if n[0] < cap:
+            rec[n[0], : len(STAGES)] = [o.stage_ms[s] for s in STAGES]
+            rec[n[0], len(STAGES):] = (o.cycle_ms, o.deadline_met, all(p.trusted for p in o.planes))
+            n[0] += 1
 
     async def run() -> int:
-        return await Service(cfg, on_outcome=outs.append).run(duration=args.minutes * 60)
+        return await Service(cfg, on_outcome=keep).run(duration=args.minutes * 60)
 
     try:
         import uvloop
@@ -46,24 +58,26 @@ def main() -> int:
     except ImportError:
         rc = asyncio.run(run())
         loop_kind = "asyncio"
-    if rc != 0 or not outs:
-        print(f"service exited {rc} after {len(outs)} cycles", file=sys.stderr)
+    r = rec[: n[0]]
+    if rc != 0 or not len(r):
+        print(f"service exited {rc} after {len(r)} cycles", file=sys.stderr)
         return 1
-    misses = sum(not o.deadline_met for o in outs)
+    k = len(STAGES)
+    misses = int((r[:, k + 1] == 0).sum())
     res = {
-        "cycle_ms": summarize(o.cycle_ms for o in outs),
-        "stages_ms": {s: summarize(o.stage_ms[s] for o in outs) for s in STAGES},
+        "cycle_ms": summarize(r[:, k]),
+        "stages_ms": {s: summarize(r[:, i]) for i, s in enumerate(STAGES)},
         "deadline_misses": misses,
-        "frames": len(outs),
+        "frames": len(r),
         "planes": len(cfg.imaging.planes),
         "frame_rate_hz": cfg.service.frame_rate_hz,
         "budget_ms": cfg.service.cycle_budget_ms,
         "minutes": args.minutes,
-        "tracked_fraction": sum(all(p.trusted for p in o.planes) for o in outs) / len(outs),
+        "tracked_fraction": float(r[:, k + 2].mean()),
         "event_loop": loop_kind,
         "python": platform.python_version(),
     }
-    print(f"{len(outs)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
+    print(f"{len(r)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
           f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind})")
     print(f"{'stage':<10}{'median ms':>11}{'p99 ms':>10}{'max ms':>10}")
     for name, s in [*res["stages_ms"].items(), ("cycle", res["cycle_ms"])]:

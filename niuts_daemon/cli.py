@@ -3,6 +3,8 @@
     niuts run [--config FILE] [--duration S]     run the controller in the foreground
     niuts config check [FILE]                    validate a configuration file and exit
     niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
+    niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
+    niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
 """
 
 from __future__ import annotations
@@ -78,6 +80,52 @@ def _sim_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _roi(text: str) -> tuple[int, int, int, int]:
+    try:
+        v = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"ROI {text!r}: expected X,Y,W,H in pixels") from None
+    if len(v) != 4 or min(v) < 0:
+        raise argparse.ArgumentTypeError(f"ROI {text!r}: expected four non-negative integers X,Y,W,H")
+    return v
+
+
+def _template_build(args: argparse.Namespace) -> int:
+    from . import offline, template
+    from .errors import FrameError
+
+    try:
+        t = offline.build_template(args.video, args.roi, args.method)
+    except (template.TemplateError, FrameError) as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
+        return 1
+    template.save(t, args.out)
+    p = t.params
+    extra = f", mask keeps {p['kept_fraction'] * 100:.0f} % (v_th {p['v_th']:.1f})" if t.method == "robust" else ""
+    print(f"{args.out}: {t.method} template {t.size[0]}x{t.size[1]} from {len(t.t)} frames, breathing "
+          f"{p['breathing_hz']:.2f} Hz, power above 1 Hz {p['power_above_1hz'] * 100:.2f} %{extra}")
+    return 0
+
+
+def _track(args: argparse.Namespace) -> int:
+    from . import offline, template
+    from .errors import FrameError
+
+    try:
+        t = template.load(args.template)
+        frames, ts = offline.read_all(args.video)
+    except (template.TemplateError, FrameError) as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
+        return 1
+    outs = offline.track_frames(offline.tracker_for(t), frames, ts)
+    offline.write_csv(args.out, ts, outs)
+    if args.plot:
+        offline.plot(args.plot, ts, outs, f"{args.video} ({t.method} template)")
+    n = sum(o.state == "tracking" for o in outs)
+    print(f"{args.out}: {len(outs)} frames, tracking in {n} ({100 * n / max(1, len(outs)):.1f} %)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="niuts", description="NIUTS HIFU tracking controller")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -92,6 +140,22 @@ def build_parser() -> argparse.ArgumentParser:
     chk = csub.add_parser("check", help="validate a configuration file without running")
     chk.add_argument("file", nargs="?", help="file to check (default: the built-in config)")
     chk.set_defaults(func=_config_check)
+    tp = sub.add_parser("template", help="templates for tracking")
+    tsub = tp.add_subparsers(dest="template_command", required=True, metavar="ACTION")
+    tb = tsub.add_parser("build", help="build a (robust) template from a pre-operative recording")
+    tb.add_argument("--video", required=True, metavar="PREOP", help="video file, frame folder or PLUS sequence")
+    tb.add_argument("--roi", required=True, type=_roi, metavar="X,Y,W,H", help="template in pixels of the first frame")
+    tb.add_argument("--method", choices=("robust", "plain"), default="robust")
+    tb.add_argument("--out", required=True, metavar="T.npz")
+    tb.set_defaults(func=_template_build)
+
+    tr = sub.add_parser("track", help="track a template through a recording into a CSV")
+    tr.add_argument("--video", required=True, metavar="LIVE")
+    tr.add_argument("--template", required=True, metavar="T.npz")
+    tr.add_argument("--out", required=True, metavar="TRAJ.csv")
+    tr.add_argument("--plot", metavar="OUT.png", help="also plot trajectory and correlation over time")
+    tr.set_defaults(func=_track)
+
     sim = sub.add_parser("sim", help="the simulated patient and treatment room")
     ssub = sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
     rec = ssub.add_parser("record", help="render a sequence (lossless video per plane + ground truth)")

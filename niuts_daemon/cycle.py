@@ -118,6 +118,7 @@ class Cycle:
         self.counters = CycleCounters()
         self._seq = 0
         self._last_capture: float | None = None
+        self._stale_since: float | None = None
 
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does
@@ -146,10 +147,16 @@ class Cycle:
     async def _acquire(self) -> list[Frame] | None:
         try:
             async with asyncio.timeout(self.stale_after):
-                return list(await asyncio.gather(*(s.next_frame() for s in self.sources)))
+                frames = list(await asyncio.gather(*(s.next_frame() for s in self.sources)))
+            if self._stale_since is not None:
+                log.warning("frames_resumed", after_ms=round((time.monotonic() - self._stale_since) * 1e3))
+                self._stale_since = None
+            return frames
         except TimeoutError:
             if _being_cancelled():  # Python 3.11: a cancel racing the timeout surfaces as TimeoutError
                 raise asyncio.CancelledError() from None
+            if self._stale_since is None:
+                self._stale_since = time.monotonic() - self.stale_after
             self.counters.stale += 1
             await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
         except FrameError as exc:

@@ -9,6 +9,7 @@ exception in any task: power off, log it, exit non-zero.
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 import signal
 import time
@@ -81,6 +82,10 @@ class Service:
             for a in self.axes:
                 await a.activate()
             self.controls.following = True
+        # start-up made many long-lived objects: move them out of the collector's way, so that
+        # full collections stay short and never stall the cycle (measured: 50+ ms otherwise)
+        gc.collect()
+        gc.freeze()
         sdnotify.notify("READY=1")  # only now: every device is connected and verified
         log.info("ready", mode=self.supervisor.mode.value, planes=[p.name for p in self.cfg.imaging.planes],
                  joints=list(self.kin.joint_names), following=self.controls.following)

@@ -171,3 +171,48 @@ def test_bad_config_refuses_to_run(tmp_path):
     out, err = p.communicate(timeout=30)
     assert p.returncode == 2
     assert "service.cycle_budget_ms" in err and str(bad) in err
+
+
+def _cfg_dict():
+    import tomllib
+
+    return tomllib.loads(DEFAULT_CONFIG.read_text())
+
+
+async def test_one_probe_breast_configuration_tracks_and_follows():
+    from niuts_daemon.config import parse_config
+
+    d = _cfg_dict()
+    d["imaging"]["planes"] = d["imaging"]["planes"][:1]
+    d["sim"]["breathing_pp_mm"] = [10.0, 0.0, 4.0]  # in the one plane: nothing to see out of it
+    outs = []
+    rc = await _run_for(Service(parse_config(d), on_outcome=outs.append), 3.0)
+    assert rc == 0 and len(outs) > 60
+    assert all(len(o.planes) == 1 for o in outs)
+    assert np.mean([o.planes[0].trusted for o in outs]) > 0.9
+    assert np.median([o.true_error_mm for o in outs[30:]]) < 1.0
+
+
+async def test_a_corrupt_frame_in_a_replay_is_a_named_fault_not_a_crash(tmp_path):
+    import cv2
+
+    from niuts_daemon.config import parse_config
+
+    rng = np.random.default_rng(7)
+    base = cv2.GaussianBlur(rng.normal(size=(300, 400)).astype(np.float32), (0, 0), 2)
+    base = ((base - base.min()) / np.ptp(base) * 200 + 20).astype(np.uint8)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(40):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), np.roll(base, i // 4, axis=1))
+    (folder / "020.png").write_bytes(b"\x89PNG truncated")
+    d = _cfg_dict()
+    d["imaging"]["planes"] = d["imaging"]["planes"][:1]
+    d["imaging"]["planes"][0]["source"] = {"backend": "replay", "path": str(folder), "fps": 30.0}
+    svc = Service(parse_config(d))
+    rc = await _run_for(svc, 2.0)
+    assert rc == 0
+    assert "frame_error" in svc.supervisor.faults
+    assert "020.png" in svc.supervisor.faults["frame_error"] and "frame 20" in svc.supervisor.faults["frame_error"]
+    assert "stale_frames" in svc.supervisor.faults  # after the error the stream is over: stale, power off
+    assert svc.power.output == (0.0, False)

@@ -1,0 +1,106 @@
+"""Fast masked normalised correlation (NIUTS eq. 1-3 restricted to the template's mask).
+
+For a template T with mask M (1 = pixel used, n = sum M) and an image patch F at (u, v)::
+
+    R(u, v) = sum M (F - Fm)(T - Tm) / sqrt( sum M (F - Fm)^2 * sum M (T - Tm)^2 )
+
+with Fm, Tm the means under the mask. With T' = M (T - Tm) (zero mean under the mask) the
+numerator is corr(F, T'), and ``sum M (F - Fm)^2 = corr(F^2, M) - corr(F, M)^2 / n``. So a
+score map needs three correlations of the search region: with T', with M and, of F^2, with M.
+Everything about the template (T', |T'|, the spectra of T' and M) is computed once, when the
+template is prepared for a region size, not per frame as OpenCV's masked ``matchTemplate``
+does. Per frame: two forward and three inverse real DFTs (one forward and one inverse plus
+two integral images for an all-ones mask).
+
+Scores where the masked patch is (nearly) constant are set to -1, never NaN or inf: a black
+shadow or lost contact can never become a match.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+#: a masked patch whose variance per pixel is below this (grey levels^2) has no texture
+MIN_VARIANCE = 1e-2
+
+
+class PreparedTemplate:
+    """A template (and mask) prepared for search regions of one size."""
+
+    def __init__(self, template: np.ndarray, mask: np.ndarray | None, region_shape: tuple[int, int]):
+        t = np.asarray(template, dtype=np.float64)
+        self.h, self.w = t.shape
+        H, W = region_shape
+        if H < self.h or W < self.w:
+            raise ValueError(f"region {W}x{H} smaller than the template {self.w}x{self.h}")
+        self.region_shape = (H, W)
+        self.out_shape = (H - self.h + 1, W - self.w + 1)
+        m = np.ones_like(t) if mask is None else (np.asarray(mask) > 0).astype(np.float64)
+        self.n = float(m.sum())
+        if self.n < 4:
+            raise ValueError("the mask leaves fewer than 4 template pixels")
+        tm = (t * m).sum() / self.n
+        tp = m * (t - tm)
+        self.t_norm = float(np.sqrt((tp * tp).sum()))
+        if self.t_norm < 1e-6:
+            raise ValueError("the template is constant under its mask: nothing to correlate")
+        self.full_mask = mask is None or bool(np.all(m > 0))
+        self.dft_shape = (cv2.getOptimalDFTSize(H), cv2.getOptimalDFTSize(W))
+        self._spec_t = self._spectrum(tp)
+        self._spec_m = None if self.full_mask else self._spectrum(m)
+        self._pad = np.zeros(self.dft_shape, np.float32)
+        self._pad2 = np.zeros(self.dft_shape, np.float32)
+
+    def _spectrum(self, a: np.ndarray) -> np.ndarray:
+        pad = np.zeros(self.dft_shape, np.float32)
+        pad[: a.shape[0], : a.shape[1]] = a
+        return cv2.dft(pad)
+
+    def _corr(self, spec_f: np.ndarray, spec_k: np.ndarray) -> np.ndarray:
+        prod = cv2.mulSpectrums(spec_f, spec_k, 0, conjB=True)
+        # only the first out_shape[0] rows of the result are valid: let the DFT skip the rest
+        out = cv2.dft(prod, flags=cv2.DFT_INVERSE | cv2.DFT_SCALE | cv2.DFT_REAL_OUTPUT, nonzeroRows=self.out_shape[0])
+        return out[: self.out_shape[0], : self.out_shape[1]]
+
+    def scores(self, region: np.ndarray) -> np.ndarray:
+        """The NCC map (float32, out_shape) of the template over a region of region_shape."""
+        if region.shape != self.region_shape:
+            raise ValueError(f"region shape {region.shape} != prepared {self.region_shape}")
+        H, W = self.region_shape
+        pad = self._pad
+        f = pad[:H, :W]
+        # NCC ignores offsets: centring on 128 keeps the float32 sums of squares well conditioned
+        np.subtract(region, np.float32(128.0), out=f, dtype=np.float32)
+        spec_f = cv2.dft(pad, nonzeroRows=H)
+        num = self._corr(spec_f, self._spec_t)
+        h, w = self.h, self.w
+        if self.full_mask:
+            s1, s2 = cv2.integral2(f, sdepth=cv2.CV_64F)
+            sum1 = (s1[h:, w:] - s1[:-h, w:] - s1[h:, :-w] + s1[:-h, :-w]).astype(np.float32)
+            sum2 = (s2[h:, w:] - s2[:-h, w:] - s2[h:, :-w] + s2[:-h, :-w]).astype(np.float32)
+        else:
+            pad2 = self._pad2
+            np.multiply(f, f, out=pad2[:H, :W])
+            sum1 = self._corr(spec_f, self._spec_m)
+            sum2 = self._corr(cv2.dft(pad2, nonzeroRows=H), self._spec_m)
+        var = sum2 - sum1 * sum1 * np.float32(1.0 / self.n)
+        bad = var <= np.float32(MIN_VARIANCE * self.n)
+        np.maximum(var, np.float32(MIN_VARIANCE * self.n), out=var)
+        r = num / (np.sqrt(var) * np.float32(self.t_norm))
+        r[bad] = -1.0
+        np.clip(r, -1.0, 1.0, out=r)
+        return r
+
+
+def peak(scores: np.ndarray) -> tuple[float, float, float]:
+    """Sub-pixel (x, y) and value of the maximum (parabolic fit in x and y)."""
+    _, best, _, (bx, by) = cv2.minMaxLoc(scores)
+
+    def parab(cm, c0, cp):
+        den = cm - 2.0 * c0 + cp
+        return 0.0 if den >= 0 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
+
+    dx = parab(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < scores.shape[1] - 1 else 0.0
+    dy = parab(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < scores.shape[0] - 1 else 0.0
+    return bx + dx, by + dy, float(best)

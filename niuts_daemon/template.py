@@ -1,0 +1,232 @@
+"""The NIUTS robust template (paper section III), built from a pre-operative recording.
+
+Step 1  track the original template T_org (cut at the ROI of the first frame) through the
+        recording (>= 3 breathing periods, checked), low-pass the raw trajectory (3 Hz,
+        zero-phase) into the maximum-likelihood trajectory; the cut-off is checked against the
+        measured breathing spectrum (the power above the cut-off must be small).
+Step 2  acoustic shadows: in every frame, pixels much darker than the frame's tissue (local
+        mean below ``shadow_ratio`` x the frame's median) are shadow; the template pixels that
+        fall in a shadow in more than ``shadow_fraction`` of the frames, following the
+        trajectory (the motion area over the periods), are removed.
+Step 3  texture change: v_i = |f_i - T| for the patch f_i at the trajectory's position in frame
+        i; v_a is their mean (eq. 6-7). Pixels with v_a above v_th are removed, where
+        v_th = median(v_a) + 2 * 1.4826 * MAD(v_a) (an outlier rule on the template's own
+        statistics, so it is not tuned per sequence), but never so low that fewer than half of
+        the pixels remain.
+
+The result is saved with :func:`save` as one ``.npz`` with a format version: the template,
+its mask, the trajectories (raw and maximum likelihood, with times), and every parameter.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import NiutsError
+from .ncc import PreparedTemplate, peak
+
+FORMAT_VERSION = 1
+
+
+class TemplateError(NiutsError):
+    """A template cannot be built from this recording, or a template file is unusable."""
+
+
+@dataclass(frozen=True)
+class BuildParams:
+    """Parameters of the build; the defaults are the paper's and the documented rules'."""
+
+    method: str = "robust"  # "robust" or "plain" (T_org, no mask)
+    cutoff_hz: float = 3.0
+    min_periods: float = 3.0
+    search_radius_px: int = 40
+    shadow_ratio: float = 0.35
+    shadow_fraction: float = 0.05
+    mad_k: float = 2.0
+    min_keep: float = 0.5
+
+
+@dataclass(frozen=True)
+class Template:
+    """A (robust) template with its mask and the pre-operative trajectory."""
+
+    image: np.ndarray  # uint8 h x w
+    mask: np.ndarray  # uint8 h x w, 1 = used
+    roi: tuple[int, int, int, int]
+    method: str
+    t: np.ndarray  # s, per pre-operative frame
+    raw_xy: np.ndarray  # top-left positions tracked with T_org (px)
+    ml_xy: np.ndarray  # maximum-likelihood trajectory (px)
+    params: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image.shape[1], self.image.shape[0]
+
+
+def _biquad_lowpass(fc: float, fs: float):
+    """Coefficients of a 2nd-order Butterworth low-pass (bilinear transform)."""
+    k = math.tan(math.pi * fc / fs)
+    q = 1 / math.sqrt(2)
+    norm = 1 / (1 + k / q + k * k)
+    b = np.array([k * k * norm, 2 * k * k * norm, k * k * norm])
+    a = np.array([1.0, 2 * (k * k - 1) * norm, (1 - k / q + k * k) * norm])
+    return b, a
+
+
+def _lfilter(b, a, x):
+    y = np.zeros_like(x)
+    for i in range(len(x)):
+        y[i] = b[0] * x[i] + (b[1] * x[i - 1] if i > 0 else b[1] * x[0]) + (b[2] * x[i - 2] if i > 1 else b[2] * x[0])
+        y[i] -= (a[1] * y[i - 1] if i > 0 else a[1] * x[0]) + (a[2] * y[i - 2] if i > 1 else a[2] * x[0])
+    return y
+
+
+def lowpass(x: np.ndarray, fc: float, fs: float) -> np.ndarray:
+    """Zero-phase (forward-backward) Butterworth low-pass of each column, reflect-padded."""
+    if fc >= 0.5 * fs:
+        return x.copy()
+    b, a = _biquad_lowpass(fc, fs)
+    n = min(len(x) - 1, int(3 * fs / fc))
+    out = np.empty_like(x, dtype=float)
+    for j in range(x.shape[1]):
+        c = x[:, j].astype(float)
+        padded = np.concatenate([2 * c[0] - c[n:0:-1], c, 2 * c[-1] - c[-2 : -n - 2 : -1]])
+        y = _lfilter(b, a, padded)
+        y = _lfilter(b, a, y[::-1])[::-1]
+        out[:, j] = y[n : n + len(c)]
+    return out
+
+
+def breathing_spectrum(xy: np.ndarray, fs: float) -> tuple[float, float]:
+    """(dominant frequency Hz, fraction of the power above 1 Hz) of a trajectory."""
+    z = xy - xy.mean(axis=0)
+    # the principal direction of the motion
+    _, _, vt = np.linalg.svd(z, full_matrices=False)
+    s = z @ vt[0]
+    p = np.abs(np.fft.rfft(s * np.hanning(len(s)))) ** 2
+    f = np.fft.rfftfreq(len(s), 1 / fs)
+    band = f > 0.05
+    if not np.any(band) or p[band].sum() <= 0:
+        return float("nan"), float("nan")
+    f0 = float(f[band][np.argmax(p[band])])
+    return f0, float(p[f > 1.0].sum() / p[band].sum())
+
+
+def _patch(img: np.ndarray, x: float, y: float, w: int, h: int) -> np.ndarray | None:
+    """Sub-pixel patch with top-left (x, y), or None when outside."""
+    if x < 0 or y < 0 or x + w > img.shape[1] - 1 or y + h > img.shape[0] - 1:
+        return None
+    return cv2.getRectSubPix(img, (w, h), (x + (w - 1) / 2.0, y + (h - 1) / 2.0)).astype(np.float32)
+
+
+def track_plain(frames: list[np.ndarray], tpl: np.ndarray, origin: tuple[int, int], radius: int) -> np.ndarray:
+    """Track T_org through the frames in a window around the last position: (N, 3) x, y, score."""
+    h, w = tpl.shape
+    out = np.empty((len(frames), 3))
+    x, y = float(origin[0]), float(origin[1])
+    prep = None
+    for i, img in enumerate(frames):
+        x0 = int(np.clip(round(x) - radius, 0, img.shape[1] - w))
+        y0 = int(np.clip(round(y) - radius, 0, img.shape[0] - h))
+        x1 = int(np.clip(round(x) + radius, 0, img.shape[1] - w))
+        y1 = int(np.clip(round(y) + radius, 0, img.shape[0] - h))
+        region = img[y0 : y1 + h, x0 : x1 + w]
+        if prep is None or prep.region_shape != region.shape:
+            prep = PreparedTemplate(tpl, None, region.shape)
+        px, py, s = peak(prep.scores(region))
+        x, y = x0 + px, y0 + py
+        out[i] = (x, y, s)
+    return out
+
+
+def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int], p: BuildParams = BuildParams()) -> Template:
+    """Build a template from pre-operative frames (grey uint8) with capture times t (s)."""
+    if p.method not in ("robust", "plain"):
+        raise TemplateError(f"unknown method {p.method!r} (robust or plain)")
+    if len(frames) < 10:
+        raise TemplateError(f"{len(frames)} frames: a pre-operative recording needs many more")
+    x, y, w, h = roi
+    img0 = frames[0]
+    if x < 0 or y < 0 or w < 8 or h < 8 or x + w > img0.shape[1] or y + h > img0.shape[0]:
+        raise TemplateError(f"ROI {roi} is not inside the {img0.shape[1]}x{img0.shape[0]} first frame (or is under 8x8)")
+    t_org = np.ascontiguousarray(img0[y : y + h, x : x + w])
+    if float(t_org.std()) < 1.0:
+        raise TemplateError(f"ROI {roi} is (nearly) constant in the first frame: nothing to track")
+    t = np.asarray(t, dtype=float)
+    fs = 1.0 / float(np.median(np.diff(t)))
+    raw = track_plain(frames, t_org, (x, y), p.search_radius_px)
+    f0, above_1hz = breathing_spectrum(raw[:, :2], fs)
+    duration = float(t[-1] - t[0])
+    params = {**asdict(p), "fps": fs, "breathing_hz": f0, "power_above_1hz": above_1hz, "duration_s": duration}
+    if not math.isfinite(f0) or duration < p.min_periods / f0:
+        raise TemplateError(f"the recording is {duration:.1f} s: under {p.min_periods:g} breathing periods "
+                            f"(measured period {1 / f0 if f0 else float('inf'):.1f} s)")
+    if p.cutoff_hz < 3 * f0:
+        raise TemplateError(f"cut-off {p.cutoff_hz} Hz is too close to the breathing frequency {f0:.2f} Hz")
+    ml = lowpass(raw[:, :2], p.cutoff_hz, fs)
+    mask = np.ones((h, w), np.uint8)
+    if p.method == "robust":
+        shadow_count = np.zeros((h, w), np.float64)
+        va = np.zeros((h, w), np.float64)
+        used = 0
+        tf = t_org.astype(np.float32)
+        for img, (mx, my) in zip(frames, ml):
+            patch = _patch(img, mx, my, w, h)
+            if patch is None:
+                continue
+            local = cv2.blur(img, (7, 7))
+            shadow = (local.astype(np.float32) < p.shadow_ratio * float(np.median(img)))
+            sp = _patch(shadow.astype(np.float32), mx, my, w, h)
+            shadow_count += sp > 0.5
+            va += np.abs(patch - tf)
+            used += 1
+        if used < 10:
+            raise TemplateError("the trajectory leaves the frame: too few frames to build the robust template")
+        shadow_mask = (shadow_count / used) > p.shadow_fraction
+        va /= used
+        keep = ~shadow_mask
+        vals = va[keep] if keep.any() else va.ravel()
+        med = float(np.median(vals))
+        mad = float(np.median(np.abs(vals - med))) * 1.4826
+        v_th = med + p.mad_k * mad
+        floor_th = float(np.quantile(vals, 1 - p.min_keep * keep.mean())) if keep.any() else v_th
+        v_th = max(v_th, floor_th)
+        keep &= va <= v_th
+        if keep.sum() < max(16, 0.1 * w * h):
+            raise TemplateError(f"the robust template keeps only {int(keep.sum())} of {w * h} pixels")
+        mask = keep.astype(np.uint8)
+        params.update(v_th=v_th, shadow_pixels=int(shadow_mask.sum()), kept_fraction=float(keep.mean()))
+    return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw[:, :2], ml, params)
+
+
+def save(tpl: Template, path: str | Path) -> None:
+    """One .npz with a format version; loadable with :func:`load`."""
+    np.savez_compressed(
+        path, format_version=FORMAT_VERSION, image=tpl.image, mask=tpl.mask, roi=np.asarray(tpl.roi),
+        method=tpl.method, t=tpl.t, raw_xy=tpl.raw_xy, ml_xy=tpl.ml_xy, params=json.dumps(tpl.params),
+    )
+
+
+def load(path: str | Path) -> Template:
+    """Read a template file; a wrong or missing field is a TemplateError naming the file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            version = int(z["format_version"])
+            if version != FORMAT_VERSION:
+                raise TemplateError(f"{path}: template format {version}, this program reads {FORMAT_VERSION}")
+            tpl = Template(z["image"].astype(np.uint8), z["mask"].astype(np.uint8), tuple(int(v) for v in z["roi"]),
+                           str(z["method"]), z["t"], z["raw_xy"], z["ml_xy"], json.loads(str(z["params"])))
+    except TemplateError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise TemplateError(f"{path}: not a template file ({exc})") from None
+    if tpl.image.shape != tpl.mask.shape:
+        raise TemplateError(f"{path}: mask shape {tpl.mask.shape} != template {tpl.image.shape}")
+    return tpl

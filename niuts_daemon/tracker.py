@@ -1,0 +1,185 @@
+"""Online NIUTS tracking in one plane: prediction, a sized search window, loss and re-acquisition.
+
+* **Prediction** from the quasi-periodic motion. The maximum-likelihood trajectory of the
+  pre-operative recording is the breathing pattern; the last ``history_s`` of the live
+  trajectory (as displacements from its newest point) is matched against every window of
+  that pattern, and the pattern's own displacement over the horizon, after the best match,
+  is the prediction (analog forecasting: no model fitting, robust to the cos^2n shape and to
+  a baseline shift). Without a pattern it falls back to constant velocity.
+* **Search window** centred on the prediction, its half-size grown with the predicted
+  step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
+* **Loss**: a peak correlation under the threshold, or a match further from the prediction
+  than the motion model allows. A lost target has no position.
+* **Re-acquisition**: a coarse-to-fine search of the whole frame, accepted only after
+  ``reacquire_frames`` consecutive consistent matches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .ncc import PreparedTemplate, peak
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Online tracking parameters (px, s)."""
+
+    min_correlation: float = 0.5
+    r_min_px: int = 8
+    r_max_px: int = 40
+    k_step: float = 2.0
+    max_jump_px: float = 6.0
+    reacquire_frames: int = 3
+    history_s: float = 0.5
+    predict: bool = True
+
+
+@dataclass
+class TrackOutput:
+    """One frame's result: top-left position (px) or None when not trusted."""
+
+    state: str  # tracking | lost | reacquiring
+    pos: tuple[float, float] | None
+    score: float
+    predicted: tuple[float, float] | None = None
+
+
+class Predictor:
+    """Analog forecast of the next position from the breathing pattern (or constant velocity)."""
+
+    def __init__(self, pattern_xy: np.ndarray | None, pattern_fs: float | None, history_s: float):
+        self.pattern = None if pattern_xy is None else np.asarray(pattern_xy, dtype=float)
+        self.fs = pattern_fs
+        self.k = max(3, int(round(history_s * pattern_fs))) if pattern_fs else 3
+
+    def predict(self, hist_t: np.ndarray, hist_xy: np.ndarray, horizon_s: float) -> np.ndarray:
+        """Position ``horizon_s`` after the newest of the (t, xy) history."""
+        last = hist_xy[-1]
+        if len(hist_t) < 2:
+            return last.copy()
+        if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < self.k + 2:
+            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
+            return last + v * horizon_s
+        # resample the recent history at the pattern's rate, as displacements from the newest point
+        ts = hist_t[-1] - np.arange(self.k)[::-1] / self.fs
+        if ts[0] < hist_t[0]:
+            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
+            return last + v * horizon_s
+        rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(2)]) - last
+        pat = self.pattern
+        hf = max(horizon_s, 0.0) * self.fs
+        h0 = int(hf)
+        frac = hf - h0
+        n = len(pat) - self.k - h0 - 1
+        if n <= 0:
+            return last.copy()
+        # windows of the pattern as displacements from their newest point (vectorised)
+        idx = np.arange(n)[:, None] + np.arange(self.k)[None, :]
+        wins = pat[idx] - pat[idx[:, -1]][:, None, :]
+        cost = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
+        j = int(np.argmin(cost)) + self.k - 1  # the best match's newest sample
+        ahead = pat[j + h0] + frac * (pat[j + h0 + 1] - pat[j + h0])
+        return last + (ahead - pat[j])
+
+
+@dataclass
+class PlaneTracker:
+    """Tracks one (robust) template in one plane's frames."""
+
+    image: np.ndarray
+    mask: np.ndarray | None
+    params: TrackerParams = TrackerParams()
+    pattern_xy: np.ndarray | None = None
+    pattern_fs: float | None = None
+    _prep: dict = field(default_factory=dict)
+    _coarse: tuple | None = None
+
+    def __post_init__(self):
+        self.h, self.w = self.image.shape
+        self.predictor = Predictor(self.pattern_xy if self.params.predict else None, self.pattern_fs, self.params.history_s)
+        self.hist_t: list[float] = []
+        self.hist_xy: list[tuple[float, float]] = []
+        self.state = "lost"
+        self.consistent = 0
+        self.last: tuple[float, float] | None = None
+
+    def _prepared(self, shape) -> PreparedTemplate:
+        p = self._prep.get(shape)
+        if p is None:
+            p = self._prep[shape] = PreparedTemplate(self.image, self.mask, shape)
+        return p
+
+    def match_window(self, img: np.ndarray, cx: float, cy: float, r: int):
+        """Best match with its top-left within +-r px of (cx, cy); (x, y, score) or None."""
+        H, W = img.shape
+        x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
+        y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
+        x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
+        y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
+        region = img[y0 : y1 + self.h, x0 : x1 + self.w]
+        px, py, s = peak(self._prepared(region.shape).scores(region))
+        return x0 + px, y0 + py, s
+
+    def search_frame(self, img: np.ndarray):
+        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
+        if self._coarse is None:
+            small_t = cv2.pyrDown(self.image)
+            small_m = None if self.mask is None else (cv2.pyrDown(self.mask.astype(np.float32)) > 0.5).astype(np.uint8)
+            self._coarse = (small_t, small_m, {})
+        small_t, small_m, cache = self._coarse
+        small = cv2.pyrDown(img)
+        p = cache.get(small.shape)
+        if p is None:
+            p = cache[small.shape] = PreparedTemplate(small_t, small_m, small.shape)
+        cx, cy, _ = peak(p.scores(small))
+        return self.match_window(img, 2 * cx, 2 * cy, 3)
+
+    def step(self, img: np.ndarray, t: float) -> TrackOutput:
+        """Track in the next frame captured at t (s)."""
+        p = self.params
+        if self.state == "tracking" and self.last is not None:
+            pred = self.predictor.predict(np.asarray(self.hist_t), np.asarray(self.hist_xy), t - self.hist_t[-1]) \
+                if self.hist_t else np.asarray(self.last)
+            step_len = float(np.hypot(*(pred - np.asarray(self.last))))
+            r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
+            x, y, s = self.match_window(img, pred[0], pred[1], r)
+            if s < p.min_correlation or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px:
+                self.state, self.consistent = "lost", 0
+                self.hist_t.clear()
+                self.hist_xy.clear()
+                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+            self._accept(x, y, t)
+            return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
+        x, y, s = self.search_frame(img)
+        if s < p.min_correlation:
+            self.state, self.consistent = "lost", 0
+            return TrackOutput("lost", None, s)
+        near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(p.max_jump_px, p.r_max_px / 2)
+        self.consistent = self.consistent + 1 if (self.state == "reacquiring" and near) else 1
+        self.last = (x, y)
+        if self.consistent >= p.reacquire_frames:
+            self.state = "tracking"
+            self._accept(x, y, t)
+            return TrackOutput("tracking", (x, y), s)
+        self.state = "reacquiring"
+        return TrackOutput("reacquiring", None, s)
+
+    def start_at(self, x: float, y: float, t: float) -> None:
+        """Begin tracking at a known position (the template's own origin)."""
+        self.state = "tracking"
+        self.hist_t.clear()
+        self.hist_xy.clear()
+        self._accept(x, y, t)
+
+    def _accept(self, x: float, y: float, t: float) -> None:
+        self.last = (x, y)
+        self.hist_t.append(t)
+        self.hist_xy.append((x, y))
+        keep = max(64, self.predictor.k * 4)
+        if len(self.hist_t) > keep:
+            del self.hist_t[: len(self.hist_t) - keep]
+            del self.hist_xy[: len(self.hist_xy) - keep]
