@@ -95,7 +95,7 @@ def _template_build(args: argparse.Namespace) -> int:
     from .errors import FrameError
 
     try:
-        t = offline.build_template(args.video, args.roi, args.method)
+        t = offline.build_template(args.video, args.roi, args.method, fps=args.fps)
     except (template.TemplateError, FrameError) as exc:
         print(f"niuts: {exc}", file=sys.stderr)
         return 1
@@ -113,7 +113,7 @@ def _track(args: argparse.Namespace) -> int:
 
     try:
         t = template.load(args.template)
-        frames, ts = offline.read_all(args.video)
+        frames, ts = offline.read_all(args.video, fps=args.fps)
     except (template.TemplateError, FrameError) as exc:
         print(f"niuts: {exc}", file=sys.stderr)
         return 1
@@ -147,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--roi", required=True, type=_roi, metavar="X,Y,W,H", help="template in pixels of the first frame")
     tb.add_argument("--method", choices=("robust", "plain"), default="robust")
     tb.add_argument("--out", required=True, metavar="T.npz")
+    tb.add_argument("--fps", type=float, default=30.0, help="frame rate of a PNG/TIFF folder (it has no timestamps)")
     tb.set_defaults(func=_template_build)
 
     tr = sub.add_parser("track", help="track a template through a recording into a CSV")
@@ -154,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--template", required=True, metavar="T.npz")
     tr.add_argument("--out", required=True, metavar="TRAJ.csv")
     tr.add_argument("--plot", metavar="OUT.png", help="also plot trajectory and correlation over time")
+    tr.add_argument("--fps", type=float, default=30.0, help="frame rate of a PNG/TIFF folder (it has no timestamps)")
     tr.set_defaults(func=_track)
 
     sim = sub.add_parser("sim", help="the simulated patient and treatment room")

@@ -21,17 +21,17 @@ from . import template as tmpl
 from .tracker import PlaneTracker, TrackerParams, TrackOutput
 
 
-def read_all(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
-    """Every frame of a recording, with its times (s)."""
+def read_all(path: str | Path, fps: float = 30.0) -> tuple[list[np.ndarray], np.ndarray]:
+    """Every frame of a recording, with its times (s); ``fps`` only for frame folders."""
     frames, ts = [], []
-    for _, t, img in open_recording(path).frames():
+    for _, t, img in open_recording(path, fps=fps).frames():
         frames.append(img)
         ts.append(t)
     return frames, np.asarray(ts)
 
 
-def build_template(video: str | Path, roi, method: str = "robust") -> tmpl.Template:
-    frames, ts = read_all(video)
+def build_template(video: str | Path, roi, method: str = "robust", fps: float = 30.0) -> tmpl.Template:
+    frames, ts = read_all(video, fps)
     return tmpl.build(frames, ts, tuple(roi), tmpl.BuildParams(method=method))
 
 

@@ -112,11 +112,11 @@ def breathing_spectrum(xy: np.ndarray, fs: float) -> tuple[float, float]:
     s = z @ vt[0]
     p = np.abs(np.fft.rfft(s * np.hanning(len(s)))) ** 2
     f = np.fft.rfftfreq(len(s), 1 / fs)
-    band = f > 0.05
+    band = (f >= 0.1) & (f <= 1.0)  # breathing: 6 to 60 per minute
     if not np.any(band) or p[band].sum() <= 0:
         return float("nan"), float("nan")
     f0 = float(f[band][np.argmax(p[band])])
-    return f0, float(p[f > 1.0].sum() / p[band].sum())
+    return f0, float(p[f > 1.0].sum() / p[f > 0.05].sum())
 
 
 def _patch(img: np.ndarray, x: float, y: float, w: int, h: int) -> np.ndarray | None:
@@ -126,8 +126,15 @@ def _patch(img: np.ndarray, x: float, y: float, w: int, h: int) -> np.ndarray | 
     return cv2.getRectSubPix(img, (w, h), (x + (w - 1) / 2.0, y + (h - 1) / 2.0)).astype(np.float32)
 
 
-def track_plain(frames: list[np.ndarray], tpl: np.ndarray, origin: tuple[int, int], radius: int) -> np.ndarray:
-    """Track T_org through the frames in a window around the last position: (N, 3) x, y, score."""
+def track_plain(frames: list[np.ndarray], tpl: np.ndarray, origin: tuple[int, int], radius: int,
+                min_score: float = 0.35) -> np.ndarray:
+    """Step 1-2: track T_org through the frames: (N, 3) x, y, score.
+
+    The window is centred on the last *good* match: a frame whose peak is under ``min_score``
+    is an outlier (its row keeps the raw match, but the next search does not follow it), so a
+    few bad frames cannot make the trajectory drift away from the target. Outliers are
+    replaced by interpolation in :func:`clean_trajectory` before the low-pass.
+    """
     h, w = tpl.shape
     out = np.empty((len(frames), 3))
     x, y = float(origin[0]), float(origin[1])
@@ -141,9 +148,21 @@ def track_plain(frames: list[np.ndarray], tpl: np.ndarray, origin: tuple[int, in
         if prep is None or prep.region_shape != region.shape:
             prep = PreparedTemplate(tpl, None, region.shape)
         px, py, s = peak(prep.scores(region))
-        x, y = x0 + px, y0 + py
-        out[i] = (x, y, s)
+        out[i] = (x0 + px, y0 + py, s)
+        if s >= min_score:
+            x, y = x0 + px, y0 + py
     return out
+
+
+def clean_trajectory(raw: np.ndarray, min_score: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
+    """(positions with outliers interpolated, boolean good) from track_plain's rows."""
+    good = raw[:, 2] >= min_score
+    if good.sum() < max(10, 0.5 * len(raw)):
+        raise TemplateError(f"the original template is lost in {int((~good).sum())} of {len(raw)} "
+                            "pre-operative frames: choose a more distinctive ROI")
+    idx = np.arange(len(raw))
+    xy = np.column_stack([np.interp(idx, idx[good], raw[good, j]) for j in range(2)])
+    return xy, good
 
 
 def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int], p: BuildParams = BuildParams()) -> Template:
@@ -162,24 +181,26 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
     t = np.asarray(t, dtype=float)
     fs = 1.0 / float(np.median(np.diff(t)))
     raw = track_plain(frames, t_org, (x, y), p.search_radius_px)
-    f0, above_1hz = breathing_spectrum(raw[:, :2], fs)
+    raw_xy, good = clean_trajectory(raw)
+    f0, above_1hz = breathing_spectrum(raw_xy, fs)
     duration = float(t[-1] - t[0])
-    params = {**asdict(p), "fps": fs, "breathing_hz": f0, "power_above_1hz": above_1hz, "duration_s": duration}
+    params = {**asdict(p), "fps": fs, "breathing_hz": f0, "power_above_1hz": above_1hz, "duration_s": duration,
+              "outlier_frames": int((~good).sum())}
     if not math.isfinite(f0) or duration < p.min_periods / f0:
         raise TemplateError(f"the recording is {duration:.1f} s: under {p.min_periods:g} breathing periods "
                             f"(measured period {1 / f0 if f0 else float('inf'):.1f} s)")
     if p.cutoff_hz < 3 * f0:
         raise TemplateError(f"cut-off {p.cutoff_hz} Hz is too close to the breathing frequency {f0:.2f} Hz")
-    ml = lowpass(raw[:, :2], p.cutoff_hz, fs)
+    ml = lowpass(raw_xy, p.cutoff_hz, fs)
     mask = np.ones((h, w), np.uint8)
     if p.method == "robust":
         shadow_count = np.zeros((h, w), np.float64)
         va = np.zeros((h, w), np.float64)
         used = 0
         tf = t_org.astype(np.float32)
-        for img, (mx, my) in zip(frames, ml):
+        for img, (mx, my), ok in zip(frames, ml, good):
             patch = _patch(img, mx, my, w, h)
-            if patch is None:
+            if patch is None or not ok:
                 continue
             local = cv2.blur(img, (7, 7))
             shadow = (local.astype(np.float32) < p.shadow_ratio * float(np.median(img)))
@@ -203,7 +224,7 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
             raise TemplateError(f"the robust template keeps only {int(keep.sum())} of {w * h} pixels")
         mask = keep.astype(np.uint8)
         params.update(v_th=v_th, shadow_pixels=int(shadow_mask.sum()), kept_fraction=float(keep.mean()))
-    return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw[:, :2], ml, params)
+    return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw_xy, ml, params)
 
 
 def save(tpl: Template, path: str | Path) -> None:

@@ -28,7 +28,7 @@ from .ncc import PreparedTemplate, peak
 class TrackerParams:
     """Online tracking parameters (px, s)."""
 
-    min_correlation: float = 0.5
+    min_correlation: float = 0.4  # tracking loss; the interlock's power gate is separate and stricter
     r_min_px: int = 8
     r_max_px: int = 40
     k_step: float = 2.0
@@ -36,6 +36,8 @@ class TrackerParams:
     reacquire_frames: int = 3
     history_s: float = 0.5
     predict: bool = True
+    path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
+    min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
 
 
 @dataclass
@@ -100,6 +102,11 @@ class PlaneTracker:
 
     def __post_init__(self):
         self.h, self.w = self.image.shape
+        self.last_margin = 1.0
+        self.box = None
+        if self.pattern_xy is not None and len(self.pattern_xy):
+            m = self.params.path_margin_px
+            self.box = (self.pattern_xy.min(axis=0) - m, self.pattern_xy.max(axis=0) + m)
         self.predictor = Predictor(self.pattern_xy if self.params.predict else None, self.pattern_fs, self.params.history_s)
         self.hist_t: list[float] = []
         self.hist_xy: list[tuple[float, float]] = []
@@ -121,7 +128,9 @@ class PlaneTracker:
         x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
         y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
         region = img[y0 : y1 + self.h, x0 : x1 + self.w]
-        px, py, s = peak(self._prepared(region.shape).scores(region))
+        sc = self._prepared(region.shape).scores(region)
+        px, py, s = peak(sc)
+        self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
         return x0 + px, y0 + py, s
 
     def search_frame(self, img: np.ndarray):
@@ -135,8 +144,17 @@ class PlaneTracker:
         p = cache.get(small.shape)
         if p is None:
             p = cache[small.shape] = PreparedTemplate(small_t, small_m, small.shape)
-        cx, cy, _ = peak(p.scores(small))
-        return self.match_window(img, 2 * cx, 2 * cy, 3)
+        sc = p.scores(small)
+        if self.box is not None:  # only where the target can be: on its pre-operative path
+            lo, hi = self.box
+            keep = np.zeros_like(sc, dtype=bool)
+            keep[max(0, int(lo[1] / 2)) : max(0, int(hi[1] / 2) + 1), max(0, int(lo[0] / 2)) : max(0, int(hi[0] / 2) + 1)] = True
+            sc = np.where(keep, sc, -1.0).astype(np.float32)
+        cx, cy, cs = peak(sc)
+        margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
+        x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
+        self.last_margin = margin
+        return x, y, s
 
     def step(self, img: np.ndarray, t: float) -> TrackOutput:
         """Track in the next frame captured at t (s)."""
@@ -147,7 +165,8 @@ class PlaneTracker:
             step_len = float(np.hypot(*(pred - np.asarray(self.last))))
             r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
             x, y, s = self.match_window(img, pred[0], pred[1], r)
-            if s < p.min_correlation or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px:
+            if (s < p.min_correlation or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
+                    or self.last_margin < p.min_peak_margin or not self._on_path(x, y)):
                 self.state, self.consistent = "lost", 0
                 self.hist_t.clear()
                 self.hist_xy.clear()
@@ -155,7 +174,7 @@ class PlaneTracker:
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         x, y, s = self.search_frame(img)
-        if s < p.min_correlation:
+        if s < p.min_correlation or self.last_margin < p.min_peak_margin or not self._on_path(x, y):
             self.state, self.consistent = "lost", 0
             return TrackOutput("lost", None, s)
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(p.max_jump_px, p.r_max_px / 2)
@@ -167,6 +186,12 @@ class PlaneTracker:
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
         return TrackOutput("reacquiring", None, s)
+
+    def _on_path(self, x: float, y: float) -> bool:
+        if self.box is None:
+            return True
+        lo, hi = self.box
+        return bool(lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1])
 
     def start_at(self, x: float, y: float, t: float) -> None:
         """Begin tracking at a known position (the template's own origin)."""
@@ -183,3 +208,11 @@ class PlaneTracker:
         if len(self.hist_t) > keep:
             del self.hist_t[: len(self.hist_t) - keep]
             del self.hist_xy[: len(self.hist_xy) - keep]
+
+
+def _peak_margin(scores: np.ndarray, px: float, py: float, best: float, exclude: int) -> float:
+    """Best score minus the best score outside a (2*exclude+1)^2 box around the peak."""
+    bx, by = int(round(px)), int(round(py))
+    sc = scores.copy()
+    sc[max(0, by - exclude) : by + exclude + 1, max(0, bx - exclude) : bx + exclude + 1] = -1.0
+    return float(best - sc.max()) if sc.size else 1.0

@@ -1,0 +1,158 @@
+"""Fast masked NCC, the robust template build, its file format, and the offline CLI contract."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from niuts_daemon import template as tm
+from niuts_daemon.ncc import PreparedTemplate, peak
+
+from .conftest import REPO
+
+
+def speckle(rng, h, w, blur=1.5):
+    img = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), blur)
+    return ((img - img.min()) / np.ptp(img) * 230 + 10).astype(np.uint8)
+
+
+def masked_ncc_direct(F, T, M, u, v):
+    """Eq. 1-3 over the mask's pixels, written out."""
+    h, w = T.shape
+    sel = M > 0
+    P = F[v : v + h, u : u + w].astype(float)[sel]
+    Tt = T.astype(float)[sel]
+    a, b = P - P.mean(), Tt - Tt.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    return (a * b).sum() / den
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), keep=st.floats(0.4, 1.0))
+def test_masked_scores_equal_eq_1_to_3_and_opencv(seed, keep):
+    rng = np.random.default_rng(seed)
+    img = speckle(rng, 70, 80)
+    tpl = img[20:44, 30:58].copy()
+    mask = (rng.random(tpl.shape) < keep).astype(np.uint8)
+    mask[0, 0] = 1
+    p = PreparedTemplate(tpl, mask, img.shape)
+    sc = p.scores(img)
+    for (u, v) in [(30, 20), (0, 0), (int(rng.integers(0, 52)), int(rng.integers(0, 46)))]:
+        assert sc[v, u] == pytest.approx(masked_ncc_direct(img, tpl, mask, u, v), abs=2e-4)
+    ref = cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED, mask=mask)
+    ref[~np.isfinite(ref)] = -1
+    assert np.unravel_index(np.argmax(sc), sc.shape) == np.unravel_index(np.argmax(ref), ref.shape)
+
+
+def test_unmasked_scores_equal_opencv():
+    rng = np.random.default_rng(1)
+    img = speckle(rng, 144, 144)
+    tpl = img[40:104, 40:104].copy()
+    sc = PreparedTemplate(tpl, None, img.shape).scores(img)
+    np.testing.assert_allclose(sc, cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED), atol=2e-5)
+
+
+def test_constant_regions_are_minus_one_never_nan():
+    rng = np.random.default_rng(2)
+    img = speckle(rng, 100, 100)
+    img[:, 50:] = 0  # shadow / lost contact
+    tpl = img[10:40, 10:40].copy()
+    mask = np.ones_like(tpl)
+    mask[:5] = 0
+    sc = PreparedTemplate(tpl, mask, img.shape).scores(img)
+    assert np.all(np.isfinite(sc)) and sc.max() <= 1.0
+    assert np.all(sc[:, 51:] == -1.0)
+    x, y, s = peak(sc)
+    assert (round(x), round(y)) == (10, 10) and s == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="constant"):
+        PreparedTemplate(np.full((16, 16), 5, np.uint8), None, (40, 40))
+
+
+def test_lowpass_keeps_breathing_and_removes_spikes():
+    fs = 20.0
+    t = np.arange(0, 30, 1 / fs)
+    clean = np.column_stack([10 * np.sin(2 * np.pi * 0.25 * t), 3 * np.cos(2 * np.pi * 0.25 * t)])
+    noisy = clean.copy()
+    noisy[::37] += 6.0  # spike-like mismatches
+    ml = tm.lowpass(noisy, 3.0, fs)
+    assert np.abs(ml - clean)[40:-40].max() < 2.0 < np.abs(noisy - clean).max()
+    f0, hi = tm.breathing_spectrum(clean, fs)
+    assert f0 == pytest.approx(0.25, abs=0.04) and hi < 0.01
+
+
+def _sequence(n=300, fs=20.0, period=4.0):
+    rng = np.random.default_rng(3)
+    big = speckle(rng, 260, 300, blur=2.0)
+    frames, ts = [], []
+    for k in range(n):
+        t = k / fs
+        dx = 12 * np.sin(np.pi * t / period) ** 4
+        m = np.float32([[1, 0, dx], [0, 1, 0.3 * dx]])
+        img = cv2.warpAffine(big, m, (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        img[:, 212:240] = (img[:, 212:240] * 0.1).astype(np.uint8)  # a fixed shadow the target moves into
+        frames.append(img)
+        ts.append(t)
+    return frames, np.array(ts)
+
+
+def test_robust_template_masks_the_shadow_and_saves_with_a_version(tmp_path):
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (170, 100, 40, 40))
+    assert t.method == "robust" and t.image.shape == t.mask.shape == (40, 40)
+    assert t.params["breathing_hz"] == pytest.approx(0.25, abs=0.06)
+    # the template's right columns move into the shadow (x >= 212) near end-inhale: masked out
+    assert t.params["shadow_pixels"] > 0
+    assert t.mask[:, 37:].mean() < 0.3 and t.mask[:, :20].mean() > 0.7
+    assert np.abs(t.ml_xy[:, 0] - 170).max() == pytest.approx(12, abs=1.5)
+    p = tmp_path / "t.npz"
+    tm.save(t, p)
+    back = tm.load(p)
+    np.testing.assert_array_equal(back.mask, t.mask)
+    assert back.roi == (170, 100, 40, 40) and back.params["v_th"] == t.params["v_th"]
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, format_version=99)
+    with pytest.raises(tm.TemplateError, match="format 99"):
+        tm.load(bad)
+
+
+def test_too_short_a_recording_is_refused():
+    frames, ts = _sequence()  # the motion repeats every 4 s; 8 s are 2 periods
+    with pytest.raises(tm.TemplateError, match="under 3 breathing periods"):
+        tm.build(frames[:160], ts[:160], (170, 100, 40, 40))
+
+
+def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
+    frames, ts = _sequence()
+    folder = tmp_path / "pre"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), f)
+    out = tmp_path / "t.npz"
+    cmd = [sys.executable, "-m", "niuts_daemon.cli"]
+    r = subprocess.run(cmd + ["template", "build", "--video", str(folder), "--roi", "60,60,40,40", "--out", str(out), "--fps", "20"],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    traj = tmp_path / "traj.csv"
+    r = subprocess.run(cmd + ["track", "--video", str(folder), "--template", str(out), "--out", str(traj), "--fps", "20"],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.reader(traj.open()))
+    assert rows[0] == ["frame", "t_s", "x_px", "y_px", "score", "state"]
+    assert len(rows) == 1 + len(frames)
+    for row in rows[1:]:
+        assert row[5] in ("tracking", "lost", "reacquiring")
+        assert (row[2] == "") == (row[5] != "tracking") and (row[3] == "") == (row[5] != "tracking")
+    first = rows[1]
+    assert first[5] == "tracking" and float(first[2]) == pytest.approx(60, abs=0.1)
+    xs = [float(r[2]) - 60 for r in rows[1:] if r[5] == "tracking"]
+    assert max(xs) == pytest.approx(12, abs=1.0)  # follows the known motion
+    r = subprocess.run(cmd + ["template", "build", "--video", str(folder), "--roi", "290,10,40,40", "--out", str(out), "--fps", "20"],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 1 and "ROI (290, 10, 40, 40)" in r.stderr
