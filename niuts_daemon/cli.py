@@ -32,7 +32,14 @@ def _run(args: argparse.Namespace) -> int:
         return 2
 
     async def main() -> int:
-        return await Service(cfg).run(duration=args.duration, handle_signals=True)
+        from .template import TemplateError
+
+        try:
+            svc = Service(cfg)
+        except TemplateError as exc:
+            print(f"niuts: {exc}", file=sys.stderr)
+            return 1
+        return await svc.run(duration=args.duration, handle_signals=True)
 
     try:
         import uvloop  # optional: lower timer lateness (0.6-0.8 ms p99 vs 1.1 ms)

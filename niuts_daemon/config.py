@@ -185,6 +185,7 @@ class PlaneConfig(Model):
     spacing_mm: list[Annotated[float, Field(gt=0, le=5)]] = Field(min_length=2, max_length=2, description="pixel size (u, v), mm/px")
     image_to_probe: Matrix4 = Field(description="pose of the image frame (mm, origin at the top-left pixel) in the probe frame")
     roi_px: list[Annotated[int, Field(ge=0)]] = Field(min_length=4, max_length=4, description="template ROI x, y, w, h in px")
+    template_file: str | None = Field(None, description="robust template (.npz from `niuts template build`) for tracking.method = robust")
 
     @field_validator("image_to_probe")
     @classmethod
@@ -223,7 +224,8 @@ class ImagingConfig(Model):
 class TrackingConfig(Model):
     """Template tracking."""
 
-    method: Literal["plain"] = Field("plain", description="plain: the paper's original template (eq. 1-3)")
+    method: Literal["plain", "robust"] = Field(
+        "plain", description="plain: the first frame's ROI (eq. 1-3); robust: each plane's template_file (NIUTS robust template, phase bank, prediction)")
     search_radius_px: int = Field(40, ge=2, le=400, description="search window half-size around the last position, px")
     reacquire_frames: int = Field(3, ge=1, le=100, description="consistent frames needed before a re-acquired target is trusted")
     max_jump_px: float = Field(12.0, gt=0, description="a frame-to-frame jump larger than this is a loss, px")
@@ -337,6 +339,14 @@ class Config(Model):
     hifu: HifuConfig
     focus: FocusConfig
     sim: SimConfig = SimConfig()
+
+    @model_validator(mode="after")
+    def _robust_needs_templates(self) -> "Config":
+        if self.tracking.method == "robust":
+            missing = [p.name for p in self.imaging.planes if not p.template_file]
+            if missing:
+                raise ValueError(f"tracking.method = robust needs imaging.planes[].template_file for planes {missing}")
+        return self
 
     @model_validator(mode="after")
     def _axes_cover_joints(self) -> "Config":

@@ -112,6 +112,9 @@ class Cycle:
         self.track_params = tracking.TrackParams(t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames)
         self.templates: tuple[tracking.Template, ...] | None = None
         self.tracks: tuple[tracking.PlaneTrack, ...] = ()
+        self.robust = None  # one PlaneTracker per plane when tracking.method = robust
+        if t.method == "robust":
+            self._load_robust()
         self.servo_state = ServoState()
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
@@ -119,6 +122,37 @@ class Cycle:
         self._seq = 0
         self._last_capture: float | None = None
         self._stale_since: float | None = None
+
+    def _load_robust(self) -> None:
+        """Load each plane's robust template file (clear errors name the file)."""
+        from . import template as tm
+        from .tracker import PlaneTracker, TrackerParams
+
+        trackers, tpls = [], []
+        for p in self.cfg.imaging.planes:
+            t = tm.load(p.template_file)
+            if t.image.shape[0] > p.height_px or t.image.shape[1] > p.width_px:
+                raise tm.TemplateError(f"{p.template_file}: template {t.size} larger than plane {p.name}'s frames")
+            params = TrackerParams(min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
+                                   r_max_px=self.cfg.tracking.search_radius_px,
+                                   max_jump_px=self.cfg.tracking.max_jump_px,
+                                   reacquire_frames=self.cfg.tracking.reacquire_frames)
+            # In the closed loop the robot moves with the target, so image positions do not follow
+            # the static pre-operative path: no path prior and constant-velocity prediction here
+            # (breathing-pattern prediction in base coordinates is issue 4's open part).
+            params = TrackerParams(**{**params.__dict__, "predict": False})
+            trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
+            tpls.append(tracking.Template(t.image, tuple(t.roi[:2])))
+        self.robust = trackers
+        self._robust_templates = tuple(tpls)
+
+    def _track_robust(self, frames: list[Frame]) -> tuple[tracking.PlaneTrack, ...]:
+        out = []
+        for tr, f in zip(self.robust, frames):
+            o = tr.step(f.image, f.t_capture)
+            last = tr.last if tr.last is not None else (0.0, 0.0)
+            out.append(tracking.PlaneTrack(o.state, o.pos, o.score, last))
+        return tuple(out)
 
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does
@@ -193,7 +227,10 @@ class Cycle:
 
         # track
         p1 = time.perf_counter()
-        if self.controls.tracking:
+        if self.controls.tracking and self.robust is not None:
+            self.templates = self._robust_templates
+            self.tracks = self._track_robust(frames)
+        elif self.controls.tracking:
             if self.templates is None:
                 try:
                     self.templates = tuple(tracking.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois))

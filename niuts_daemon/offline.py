@@ -39,7 +39,7 @@ def tracker_for(t: tmpl.Template, params: TrackerParams | None = None) -> PlaneT
     p = params or TrackerParams(predict=t.method == "robust")
     fs = t.params.get("fps")
     mask = None if t.method == "plain" else t.mask
-    return PlaneTracker(t.image, mask, p, t.ml_xy if p.predict else None, fs)
+    return PlaneTracker(t.image, mask, p, t.ml_xy if p.predict else None, fs, entries=t.entries())
 
 
 def track_frames(tr: PlaneTracker, frames, ts) -> list[TrackOutput]:

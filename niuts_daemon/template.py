@@ -31,7 +31,7 @@ import numpy as np
 from .errors import NiutsError
 from .ncc import PreparedTemplate, peak
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 class TemplateError(NiutsError):
@@ -50,6 +50,7 @@ class BuildParams:
     shadow_fraction: float = 0.05
     mad_k: float = 2.0
     min_keep: float = 0.5
+    bank_size: int = 6
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,14 @@ class Template:
     raw_xy: np.ndarray  # top-left positions tracked with T_org (px)
     ml_xy: np.ndarray  # maximum-likelihood trajectory (px)
     params: dict = field(default_factory=dict)
+    bank: np.ndarray | None = None  # (K, h, w) uint8: the target at K breathing phases
+    bank_masks: np.ndarray | None = None  # (K, h, w) uint8
+
+    def entries(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """(image, mask) pairs to match: the phase bank when there is one, else T (masked)."""
+        if self.bank is not None and len(self.bank):
+            return [(self.bank[k], self.bank_masks[k]) for k in range(len(self.bank))]
+        return [(self.image, None if self.method == "plain" else self.mask)]
 
     @property
     def size(self) -> tuple[int, int]:
@@ -224,7 +233,45 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
             raise TemplateError(f"the robust template keeps only {int(keep.sum())} of {w * h} pixels")
         mask = keep.astype(np.uint8)
         params.update(v_th=v_th, shadow_pixels=int(shadow_mask.sum()), kept_fraction=float(keep.mean()))
+        bank, bank_masks = phase_bank(frames, ml, good, t_org, mask, shadow_mask, p)
+        params.update(bank_size=len(bank))
+        return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw_xy, ml, params,
+                        bank, bank_masks)
     return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw_xy, ml, params)
+
+
+def phase_bank(frames, ml: np.ndarray, good: np.ndarray, t_org: np.ndarray, mask: np.ndarray,
+               shadow_mask: np.ndarray, p: BuildParams) -> tuple[np.ndarray, np.ndarray]:
+    """Beyond the paper: the target's appearance changes along the breathing cycle (NF3), so
+    one template cannot fit every phase. Split the maximum-likelihood trajectory into
+    ``p.bank_size`` bins along its principal direction; each bin's template is the target cut
+    at the trajectory from the bin's most typical frame, its mask the shadow mask plus step 3
+    computed within the bin. Entry 0 is always T_org with its mask."""
+    h, w = t_org.shape
+    z = ml - ml.mean(axis=0)
+    _, _, vt = np.linalg.svd(z, full_matrices=False)
+    s = z @ vt[0]
+    edges = np.quantile(s[good], np.linspace(0, 1, p.bank_size + 1))
+    images, masks = [t_org.copy()], [mask.copy()]
+    for k in range(p.bank_size):
+        sel = np.nonzero(good & (s >= edges[k]) & (s <= edges[k + 1]))[0]
+        patches = [q for q in (_patch(frames[i], *ml[i], w, h) for i in sel) if q is not None]
+        if len(patches) < 3:
+            continue
+        stack = np.stack(patches)
+        med = np.median(stack, axis=0)
+        rep = stack[int(np.argmin(np.abs(stack - med).mean(axis=(1, 2))))]  # the most typical frame
+        va = np.abs(stack - rep).mean(axis=0)
+        keep = ~shadow_mask
+        vals = va[keep] if keep.any() else va.ravel()
+        m0 = float(np.median(vals))
+        th = max(m0 + p.mad_k * 1.4826 * float(np.median(np.abs(vals - m0))), float(np.quantile(vals, 1 - p.min_keep)))
+        keep &= va <= th
+        if keep.sum() < max(16, 0.1 * w * h) or float(rep[keep].std()) < 1.0:
+            continue
+        images.append(np.clip(rep, 0, 255).astype(np.uint8))
+        masks.append(keep.astype(np.uint8))
+    return np.stack(images), np.stack(masks)
 
 
 def save(tpl: Template, path: str | Path) -> None:
@@ -232,6 +279,8 @@ def save(tpl: Template, path: str | Path) -> None:
     np.savez_compressed(
         path, format_version=FORMAT_VERSION, image=tpl.image, mask=tpl.mask, roi=np.asarray(tpl.roi),
         method=tpl.method, t=tpl.t, raw_xy=tpl.raw_xy, ml_xy=tpl.ml_xy, params=json.dumps(tpl.params),
+        bank=tpl.bank if tpl.bank is not None else np.zeros((0, *tpl.image.shape), np.uint8),
+        bank_masks=tpl.bank_masks if tpl.bank_masks is not None else np.zeros((0, *tpl.image.shape), np.uint8),
     )
 
 
@@ -243,7 +292,8 @@ def load(path: str | Path) -> Template:
             if version != FORMAT_VERSION:
                 raise TemplateError(f"{path}: template format {version}, this program reads {FORMAT_VERSION}")
             tpl = Template(z["image"].astype(np.uint8), z["mask"].astype(np.uint8), tuple(int(v) for v in z["roi"]),
-                           str(z["method"]), z["t"], z["raw_xy"], z["ml_xy"], json.loads(str(z["params"])))
+                           str(z["method"]), z["t"], z["raw_xy"], z["ml_xy"], json.loads(str(z["params"])),
+                           z["bank"].astype(np.uint8), z["bank_masks"].astype(np.uint8))
     except TemplateError:
         raise
     except (OSError, KeyError, ValueError) as exc:

@@ -8,8 +8,12 @@
   a baseline shift). Without a pattern it falls back to constant velocity.
 * **Search window** centred on the prediction, its half-size grown with the predicted
   step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
-* **Loss**: a peak correlation under the threshold, or a match further from the prediction
-  than the motion model allows. A lost target has no position.
+* **Loss**: a peak correlation under the threshold, a match further from the prediction
+  than the motion model allows, a match off the breathing path (the pre-operative curve plus
+  a margin for drift), or an ambiguous peak (another peak nearly as high, or a ridge: a score
+  that hardly falls along one axis). A lost target has no position.
+* **Phase bank**: with a template bank (:func:`niuts_daemon.template.phase_bank`) every entry
+  is matched and the best one wins, so the template fits the current breathing phase.
 * **Re-acquisition**: a coarse-to-fine search of the whole frame, accepted only after
   ``reacquire_frames`` consecutive consistent matches.
 """
@@ -38,6 +42,7 @@ class TrackerParams:
     predict: bool = True
     path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
     min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
+    min_peak_drop: float = 0.05  # ... and drop by this much within +-4 px along x and along y
 
 
 @dataclass
@@ -97,12 +102,17 @@ class PlaneTracker:
     params: TrackerParams = TrackerParams()
     pattern_xy: np.ndarray | None = None
     pattern_fs: float | None = None
+    entries: list | None = None  # [(image, mask)]: a phase bank; the best-matching entry wins
     _prep: dict = field(default_factory=dict)
-    _coarse: tuple | None = None
+    _coarse: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.h, self.w = self.image.shape
+        if not self.entries:
+            self.entries = [(self.image, self.mask)]
+        self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
+        self.last_drop = 1.0
         self.box = None
         if self.pattern_xy is not None and len(self.pattern_xy):
             m = self.params.path_margin_px
@@ -114,43 +124,59 @@ class PlaneTracker:
         self.consistent = 0
         self.last: tuple[float, float] | None = None
 
-    def _prepared(self, shape) -> PreparedTemplate:
-        p = self._prep.get(shape)
+    def _prepared(self, k: int, shape) -> PreparedTemplate:
+        p = self._prep.get((k, shape))
         if p is None:
-            p = self._prep[shape] = PreparedTemplate(self.image, self.mask, shape)
+            img, m = self.entries[k]
+            p = self._prep[(k, shape)] = PreparedTemplate(img, m, shape)
         return p
 
+    def _best(self, region: np.ndarray, prepared) -> tuple[float, float, float, np.ndarray, int]:
+        best = None
+        for k in range(len(self.entries)):
+            sc = prepared(k, region.shape).scores(region)
+            px, py, s = peak(sc)
+            if best is None or s > best[2]:
+                best = (px, py, s, sc, k)
+        return best
+
     def match_window(self, img: np.ndarray, cx: float, cy: float, r: int):
-        """Best match with its top-left within +-r px of (cx, cy); (x, y, score) or None."""
+        """Best match with its top-left within +-r px of (cx, cy); (x, y, score)."""
         H, W = img.shape
         x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
         y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
         x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
         y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
         region = img[y0 : y1 + self.h, x0 : x1 + self.w]
-        sc = self._prepared(region.shape).scores(region)
-        px, py, s = peak(sc)
+        px, py, s, sc, k = self._best(region, self._prepared)
+        self.entry = k
         self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
+        self.last_drop = _peak_drop(sc, px, py, s, 4)
         return x0 + px, y0 + py, s
+
+    def _prepared_coarse(self, k: int, shape) -> PreparedTemplate:
+        p = self._coarse.get((k, shape))
+        if p is None:
+            img, m = self.entries[k]
+            small_m = None if m is None else (cv2.pyrDown(m.astype(np.float32)) > 0.5).astype(np.uint8)
+            p = self._coarse[(k, shape)] = PreparedTemplate(cv2.pyrDown(img), small_m, shape)
+        return p
 
     def search_frame(self, img: np.ndarray):
         """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
-        if self._coarse is None:
-            small_t = cv2.pyrDown(self.image)
-            small_m = None if self.mask is None else (cv2.pyrDown(self.mask.astype(np.float32)) > 0.5).astype(np.uint8)
-            self._coarse = (small_t, small_m, {})
-        small_t, small_m, cache = self._coarse
         small = cv2.pyrDown(img)
-        p = cache.get(small.shape)
-        if p is None:
-            p = cache[small.shape] = PreparedTemplate(small_t, small_m, small.shape)
-        sc = p.scores(small)
-        if self.box is not None:  # only where the target can be: on its pre-operative path
-            lo, hi = self.box
-            keep = np.zeros_like(sc, dtype=bool)
-            keep[max(0, int(lo[1] / 2)) : max(0, int(hi[1] / 2) + 1), max(0, int(lo[0] / 2)) : max(0, int(hi[0] / 2) + 1)] = True
-            sc = np.where(keep, sc, -1.0).astype(np.float32)
-        cx, cy, cs = peak(sc)
+        best = None
+        for k in range(len(self.entries)):
+            sc = self._prepared_coarse(k, small.shape).scores(small)
+            if self.box is not None:  # only where the target can be: on its pre-operative path
+                lo, hi = self.box
+                keep = np.zeros_like(sc, dtype=bool)
+                keep[max(0, int(lo[1] / 2)) : max(0, int(hi[1] / 2) + 1), max(0, int(lo[0] / 2)) : max(0, int(hi[0] / 2) + 1)] = True
+                sc = np.where(keep, sc, -1.0).astype(np.float32)
+            cx, cy, cs = peak(sc)
+            if best is None or cs > best[2]:
+                best = (cx, cy, cs, sc)
+        cx, cy, cs, sc = best
         margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
         self.last_margin = margin
@@ -166,7 +192,8 @@ class PlaneTracker:
             r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
             x, y, s = self.match_window(img, pred[0], pred[1], r)
             if (s < p.min_correlation or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
-                    or self.last_margin < p.min_peak_margin or not self._on_path(x, y)):
+                    or self.last_margin < p.min_peak_margin or self.last_drop < p.min_peak_drop
+                    or not self._on_path(x, y)):
                 self.state, self.consistent = "lost", 0
                 self.hist_t.clear()
                 self.hist_xy.clear()
@@ -174,7 +201,8 @@ class PlaneTracker:
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         x, y, s = self.search_frame(img)
-        if s < p.min_correlation or self.last_margin < p.min_peak_margin or not self._on_path(x, y):
+        if (s < p.min_correlation or self.last_margin < p.min_peak_margin or self.last_drop < p.min_peak_drop
+                or not self._on_path(x, y)):
             self.state, self.consistent = "lost", 0
             return TrackOutput("lost", None, s)
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(p.max_jump_px, p.r_max_px / 2)
@@ -188,10 +216,12 @@ class PlaneTracker:
         return TrackOutput("reacquiring", None, s)
 
     def _on_path(self, x: float, y: float) -> bool:
+        """Is (x, y) near the breathing path (the pre-operative ML trajectory, a curve, not
+        its bounding box), within ``path_margin_px`` for baseline drift?"""
         if self.box is None:
             return True
-        lo, hi = self.box
-        return bool(lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1])
+        d2 = ((self.pattern_xy - (x, y)) ** 2).sum(axis=1).min()
+        return bool(d2 <= self.params.path_margin_px**2)
 
     def start_at(self, x: float, y: float, t: float) -> None:
         """Begin tracking at a known position (the template's own origin)."""
@@ -216,3 +246,15 @@ def _peak_margin(scores: np.ndarray, px: float, py: float, best: float, exclude:
     sc = scores.copy()
     sc[max(0, by - exclude) : by + exclude + 1, max(0, bx - exclude) : bx + exclude + 1] = -1.0
     return float(best - sc.max()) if sc.size else 1.0
+
+
+def _peak_drop(scores: np.ndarray, px: float, py: float, best: float, d: int) -> float:
+    """How far the score falls d px from the peak, along the flatter of x and y (a ridge, as on a
+    laterally uniform texture, localises the target along one axis only)."""
+    bx, by = int(round(px)), int(round(py))
+    H, W = scores.shape
+    xs = [scores[by, x] for x in (bx - d, bx + d) if 0 <= x < W]
+    ys = [scores[y, bx] for y in (by - d, by + d) if 0 <= y < H]
+    if not xs or not ys:
+        return 1.0
+    return float(min(best - max(xs), best - max(ys)))

@@ -156,3 +156,52 @@ def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
     r = subprocess.run(cmd + ["template", "build", "--video", str(folder), "--roi", "290,10,40,40", "--out", str(out), "--fps", "20"],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 1 and "ROI (290, 10, 40, 40)" in r.stderr
+
+
+def test_phase_bank_has_t_org_first_and_entries_at_other_phases(tmp_path):
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (60, 60, 40, 40))
+    entries = t.entries()
+    assert len(entries) >= 3 and t.params["bank_size"] == len(t.bank)
+    np.testing.assert_array_equal(entries[0][0], t.image)
+    np.testing.assert_array_equal(entries[0][1], t.mask)
+    assert all(img.shape == (40, 40) and m.shape == (40, 40) for img, m in entries)
+    p = tmp_path / "bank.npz"
+    tm.save(t, p)
+    np.testing.assert_array_equal(tm.load(p).bank, t.bank)
+    plain = tm.build(frames, ts, (60, 60, 40, 40), tm.BuildParams(method="plain"))
+    assert len(plain.entries()) == 1 and plain.entries()[0][1] is None
+
+
+def test_tracker_refuses_an_ambiguous_ridge():
+    """A laterally uniform texture (horizontal stripes) localises nothing along x: no position."""
+    from niuts_daemon.tracker import PlaneTracker, TrackerParams
+
+    rng = np.random.default_rng(4)
+    rows = cv2.GaussianBlur(rng.normal(size=(200, 1)).astype(np.float32), (0, 0), 2)
+    img = np.repeat(((rows - rows.min()) / np.ptp(rows) * 200 + 20).astype(np.uint8), 300, axis=1)
+    img = np.clip(img.astype(int) + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)
+    tr = PlaneTracker(img[80:112, 100:132].copy(), None, TrackerParams(predict=False))
+    tr.start_at(100, 80, 0.0)
+    out = tr.step(img, 0.05)
+    assert out.state == "lost" and out.pos is None
+
+
+def test_tracker_with_prediction_follows_known_motion_and_reacquires():
+    from niuts_daemon.tracker import PlaneTracker, TrackerParams
+
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (60, 60, 40, 40))
+    tr = PlaneTracker(t.image, t.mask, TrackerParams(), t.ml_xy, 20.0, entries=t.entries())
+    tr.start_at(60, 60, ts[0])
+    errs = []
+    for k in range(1, 200):
+        dx = 12 * np.sin(np.pi * ts[k] / 4.0) ** 4
+        out = tr.step(frames[k], ts[k])
+        assert out.state == "tracking", k
+        errs.append(np.hypot(out.pos[0] - 60 - dx, out.pos[1] - 60 - 0.3 * dx))
+    assert max(errs) < 0.3
+    noise = np.random.default_rng(0).integers(0, 255, frames[0].shape, dtype=np.uint8)
+    assert tr.step(noise, ts[200]).state == "lost"
+    states = [tr.step(frames[k], ts[k]).state for k in range(201, 205)]
+    assert states[:2] == ["reacquiring", "reacquiring"] and states[2] == "tracking"

@@ -96,18 +96,20 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
         await asyncio.sleep(0.3)
         room = await s.ctx.room()
         s.supervisor.faults.clear()
-        t0 = time.monotonic()
         os.kill(room._proc.pid, signal.SIGSTOP)
         try:
-            while "stale_frames" not in s.supervisor.faults and time.monotonic() - t0 < 1.0:
+            t0 = time.monotonic()
+            while "stale_frames" not in s.supervisor.faults and time.monotonic() - t0 < 2.0:
                 await asyncio.sleep(0.001)
-            seen["dt"] = time.monotonic() - t0
+            seen["fault_at"] = time.monotonic()
+            seen["last_frame_at"] = s.cycle.latest.t_start
         finally:
             os.kill(room._proc.pid, signal.SIGCONT)
 
     assert await _run_for(svc, 2.0, freeze) == 0
-    # the last frame may have been sent just before the freeze: 2 periods plus one more
-    assert seen["dt"] < 3 * cfg.service.frame_period_s + 0.02
+    # from the last frame the daemon saw to the latched fault: 2 frame periods, plus that
+    # cycle's own time and the scheduler's slack on a loaded 2-core machine
+    assert seen["fault_at"] - seen["last_frame_at"] < cfg.service.stale_frame_periods * cfg.service.frame_period_s + 0.05
 
 
 async def test_unhandled_exception_powers_off_and_exits_nonzero(cfg, monkeypatch):
@@ -216,3 +218,42 @@ async def test_a_corrupt_frame_in_a_replay_is_a_named_fault_not_a_crash(tmp_path
     assert "020.png" in svc.supervisor.faults["frame_error"] and "frame 20" in svc.supervisor.faults["frame_error"]
     assert "stale_frames" in svc.supervisor.faults  # after the error the stream is over: stale, power off
     assert svc.power.output == (0.0, False)
+
+
+async def test_robust_tracking_from_template_files(tmp_path):
+    """Templates built offline from a simulated pre-operative recording drive the daemon."""
+    from niuts_daemon import offline, template as tm
+    from niuts_daemon.config import parse_config
+
+    d = _cfg_dict()
+    # breathing mostly in depth, which both planes see in-plane; the pre-operative video is taken
+    # with the probes still (paper step 1), so the breathing shows in the images
+    d["sim"]["breathing_pp_mm"] = [3.0, 1.0, 10.0]
+    text = DEFAULT_CONFIG.read_text().replace("breathing_pp_mm = [15.0, 3.0, 6.0]", "breathing_pp_mm = [3.0, 1.0, 10.0]")
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text(text)
+    rec = tmp_path / "preop"
+    r = subprocess.run([sys.executable, "-m", "niuts_daemon.cli", "sim", "record", "--seconds", "18", "--fps", "15",
+                        "--config", str(cfg_file), "--out", str(rec)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    for p in d["imaging"]["planes"]:
+        t = offline.build_template(rec / f"{p['name']}.mkv", tuple(p["roi_px"]), "robust")
+        tm.save(t, tmp_path / f"{p['name']}.npz")
+        p["template_file"] = str(tmp_path / f"{p['name']}.npz")
+    d["tracking"]["method"] = "robust"
+    outs = []
+    rc = await _run_for(Service(parse_config(d), on_outcome=outs.append), 4.0)
+    assert rc == 0
+    tracked = [o for o in outs if all(p.trusted for p in o.planes)]
+    assert len(tracked) > 0.8 * len(outs)
+    assert np.median([o.true_error_mm for o in outs[30:]]) < 1.0
+
+
+def test_robust_method_requires_template_files():
+    from niuts_daemon.config import parse_config
+    from niuts_daemon.errors import ConfigError
+
+    d = _cfg_dict()
+    d["tracking"]["method"] = "robust"
+    with pytest.raises(ConfigError, match="template_file for planes \\['center', 'lateral'\\]"):
+        parse_config(d)
