@@ -5,7 +5,8 @@
 
 TRAJ.csv: ``frame,t_s,x_px,y_px,score,state``, one row per frame of LIVE; ``x_px, y_px`` the
 sub-pixel top-left corner of the template (the ROI's convention), empty when the target is not
-trusted; ``state`` tracking, lost or reacquiring. The first frame of LIVE is searched whole.
+trusted; ``state`` tracking, lost or reacquiring. The first frame of LIVE is searched whole;
+the position is trusted after ``reacquire_frames`` consistent frames.
 """
 
 from __future__ import annotations
@@ -43,19 +44,10 @@ def tracker_for(t: tmpl.Template, params: TrackerParams | None = None) -> PlaneT
 
 
 def track_frames(tr: PlaneTracker, frames, ts) -> list[TrackOutput]:
-    """Track every frame; the first one is searched whole and starts tracking when it matches."""
-    out = []
-    for i, (img, t) in enumerate(zip(frames, ts)):
-        if i == 0:
-            x, y, s = tr.search_frame(img)
-            if s >= tr.params.min_correlation:
-                tr.start_at(x, y, t)
-                out.append(TrackOutput("tracking", (x, y), s))
-            else:
-                out.append(TrackOutput("lost", None, s))
-            continue
-        out.append(tr.step(img, t))
-    return out
+    """Track every frame. The first is searched whole, and like any re-acquisition it is
+    trusted only after ``reacquire_frames`` consistent matches: a first-frame look-alike must
+    not start a treatment on the wrong structure."""
+    return [tr.step(img, t) for img, t in zip(frames, ts)]
 
 
 def write_csv(path: str | Path, ts, outs: list[TrackOutput]) -> None:

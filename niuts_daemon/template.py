@@ -51,6 +51,7 @@ class BuildParams:
     mad_k: float = 2.0
     min_keep: float = 0.5
     bank_size: int = 6
+    bank_min_score: float = 0.6  # a bank entry is cut only from frames where T_org matched this well
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,8 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
             raise TemplateError(f"the robust template keeps only {int(keep.sum())} of {w * h} pixels")
         mask = keep.astype(np.uint8)
         params.update(v_th=v_th, shadow_pixels=int(shadow_mask.sum()), kept_fraction=float(keep.mean()))
-        bank, bank_masks = phase_bank(frames, ml, good, t_org, mask, shadow_mask, p)
+        well = raw[:, 2] >= p.bank_min_score  # bank entries only where T_org matched well
+        bank, bank_masks = phase_bank(frames, ml, well, t_org, mask, shadow_mask, p)
         params.update(bank_size=len(bank))
         return Template(t_org, mask, tuple(int(v) for v in roi), p.method, t - t[0], raw_xy, ml, params,
                         bank, bank_masks)
@@ -246,7 +248,9 @@ def phase_bank(frames, ml: np.ndarray, good: np.ndarray, t_org: np.ndarray, mask
     one template cannot fit every phase. Split the maximum-likelihood trajectory into
     ``p.bank_size`` bins along its principal direction; each bin's template is the target cut
     at the trajectory from the bin's most typical frame, its mask the shadow mask plus step 3
-    computed within the bin. Entry 0 is always T_org with its mask."""
+    computed within the bin. Only frames where T_org matched well (``good``) are used: an entry
+    cut where the trajectory was off would carry that offset into every later match. Entry 0 is
+    always T_org with its mask."""
     h, w = t_org.shape
     z = ml - ml.mean(axis=0)
     _, _, vt = np.linalg.svd(z, full_matrices=False)

@@ -149,8 +149,9 @@ def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
     for row in rows[1:]:
         assert row[5] in ("tracking", "lost", "reacquiring")
         assert (row[2] == "") == (row[5] != "tracking") and (row[3] == "") == (row[5] != "tracking")
-    first = rows[1]
-    assert first[5] == "tracking" and float(first[2]) == pytest.approx(60, abs=0.1)
+    # the first frame is searched whole and trusted after 3 consistent frames, like any re-acquisition
+    assert [r[5] for r in rows[1:4]] == ["reacquiring", "reacquiring", "tracking"]
+    assert float(rows[3][2]) == pytest.approx(60 + 12 * np.sin(np.pi * 0.1 / 4.0) ** 4, abs=0.1)
     xs = [float(r[2]) - 60 for r in rows[1:] if r[5] == "tracking"]
     assert max(xs) == pytest.approx(12, abs=1.0)  # follows the known motion
     r = subprocess.run(cmd + ["template", "build", "--video", str(folder), "--roi", "290,10,40,40", "--out", str(out), "--fps", "20"],
