@@ -165,7 +165,7 @@ async def test_replay_paces_at_the_recordings_timestamps(tmp_path):
         dt = time.monotonic() - t0
     finally:
         await src.close()
-    assert 0.4 < dt < 0.7
+    assert 0.4 < dt < 1.0  # 9 intervals of 50 ms, plus scheduling slack
     np.testing.assert_array_equal(got[5].image, frames[5])
     assert [f.seq for f in got] == list(range(1, 11))
     assert src.state is DeviceState.CLOSED

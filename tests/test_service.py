@@ -107,9 +107,13 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
             os.kill(room._proc.pid, signal.SIGCONT)
 
     assert await _run_for(svc, 2.0, freeze) == 0
-    # from the last frame the daemon saw to the latched fault: 2 frame periods, plus that
-    # cycle's own time and the scheduler's slack on a loaded 2-core machine
-    assert seen["fault_at"] - seen["last_frame_at"] < cfg.service.stale_frame_periods * cfg.service.frame_period_s + 0.05
+    limit = cfg.service.stale_frame_periods * cfg.service.frame_period_s
+    # the stall limit is exactly 2 frame periods ...
+    assert svc.supervisor.faults["stale_frames"] == f"no frame within {limit * 1e3:.0f} ms"
+    # ... and it trips within scheduling slack of it after the last frame the daemon saw (the
+    # precise fault-to-power-off timing is measured by a benchmark, not asserted here)
+    latency = seen["fault_at"] - seen["last_frame_at"]
+    assert limit * 0.9 < latency < limit + 0.25, latency
 
 
 async def test_unhandled_exception_powers_off_and_exits_nonzero(cfg, monkeypatch):

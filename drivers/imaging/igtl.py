@@ -20,8 +20,8 @@ import structlog
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
 
-from ..base import DeviceState, Frame
-from ..lifecycle import LifecycleMixin
+from ..base import DeviceState
+from .source import FrameSourceBase
 
 log = structlog.get_logger("igtl")
 
@@ -64,26 +64,14 @@ async def read_image(reader: asyncio.StreamReader, device: str | None):
         return fields["device_name"], image_to_grey(msg.image)
 
 
-class IgtlSource(LifecycleMixin):
+class IgtlSource(FrameSourceBase):
     """IMAGE messages from one OpenIGTLink server = one imaging plane."""
 
     def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        self.name = f"frames:{plane.name}"
-        self._plane = plane
+        super().__init__(plane)
         self._o = plane.source
-        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
-        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
-        self._i2p.flags.writeable = False
-        self._latest: Frame | None = None
-        self._event = asyncio.Event()
-        self._dropped = 0
-        self._seq = 0
         self._task: asyncio.Task | None = None
         self._writer: asyncio.StreamWriter | None = None
-
-    @property
-    def dropped(self) -> int:
-        return self._dropped
 
     async def _open(self):
         where = f"{self._o.host}:{self._o.port}"
@@ -120,37 +108,12 @@ class IgtlSource(LifecycleMixin):
                 self._close_writer()
                 reader = None
                 continue
-            img.flags.writeable = False
-            now = time.monotonic()
-            if self._latest is not None:
-                self._dropped += 1
-            self._seq += 1
-            self._latest = Frame(self._plane.name, self._seq, now, img, self._spacing, self._i2p, now)
-            self._event.set()
+            self._push(self._frame(img, time.monotonic()))
 
     def _close_writer(self) -> None:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
-
-    async def next_frame(self) -> Frame:
-        while True:
-            if self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
-                raise DeviceNotConnected(self.name, f"is {self._state.value}")
-            if self._latest is not None:
-                f, self._latest = self._latest, None
-                self._event.clear()
-                return f
-            self._event.clear()
-            await self._event.wait()
-
-    async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        self._set_state(DeviceState.ACTIVE)
-
-    async def deactivate(self) -> None:
-        if self._state is DeviceState.ACTIVE:
-            self._set_state(DeviceState.INACTIVE)
 
     async def close(self) -> None:
         if self._task is not None:
@@ -161,5 +124,4 @@ class IgtlSource(LifecycleMixin):
                 pass
             self._task = None
         self._close_writer()
-        self._set_state(DeviceState.CLOSED)
-        self._event.set()
+        await super().close()

@@ -11,35 +11,23 @@ from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, FrameError
 
 from ..base import DeviceState, Frame
-from ..lifecycle import LifecycleMixin
+from .source import FrameSourceBase
 from .recording import open_recording
 
 
-class ReplaySource(LifecycleMixin):
+class ReplaySource(FrameSourceBase):
     """Frames of a recording. ``pace="timestamps"`` plays in real time (times ``speed``);
     ``pace="fast"`` hands out the next frame whenever one is asked for. At the end it loops
     or, without ``loop``, stops sending (the cycle then sees stale frames, as for a dead
     grabber)."""
 
     def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        self.name = f"frames:{plane.name}"
-        self._plane = plane
+        super().__init__(plane)
         self._opts = plane.source
-        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
-        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
-        self._i2p.flags.writeable = False
         self._rec = None
         self._it = None
-        self._seq = 0
-        self._latest: Frame | None = None
-        self._event = asyncio.Event()
         self._task: asyncio.Task | None = None
-        self._dropped = 0
         self._error: Exception | None = None
-
-    @property
-    def dropped(self) -> int:
-        return self._dropped
 
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -61,13 +49,6 @@ class ReplaySource(LifecycleMixin):
                              f"{self._plane.width_px}x{self._plane.height_px}", self._seq, kind="frame_size_change")
         return t, img
 
-    def _make(self, img: np.ndarray) -> Frame:
-        img = np.ascontiguousarray(img)
-        img.flags.writeable = False
-        now = time.monotonic()
-        self._seq += 1
-        return Frame(self._plane.name, self._seq, now, img, self._spacing, self._i2p, now)
-
     async def _pace(self) -> None:
         t_wall0 = None
         t_rec0 = 0.0
@@ -86,16 +67,12 @@ class ReplaySource(LifecycleMixin):
             delay = t_wall0 + (t_rec - t_rec0) / self._opts.speed - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
-            if self._latest is not None:
-                self._dropped += 1
-            self._latest = self._make(img)
-            self._event.set()
+            self._push(self._frame(img, time.monotonic()))
 
     async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        await super().activate()
         if self._opts.pace == "timestamps" and self._task is None:
             self._task = asyncio.create_task(self._pace(), name=f"replay-{self._plane.name}")
-        self._set_state(DeviceState.ACTIVE)
 
     async def next_frame(self) -> Frame:
         if self._state is not DeviceState.ACTIVE:
@@ -104,22 +81,19 @@ class ReplaySource(LifecycleMixin):
             item = self._next_raw()
             if item is None:
                 await asyncio.Event().wait()  # the recording is over: no more frames, ever
-            return self._make(item[1])
+            return self._frame(item[1], time.monotonic())
         while True:
             if self._error is not None:
                 err, self._error = self._error, None
                 raise err
             if self._latest is not None:
-                f, self._latest = self._latest, None
-                self._event.clear()
-                return f
+                return await super().next_frame()
             self._event.clear()
             await self._event.wait()
 
     async def deactivate(self) -> None:
         await self._stop_task()
-        if self._state is DeviceState.ACTIVE:
-            self._set_state(DeviceState.INACTIVE)
+        await super().deactivate()
 
     async def _stop_task(self) -> None:
         if self._task is not None:
@@ -132,4 +106,4 @@ class ReplaySource(LifecycleMixin):
 
     async def close(self) -> None:
         await self._stop_task()
-        self._set_state(DeviceState.CLOSED)
+        await super().close()

@@ -25,8 +25,8 @@ import structlog
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected
 
-from ..base import DeviceState, Frame
-from ..lifecycle import LifecycleMixin
+from ..base import DeviceState
+from .source import FrameSourceBase
 
 log = structlog.get_logger("v4l2")
 
@@ -77,30 +77,18 @@ def process(img: np.ndarray, clip: tuple[int, int, int, int] | None, lut: np.nda
     return np.ascontiguousarray(img)
 
 
-class V4l2Source(LifecycleMixin):
+class V4l2Source(FrameSourceBase):
     """One grabber = one imaging plane."""
 
     def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        self.name = f"frames:{plane.name}"
-        self._plane = plane
+        super().__init__(plane)
         self._o = plane.source
-        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
-        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
-        self._i2p.flags.writeable = False
         self._lut = studio_swing_lut() if self._o.studio_swing else None
         self._clip = tuple(self._o.clip_px) if self._o.clip_px else None
-        self._latest: Frame | None = None
-        self._event = asyncio.Event()
-        self._dropped = 0
-        self._seq = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self.path: str | None = None
-
-    @property
-    def dropped(self) -> int:
-        return self._dropped
 
     def _open(self) -> cv2.VideoCapture:
         path = resolve_device(self._o)
@@ -154,35 +142,9 @@ class V4l2Source(LifecycleMixin):
                 log.error("grabber_bad_frame", device=self.path, error=str(exc))
                 continue
             frame.flags.writeable = False
-            self._loop.call_soon_threadsafe(self._push, frame, t)
+            self._loop.call_soon_threadsafe(lambda f=frame, t=t: self._push(self._frame(f, t)))
         if cap is not None:
             cap.release()
-
-    def _push(self, img: np.ndarray, t: float) -> None:
-        if self._latest is not None:
-            self._dropped += 1
-        self._seq += 1
-        self._latest = Frame(self._plane.name, self._seq, t, img, self._spacing, self._i2p, time.monotonic())
-        self._event.set()
-
-    async def next_frame(self) -> Frame:
-        while True:
-            if self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
-                raise DeviceNotConnected(self.name, f"is {self._state.value}")
-            if self._latest is not None:
-                f, self._latest = self._latest, None
-                self._event.clear()
-                return f
-            self._event.clear()
-            await self._event.wait()
-
-    async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        self._set_state(DeviceState.ACTIVE)
-
-    async def deactivate(self) -> None:
-        if self._state is DeviceState.ACTIVE:
-            self._set_state(DeviceState.INACTIVE)
 
     async def close(self) -> None:
         self._stop.set()
@@ -191,5 +153,4 @@ class V4l2Source(LifecycleMixin):
             deadline = time.monotonic() + 3.0
             while t.is_alive() and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
-        self._set_state(DeviceState.CLOSED)
-        self._event.set()
+        await super().close()

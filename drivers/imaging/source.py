@@ -1,0 +1,84 @@
+"""What every frame source shares: the plane's geometry, the newest-frame slot, the lifecycle.
+
+A source pushes frames with :meth:`FrameSourceBase._push`; :meth:`next_frame` hands out the
+newest unread one (older unread frames are dropped and counted: a late cycle never gets a
+burst of stale frames). :meth:`_lose` makes every waiting and later ``next_frame`` raise.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from niuts_daemon.config import PlaneConfig
+from niuts_daemon.errors import DeviceNotConnected
+
+from ..base import DeviceState, Frame
+from ..lifecycle import LifecycleMixin
+
+
+class FrameSourceBase(LifecycleMixin):
+    """Base of the frame sources of one imaging plane."""
+
+    def __init__(self, plane: PlaneConfig):
+        self.name = f"frames:{plane.name}"
+        self._plane = plane
+        self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
+        self._i2p = np.asarray(plane.image_to_probe, dtype=float)
+        self._i2p.flags.writeable = False
+        self._latest: Frame | None = None
+        self._event = asyncio.Event()
+        self._dropped = 0
+        self._seq = 0
+        self._lost: str | None = None
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def _frame(self, img: np.ndarray, t_capture: float, seq: int | None = None, truth=None) -> Frame:
+        """A Frame of this plane (the image made read-only)."""
+        if img.flags.writeable:
+            img = np.ascontiguousarray(img)
+            img.flags.writeable = False
+        if seq is None:
+            self._seq += 1
+            seq = self._seq
+        return Frame(self._plane.name, seq, t_capture, img, self._spacing, self._i2p, time.monotonic(), truth)
+
+    def _push(self, frame: Frame) -> None:
+        if self._latest is not None:
+            self._dropped += 1
+        self._latest = frame
+        self._event.set()
+
+    def _lose(self, why: str) -> None:
+        self._lost = why
+        self._fault(why)
+        self._event.set()
+
+    async def next_frame(self) -> Frame:
+        while True:
+            if self._lost is not None or self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
+                raise DeviceNotConnected(self.name, self._lost or f"is {self._state.value}")
+            if self._latest is not None:
+                f, self._latest = self._latest, None
+                self._event.clear()
+                return f
+            self._event.clear()
+            await self._event.wait()
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        self._set_state(DeviceState.ACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        self._latest = None
+        self._set_state(DeviceState.CLOSED)
+        self._event.set()
