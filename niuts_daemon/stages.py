@@ -41,6 +41,14 @@ class TargetEstimate:
     disagreement_mm: float
     min_score: float
     why: str = ""
+    follow_mm: np.ndarray | None = None  # where to steer: the target, or what the trusted planes see
+
+    @property
+    def follow(self) -> np.ndarray | None:
+        """The point the servo may follow: the full target when trusted; otherwise the planes
+        still trusted give the target along what they observe (nothing along the rest), so the
+        robot keeps the lost plane on the target and it can re-acquire. Never used for power."""
+        return self.target_mm if self.trusted else self.follow_mm
 
     @property
     def error_norm(self) -> float | None:
@@ -67,7 +75,25 @@ def locate(
     min_score = float(min(scores)) if scores else float("nan")
     if not all(t.trusted for t in tracks):
         lost = [i for i, t in enumerate(tracks) if not t.trusted]
-        return TargetEstimate(False, None, None, focus, float("nan"), min_score, f"planes not trusted: {lost}")
+        kept = [i for i, t in enumerate(tracks) if t.trusted]
+        follow = None
+        if kept:
+            e, _, _ = _solve([tracks[i] for i in kept], [templates[i] for i in kept], [geoms[i] for i in kept],
+                             base_from_ee, focus)
+            follow = focus + e if np.all(np.isfinite(e)) else None
+        return TargetEstimate(False, None, None, focus, float("nan"), min_score, f"planes not trusted: {lost}", follow)
+    e, projs, points = _solve(tracks, templates, geoms, base_from_ee, focus)
+    disagreement = float(sum(np.linalg.norm(P @ (p - focus - e)) for P, p in zip(projs, points)))
+    if not np.all(np.isfinite(e)):
+        return TargetEstimate(False, None, None, focus, disagreement, min_score, "non-finite estimate")
+    if disagreement > max_disagreement_mm:
+        return TargetEstimate(False, None, None, focus, disagreement, min_score,
+                              f"planes disagree by {disagreement:.2f} mm")
+    return TargetEstimate(True, e, focus + e, focus, disagreement, min_score)
+
+
+def _solve(tracks, templates, geoms, base_from_ee, focus):
+    """Least-squares (minimum-norm) e = target - focus from the planes' matches."""
     a = np.zeros((3, 3))
     b = np.zeros(3)
     projs, points = [], []
@@ -82,13 +108,7 @@ def locate(
         projs.append(proj)
         points.append(p)
     e, *_ = np.linalg.lstsq(a, b, rcond=None)
-    disagreement = float(sum(np.linalg.norm(P @ (p - focus - e)) for P, p in zip(projs, points)))
-    if not np.all(np.isfinite(e)):
-        return TargetEstimate(False, None, None, focus, disagreement, min_score, "non-finite estimate")
-    if disagreement > max_disagreement_mm:
-        return TargetEstimate(False, None, None, focus, disagreement, min_score,
-                              f"planes disagree by {disagreement:.2f} mm")
-    return TargetEstimate(True, e, focus + e, focus, disagreement, min_score)
+    return e, projs, points
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,7 +145,8 @@ def servo(
 ) -> tuple[ServoState, MotionCommand]:
     """One step of the visual servo: move the focus toward the target.
 
-    The goal is the target's position ``lead_s`` ahead, from its smoothed velocity (a
+    It follows ``est.follow``: the target, or while a plane is re-acquiring, what the other
+    planes still see. The goal is that point's position ``lead_s`` ahead, from its smoothed velocity (a
     velocity feed-forward across the latency from capture to motion; issue 4 replaces it
     with the breathing-pattern prediction). The setpoint moves a fraction ``gain`` of the way
     to the goal's joint solution each cycle, never faster than each joint's speed limit (a
@@ -134,9 +155,9 @@ def servo(
     restarts from the measured position. Raises Unreachable if the goal needs a joint
     outside its range.
     """
-    if not following or not est.trusted or est.target_mm is None:
+    if not following or est.follow is None:
         return ServoState(), MotionCommand(None)
-    target = np.asarray(est.target_mm, dtype=float)
+    target = np.asarray(est.follow, dtype=float)
     vel = state.velocity
     if state.last_target is not None and t > state.last_t:
         raw = (target - state.last_target) / (t - state.last_t)

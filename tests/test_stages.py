@@ -104,3 +104,14 @@ def test_servo_refuses_a_target_outside_the_joint_range():
 @pytest.mark.parametrize("err, level", [([0.5, 0, 0], 0.5), ([1.6, 0, 0], 0.0), ([np.nan, 0, 0], 0.0)])
 def test_power_request_is_zero_beyond_the_limit(err, level):
     assert stages.power_request(0.5, _est(err), 1.5) == level
+
+
+def test_a_lost_plane_leaves_a_partial_follow_point_but_no_error():
+    f0 = _focus_pixel_topleft()
+    lost = tracking.PlaneTrack("lost", None, 0.2, (168.0, 168.0))
+    est = stages.locate((_track(f0 + 3 / 0.3, f0 + 1 / 0.3), lost), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    assert not est.trusted and est.error_mm is None and est.error_norm is None
+    np.testing.assert_allclose(est.follow - FOCUS, [3.0, 0.0, 1.0], atol=1e-9)  # only what the centre plane sees
+    assert stages.power_request(0.5, est, 1.5) == 0.0
+    none = stages.locate((lost, lost), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    assert none.follow is None
