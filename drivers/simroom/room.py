@@ -15,8 +15,8 @@ import argparse
 import json
 import select
 import socket
+import multiprocessing
 import sys
-import threading
 import time
 
 import numpy as np
@@ -74,7 +74,7 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
 class Room:
     """The simulated world. Pure state and arithmetic; the I/O is in :func:`serve`."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, world: bool = True):
         self.cfg = cfg
         s = cfg.sim
         self.breathing = Breathing(
@@ -94,13 +94,17 @@ class Room:
         home_pose = self.kin.forward(self.home)
         poses = [home_pose @ m for m in self.image_to_ee]
         self.target0 = (home_pose @ np.append(self.focus_in_ee, 1.0))[:3]  # tracked tissue starts at the focus
+        self.seq = 0
+        self.phantom = None
+        self.scanners = []
+        if not world:  # the room's device process: axes, power and focus only
+            return
         params = PhantomParams(stone=s.stone, rib=s.rib, stone_center=tuple(self.target0), seed=s.seed)
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
         self.scanners = [
             PlaneScanner(self.phantom, p.width_px, p.height_px, tuple(p.spacing_mm), pose, seed=s.seed * 100 + i)
             for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses))
         ]
-        self.seq = 0
 
     def apply(self, cmd: dict) -> dict | None:
         """Apply one command; return the reply for those that want one."""
@@ -161,62 +165,56 @@ class Room:
         }
 
 
-class _Renderer(threading.Thread):
-    """Renders every frame period on its own thread, so the room's main thread answers the
-    daemon's commands (power writes) within microseconds even while a frame is being made."""
+def render_worker(cfg_json: str, conn) -> None:
+    """The renderer's own process: frames for (room time, axis positions) requests.
 
-    def __init__(self, room: Room, period: float, t_start: float, wake: socket.socket):
-        super().__init__(name="room-render", daemon=True)
-        self.room, self.period, self.t_start, self.wake = room, period, t_start, wake
-        self.lock = threading.Lock()
-        self.out: list[bytes] = []
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        next_tick = time.monotonic()
-        while not self.stop.is_set():
-            delay = next_tick - time.monotonic()
-            if delay > 0:
-                self.stop.wait(delay)
-                continue
-            t_cap = time.monotonic()
-            with self.lock:
-                status = encode_json(b"S", self.room.status(t_cap))
-            target, frames = self.room.render(t_cap - self.t_start)
-            msg = status + b"".join(encode_frame(i, self.room.seq, t_cap, im, tuple(target)) for i, im in enumerate(frames))
-            self.room.seq += 1
-            with self.lock:
-                self.out = [msg]  # only the newest tick: a slow reader loses frames, never gets a burst
-            try:
-                self.wake.send(b"x")
-            except OSError:
-                return
-            next_tick += self.period
-            if next_tick < time.monotonic():
-                next_tick = time.monotonic() + self.period
+    Rendering is numpy work that holds the GIL for milliseconds at a time; in a process of
+    its own it can never delay the room's answers to the daemon (a power write's read-back).
+    """
+    room = Room(Config.model_validate_json(cfg_json))
+    conn.send(("ready",))
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            return
+        if req is None:
+            return
+        _, t_rel, t_cap, q = req
+        room.actual = np.asarray(q, dtype=float)
+        target, frames = room.render(t_rel)
+        conn.send(("frames", t_cap, tuple(float(x) for x in target), frames))
 
 
 def serve(sock: socket.socket, cfg: Config) -> None:
     """Run the room on a connected socket until the peer closes it.
 
-    The main thread applies commands as soon as they arrive (select() wakes it) and moves the
-    axes; the render thread makes the frames; the main thread sends them.
+    This process applies the daemon's commands as soon as they arrive (select() wakes it),
+    moves the axes, and every frame period asks the render worker for the frames of the
+    current pose, forwarding them when they come. A tick is skipped, never queued, while
+    the worker is still busy: frames are lost, as on a real grabber, never sent in a burst.
     """
-    sys.setswitchinterval(0.0005)  # let the main thread preempt the renderer's Python glue quickly
-    room = Room(cfg)
+    room = Room(cfg, world=False)
     dec = Decoder()
     sock.settimeout(1.0)  # bounds sendall() when the daemon stops reading
-    wake_r, wake_w = socket.socketpair()
-    t_start = time.monotonic()
-    renderer = _Renderer(room, cfg.service.frame_period_s, t_start, wake_w)
-    renderer.start()
-    last = t_start
+    ctx = multiprocessing.get_context("spawn")
+    mine, theirs = ctx.Pipe()
+    worker = ctx.Process(target=render_worker, args=(cfg.model_dump_json(), theirs), name="room-render", daemon=True)
+    worker.start()
+    theirs.close()
     try:
+        if mine.recv()[0] != "ready":
+            return
+        period = cfg.service.frame_period_s
+        t_start = time.monotonic()
+        next_tick = t_start
+        last = t_start
+        busy = False
         while True:
-            readable, _, _ = select.select([sock, wake_r], [], [], 0.005)
+            timeout = max(0.0, next_tick - time.monotonic()) if not busy else 0.005
+            readable, _, _ = select.select([sock, mine], [], [], timeout)
             now = time.monotonic()
-            with renderer.lock:
-                room.step(now - last)
+            room.step(now - last)
             last = now
             if sock in readable:
                 try:
@@ -228,8 +226,7 @@ def serve(sock: socket.socket, cfg: Config) -> None:
                 try:
                     for kind, obj in dec.feed(data):
                         if kind == "C":
-                            with renderer.lock:
-                                reply = room.apply(obj)
+                            reply = room.apply(obj)
                             if reply is not None:
                                 sock.sendall(encode_json(b"R", reply))
                 except (WireError, KeyError, ValueError, TypeError) as exc:
@@ -237,22 +234,38 @@ def serve(sock: socket.socket, cfg: Config) -> None:
                     return
                 except OSError:
                     return
-            if wake_r in readable:
-                wake_r.recv(64)
-                with renderer.lock:
-                    out, renderer.out = renderer.out, []
-                for msg in out:
-                    try:
-                        sock.sendall(msg)
-                    except TimeoutError:
-                        pass  # the daemon is not reading: this tick's frames are lost, as on a real grabber
-                    except OSError:
-                        return
+            if mine in readable:
+                try:
+                    _, t_cap, target, frames = mine.recv()
+                except (EOFError, OSError):
+                    return
+                busy = False
+                msg = encode_json(b"S", room.status(t_cap)) + b"".join(
+                    encode_frame(i, room.seq, t_cap, im, target) for i, im in enumerate(frames))
+                room.seq += 1
+                try:
+                    sock.sendall(msg)
+                except TimeoutError:
+                    pass  # the daemon is not reading: this tick's frames are lost, as on a real grabber
+                except OSError:
+                    return
+            now = time.monotonic()
+            if now >= next_tick:
+                if not busy:
+                    mine.send(("render", now - t_start, now, room.actual.tolist()))
+                    busy = True
+                next_tick += period
+                if next_tick < now:  # fell behind: skip ticks, never burst
+                    next_tick = now + period
     finally:
-        renderer.stop.set()
-        renderer.join(timeout=2.0)
-        wake_r.close()
-        wake_w.close()
+        try:
+            mine.send(None)
+        except OSError:
+            pass
+        mine.close()
+        worker.join(timeout=2.0)
+        if worker.is_alive():
+            worker.kill()
 
 
 def main(argv: list[str] | None = None) -> int:
