@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import platform
 import sys
 from pathlib import Path
@@ -32,7 +33,12 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--config", default=None, help="configuration file (default: the built-in simulator)")
     ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    ap.add_argument("--fifo", action="store_true",
+                    help="run the daemon under SCHED_FIFO (as systemd/niuts.service does; the simulator "
+                         "processes it starts stay at normal priority); needs root or CAP_SYS_NICE")
     args = ap.parse_args()
+    if args.fifo:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(50))
     cfg = load_config(args.config)
     logs.configure("json", "error")
     # keep plain numbers only: holding every CycleOutcome object would grow the heap and make
@@ -75,10 +81,11 @@ def main() -> int:
         "minutes": args.minutes,
         "tracked_fraction": float(r[:, k + 2].mean()),
         "event_loop": loop_kind,
+        "sched_fifo": bool(args.fifo),
         "python": platform.python_version(),
     }
     print(f"{len(r)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
-          f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind})")
+          f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind}{', SCHED_FIFO' if args.fifo else ''})")
     print(f"{'stage':<10}{'median ms':>11}{'p99 ms':>10}{'max ms':>10}")
     for name, s in [*res["stages_ms"].items(), ("cycle", res["cycle_ms"])]:
         print(f"{name:<10}{s['median']:>11.3f}{s['p99']:>10.3f}{s['max']:>10.3f}")
