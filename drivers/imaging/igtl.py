@@ -59,7 +59,7 @@ async def read_image(reader: asyncio.StreamReader, device: str | None):
         msg = pyigtl.ImageMessage()
         try:
             msg.unpack(fields, body)
-        except Exception as exc:  # pyigtl raises struct.error, ValueError, NotImplementedError, ...
+        except Exception as exc:  # pyigtl raises struct.error, ValueError, and its own error for sub-volume images
             raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from None
         return fields["device_name"], image_to_grey(msg.image)
 
