@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import platform
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -25,7 +23,7 @@ from niuts_daemon import logs
 from niuts_daemon.config import load_config
 from niuts_daemon.cycle import STAGES
 from niuts_daemon.service import Service
-from niuts_daemon.stats import summarize
+from niuts_daemon.stats import summarize, write_json
 
 
 def main() -> int:
@@ -91,8 +89,7 @@ def main() -> int:
         print(f"{name:<10}{s['median']:>11.3f}{s['p99']:>10.3f}{s['max']:>10.3f}")
     print(f"deadline misses: {misses}   tracked: {res['tracked_fraction'] * 100:.1f} % of cycles")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+        write_json(args.json, res)
     return 0
 
 

@@ -14,19 +14,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import sys
 import time
-from pathlib import Path
 
 import cv2
-import numpy as np
 
 from drivers.simroom.room import Room, noise_at
 from niuts_daemon import logs
 from niuts_daemon.config import load_config
 from niuts_daemon.service import Service
-from niuts_daemon.stats import summarize
+from niuts_daemon.stats import summarize, write_json
 
 
 def render_times(cfg, n: int) -> dict:
@@ -92,8 +89,7 @@ def main() -> int:
         s = res["latency"][k]
         print(f"  {k:<22} median {s['median']:6.2f}   p99 {s['p99']:6.2f}   max {s['max']:6.2f}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+        write_json(args.json, res)
     return 0
 
 

@@ -19,7 +19,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 import tomllib
@@ -34,7 +33,7 @@ from niuts_daemon import template as tm
 from niuts_daemon.config import parse_config
 from niuts_daemon.ncc import PreparedTemplate, peak
 from niuts_daemon.offline import track_frames
-from niuts_daemon.stats import summarize
+from niuts_daemon.stats import summarize, write_json
 from niuts_daemon.tracker import PlaneTracker, TrackerParams
 
 REPO = Path(__file__).resolve().parents[1]
@@ -227,8 +226,7 @@ def main() -> int:
                   f"residual {w['residual_rms_mm']:.3f} mm RMS, "
                   f"{w['residual_max_mm']:.3f} mm max over {w['frames']} frames (encoder range {res['ustc']['encoder_range_mm']:.1f} mm)")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
+        write_json(args.json, res)
     return 0
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import structlog
 
 from niuts_daemon.errors import DeviceError, DeviceNotConnected
@@ -39,3 +41,26 @@ class LifecycleMixin:
                 raise DeviceNotConnected(self.name, f"is {self._state.value}")
             why = f": {self.fault_reason}" if self._state is DeviceState.FAULT else ""
             raise DeviceError(self.name, f"is {self._state.value}{why}, needs {'/'.join(s.value for s in states)}")
+
+    async def activate(self) -> None:
+        """Default: allowed to run once connected (backends that energise or move override)."""
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        self._set_state(DeviceState.ACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        self._set_state(DeviceState.CLOSED)
+
+
+async def stop_task(task: asyncio.Task | None) -> None:
+    """Cancel a background task and wait for it; whatever it raised on the way out is moot."""
+    if task is None:
+        return
+    task.cancel()
+    try:
+        await task
+    except (asyncio.CancelledError, Exception):
+        pass

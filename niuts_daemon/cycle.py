@@ -13,10 +13,11 @@ Each outcome is published (``latest``) for the watchdog and the status readers.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import structlog
@@ -140,7 +141,7 @@ class Cycle:
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here
             # (breathing-pattern prediction in base coordinates is issue 4's open part).
-            params = TrackerParams(**{**params.__dict__, "predict": False})
+            params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
             tpls.append(tracking.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers

@@ -21,25 +21,8 @@ def as_matrix(rows) -> np.ndarray:
     return m
 
 
-def translation(t) -> np.ndarray:
-    """A 4x4 pure translation."""
-    m = np.eye(4)
-    m[:3, 3] = t
-    return m
-
-
-def pixel_to_image_mm(u: float, v: float, spacing: tuple[float, float]) -> np.ndarray:
-    """Homogeneous point of pixel (u, v) in the image frame {I}, mm (I_xi_U)."""
-    return np.array([u * spacing[0], v * spacing[1], 0.0, 1.0])
 
 
 def image_to_ee(cfg: Config, plane: int) -> np.ndarray:
     """E_xi_I = E_xi_P . P_xi_I for one plane."""
     return as_matrix(cfg.imaging.probe_to_ee) @ as_matrix(cfg.imaging.planes[plane].image_to_probe)
-
-
-def plane_axes_in_base(cfg: Config, plane: int, base_from_ee: np.ndarray | None = None):
-    """Unit vectors (u, v, normal) of a plane's image axes in the base frame."""
-    m = (base_from_ee if base_from_ee is not None else np.eye(4)) @ image_to_ee(cfg, plane)
-    r = m[:3, :3]
-    return r[:, 0].copy(), r[:, 1].copy(), r[:, 2].copy()

@@ -93,14 +93,23 @@ class PreparedTemplate:
         return r
 
 
+def _parabola(cm: float, c0: float, cp: float) -> float:
+    """Offset of the vertex of the parabola through (-1, cm), (0, c0), (1, cp), within +-0.5."""
+    den = cm - 2.0 * c0 + cp
+    if not np.isfinite(den) or den >= 0:  # not a maximum
+        return 0.0
+    return float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
+
+
+def subpixel(scores: np.ndarray, bx: int, by: int, best: float) -> tuple[float, float]:
+    """Parabolic sub-pixel refinement of the integer peak (bx, by) in x and in y."""
+    dx = _parabola(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < scores.shape[1] - 1 else 0.0
+    dy = _parabola(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < scores.shape[0] - 1 else 0.0
+    return bx + dx, by + dy
+
+
 def peak(scores: np.ndarray) -> tuple[float, float, float]:
-    """Sub-pixel (x, y) and value of the maximum (parabolic fit in x and y)."""
+    """Sub-pixel (x, y) and value of the maximum."""
     _, best, _, (bx, by) = cv2.minMaxLoc(scores)
-
-    def parab(cm, c0, cp):
-        den = cm - 2.0 * c0 + cp
-        return 0.0 if den >= 0 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
-
-    dx = parab(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < scores.shape[1] - 1 else 0.0
-    dy = parab(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < scores.shape[0] - 1 else 0.0
-    return bx + dx, by + dy, float(best)
+    x, y = subpixel(scores, bx, by, best)
+    return x, y, float(best)

@@ -192,7 +192,8 @@ class Service:
                 for sig in (signal.SIGTERM, signal.SIGINT):
                     loop.remove_signal_handler(sig)
             c = self.cycle.counters
-            log.info("stopped", rc=rc, cycles=c.cycles, deadline_misses=c.deadline_misses, faults=c.faults)
+            log.info("stopped", rc=rc, cycles=c.cycles, deadline_misses=c.deadline_misses, stale_waits=c.stale,
+                     faults=c.faults)
         return rc
 
     def _signal(self, sig: signal.Signals) -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 
@@ -16,3 +19,10 @@ def summarize(values) -> dict[str, float]:
         "max": float(a.max()),
         "n": int(a.size),
     }
+
+
+def write_json(path: str | Path, figures: dict) -> None:
+    """A benchmark's figures as indented JSON (creating the folder)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(figures, indent=2))

@@ -16,6 +16,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from .ncc import subpixel
+
 TrackState = Literal["tracking", "lost", "reacquiring"]
 
 
@@ -85,15 +87,6 @@ class TrackParams:
     reacquire_frames: int
 
 
-def _parabolic(c_m: float, c_0: float, c_p: float) -> float:
-    """Offset of the vertex of the parabola through (-1, c_m), (0, c_0), (1, c_p)."""
-    den = c_m - 2.0 * c_0 + c_p
-    if not np.isfinite(den) or den >= 0:  # not a maximum
-        return 0.0
-    off = 0.5 * (c_m - c_p) / den
-    return float(np.clip(off, -0.5, 0.5))
-
-
 def match(image: np.ndarray, template: Template, window: tuple[int, int, int, int] | None = None):
     """Best match of the template in ``image`` (optionally within a window x0, y0, x1, y1
     of top-left positions, inclusive). Returns (x, y, score) with sub-pixel x, y, or None
@@ -123,9 +116,8 @@ def match(image: np.ndarray, template: Template, window: tuple[int, int, int, in
     if bad.any():
         scores[bad] = -1.0
     _, best, _, (bx, by) = cv2.minMaxLoc(scores)
-    dx = _parabolic(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < scores.shape[1] - 1 else 0.0
-    dy = _parabolic(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < scores.shape[0] - 1 else 0.0
-    return x0 + bx + dx, y0 + by + dy, float(best)
+    x, y = subpixel(scores, bx, by, best)
+    return x0 + x, y0 + y, float(best)
 
 
 def search_frame(image: np.ndarray, template: Template):

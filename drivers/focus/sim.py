@@ -31,14 +31,3 @@ class SimFocusDriver(LifecycleMixin):
         reply = await self._room.request({"op": "focus", "offset_mm": list(offset_mm)}, timeout=0.1)
         if reply.get("focus") != list(offset_mm):
             raise DeviceError(self.name, f"focus read-back {reply.get('focus')!r} != {list(offset_mm)!r}")
-
-    async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        self._set_state(DeviceState.ACTIVE)
-
-    async def deactivate(self) -> None:
-        if self._state is DeviceState.ACTIVE:
-            self._set_state(DeviceState.INACTIVE)
-
-    async def close(self) -> None:
-        self._set_state(DeviceState.CLOSED)

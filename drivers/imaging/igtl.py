@@ -21,6 +21,7 @@ from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
 
 from ..base import DeviceState
+from ..lifecycle import stop_task
 from .source import FrameSourceBase
 
 log = structlog.get_logger("igtl")
@@ -116,12 +117,7 @@ class IgtlSource(FrameSourceBase):
             self._writer = None
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
-            self._task = None
+        await stop_task(self._task)
+        self._task = None
         self._close_writer()
         await super().close()

@@ -11,6 +11,7 @@ from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, FrameError
 
 from ..base import DeviceState, Frame
+from ..lifecycle import stop_task
 from .source import FrameSourceBase
 from .recording import open_recording
 
@@ -96,13 +97,8 @@ class ReplaySource(FrameSourceBase):
         await super().deactivate()
 
     async def _stop_task(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        await stop_task(self._task)
+        self._task = None
 
     async def close(self) -> None:
         await self._stop_task()

@@ -70,15 +70,7 @@ class FrameSourceBase(LifecycleMixin):
             self._event.clear()
             await self._event.wait()
 
-    async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        self._set_state(DeviceState.ACTIVE)
-
-    async def deactivate(self) -> None:
-        if self._state is DeviceState.ACTIVE:
-            self._set_state(DeviceState.INACTIVE)
-
     async def close(self) -> None:
         self._latest = None
-        self._set_state(DeviceState.CLOSED)
+        await super().close()
         self._event.set()

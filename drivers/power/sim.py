@@ -60,10 +60,6 @@ class SimPowerOutput(LifecycleMixin):
         except Exception as exc:  # the off path never raises; the room's own timeout is the next layer
             log.error("safe_off_failed", device=self.name, error=str(exc))
 
-    async def activate(self) -> None:
-        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
-        self._set_state(DeviceState.ACTIVE)
-
     async def deactivate(self) -> None:
         await self.safe_off()
         if self._state is DeviceState.ACTIVE:

@@ -22,6 +22,7 @@ import structlog
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceNotConnected, DeviceTimeout
 
+from ..lifecycle import stop_task
 from .wire import FrameMsg, WireError, encode_json, read_message
 
 log = structlog.get_logger("simroom")
@@ -41,7 +42,6 @@ class RoomLink:
         self._pending: dict[int, asyncio.Future] = {}
         self._ids = itertools.count(1)
         self.status: dict = {}
-        self.status_time = 0.0
         self.lost_reason: str | None = None
         self._first: asyncio.Future | None = None
 
@@ -91,7 +91,7 @@ class RoomLink:
                     if cb is not None:
                         cb(obj, now)
                 elif kind == "S":
-                    self.status, self.status_time = obj, now
+                    self.status = obj
                     if not first.done():
                         first.set_result(None)
                 elif kind == "R":
@@ -140,13 +140,8 @@ class RoomLink:
 
     async def close(self) -> None:
         """Stop the room process and the reader. Safe to repeat."""
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
-            self._task = None
+        await stop_task(self._task)
+        self._task = None
         if self._writer is not None:
             self._writer.close()
             try:
