@@ -67,8 +67,11 @@ def evaluate(room: Room, n_small: int, n_large: int, rng) -> dict:
     pose_inv = np.linalg.inv(room.plane_poses()[0])
     per = {m: {"small": [], "large": []} for m in METHODS}
     refused = {"small": 0, "large": 0}
+    worst = {m: [] for m in METHODS}
     for size_class, n, lo, hi in (("small", n_small, 24, 41), ("large", n_large, 64, 97)):
-        for _ in range(n):
+        accepted = attempts = 0
+        while accepted < n and attempts < 4 * n:  # draw until n templates are accepted
+            attempts += 1
             w = int(rng.integers(lo, hi))
             x, y = int(rng.integers(40, 400 - 40 - w)), int(rng.integers(40, 300 - 20 - w))
             centre = room.plane_poses()[0] @ np.array([(x + (w - 1) / 2) * 0.3, (y + (w - 1) / 2) * 0.3, 0, 1])
@@ -83,6 +86,7 @@ def evaluate(room: Room, n_small: int, n_large: int, rng) -> dict:
             except tm.TemplateError:
                 refused[size_class] += 1
                 continue
+            accepted += 1
             for m in METHODS:
                 if m == "plain":
                     tr = PlaneTracker(robust.image, None, TrackerParams(predict=False))
@@ -94,7 +98,11 @@ def evaluate(room: Room, n_small: int, n_large: int, rng) -> dict:
                 err = np.array([np.inf if o.pos is None else np.hypot(*(np.asarray(o.pos) - truth[i])) * 0.3
                                 for i, o in enumerate(outs)])
                 per[m][size_class].append(err)
-    res = {"refused": refused}
+                fin = err[np.isfinite(err)]
+                if fin.size and fin.max() > 2.5:  # name the templates behind a wrong trusted position
+                    worst[m].append({"roi": [x, y, w, w], "trusted_over_2_5mm": int((fin > 2.5).sum()),
+                                     "max_mm": float(fin.max())})
+    res = {"refused": refused, "wrong_trusted": worst}
     for m in METHODS:
         res[m] = {}
         for size_class in ("small", "large"):

@@ -52,6 +52,8 @@ class BuildParams:
     min_keep: float = 0.5
     bank_size: int = 6
     bank_min_score: float = 0.6  # a bank entry is cut only from frames where T_org matched this well
+    max_internal_px: float = 3.0  # refuse an ROI whose parts move apart by more than this over a breath
+    max_edge_fraction: float = 0.05  # refuse a target that the breathing carries out of the image more often
 
 
 @dataclass(frozen=True)
@@ -137,39 +139,147 @@ def _patch(img: np.ndarray, x: float, y: float, w: int, h: int) -> np.ndarray | 
 
 
 def track_plain(frames: list[np.ndarray], tpl: np.ndarray, origin: tuple[int, int], radius: int,
-                min_score: float = 0.35) -> np.ndarray:
-    """Step 1-2: track T_org through the frames: (N, 3) x, y, score.
+                min_score: float = 0.35, step_px: int = 6, snap_px: float = 1.5, f2f_score: float = 0.6) -> np.ndarray:
+    """Step 1: track T_org through the frames: (N, 3) x, y, score.
 
-    The window is centred on the last *good* match: a frame whose peak is under ``min_score``
-    is an outlier (its row keeps the raw match, but the next search does not follow it), so a
-    few bad frames cannot make the trajectory drift away from the target. Outliers are
-    replaced by interpolation in :func:`clean_trajectory` before the low-pass.
+    Matching T_org alone in a wide window jumps to look-alikes as soon as the target's
+    appearance has drifted from the first frame's (NF3, out-of-plane motion), and a trajectory
+    with jumps spoils every later step. So each frame is first registered to the previous
+    frame's patch (appearance changes little in one frame period), in a small window around
+    the constant-velocity prediction (``step_px`` plus the last step, at most ``radius``); then
+    T_org is matched within +-3 px of that and, where it matches well (``min_score``) and
+    agrees to ``snap_px``, its position is taken: the drift correction of Matthews, Ishikawa &
+    Baker, "The template update problem" (PAMI 2004). The score is the chosen match's; a
+    frame-to-frame match counts only at ``f2f_score`` or better (one frame period apart, the
+    same tissue correlates far better than that), and where it fails only a T_org match as
+    strong as that re-anchors the trajectory. A frame where neither matches, where the
+    motion carries the target beyond the frame's edge, or where the match sits at the frame's edge (the target leaving the
+    image: the clipped window would hold a look-alike), is an outlier (score 0 or under
+    ``min_score``); its row keeps the raw match but the next search does not follow it. Outliers are interpolated in :func:`clean_trajectory`.
     """
     h, w = tpl.shape
     out = np.empty((len(frames), 3))
     x, y = float(origin[0]), float(origin[1])
-    prep = None
-    for i, img in enumerate(frames):
-        x0 = int(np.clip(round(x) - radius, 0, img.shape[1] - w))
-        y0 = int(np.clip(round(y) - radius, 0, img.shape[0] - h))
-        x1 = int(np.clip(round(x) + radius, 0, img.shape[1] - w))
-        y1 = int(np.clip(round(y) + radius, 0, img.shape[0] - h))
+    vx = vy = 0.0
+    i_good = 0
+    prev = None  # the previous good frame's patch at the tracked position
+    preps: dict = {}
+
+    def match(img, t, key, cx, cy, r):
+        x0 = int(np.clip(round(cx) - r, 0, img.shape[1] - w))
+        y0 = int(np.clip(round(cy) - r, 0, img.shape[0] - h))
+        x1 = int(np.clip(round(cx) + r, 0, img.shape[1] - w))
+        y1 = int(np.clip(round(cy) + r, 0, img.shape[0] - h))
         region = img[y0 : y1 + h, x0 : x1 + w]
-        if prep is None or prep.region_shape != region.shape:
-            prep = PreparedTemplate(tpl, None, region.shape)
-        px, py, s = peak(prep.scores(region))
-        out[i] = (x0 + px, y0 + py, s)
-        if s >= min_score:
-            x, y = x0 + px, y0 + py
+        if key == "f2f":
+            pt = PreparedTemplate(t, None, region.shape)
+        else:
+            pt = preps.get(region.shape)
+            if pt is None:
+                pt = preps[region.shape] = PreparedTemplate(t, None, region.shape)
+        px, py, sc = peak(pt.scores(region))
+        return x0 + px, y0 + py, sc
+
+    for i, img in enumerate(frames):
+        if prev is None:
+            nx, ny, sc = match(img, tpl, "org", x, y, radius)
+        else:
+            r = int(min(radius, step_px + math.ceil(math.hypot(vx, vy))))
+            fx, fy, fsc = match(img, prev, "f2f", x + vx, y + vy, r)
+            if fsc >= f2f_score:
+                ox, oy, osc = match(img, tpl, "org", fx, fy, 3)
+                if osc >= min_score and math.hypot(ox - fx, oy - fy) <= snap_px:
+                    nx, ny, sc = ox, oy, osc  # drift correction
+                else:
+                    nx, ny, sc = fx, fy, fsc
+            else:  # the previous frame does not match (noise, contact loss): only a strong T_org match counts
+                nx, ny, sc = match(img, tpl, "org", x, y, r)
+                if sc < f2f_score:
+                    sc = min(sc, min_score - 1e-6)  # an outlier frame
+            if not (0.5 <= x + vx <= img.shape[1] - w - 0.5 and 0.5 <= y + vy <= img.shape[0] - h - 0.5):
+                sc = 0.0  # the motion carries the target out of the image: no position
+        if not (0.5 <= nx <= img.shape[1] - w - 0.5 and 0.5 <= ny <= img.shape[0] - h - 0.5):
+            sc = 0.0  # at the frame's edge: the target may be leaving the image; not a position
+        out[i] = (nx, ny, sc)
+        if sc < min_score:
+            vx = vy = 0.0  # wait where the target was last seen, for it to come back
+        else:
+            if prev is not None:
+                gap = i - i_good
+                vx, vy = (nx - x) / gap, (ny - y) / gap
+            x, y, i_good = nx, ny, i
+            prev = _patch(img, x, y, w, h)
+            if prev is None:  # at the frame's edge: fall back to T_org
+                prev = tpl
+            prev = np.clip(prev, 0, 255).astype(np.uint8) if prev is not tpl else tpl
     return out
+
+
+def internal_motion(frames: list[np.ndarray], ml: np.ndarray, good: np.ndarray, w: int, h: int,
+                    shadow_ratio: float = 0.35) -> float:
+    """How far the ROI's quadrants move relative to the whole over a breath (px, peak-to-peak).
+
+    A template over a shear zone (the abdominal wall sliding over the liver, an organ capsule)
+    has no single motion: its match follows the brightest part, not the point the operator
+    meant. Each quadrant is registered frame to frame (+-3 px around where the whole
+    template's trajectory puts it); its step relative to the whole's step is regressed on the
+    whole's step along the principal breathing direction (a linear shear makes the two
+    proportional), and the largest difference between two quadrants' slopes, times the
+    breathing excursion, is the internal motion. Working on steps, not on accumulated offsets,
+    keeps registration drift out, and lets a frame where a quadrant cannot be measured simply
+    drop out. A quadrant touching an acoustic shadow (step 2's rule, widened by the blur and
+    the search) is skipped in that frame: a shadow's edge stands still while the tissue moves,
+    and step 2, not this check, deals with it."""
+    hw, hh = max(6, w // 2), max(6, h // 2)
+    offs = [(0, 0), (w - hw, 0), (0, h - hh), (w - hw, h - hh)]
+    n = len(frames)
+    z = ml - ml.mean(axis=0)
+    _, _, vt = np.linalg.svd(z, full_matrices=False)
+    sdir = z @ vt[0]
+    r = 3
+    rows: list[list[tuple[float, float, float]]] = [[] for _ in offs]  # (whole's step, rel dx, rel dy)
+    shadow_prev = None
+    for i in range(1, n):
+        shadow = (cv2.blur(frames[i], (7, 7)).astype(np.float32) < shadow_ratio * float(np.median(frames[i])))
+        shadow = cv2.dilate(shadow.astype(np.uint8), np.ones((2 * r + 7, 2 * r + 7), np.uint8))
+        if not (good[i] and good[i - 1]) or shadow_prev is None:
+            shadow_prev = shadow
+            continue
+        img = frames[i]
+        for q, (ox, oy) in enumerate(offs):
+            sp = _patch(shadow_prev.astype(np.float32), ml[i - 1, 0] + ox, ml[i - 1, 1] + oy, hw, hh)
+            prev = _patch(frames[i - 1], ml[i - 1, 0] + ox, ml[i - 1, 1] + oy, hw, hh)
+            cx, cy = ml[i, 0] + ox, ml[i, 1] + oy
+            x0, y0 = int(round(cx)) - r, int(round(cy)) - r
+            if sp is None or sp.max() > 0.0 or prev is None or float(prev.std()) < 1.0 or x0 < 0 or y0 < 0 \
+                    or x0 + 2 * r + hw > img.shape[1] or y0 + 2 * r + hh > img.shape[0]:
+                continue
+            region = img[y0 : y0 + 2 * r + hh, x0 : x0 + 2 * r + hw].astype(np.float32)
+            px, py, score = peak(cv2.matchTemplate(region, prev, cv2.TM_CCOEFF_NORMED))
+            if score >= 0.5:
+                rows[q].append((sdir[i] - sdir[i - 1], x0 + px - cx, y0 + py - cy))
+        shadow_prev = shadow
+    slopes = []
+    for rq in rows:
+        a = np.asarray(rq)
+        if len(a) < 20 or float((a[:, 0] ** 2).sum()) <= 0:
+            continue
+        slopes.append((a[:, 1:] * a[:, :1]).sum(axis=0) / float((a[:, 0] ** 2).sum()))  # least squares through 0
+    if len(slopes) < 2:
+        return 0.0
+    spread = max(float(np.hypot(*(slopes[i] - slopes[j]))) for i in range(len(slopes)) for j in range(i + 1, len(slopes)))
+    return spread * float(np.ptp(sdir))
 
 
 def clean_trajectory(raw: np.ndarray, min_score: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
     """(positions with outliers interpolated, boolean good) from track_plain's rows."""
     good = raw[:, 2] >= min_score
     if good.sum() < max(10, 0.5 * len(raw)):
+        edge = int((raw[:, 2] == 0.0).sum())
+        why = (f" ({edge} of them at or beyond the frame's edge: the breathing carries the target out of "
+               "the image; move the probe or the ROI)" if edge else ": choose a more distinctive ROI")
         raise TemplateError(f"the original template is lost in {int((~good).sum())} of {len(raw)} "
-                            "pre-operative frames: choose a more distinctive ROI")
+                            f"pre-operative frames{why}")
     idx = np.arange(len(raw))
     xy = np.column_stack([np.interp(idx, idx[good], raw[good, j]) for j in range(2)])
     return xy, good
@@ -191,6 +301,10 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
     t = np.asarray(t, dtype=float)
     fs = 1.0 / float(np.median(np.diff(t)))
     raw = track_plain(frames, t_org, (x, y), p.search_radius_px)
+    edge = float(np.mean(raw[:, 2] == 0.0))
+    if edge > p.max_edge_fraction:
+        raise TemplateError(f"the breathing carries the target out of the image in {edge * 100:.0f} % of the "
+                            f"pre-operative frames (limit {p.max_edge_fraction * 100:.0f} %): move the probe or the ROI")
     raw_xy, good = clean_trajectory(raw)
     f0, above_1hz = breathing_spectrum(raw_xy, fs)
     duration = float(t[-1] - t[0])
@@ -202,6 +316,12 @@ def build(frames: list[np.ndarray], t: np.ndarray, roi: tuple[int, int, int, int
     if p.cutoff_hz < 3 * f0:
         raise TemplateError(f"cut-off {p.cutoff_hz} Hz is too close to the breathing frequency {f0:.2f} Hz")
     ml = lowpass(raw_xy, p.cutoff_hz, fs)
+    internal = internal_motion(frames, ml, good, w, h, p.shadow_ratio)
+    params.update(internal_motion_px=internal)
+    if internal > p.max_internal_px:
+        raise TemplateError(f"ROI {roi} straddles tissues that move differently: its parts move "
+                            f"{internal:.1f} px apart over a breath (limit {p.max_internal_px:g} px); "
+                            "there is no one target position to follow: draw the ROI on one tissue")
     mask = np.ones((h, w), np.uint8)
     if p.method == "robust":
         shadow_count = np.zeros((h, w), np.float64)

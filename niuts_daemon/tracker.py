@@ -8,14 +8,19 @@
   a baseline shift). Without a pattern it falls back to constant velocity.
 * **Search window** centred on the prediction, its half-size grown with the predicted
   step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
-* **Loss**: a peak correlation under the threshold, a match further from the prediction
-  than the motion model allows, a match off the breathing path (the pre-operative curve plus
+* **Loss**: a peak correlation under the threshold, a match on the frame's edge (the target
+  leaving the image), a match further from the prediction than the motion model allows, a match off the breathing path (the pre-operative curve plus
   a margin for drift), or an ambiguous peak (another peak nearly as high, or a ridge: a score
   that hardly falls along one axis). A lost target has no position.
 * **Phase bank**: with a template bank (:func:`niuts_daemon.template.phase_bank`) every entry
   is matched and the best one wins, so the template fits the current breathing phase.
-* **Re-acquisition**: a coarse-to-fine search of the whole frame, accepted only after
-  ``reacquire_frames`` consecutive consistent matches.
+* **Re-acquisition**: for a short loss (up to ``forecast_s``) the breathing pattern is
+  forecast across the gap from the last trusted history and a wide window (``r_max_px``) around
+  that forecast is searched, and a match is a candidate only within ``max_jump_px`` plus
+  ``forecast_slack_px_s`` per second of loss of the forecast, so a look-alike elsewhere on the
+  path cannot capture the tracker;
+  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame. Either
+  way a match is trusted only after ``reacquire_frames`` consecutive consistent matches.
 """
 
 from __future__ import annotations
@@ -43,6 +48,8 @@ class TrackerParams:
     path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
     min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
     min_peak_drop: float = 0.05  # ... and drop by this much within +-4 px along x and along y
+    forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
+    forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
 
 
 @dataclass
@@ -113,6 +120,7 @@ class PlaneTracker:
         self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
         self.last_drop = 1.0
+        self.at_border = False
         self.box = None
         if self.pattern_xy is not None and len(self.pattern_xy):
             m = self.params.path_margin_px
@@ -123,6 +131,7 @@ class PlaneTracker:
         self.state = "lost"
         self.consistent = 0
         self.last: tuple[float, float] | None = None
+        self._candidates: list[tuple[float, tuple[float, float]]] = []
 
     def _prepared(self, k: int, shape) -> PreparedTemplate:
         p = self._prep.get((k, shape))
@@ -140,8 +149,12 @@ class PlaneTracker:
                 best = (px, py, s, sc, k)
         return best
 
-    def match_window(self, img: np.ndarray, cx: float, cy: float, r: int):
-        """Best match with its top-left within +-r px of (cx, cy); (x, y, score)."""
+    def match_window(self, img: np.ndarray, cx: float, cy: float, r: int, rivals_px: float | None = None):
+        """Best match with its top-left within +-r px of (cx, cy); (x, y, score).
+
+        The peak margin (ambiguity) is taken against rival peaks within ``rivals_px`` of
+        (cx, cy) (all of the window when None): a rival further out than the motion model
+        allows could not be accepted anyway, so it is not a reason to doubt the best one."""
         H, W = img.shape
         x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
         y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
@@ -150,9 +163,16 @@ class PlaneTracker:
         region = img[y0 : y1 + self.h, x0 : x1 + self.w]
         px, py, s, sc, k = self._best(region, self._prepared)
         self.entry = k
+        if rivals_px is not None:
+            yy, xx = np.mgrid[y0 : y0 + sc.shape[0], x0 : x0 + sc.shape[1]]
+            sc = np.where((xx - cx) ** 2 + (yy - cy) ** 2 <= rivals_px**2, sc, -1.0)
         self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
         self.last_drop = _peak_drop(sc, px, py, s, 4)
-        return x0 + px, y0 + py, s
+        x, y = x0 + px, y0 + py
+        # a peak on the frame's edge is where a window clipped by the edge ends: the target may
+        # be leaving the image, and the best match is then a look-alike, not a position
+        self.at_border = not (0.5 <= x <= W - self.w - 0.5 and 0.5 <= y <= H - self.h - 0.5)
+        return x, y, s
 
     def _prepared_coarse(self, k: int, shape) -> PreparedTemplate:
         p = self._coarse.get((k, shape))
@@ -190,30 +210,58 @@ class PlaneTracker:
                 if self.hist_t else np.asarray(self.last)
             step_len = float(np.hypot(*(pred - np.asarray(self.last))))
             r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
-            x, y, s = self.match_window(img, pred[0], pred[1], r)
+            x, y, s = self.match_window(img, pred[0], pred[1], r, rivals_px=2 * p.max_jump_px)
+            H, W = img.shape
+            if not (0.5 <= pred[0] <= W - self.w - 0.5 and 0.5 <= pred[1] <= H - self.h - 0.5):
+                self.at_border = True  # the motion carries the target out of the image
             if (s < p.min_correlation or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
                     or self.last_margin < p.min_peak_margin or self.last_drop < p.min_peak_drop
-                    or not self._on_path(x, y)):
+                    or self.at_border or not self._on_path(x, y)):
                 self.state, self.consistent = "lost", 0
-                self.hist_t.clear()
-                self.hist_xy.clear()
                 return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
-        x, y, s = self.search_frame(img)
+        pred = self._forecast(t)
+        if pred is not None:
+            x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
+        else:
+            x, y, s = self.search_frame(img)
         if (s < p.min_correlation or self.last_margin < p.min_peak_margin or self.last_drop < p.min_peak_drop
-                or not self._on_path(x, y)):
+                or self.at_border or not self._on_path(x, y)):
             self.state, self.consistent = "lost", 0
             return TrackOutput("lost", None, s)
+        if pred is not None and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px + p.forecast_slack_px_s * (t - self.hist_t[-1]):
+            self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
+            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(p.max_jump_px, p.r_max_px / 2)
         self.consistent = self.consistent + 1 if (self.state == "reacquiring" and near) else 1
         self.last = (x, y)
+        self._candidates.append((t, (x, y)))
+        del self._candidates[: -p.reacquire_frames]
         if self.consistent >= p.reacquire_frames:
             self.state = "tracking"
+            # the consistent candidates join the history; after a long loss the old history
+            # is stale and they replace it
+            if pred is None:
+                self.hist_t.clear()
+                self.hist_xy.clear()
+            for tc, xy in self._candidates[:-1]:
+                self.hist_t.append(tc)
+                self.hist_xy.append(xy)
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
-        return TrackOutput("reacquiring", None, s)
+        pr = None if pred is None else (float(pred[0]), float(pred[1]))
+        return TrackOutput("reacquiring", None, s, pr)
+
+    def _forecast(self, t: float) -> np.ndarray | None:
+        """Where the breathing pattern puts the target at t, forecast from the last trusted
+        history across a loss of up to ``forecast_s``; None without a pattern or history."""
+        p = self.params
+        if (not p.predict or self.predictor.pattern is None or len(self.hist_t) < self.predictor.k
+                or t - self.hist_t[-1] > p.forecast_s):
+            return None
+        return self.predictor.predict(np.asarray(self.hist_t), np.asarray(self.hist_xy), t - self.hist_t[-1])
 
     def _on_path(self, x: float, y: float) -> bool:
         """Is (x, y) near the breathing path (the pre-operative ML trajectory, a curve, not
@@ -228,6 +276,7 @@ class PlaneTracker:
         self.state = "tracking"
         self.hist_t.clear()
         self.hist_xy.clear()
+        self._candidates.clear()
         self._accept(x, y, t)
 
     def _accept(self, x: float, y: float, t: float) -> None:

@@ -206,3 +206,29 @@ def test_tracker_with_prediction_follows_known_motion_and_reacquires():
     assert tr.step(noise, ts[200]).state == "lost"
     states = [tr.step(frames[k], ts[k]).state for k in range(201, 205)]
     assert states[:2] == ["reacquiring", "reacquiring"] and states[2] == "tracking"
+
+
+def test_an_roi_over_a_sliding_boundary_is_refused_one_on_one_tissue_is_not():
+    """Two layers slide over each other (the upper moves 12 px, the lower 4 px per breath): an
+    ROI across the boundary has no single motion; one inside a layer is accepted."""
+    rng = np.random.default_rng(5)
+    upper, lower = speckle(rng, 260, 300, blur=2.0), speckle(rng, 260, 300, blur=2.0)
+    frames, ts = [], []
+    for k in range(300):
+        t = k / 20.0
+        dx = 12 * np.sin(np.pi * t / 4.0) ** 4
+        a = cv2.warpAffine(upper, np.float32([[1, 0, dx], [0, 1, 0]]), (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        b = cv2.warpAffine(lower, np.float32([[1, 0, dx / 3], [0, 1, 0]]), (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        frames.append(np.vstack([a[:130], b[130:]]))
+        ts.append(t)
+    ts = np.array(ts)
+    with pytest.raises(tm.TemplateError, match="straddles tissues that move differently"):
+        tm.build(frames, ts, (120, 110, 40, 40))
+    ok = tm.build(frames, ts, (120, 40, 40, 40))
+    assert ok.params["internal_motion_px"] < 1.0
+
+
+def test_a_target_the_breathing_carries_out_of_the_image_is_refused():
+    frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
+    with pytest.raises(tm.TemplateError, match="out of the image"):
+        tm.build(frames, ts, (255, 100, 40, 40))
