@@ -165,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--fps", type=float, default=30.0, help="frame rate of a PNG/TIFF folder (it has no timestamps)")
     tr.set_defaults(func=_track)
 
+    from . import robot_cli
+
+    robot_cli.add_parser(sub)
+
     sim = sub.add_parser("sim", help="the simulated patient and treatment room")
     ssub = sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
     rec = ssub.add_parser("record", help="render a sequence (lossless video per plane + ground truth)")

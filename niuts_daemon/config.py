@@ -107,10 +107,27 @@ class JointLimit(Model):
         return self
 
 
+class FiveDofDesign(Model):
+    """Design parameters of the 5-DOF parallel-link robot (breast paper, Table 3), mm and deg."""
+
+    l1: float = Field(80.0, gt=0)
+    l2: float = Field(80.0, gt=0)
+    l3: float = Field(80.0, gt=0)
+    l4: float = Field(200.0, gt=0)
+    l5: float = Field(200.0, gt=0)
+    l34: float = Field(100.0, gt=0)
+    l35: float = Field(100.0, gt=0)
+    fx: float = Field(40.0, description="focus F from joint A along link A-C, mm")
+    fy: float = Field(164.0, description="focus F from joint A across link A-C, mm")
+    omega_deg: float = Field(90.0, description="angle between the HIFU beam and link A-C, deg")
+    min_singularity_deg: float = Field(5.0, ge=0, lt=90, description="refuse poses this close to a singular configuration (A, C, B aligned; a link A-J4 or B-J5 on the rail or upright), deg")
+
+
 class RobotConfig(Model):
     """Kinematic model and joint limits."""
 
-    model: Literal["xyz_stage"] = "xyz_stage"
+    model: Literal["xyz_stage", "five_dof_parallel"] = "xyz_stage"
+    five_dof: FiveDofDesign = Field(default_factory=FiveDofDesign, description="design of the five_dof_parallel model")
     joints: list[JointLimit] = Field(min_length=1)
     home: list[float] = Field(description="joint values at start-up and after homing (mm / deg)")
     focus_in_ee_mm: list[float] = Field(min_length=3, max_length=3, description="HIFU focus in the end-effector frame, mm")
@@ -246,7 +263,38 @@ class SimAxisBackend(Model):
     backend: Literal["sim"] = "sim"
 
 
-AxisBackend = Annotated[SimAxisBackend, Field(discriminator="backend")]
+class CanBusConfig(Model):
+    """A CAN bus through python-can: any interface it has (socketcan, pcan, kvaser, slcan, virtual, ...)."""
+
+    interface: str = Field(min_length=1, description="python-can interface name, e.g. socketcan, pcan, kvaser, slcan, virtual")
+    channel: str = Field(min_length=1, description="interface channel: can0, PCAN_USBBUS1, /dev/ttyACM0 (slcan), or a virtual bus name")
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
+    master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
+    master_heartbeat_consumer_ms: int = Field(100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms")
+
+
+class Cia402AxisBackend(Model):
+    """A CiA 402 servo drive over CANopen (cyclic synchronous position by PDO)."""
+
+    backend: Literal["cia402"] = "cia402"
+    bus: CanBusConfig
+    node_id: int = Field(ge=1, le=127)
+    counts_per_unit: float = Field(gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg")
+    heartbeat_ms: int = Field(20, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
+    max_heartbeat_age_ms: float = Field(100.0, gt=0, description="a drive heartbeat older than this is a fault, ms")
+    tpdo_period_ms: int = Field(10, ge=1, le=1000, description="TPDO1 (statusword, actual position) event timer, ms")
+    following_error_window: float = Field(2.0, gt=0, description="following error window (0x6065), mm or deg")
+    following_error_time_ms: int = Field(50, ge=0, le=65535, description="following error time out (0x6066), ms")
+    max_speed: float | None = Field(None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed")
+    max_accel: float = Field(500.0, gt=0, description="drive's acceleration limit (0x6083), units/s^2")
+    comm_loss_option: int = Field(1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop")
+    quick_stop_option: int = Field(2, ge=1, le=3, description="0x605A: stop on the quick stop ramp, then switch on disabled")
+    fault_reaction_option: int = Field(2, ge=0, le=2, description="0x605E: 0 coast, 1 slow-down ramp, 2 quick stop ramp")
+    sdo_timeout_s: float = Field(0.5, gt=0, le=10)
+    enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
+
+
+AxisBackend = Annotated[SimAxisBackend | Cia402AxisBackend, Field(discriminator="backend")]
 
 
 class AxisConfig(Model):

@@ -2,6 +2,10 @@
 
 A model is anything with the :class:`Kinematics` interface, chosen by ``robot.model``; a new
 robot is one new class registered in :data:`MODELS`. Lengths are mm, angles degrees.
+
+* :class:`XyzStage`: the NIUTS bed-type system, a Cartesian stage.
+* :class:`niuts_daemon.five_dof.FiveDofParallel`: the 5-DOF parallel-link HIFU robot of the
+  breast paper (eq. 1-4, Tables 2 and 3).
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .config import RobotConfig
+from .config import JointLimit, RobotConfig
 from .errors import Unreachable
 
 
@@ -75,7 +79,26 @@ class XyzStage:
         self.limits.check(q)
 
 
-MODELS = {"xyz_stage": XyzStage}
+def xyz_robot() -> RobotConfig:
+    """A Cartesian stage with the linear axes' 45.2 mm/s, focus at the end-effector origin."""
+    joints = [JointLimit(name=n, min=-100.0, max=100.0, max_speed=45.2) for n in "XYZ"]
+    return RobotConfig(model="xyz_stage", joints=joints, home=[0.0, 0.0, 0.0], focus_in_ee_mm=[0.0, 0.0, 0.0])
+
+
+def _five_dof(robot: RobotConfig):
+    from .five_dof import FiveDofParallel
+
+    return FiveDofParallel(robot)
+
+
+def _five_dof_robot() -> RobotConfig:
+    from . import five_dof
+
+    return five_dof.robot()
+
+
+MODELS = {"xyz_stage": XyzStage, "five_dof_parallel": _five_dof}
+DEFAULT_ROBOTS = {"five_dof_parallel": _five_dof_robot, "xyz_stage": xyz_robot}  # built-in robots, for the CLI
 
 
 def build(robot: RobotConfig) -> Kinematics:
