@@ -19,7 +19,7 @@ BACKENDS: dict[str, dict[str, str]] = {
         "v4l2": "drivers.imaging.v4l2:V4l2Source",
         "igtl": "drivers.imaging.igtl:IgtlSource",
     },
-    "axis": {"sim": "drivers.motion.sim:SimAxis"},
+    "axis": {"sim": "drivers.motion.sim:SimAxis", "cia402": "drivers.motion.canopen_axis:Cia402Axis"},
     "power": {"sim": "drivers.power.sim:SimPowerOutput"},
     "focus": {"sim": "drivers.focus.sim:SimFocusDriver"},
 }
@@ -32,6 +32,23 @@ class DeviceContext:
         self.cfg = cfg
         self._room = None
         self._room_lock = asyncio.Lock()
+        self._buses: dict = {}
+        #: called by the control cycle once per cycle, after its writes (the CAN master's SYNC
+        #: and heartbeat): a hung cycle stops them
+        self.cycle_hooks: list = []
+
+    async def can_bus(self, bus_cfg):
+        """The CAN bus named by ``bus_cfg``, opened once and shared by the drives on it."""
+        from drivers.motion.canopen_bus import CanBus
+
+        key = (bus_cfg.interface, bus_cfg.channel)
+        bus = self._buses.get(key)
+        if bus is None:
+            bus = self._buses[key] = CanBus(bus_cfg)
+            self.cycle_hooks.append(bus.end_cycle)
+        elif bus.cfg != bus_cfg:
+            raise ValueError(f"CAN bus {key} is configured twice with different settings")
+        return await bus.acquire()
 
     async def room(self):
         """The simulated room, started once on first use (concurrent callers wait for it)."""

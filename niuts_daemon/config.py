@@ -271,6 +271,7 @@ class CanBusConfig(Model):
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
     master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
     master_heartbeat_consumer_ms: int = Field(100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms")
+    options: dict[str, str | int | float | bool] = Field(default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan")
 
 
 class Cia402AxisBackend(Model):

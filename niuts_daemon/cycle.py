@@ -97,6 +97,7 @@ class Cycle:
         self.supervisor = supervisor
         self.controls = controls
         self.on_outcome = on_outcome
+        self.cycle_hooks: list[Callable[[], None]] = []
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
@@ -304,6 +305,11 @@ class Cycle:
             except DeviceError as exc:
                 await self._trip("drive_fault", str(exc))
         await self._write_power(verdict)
+        for hook in self.cycle_hooks:  # e.g. the CAN master's SYNC and heartbeat: only from a live cycle
+            try:
+                hook()
+            except Exception as exc:
+                await self._trip("drive_fault", f"end of cycle: {exc}")
         p6 = time.perf_counter()
         stage_ms["write"] = (p6 - p5) * 1e3
 

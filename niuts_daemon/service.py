@@ -54,6 +54,7 @@ class Service:
         self.power = registry.create("power", cfg.hifu.output.backend, self.ctx, hifu=cfg.hifu)
         self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
         self.cycle = Cycle(cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome)
+        self.cycle.cycle_hooks = self.ctx.cycle_hooks
         self.stop_event = asyncio.Event()
 
     @property

@@ -1,0 +1,357 @@
+"""A CiA 402 servo drive over CANopen (the ``canopen`` library on python-can): one robot joint.
+
+Start-up (:meth:`Cia402Axis.connect`), all SDO work in the bus's thread, never on the loop:
+NMT reset communication and the boot-up message; the device type (0x1000, profile 402)
+checked; the configuration written and **read back and compared** (a drive that does not keep
+a value is refused, naming the object): mode of operation (8, cyclic synchronous position),
+interpolation period (0x60C2, the frame period), software position limits (0x607D, the
+joint's range), velocity and acceleration limits (0x607F, 0x6083), following error window and
+time (0x6065, 0x6066), the drive's heartbeat (0x1017), its consumer of the master's heartbeat
+(0x1016) and its reaction to losing it (0x6007), quick stop and fault reactions (0x605A,
+0x605E); RPDO1 (controlword, target position) and TPDO1 (statusword, actual position, event
+timer) mapped; NMT start; the first TPDO awaited.
+
+Running: :meth:`activate` walks the CiA 402 power state machine to Operation Enabled by the
+table :data:`drivers.motion.cia402.PATH_TO_ENABLED`, one command per statusword change, each
+awaited with a timeout (a fault is never reset automatically); :meth:`command` sends the
+setpoint by RPDO (the drive takes it at the cycle's SYNC); :meth:`actual` is the last TPDO's
+position and its arrival time. The driver itself watches each drive's heartbeat age and NMT
+state, TPDO age, statusword (state, following error) and EMCY; any of them faults the axis,
+with the reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from pathlib import Path
+
+import canopen
+import structlog
+
+from niuts_daemon.config import AxisConfig
+from niuts_daemon.errors import DeviceError
+
+from ..base import DeviceState
+from ..lifecycle import LifecycleMixin
+from . import cia402
+from .cia402 import Command, State
+
+log = structlog.get_logger("cia402")
+
+EDS = Path(__file__).with_name("niuts_cia402.eds")
+PROFILE_402 = 402
+
+
+class Cia402Axis(LifecycleMixin):
+    """One CiA 402 drive (node ``node_id`` on its bus) driving one joint."""
+
+    def __init__(self, *, ctx, axis: AxisConfig):
+        self.cfg = axis.drive
+        self.joint = axis.joint
+        self.name = f"axis:{axis.joint}(cia402 node {self.cfg.node_id})"
+        self._ctx = ctx
+        robot = {j.name: j for j in ctx.cfg.robot.joints}
+        if axis.joint not in robot:
+            raise DeviceError(self.name, f"joint {axis.joint!r} is not in the robot model")
+        self.limit = robot[axis.joint]
+        self.k = self.cfg.counts_per_unit
+        self.max_tpdo_age = axis.max_status_age_ms / 1000.0
+        self.period_s = ctx.cfg.service.frame_period_s
+        self.bus = None
+        self.node: canopen.RemoteNode | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.statusword: int | None = None
+        self.position: float | None = None
+        self.t_tpdo: float | None = None
+        self.t_heartbeat: float | None = None
+        self.nmt_reported: int | None = None
+        self.emcy: list[tuple[int, str]] = []
+        self._status_changed: asyncio.Event | None = None
+        self._bootup: asyncio.Event | None = None
+        self._subs: list[tuple[int, object]] = []
+
+    # -- notifier-thread callbacks: record, and hand anything that matters to the loop -----
+    def _on_tpdo(self, m) -> None:
+        sw = int(m["Statusword"].raw)
+        pos = int(m["Position actual value"].raw) / self.k
+        now = time.monotonic()
+        self._loop.call_soon_threadsafe(self._tpdo_in_loop, sw, pos, now)
+
+    def _tpdo_in_loop(self, sw: int, pos: float, now: float) -> None:
+        changed = sw != self.statusword
+        self.statusword, self.position, self.t_tpdo = sw, pos, now
+        if changed and self._status_changed is not None:
+            self._status_changed.set()
+        if self._state is DeviceState.ACTIVE:
+            why = self._status_problem(sw)
+            if why:
+                self._fault(why)
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        now = time.monotonic()
+        state = data[0] & 0x7F if data else None
+        self._loop.call_soon_threadsafe(self._heartbeat_in_loop, state, now)
+
+    def _heartbeat_in_loop(self, state: int | None, now: float) -> None:
+        self.t_heartbeat, self.nmt_reported = now, state
+        if state == 0 and self._bootup is not None:
+            self._bootup.set()
+        elif state == 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            self._fault("drive rebooted (boot-up message)")
+
+    def _on_emcy(self, err) -> None:
+        self._loop.call_soon_threadsafe(self._emcy_in_loop, int(err.code), err.get_desc() or "", int(err.register))
+
+    def _emcy_in_loop(self, code: int, desc: str, register: int) -> None:
+        if code == 0:  # error reset / no error
+            return
+        self.emcy.append((code, desc))
+        log.error("emcy", device=self.name, code=f"0x{code:04X}", desc=desc, register=register)
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            self._fault(f"EMCY 0x{code:04X} {desc}".strip())
+
+    def _status_problem(self, sw: int) -> str:
+        try:
+            state = cia402.decode_status(sw)
+        except ValueError as exc:
+            return str(exc)
+        if state is not State.OPERATION_ENABLED:
+            return f"drive left operation enabled: {state.value} (statusword 0x{sw:04X})"
+        if sw & cia402.SW_FOLLOWING_ERROR:
+            return "following error"
+        return ""
+
+    # -- start-up -------------------------------------------------------------------------
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        self._loop = asyncio.get_running_loop()
+        self._status_changed = asyncio.Event()
+        self._bootup = asyncio.Event()
+        self.bus = await self._ctx.can_bus(self.cfg.bus)
+        net = self.bus.network
+        try:
+            node = canopen.RemoteNode(self.cfg.node_id, canopen.import_od(str(EDS), self.cfg.node_id))
+            node.sdo.RESPONSE_TIMEOUT = self.cfg.sdo_timeout_s
+            node.sdo.MAX_RETRIES = 1
+            net.add_node(node)
+            self.node = node
+            hb = 0x700 + self.cfg.node_id
+            net.subscribe(hb, self._on_heartbeat)
+            self._subs.append((hb, self._on_heartbeat))
+            node.emcy.add_callback(self._on_emcy)
+            # NMT: reset communication, wait for the boot-up message
+            node.nmt.send_command(0x82)
+            try:
+                async with asyncio.timeout(max(1.0, 4 * self.cfg.sdo_timeout_s)):
+                    await self._bootup.wait()
+            except TimeoutError:
+                raise DeviceError(self.name, "no boot-up message after NMT reset communication: is the drive powered and on this bus?") from None
+            self._bootup = None
+            await self.bus.run(self._configure_blocking)
+            node.nmt.send_command(0x01)  # start: OPERATIONAL
+            try:
+                async with asyncio.timeout(max(0.5, 10 * self.cfg.tpdo_period_ms / 1000.0)):
+                    while self.t_tpdo is None:
+                        self._status_changed.clear()
+                        await self._status_changed.wait()
+            except TimeoutError:
+                raise DeviceError(self.name, "no TPDO after NMT start") from None
+        except BaseException:
+            await self._teardown()
+            raise
+        self._set_state(DeviceState.INACTIVE, position=round(self.position, 4), status=f"0x{self.statusword:04X}")
+
+    def _configure_blocking(self) -> None:
+        """SDO configuration, each value read back (runs in the bus thread)."""
+        node, c, k = self.node, self.cfg, self.k
+        try:
+            devtype = node.sdo[0x1000].raw
+        except Exception as exc:
+            raise DeviceError(self.name, f"SDO read of device type 0x1000 failed: {exc}") from exc
+        if devtype & 0xFFFF != PROFILE_402:
+            raise DeviceError(self.name, f"device type 0x{devtype:08X} is not a CiA 402 drive")
+        vmax = c.max_speed if c.max_speed is not None else self.limit.max_speed
+        per_ms = self.period_s * 1000.0
+        settings = [
+            ((0x6060, None), cia402.MODE_CSP, "modes of operation"),
+            ((0x60C2, 1), int(round(min(per_ms, 255))), "interpolation time period value"),
+            ((0x60C2, 2), -3, "interpolation time index"),
+            ((0x607D, 1), int(math.floor(self.limit.min * k)), "software position limit min"),
+            ((0x607D, 2), int(math.ceil(self.limit.max * k)), "software position limit max"),
+            ((0x607F, None), int(round(vmax * k)), "max profile velocity"),
+            ((0x6083, None), int(round(c.max_accel * k)), "profile acceleration"),
+            ((0x6065, None), int(round(c.following_error_window * k)), "following error window"),
+            ((0x6066, None), c.following_error_time_ms, "following error time out"),
+            ((0x1017, None), c.heartbeat_ms, "producer heartbeat time"),
+            ((0x1016, 1), (c.bus.master_node_id << 16) | c.bus.master_heartbeat_consumer_ms, "consumer heartbeat time"),
+            ((0x6007, None), c.comm_loss_option, "abort connection option code"),
+            ((0x605A, None), c.quick_stop_option, "quick stop option code"),
+            ((0x605E, None), c.fault_reaction_option, "fault reaction option code"),
+        ]
+        for (idx, sub), value, what in settings:
+            var = node.sdo[idx] if sub is None else node.sdo[idx][sub]
+            where = f"0x{idx:04X}" + ("" if sub is None else f":{sub}")
+            try:
+                var.raw = value
+                back = var.raw
+            except Exception as exc:
+                raise DeviceError(self.name, f"SDO {where} {what}: {exc}") from exc
+            if back != value:
+                raise DeviceError(self.name, f"SDO {where} {what} reads back {back}, wrote {value}")
+        try:
+            rx = node.rpdo[1]
+            rx.clear()
+            rx.add_variable(0x6040)
+            rx.add_variable(0x607A)
+            rx.cob_id = 0x200 + self.cfg.node_id
+            rx.trans_type = 255
+            rx.enabled = True
+            node.rpdo.save()
+            tx = node.tpdo[1]
+            tx.clear()
+            tx.add_variable(0x6041)
+            tx.add_variable(0x6064)
+            tx.cob_id = 0x180 + self.cfg.node_id
+            tx.trans_type = 255
+            tx.event_timer = c.tpdo_period_ms
+            tx.enabled = True
+            node.tpdo.save()
+        except Exception as exc:
+            raise DeviceError(self.name, f"PDO mapping failed: {exc}") from exc
+        tx.add_callback(self._on_tpdo)
+
+    # -- running ----------------------------------------------------------------------
+    def _send(self, controlword: int, target_counts: int) -> None:
+        rx = self.node.rpdo[1]
+        rx["Controlword"].raw = controlword
+        rx["Target position"].raw = target_counts
+        rx.transmit()
+
+    def _drive_state(self) -> State:
+        return cia402.decode_status(self.statusword)
+
+    async def _walk(self, path: dict, goal: State, timeout: float) -> None:
+        """Drive the power state machine to ``goal`` by ``path``, one awaited step at a time."""
+        try:
+            async with asyncio.timeout(timeout):
+                while (state := self._drive_state()) is not goal:
+                    if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                        code = self.emcy[-1][0] if self.emcy else None
+                        raise DeviceError(self.name, f"drive is in {state.value}" + (f" (EMCY 0x{code:04X})" if code else "")
+                                          + ": acknowledge the fault first")
+                    cmd = path.get(state)
+                    self._status_changed.clear()
+                    if cmd is not None:
+                        self._send(cmd.value, int(round(self.position * self.k)))
+                    await self._status_changed.wait()
+        except TimeoutError:
+            raise DeviceError(self.name, f"did not reach {goal.value} within {timeout:g} s "
+                              f"(stuck in {self._drive_state().value})") from None
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        if self._state is DeviceState.ACTIVE:
+            return
+        await self._walk(cia402.PATH_TO_ENABLED, State.OPERATION_ENABLED, self.cfg.enable_timeout_s)
+        self._set_state(DeviceState.ACTIVE)
+
+    def command(self, setpoint: float) -> None:
+        self._require(DeviceState.ACTIVE)
+        if not math.isfinite(setpoint):
+            raise DeviceError(self.name, f"refusing non-finite setpoint {setpoint!r}")
+        if not self.limit.min <= setpoint <= self.limit.max:
+            raise DeviceError(self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]")
+        self._send(Command.ENABLE_OPERATION.value, int(round(setpoint * self.k)))
+
+    def actual(self) -> tuple[float, float]:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE, DeviceState.FAULT)
+        return self.position, self.t_tpdo
+
+    @property
+    def healthy(self) -> tuple[bool, str]:
+        if self._state is DeviceState.FAULT:
+            return False, self.fault_reason or "fault"
+        now = time.monotonic()
+        if self.t_heartbeat is None or now - self.t_heartbeat > self.cfg.max_heartbeat_age_ms / 1000.0:
+            age = "never seen" if self.t_heartbeat is None else f"{(now - self.t_heartbeat) * 1e3:.0f} ms old"
+            return False, f"drive heartbeat lost ({age})"
+        if self.nmt_reported != 0x05:
+            return False, f"drive reports NMT state {self.nmt_reported}, not operational"
+        if self.t_tpdo is None or now - self.t_tpdo > self.max_tpdo_age:
+            return False, f"no TPDO for {(now - (self.t_tpdo or 0.0)) * 1e3:.0f} ms (statusword and position are stale)"
+        if self._state is DeviceState.ACTIVE:
+            why = self._status_problem(self.statusword)
+            if why:
+                return False, why
+        return True, ""
+
+    async def reset_fault(self) -> None:
+        """The operator's acknowledgement: a fault reset (rising edge of controlword bit 7);
+        the axis comes back INACTIVE (disabled), never moving."""
+        if self.node is None:
+            raise DeviceError(self.name, "not connected")
+        pos = int(round((self.position or 0.0) * self.k))
+        self._status_changed.clear()
+        self._send(Command.DISABLE_VOLTAGE.value, pos)  # bit 7 low first: the reset is its rising edge
+        self._send(Command.FAULT_RESET.value, pos)
+        try:
+            async with asyncio.timeout(self.cfg.enable_timeout_s):
+                while self._drive_state() in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                    self._status_changed.clear()
+                    await self._status_changed.wait()
+        except TimeoutError:
+            raise DeviceError(self.name, "fault reset not accepted: the cause is still present") from None
+        self._send(Command.DISABLE_VOLTAGE.value, pos)
+        self.emcy.clear()
+        self.fault_reason = None
+        self._set_state(DeviceState.INACTIVE)
+
+    async def deactivate(self) -> None:
+        if self._state is not DeviceState.ACTIVE:
+            return
+        self._set_state(DeviceState.INACTIVE)
+        try:
+            await self._walk(cia402.PATH_TO_DISABLED, State.SWITCHED_ON, self.cfg.enable_timeout_s)
+        except DeviceError as exc:
+            self._fault(f"disable failed: {exc}")
+            raise
+
+    async def _teardown(self) -> None:
+        if self.node is not None and self.bus is not None:
+            net = self.bus.network
+            for cob, cb in self._subs:
+                try:
+                    net.unsubscribe(cob, cb)
+                except (KeyError, ValueError):
+                    pass
+            self._subs.clear()
+            tx = self.node.tpdo[1]
+            tx.callbacks.clear()
+            if tx.cob_id is not None and self._loop is not None:
+                try:
+                    net.unsubscribe(tx.cob_id, tx.on_message)
+                except (KeyError, ValueError):
+                    pass
+            try:
+                if self.bus.connected:
+                    self.node.nmt.send_command(0x80)  # back to pre-operational: no PDOs
+            except Exception:
+                pass
+            if self.cfg.node_id in net.nodes:
+                del net[self.cfg.node_id]
+            self.node = None
+        if self.bus is not None:
+            bus, self.bus = self.bus, None
+            await bus.release()
+
+    async def close(self) -> None:
+        if self._state is DeviceState.ACTIVE:
+            try:
+                await self.deactivate()
+            except Exception:  # closing must not fail; the drive's heartbeat consumer stops it
+                pass
+        await self._teardown()
+        self._set_state(DeviceState.CLOSED)
