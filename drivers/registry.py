@@ -19,7 +19,8 @@ BACKENDS: dict[str, dict[str, str]] = {
         "v4l2": "drivers.imaging.v4l2:V4l2Source",
         "igtl": "drivers.imaging.igtl:IgtlSource",
     },
-    "axis": {"sim": "drivers.motion.sim:SimAxis", "cia402": "drivers.motion.canopen_axis:Cia402Axis"},
+    "axis": {"sim": "drivers.motion.sim:SimAxis", "cia402": "drivers.motion.canopen_axis:Cia402Axis",
+             "scl": "drivers.motion.scl:SclAxis"},
     "power": {"sim": "drivers.power.sim:SimPowerOutput"},
     "focus": {"sim": "drivers.focus.sim:SimFocusDriver"},
 }

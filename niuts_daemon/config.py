@@ -295,7 +295,20 @@ class Cia402AxisBackend(Model):
     enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
 
 
-AxisBackend = Annotated[SimAxisBackend | Cia402AxisBackend, Field(discriminator="backend")]
+class SclAxisBackend(Model):
+    """A servo drive speaking Applied Motion's SCL over RS-232 (the beam-rotation axis J1)."""
+
+    backend: Literal["scl"] = "scl"
+    port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyS0 or /dev/serial/by-id/...")
+    baudrate: int = Field(9600, description="SCL drives: 9600 by default, up to 115200")
+    steps_per_rev: int = Field(36000, ge=200, le=409600, description="electronic gearing (EG); Table 2: 36000 pulses/rev for J1")
+    steps_per_unit: float = Field(100.0, gt=0, description="steps per degree (rotary) or mm (linear)")
+    max_accel: float = Field(3600.0, gt=0, description="acceleration and deceleration, units/s^2")
+    reply_timeout_ms: float = Field(100.0, gt=0, le=5000, description="every reply must come within this, ms")
+    poll_ms: float = Field(20.0, gt=0, le=1000, description="position/status poll period, ms")
+
+
+AxisBackend = Annotated[SimAxisBackend | Cia402AxisBackend | SclAxisBackend, Field(discriminator="backend")]
 
 
 class AxisConfig(Model):
