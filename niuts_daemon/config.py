@@ -99,6 +99,7 @@ class JointLimit(Model):
     min: float
     max: float
     max_speed: float = Field(gt=0, description="joint speed limit, mm/s (linear) or deg/s (rotary)")
+    max_accel: float | None = Field(None, gt=0, description="joint acceleration limit for the servo, mm/s^2 or deg/s^2 (none: speed limit only)")
 
     @model_validator(mode="after")
     def _ordered(self) -> "JointLimit":
@@ -253,8 +254,10 @@ class ServoConfig(Model):
     """Visual servo: focus follows the target."""
 
     gain: float = Field(0.7, gt=0, le=1, description="fraction of the remaining error corrected per cycle")
-    lead_s: float = Field(0.05, ge=0, le=0.5, description="feed-forward horizon beyond the frame's age: command-to-motion latency, s")
+    lead_s: float = Field(0.02, ge=0, le=0.5, description="feed-forward horizon beyond the frame's age: command-to-motion latency, s")
     velocity_smoothing: float = Field(0.3, gt=0, le=1, description="weight of the newest velocity sample (exponential smoothing)")
+    prediction: Literal["pattern", "velocity", "none"] = Field(
+        "pattern", description="goal across the latency: the breathing-pattern forecast, the velocity feed-forward, or the last measured target")
 
 
 class SimAxisBackend(Model):

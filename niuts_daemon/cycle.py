@@ -13,6 +13,7 @@ Each outcome is published (``latest``) for the watchdog and the status readers.
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import math
 import time
@@ -31,6 +32,7 @@ from .config import Config
 from .errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from .geometry import image_to_ee
 from .kinematics import Kinematics
+from .prediction import BreathingPredictor
 from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, locate, power_request, servo
 
 log = structlog.get_logger("cycle")
@@ -109,6 +111,10 @@ class Cycle:
         self.rois = [tuple(p.roi_px) for p in cfg.imaging.planes]
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
+        acc = [j.max_accel for j in cfg.robot.joints]
+        self.amax = None if any(a is None for a in acc) else np.array(acc, dtype=float)
+        self._axis_hist = [collections.deque(maxlen=16) for _ in self.axes]  # (t_report, position)
+        self.predictor = BreathingPredictor(1.0 / s.frame_period_s) if cfg.servo.prediction == "pattern" else None
         self.max_age = [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes]
         t = cfg.tracking
         self.track_params = tracking.TrackParams(t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames)
@@ -251,7 +257,7 @@ class Cycle:
 
         # locate: robot pose from the drives' own reports
         q, drives_ok, why = self._read_axes(t0)
-        base_from_ee = self.kin.forward(q)
+        base_from_ee = self.kin.forward(self._q_at(min(caps), q))
         if self.templates is not None and self.tracks:
             est = locate(self.tracks, self.templates, self.geoms, base_from_ee, self.focus_in_ee,
                          self.cfg.tracking.max_depth_disagreement_mm)
@@ -265,8 +271,16 @@ class Cycle:
         following = self.controls.following and drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
         try:
             sv = self.cfg.servo
+            horizon = (t0 - min(caps)) + sv.lead_s if sv.prediction != "none" else 0.0  # frame age + command-to-motion
+            predicted = None
+            if self.predictor is not None:
+                if est.trusted:
+                    self.predictor.add(min(caps), est.target_mm)
+                if est.trusted and self.predictor.ready:
+                    predicted = self.predictor.predict(horizon)
             self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, sv.gain, dt, following,
-                                          t=min(caps), lead_s=(t0 - min(caps)) + sv.lead_s, smoothing=sv.velocity_smoothing)
+                                          t=min(caps), lead_s=horizon, smoothing=sv.velocity_smoothing,
+                                          amax=self.amax, predicted=predicted)
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
@@ -338,6 +352,9 @@ class Cycle:
             except DeviceError as exc:
                 q[i], ok, why = math.nan, False, str(exc)
                 continue
+            h = self._axis_hist[i]
+            if math.isfinite(q[i]) and (not h or t > h[-1][0]):
+                h.append((t, float(q[i])))
             healthy, reason = axis.healthy
             if not healthy:
                 ok, why = False, f"{axis.name}: {reason}"
@@ -346,6 +363,18 @@ class Cycle:
         if not np.all(np.isfinite(q)):
             q = np.where(np.isfinite(q), q, np.asarray(self.cfg.robot.home, dtype=float))
         return q, ok, why
+
+    def _q_at(self, t: float, q_now: np.ndarray) -> np.ndarray:
+        """The joints at time t (a frame's capture), interpolated between the axes' reports:
+        the probes move with the robot, so an image must be placed where the probe was when it
+        was captured, not where it is when the cycle runs (at 45 mm/s, 30 ms is 1.4 mm)."""
+        q = q_now.copy()
+        for i, h in enumerate(self._axis_hist):
+            if len(h) >= 2:
+                ts = np.fromiter((s[0] for s in h), float, len(h))
+                vs = np.fromiter((s[1] for s in h), float, len(h))
+                q[i] = float(np.interp(t, ts, vs))
+        return q
 
     async def _write_power(self, verdict: Verdict) -> None:
         try:

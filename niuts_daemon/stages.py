@@ -113,21 +113,26 @@ def _solve(tracks, templates, geoms, base_from_ee, focus):
 
 @dataclass(frozen=True, slots=True)
 class ServoState:
-    """The servo's memory: the last joint setpoint (None: restart from the measured position)
-    and the target's last position, time and smoothed velocity (for the feed-forward)."""
+    """The servo's memory: the last joint setpoint and joint velocity (None: restart from the
+    measured position, at rest) and the target's last position, time and smoothed velocity
+    (for the velocity feed-forward)."""
 
     setpoint: np.ndarray | None = None
     last_target: np.ndarray | None = None
     last_t: float = 0.0
     velocity: np.ndarray | None = None
+    joint_velocity: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class MotionCommand:
-    """Joint setpoints for this cycle (None: hold, send nothing) and whether speed limited them."""
+    """Joint setpoints for this cycle (None: hold, send nothing); whether the joints' speed or
+    acceleration limits held them back (the servo lags: reported, never exceeded) and by how
+    far the commanded focus is behind the goal (mm)."""
 
     setpoint: np.ndarray | None
     speed_limited: bool = False
+    lag_mm: float = 0.0
 
 
 def servo(
@@ -142,18 +147,22 @@ def servo(
     t: float = 0.0,
     lead_s: float = 0.0,
     smoothing: float = 0.3,
+    amax: np.ndarray | None = None,
+    predicted: np.ndarray | None = None,
 ) -> tuple[ServoState, MotionCommand]:
     """One step of the visual servo: move the focus toward the target.
 
     It follows ``est.follow``: the target, or while a plane is re-acquiring, what the other
-    planes still see. The goal is that point's position ``lead_s`` ahead, from its smoothed velocity (a
-    velocity feed-forward across the latency from capture to motion; issue 4 replaces it
-    with the breathing-pattern prediction). The setpoint moves a fraction ``gain`` of the way
-    to the goal's joint solution each cycle, never faster than each joint's speed limit (a
-    fast breath can outrun the axes: the servo then lags and says so rather than command the
-    impossible). Whenever it is not following a trusted target it forgets everything, so it
-    restarts from the measured position. Raises Unreachable if the goal needs a joint
-    outside its range.
+    planes still see. The goal is ``predicted`` (the breathing-pattern forecast across the
+    capture-to-motion latency, :mod:`niuts_daemon.prediction`) when given, else the target
+    ``lead_s`` ahead on its smoothed velocity. The joints move a fraction ``gain`` of the way
+    to the goal's joint solution per cycle, as a joint velocity that never exceeds the speed
+    limit ``vmax``, changes by at most ``amax * dt`` per cycle, and is never more than the
+    joint can brake from within the distance left (so it does not overshoot and ring: ringing
+    blurs the images, NF5). A fast breath can outrun the axes: the servo then lags and says so
+    (``speed_limited``, ``lag_mm``) rather than command the impossible. Whenever it is not
+    following a trusted target it forgets everything, so it restarts from the measured
+    position. Raises Unreachable if the goal needs a joint outside its range.
     """
     if not following or est.follow is None:
         return ServoState(), MotionCommand(None)
@@ -162,15 +171,32 @@ def servo(
     if state.last_target is not None and t > state.last_t:
         raw = (target - state.last_target) / (t - state.last_t)
         vel = raw if vel is None else (1 - smoothing) * vel + smoothing * raw
-    goal = target + (vel * lead_s if vel is not None else 0.0)
+    if predicted is not None:
+        goal = np.asarray(predicted, dtype=float)
+    else:
+        goal = target + (vel * lead_s if vel is not None else 0.0)
     base = state.setpoint if state.setpoint is not None else np.asarray(q_actual, dtype=float)
+    v_prev = state.joint_velocity if state.joint_velocity is not None else np.zeros_like(base)
     q_goal = kin.solve_focus(goal, base)
-    step = gain * (q_goal - base)
-    lim = vmax * dt
-    limited = bool(np.any(np.abs(step) > lim))
-    q = base + np.clip(step, -lim, lim)
+    dt = max(dt, 1e-6)
+    v_want = gain * (q_goal - base) / dt
+    v = np.clip(v_want, -vmax, vmax)
+    if amax is not None:
+        v = np.clip(v, v_prev - amax * dt, v_prev + amax * dt)
+        # no faster than it can still stop from within the distance left, in whole cycles: the
+        # steps v dt + (v - a dt) dt + ... never exceed v^2 / 2a + v dt, so v^2 / 2a + v dt <= d
+        # suffices; but it cannot shed more than amax * dt of speed in one cycle either
+        d = np.abs(q_goal - base)
+        stop = amax * (np.sqrt(dt * dt + 2.0 * d / amax) - dt)
+        cap = np.maximum(stop, np.abs(v_prev) - amax * dt)
+        v = np.clip(v, -cap, cap)
+    limited = bool(np.any(np.abs(v - v_want) > 1e-6 * (1.0 + np.abs(v_want))))
+    q = base + v * dt
     kin.check(q)
-    return ServoState(q, target, t, vel), MotionCommand(q, limited)
+    lag = 0.0
+    if limited:
+        lag = float(np.linalg.norm(kin.forward(q)[:3, 3] - kin.forward(q_goal)[:3, 3]))
+    return ServoState(q, target, t, vel, v), MotionCommand(q, limited, lag)
 
 
 def power_request(planned_level: float, est: TargetEstimate, limit_mm: float) -> float:

@@ -3,9 +3,10 @@
 * **Prediction** from the quasi-periodic motion. The maximum-likelihood trajectory of the
   pre-operative recording is the breathing pattern; the last ``history_s`` of the live
   trajectory (as displacements from its newest point) is matched against every window of
-  that pattern, and the pattern's own displacement over the horizon, after the best match,
-  is the prediction (analog forecasting: no model fitting, robust to the cos^2n shape and to
-  a baseline shift). Without a pattern it falls back to constant velocity.
+  that pattern, and the pattern's own displacement over the horizon after the best matches
+  (the ``analogs`` best, from different breaths, weighted by 1/cost) is the prediction
+  (analog forecasting: no model fitting, robust to the cos^2n shape and to a baseline shift).
+  Without a pattern it falls back to constant velocity.
 * **Search window** centred on the prediction, its half-size grown with the predicted
   step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
 * **Loss**: a peak correlation under the threshold, a match on the frame's edge (the target
@@ -65,7 +66,8 @@ class TrackOutput:
 class Predictor:
     """Analog forecast of the next position from the breathing pattern (or constant velocity)."""
 
-    def __init__(self, pattern_xy: np.ndarray | None, pattern_fs: float | None, history_s: float):
+    def __init__(self, pattern_xy: np.ndarray | None, pattern_fs: float | None, history_s: float, analogs: int = 3):
+        self.analogs = analogs
         self.pattern = None if pattern_xy is None else np.asarray(pattern_xy, dtype=float)
         self.fs = pattern_fs
         self.k = max(3, int(round(history_s * pattern_fs))) if pattern_fs else 3
@@ -83,7 +85,7 @@ class Predictor:
         if ts[0] < hist_t[0]:
             v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
             return last + v * horizon_s
-        rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(2)]) - last
+        rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
         pat = self.pattern
         hf = max(horizon_s, 0.0) * self.fs
         h0 = int(hf)
@@ -95,9 +97,19 @@ class Predictor:
         idx = np.arange(n)[:, None] + np.arange(self.k)[None, :]
         wins = pat[idx] - pat[idx[:, -1]][:, None, :]
         cost = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
-        j = int(np.argmin(cost)) + self.k - 1  # the best match's newest sample
-        ahead = pat[j + h0] + frac * (pat[j + h0 + 1] - pat[j + h0])
-        return last + (ahead - pat[j])
+        # the few best analogs from different breaths (at least a window apart), averaged with
+        # weights 1/cost: one best window alone jumps between breaths from cycle to cycle
+        picks: list[int] = []
+        for i in np.argsort(cost):
+            if all(abs(int(i) - q) >= self.k for q in picks):
+                picks.append(int(i))
+                if len(picks) == self.analogs:
+                    break
+        js = np.asarray(picks) + self.k - 1  # the analogs' newest samples
+        ahead = pat[js + h0] + frac * (pat[js + h0 + 1] - pat[js + h0])
+        w = 1.0 / (cost[picks] + 1e-6 * self.k)
+        step = ((ahead - pat[js]) * w[:, None]).sum(axis=0) / w.sum()
+        return last + step
 
 
 @dataclass

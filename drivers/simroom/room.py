@@ -183,7 +183,10 @@ def render_worker(cfg_json: str, conn) -> None:
         _, t_rel, t_cap, q = req
         room.actual = np.asarray(q, dtype=float)
         target, frames = room.render(t_rel)
-        conn.send(("frames", t_cap, tuple(float(x) for x in target), frames))
+        try:
+            conn.send(("frames", t_cap, tuple(float(x) for x in target), frames))
+        except (BrokenPipeError, OSError):  # the room is gone (shut down): so are we
+            return
 
 
 def serve(sock: socket.socket, cfg: Config) -> None:
