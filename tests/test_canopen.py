@@ -183,13 +183,16 @@ async def test_lost_drive_heartbeat_and_silent_tpdos_are_seen_by_the_driver(room
         await _cycles(ctx, 0.15)
         ok, why = ax.healthy
         assert not ok and "TPDO" in why
+        assert ax.state.value == "fault" and "TPDO" in ax.fault_reason  # latched by the driver's own watch
         sim.tpdo_muted = False
         await _cycles(ctx, 0.05)
+        await ax.reset_fault()
+        await ax.activate()
         assert ax.healthy[0]
         sim.mute_heartbeat()
         await _cycles(ctx, 0.2)
         ok, why = ax.healthy
-        assert not ok and "heartbeat" in why
+        assert not ok and "heartbeat" in why and ax.state.value == "fault"
     finally:
         await ax.close()
 

@@ -34,7 +34,7 @@ from niuts_daemon.config import AxisConfig
 from niuts_daemon.errors import DeviceError
 
 from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
+from ..lifecycle import LifecycleMixin, stop_task
 from . import cia402
 from .cia402 import Command, State
 
@@ -71,6 +71,7 @@ class Cia402Axis(LifecycleMixin):
         self._status_changed: asyncio.Event | None = None
         self._bootup: asyncio.Event | None = None
         self._subs: list[tuple[int, object]] = []
+        self._monitor: asyncio.Task | None = None
 
     # -- notifier-thread callbacks: record, and hand anything that matters to the loop -----
     def _on_tpdo(self, m) -> None:
@@ -159,10 +160,26 @@ class Cia402Axis(LifecycleMixin):
                         await self._status_changed.wait()
             except TimeoutError:
                 raise DeviceError(self.name, "no TPDO after NMT start") from None
+            t_end = time.monotonic() + 3 * self.cfg.heartbeat_ms / 1000.0 + 0.2
+            while self.nmt_reported != 0x05:  # its heartbeat must say it is operational
+                if time.monotonic() > t_end:
+                    raise DeviceError(self.name, f"drive's heartbeat reports NMT state {self.nmt_reported}, not operational, after NMT start")
+                await asyncio.sleep(0.002)
         except BaseException:
             await self._teardown()
             raise
         self._set_state(DeviceState.INACTIVE, position=round(self.position, 4), status=f"0x{self.statusword:04X}")
+        self._monitor = asyncio.create_task(self._watch(), name=f"watch {self.name}")
+
+    async def _watch(self) -> None:
+        """Check the drive's heartbeat age, NMT state and TPDO age every 5 ms, so a silent drive
+        faults the axis (and power goes off) as soon as a limit passes, between cycles too."""
+        while True:
+            await asyncio.sleep(0.005)
+            if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+                ok, why = self.healthy
+                if not ok:
+                    self._fault(why)
 
     def _configure_blocking(self) -> None:
         """SDO configuration, each value read back (runs in the bus thread)."""
@@ -304,7 +321,8 @@ class Cia402Axis(LifecycleMixin):
                     await self._status_changed.wait()
         except TimeoutError:
             raise DeviceError(self.name, "fault reset not accepted: the cause is still present") from None
-        self._send(Command.DISABLE_VOLTAGE.value, pos)
+        await self._walk({s: Command.DISABLE_VOLTAGE for s in State if s is not State.SWITCH_ON_DISABLED},
+                         State.SWITCH_ON_DISABLED, self.cfg.enable_timeout_s)  # disabled, confirmed
         self.emcy.clear()
         self.fault_reason = None
         self._set_state(DeviceState.INACTIVE)
@@ -320,6 +338,8 @@ class Cia402Axis(LifecycleMixin):
             raise
 
     async def _teardown(self) -> None:
+        await stop_task(self._monitor)
+        self._monitor = None
         if self.node is not None and self.bus is not None:
             net = self.bus.network
             for cob, cb in self._subs:
