@@ -29,11 +29,17 @@ class LifecycleMixin:
             log.info("device_state", device=self.name, old=self._state.value, new=new.value, **why)
             self._state = new
 
+    #: called (on the event loop) with (device, reason) when the device faults: the service
+    #: turns power off at once rather than at the next frame's cycle
+    on_fault = None
+
     def _fault(self, reason: str) -> None:
         if self._state not in (DeviceState.FAULT, DeviceState.CLOSED):
             self.fault_reason = reason
             log.error("device_fault", device=self.name, reason=reason)
             self._state = DeviceState.FAULT
+            if self.on_fault is not None:
+                self.on_fault(self, reason)
 
     def _require(self, *states: DeviceState) -> None:
         if self._state not in states:

@@ -21,8 +21,8 @@ BACKENDS: dict[str, dict[str, str]] = {
     },
     "axis": {"sim": "drivers.motion.sim:SimAxis", "cia402": "drivers.motion.canopen_axis:Cia402Axis",
              "scl": "drivers.motion.scl:SclAxis"},
-    "power": {"sim": "drivers.power.sim:SimPowerOutput"},
-    "focus": {"sim": "drivers.focus.sim:SimFocusDriver"},
+    "power": {"sim": "drivers.power.sim:SimPowerOutput", "modbus": "drivers.power.modbus:ModbusPowerOutput"},
+    "focus": {"sim": "drivers.focus.sim:SimFocusDriver", "uart": "drivers.focus.uart:UartFocusDriver"},
 }
 
 

@@ -2,6 +2,8 @@
 
     niuts run [--config FILE] [--duration S]     run the controller in the foreground
     niuts config check [FILE]                    validate a configuration file and exit
+    niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
+    niuts robot ik|fk|workspace ...              the kinematic models
     niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
     niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
     niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
@@ -47,6 +49,39 @@ def _run(args: argparse.Namespace) -> int:
         return uvloop.run(main())
     except ImportError:
         return asyncio.run(main())
+
+
+def _safe_off(args: argparse.Namespace) -> int:
+    """Write the safe state (level 0, enable off) to the HIFU output unit straight from the
+    configuration, without the daemon: the service unit's ExecStopPost, so that power is off
+    however the daemon ended (crash, SIGKILL, OOM)."""
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
+        return 2
+    out = cfg.hifu.output
+    if out.backend != "modbus":
+        print(f"niuts: safe-off: the {out.backend} output goes off with the simulated room; nothing to write")
+        return 0
+
+    async def main() -> int:
+        from drivers.power.modbus import ModbusPowerOutput
+        from niuts_daemon.errors import DeviceError
+
+        dev = ModbusPowerOutput(backend=out, name="power:safe-off")
+        try:
+            await dev.connect()  # connect writes level 0 / enable off and reads it back
+        except DeviceError as exc:
+            print(f"niuts: safe-off FAILED: {exc}; the module's host watchdog is the remaining off path", file=sys.stderr)
+            return 1
+        finally:
+            if dev.client is not None:
+                dev.client.close()
+        print(f"niuts: safe-off: {out.host}:{out.port} level 0, enable off (read back)")
+        return 0
+
+    return asyncio.run(main())
 
 
 def _config_check(args: argparse.Namespace) -> int:
@@ -141,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", metavar="FILE", help="configuration file (default: the built-in simulator config)")
     run.add_argument("--duration", type=float, metavar="S", help="stop cleanly after S seconds")
     run.set_defaults(func=_run)
+
+    so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
+    so.add_argument("--config", metavar="FILE")
+    so.set_defaults(func=_safe_off)
 
     cfg = sub.add_parser("config", help="configuration tools")
     csub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")

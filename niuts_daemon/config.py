@@ -55,6 +55,8 @@ class ServiceConfig(Model):
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
     stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
+    treatment_records: str | None = Field(None, description="directory for the per-session treatment record (JSON lines, fsync'd); none: no record")
+    watchdog_ms: float = Field(40.0, ge=10.0, le=1000.0, description="the cycle watchdog turns power off when the cycle shows no sign of life for this long, ms")
     pair_tolerance_ms: float = Field(8.0, gt=0, le=100, description="max capture-time skew between the planes of one cycle, ms")
     summary_interval_s: float = Field(1.0, gt=0, le=60, description="period of the summary log line, s")
     auto_track: bool = Field(True, description="start tracking as soon as the first frame arrives")
@@ -334,10 +336,28 @@ class SimPowerBackend(Model):
     backend: Literal["sim"] = "sim"
 
 
+class ModbusPowerBackend(Model):
+    """An analog-output module over Modbus TCP (the amplifier's drive level) with a digital
+    output (its enable) and a host watchdog (communication timeout -> safe outputs)."""
+
+    backend: Literal["modbus"] = "modbus"
+    host: str = Field(min_length=1, description="the module's address, e.g. 192.168.1.20")
+    port: int = Field(502, ge=1, le=65535)
+    device_id: int = Field(1, ge=0, le=247, description="Modbus unit id")
+    level_register: int = Field(0, ge=0, le=65535, description="holding register of the analog output")
+    level_full_scale: int = Field(32767, ge=1, le=65535, description="raw value at the calibrated full scale (level 1.0)")
+    enable_coil: int = Field(0, ge=0, le=65535, description="coil of the amplifier enable")
+    watchdog_register: int = Field(100, ge=0, le=65535, description="holding register of the host watchdog timeout")
+    watchdog_unit_ms: float = Field(1.0, gt=0, description="unit of that register, ms (e.g. 100 for modules that count in 0.1 s)")
+    watchdog_timeout_ms: float = Field(100.0, gt=0, le=10000, description="outputs go safe when the module hears nothing for this long, ms")
+    watchdog_tripped_input: int = Field(0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe")
+    timeout_s: float = Field(0.05, gt=0, le=5, description="one request's timeout, s")
+
+
 class HifuConfig(Model):
     """HIFU output: the amplifier drive level (fraction of the calibrated full scale)."""
 
-    output: Annotated[SimPowerBackend, Field(discriminator="backend")]
+    output: Annotated[SimPowerBackend | ModbusPowerBackend, Field(discriminator="backend")]
     planned_level: float = Field(0.5, ge=0, le=1, description="planned drive level, fraction of full scale")
     write_timeout_ms: float = Field(20.0, gt=0, le=1000, description="a power write slower than this is a fault, ms")
 
@@ -348,10 +368,20 @@ class SimFocusBackend(Model):
     backend: Literal["sim"] = "sim"
 
 
+class UartFocusBackend(Model):
+    """The HIFU driver's focus input on a USB-UART (framed binary protocol with CRC-16)."""
+
+    backend: Literal["uart"] = "uart"
+    port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyUSB0")
+    baudrate: int = Field(115200)
+    range_mm: float = Field(5.0, gt=0, le=20, description="electronic steering range, +- mm")
+    reply_timeout_ms: float = Field(50.0, gt=0, le=5000)
+
+
 class FocusConfig(Model):
     """Focus data to the HIFU driver."""
 
-    driver: Annotated[SimFocusBackend, Field(discriminator="backend")]
+    driver: Annotated[SimFocusBackend | UartFocusBackend, Field(discriminator="backend")]
 
 
 class NoiseConfig(Model):

@@ -65,6 +65,7 @@ class CycleCounters:
     cycles: int = 0
     deadline_misses: int = 0
     stale: int = 0
+    repaired: int = 0  # plane pairs re-aligned by dropping the older frame
     faults: int = 0
 
 
@@ -100,6 +101,10 @@ class Cycle:
         self.controls = controls
         self.on_outcome = on_outcome
         self.cycle_hooks: list[Callable[[], None]] = []
+        self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
+        self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
+        self.record = None  # the session's TreatmentRecord, when the service keeps one
+        self._last_power = (0.0, False)
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
@@ -188,8 +193,18 @@ class Cycle:
     # -- acquire ----------------------------------------------------------------------
     async def _acquire(self) -> list[Frame] | None:
         try:
-            async with asyncio.timeout(self.stale_after):
-                frames = list(await asyncio.gather(*(s.next_frame() for s in self.sources)))
+            deadline = time.monotonic() + self.stale_after
+            frames = list(await self._alive_wait(asyncio.gather(*(s.next_frame() for s in self.sources)), deadline))
+            # pair the planes: a frame older than its partner by more than the tolerance (one
+            # source dropped a frame, the loop was late) is dropped and that source's next
+            # frame awaited, once; only a skew that persists is a fault (in once())
+            caps = [f.t_capture for f in frames]
+            late = [i for i, c in enumerate(caps) if max(caps) - c > self.pair_tol]
+            if late:
+                self.counters.repaired += 1
+                newer = await self._alive_wait(asyncio.gather(*(self.sources[i].next_frame() for i in late)), deadline)
+                for i, f in zip(late, newer):
+                    frames[i] = f
             if self._stale_since is not None:
                 log.warning("frames_resumed", after_ms=round((time.monotonic() - self._stale_since) * 1e3))
                 self._stale_since = None
@@ -207,6 +222,28 @@ class Cycle:
             await self._trip("frame_source_lost", str(exc))
             await asyncio.sleep(self.period)  # the source is gone: do not spin
         return None
+
+    async def _alive_wait(self, aw, deadline: float):
+        """Await ``aw`` until ``deadline`` (TimeoutError after), publishing :attr:`alive_t`
+        every 10 ms meanwhile: waiting for a frame is not a hang, and the cycle watchdog, which
+        reads alive_t, can then use a deadline much shorter than the stale-frame limit."""
+        fut = asyncio.ensure_future(aw)
+        try:
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                done, _ = await asyncio.wait({fut}, timeout=min(0.01, left))
+                self.alive_t = time.monotonic()
+                if done:
+                    return fut.result()
+        finally:
+            if not fut.done():
+                fut.cancel()
+                try:
+                    await fut
+                except (asyncio.CancelledError, Exception):
+                    pass
 
     # -- one cycle --------------------------------------------------------------------
     async def once(self) -> CycleOutcome | None:
@@ -284,7 +321,11 @@ class Cycle:
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
-        level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm)
+        try:
+            level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm)
+        except ValueError as exc:  # a bad plan is rejected, never clamped
+            await self._trip("bad_plan", str(exc))
+            level = 0.0
         p4 = time.perf_counter()
         stage_ms["servo"] = (p4 - p3) * 1e3
 
@@ -304,7 +345,7 @@ class Cycle:
                 error_limit_mm=self.cfg.target.limit_mm,
                 frames_fresh=fresh,
                 last_deadline_met=self.last_deadline_met and within_budget,
-                drives_ok=drives_ok,
+                drives_ok=drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes),  # healthy and enabled
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
@@ -339,6 +380,7 @@ class Cycle:
         out = CycleOutcome(self._seq, t0, time.monotonic(), stage_ms, cycle_s * 1e3, met, self.tracks, est, cmd,
                            verdict, true_err, cmd.speed_limited)
         self.latest = out
+        self.alive_t = out.t_end
         if self.on_outcome is not None:
             self.on_outcome(out)
         return out
@@ -377,11 +419,18 @@ class Cycle:
         return q
 
     async def _write_power(self, verdict: Verdict) -> None:
+        if self.watchdog_tripped is not None and self.watchdog_tripped.is_set() and (verdict.level > 0 or verdict.enable):
+            verdict = Verdict(0.0, False, ("cycle_watchdog",))  # the watchdog turned power off: it stays off
+        if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
+            self._last_power = (verdict.level, verdict.enable)
+            log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))
         try:
             async with asyncio.timeout(self.cfg.hifu.write_timeout_ms / 1000.0):
                 await self.power.set_output(verdict.level, verdict.enable)
         except (TimeoutError, DeviceError) as exc:
             await self._trip("power_output", str(exc) or "write timed out")
+        if self.record is not None:
+            self.record.power(verdict.level, verdict.enable, verdict.reasons)
 
     async def run(self, stop: asyncio.Event) -> None:
         """Cycle until ``stop`` is set or the task is cancelled."""

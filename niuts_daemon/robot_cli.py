@@ -7,7 +7,6 @@ out-of-range joint exits 2 with the reason on stderr.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 

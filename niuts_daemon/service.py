@@ -9,6 +9,7 @@ exception in any task: power off, log it, exit non-zero.
 from __future__ import annotations
 
 import asyncio
+import functools
 import gc
 import os
 import signal
@@ -56,6 +57,9 @@ class Service:
         self.cycle = Cycle(cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome)
         self.cycle.cycle_hooks = self.ctx.cycle_hooks
         self.stop_event = asyncio.Event()
+        self.watchdog = None
+        self.record = None
+        self.stop_reason = "shutdown"
 
     @property
     def devices(self) -> list:
@@ -73,6 +77,14 @@ class Service:
             await self.power.safe_off()
             for dev in self.devices[1:]:
                 await dev.connect()
+        if self.cfg.service.treatment_records:
+            from safety.record import TreatmentRecord
+
+            self.record = TreatmentRecord(self.cfg.service.treatment_records)
+            self.supervisor.record = self.cycle.record = self.record
+        self._start_watchdog()
+        for dev in self.axes:  # a drive fault turns power off now, not at the next frame
+            dev.on_fault = self._device_fault
         self.cycle.warm_up()
         for s in self.sources:
             await s.activate()
@@ -91,9 +103,44 @@ class Service:
         log.info("ready", mode=self.supervisor.mode.value, planes=[p.name for p in self.cfg.imaging.planes],
                  joints=list(self.kin.joint_names), following=self.controls.following)
 
+    def _device_fault(self, dev, reason: str) -> None:
+        """A device reported a fault between cycles: latch it and turn power off at once."""
+        self.supervisor.fault("drive_fault", f"{dev.name}: {reason}")
+        asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (device fault)")
+
+    def _start_watchdog(self) -> None:
+        """The cycle watchdog, in its own thread with its own connection to the power output
+        (for the Modbus unit; the simulated room's output has one link, so there it asks the
+        main loop to write the safe state)."""
+        from safety.watchdog import CycleWatchdog
+
+        loop = asyncio.get_running_loop()
+        out = self.cfg.hifu.output
+        make = None
+        if out.backend == "modbus":
+            from drivers.power.modbus import ModbusPowerOutput
+
+            make = functools.partial(ModbusPowerOutput, backend=out, name="power:watchdog")
+
+        def trip(detail: str) -> None:
+            def in_loop():
+                self.supervisor.fault("cycle_silent", detail)
+                if make is None:
+                    asyncio.ensure_future(self.power.safe_off())
+            loop.call_soon_threadsafe(in_loop)
+
+        def last() -> float | None:
+            return self.cycle.alive_t
+
+        self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip)
+        self.watchdog.start()
+        self.cycle.watchdog_tripped = self.watchdog.tripped
+
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
         await _bounded(self.power.safe_off(), "power_off")
+        if self.watchdog is not None:
+            self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
         sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
         self.controls.following = False
@@ -101,6 +148,9 @@ class Service:
             await _bounded(a.deactivate(), f"stop {a.name}")
         for dev in self.devices:
             await _bounded(dev.close(), f"close {dev.name}")
+        if self.record is not None:
+            self.record.close(self.stop_reason)
+            self.record = None
         await _bounded(self.ctx.close(), "close simulated room", timeout=4.0)
 
     async def _summary_loop(self) -> None:
@@ -176,6 +226,7 @@ class Service:
                     exc = t.exception()
                     await _bounded(self.power.safe_off(), "power_off")  # off first, then talk
                     log.critical("task_crashed", task=t.get_name(), error=repr(exc), exc_info=exc)
+                    self.stop_reason = f"crash in {t.get_name()}: {exc!r}"
                     rc = 1
             if not done:
                 log.info("duration_elapsed", seconds=duration)
@@ -199,6 +250,7 @@ class Service:
 
     def _signal(self, sig: signal.Signals) -> None:
         log.warning("signal", signal=sig.name)
+        self.stop_reason = f"signal {sig.name}"
         self.stop_event.set()
 
 

@@ -9,6 +9,7 @@ Nothing here does I/O or reads a clock; the loop passes time in.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,13 +200,27 @@ def servo(
     return ServoState(q, target, t, vel, v), MotionCommand(q, limited, lag)
 
 
-def power_request(planned_level: float, est: TargetEstimate, limit_mm: float) -> float:
-    """The level asked of safety: the plan's, or 0 when the servo error is unknown or over
-    the limit. (Issue 6 scales it down with the error, the paper's solution 2-1.)"""
+def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, full_fraction: float = 0.5) -> float:
+    """The level asked of safety: the paper's solution 2-1, HIFU power controlled by the servo
+    error. The plan's level while the error is within ``full_fraction`` of the limit, scaled
+    down linearly to zero at the limit, zero beyond it or when the error is unknown::
+
+        level = planned * clip((limit - e) / (limit - full_fraction * limit), 0, 1)
+
+    A planned level outside the calibrated range [0, 1], NaN or inf is rejected (ValueError),
+    never clamped: a plan that asks for the impossible is a bad plan, not a small one."""
+    if isinstance(planned_level, bool) or not isinstance(planned_level, (int, float)) \
+            or not math.isfinite(planned_level) or not 0.0 <= planned_level <= 1.0:
+        raise ValueError(f"planned level {planned_level!r} is outside the calibrated range [0, 1]")
+    if not (math.isfinite(limit_mm) and limit_mm > 0 and 0.0 <= full_fraction < 1.0):
+        raise ValueError(f"bad power law: limit {limit_mm!r} mm, full-power fraction {full_fraction!r}")
     e = est.error_norm
-    if e is None or not np.isfinite(e) or e > limit_mm:
+    if e is None or not np.isfinite(e) or e >= limit_mm:
         return 0.0
-    return planned_level
+    full = full_fraction * limit_mm
+    if e <= full:
+        return float(planned_level)
+    return float(planned_level * (limit_mm - e) / (limit_mm - full))
 
 
 __all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable"]

@@ -33,10 +33,13 @@ class Supervisor:
     mode: Mode = Mode.DISARMED
     faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
     armed_at: float | None = None
+    record: object | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
 
     def _to(self, mode: Mode, **why) -> None:
         if mode is not self.mode:
             log.warning("safety_mode", old=self.mode.value, new=mode.value, **why)
+            if self.record is not None:
+                self.record.mode(self.mode.value, mode.value, **why)
             self.mode = mode
         if mode is not Mode.ARMED:
             self.armed_at = None
@@ -65,12 +68,16 @@ class Supervisor:
         if kind not in self.faults:
             self.faults[kind] = detail
             log.error("fault_latched", fault=kind, detail=detail)
+            if self.record is not None:
+                self.record.fault(kind, detail)
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:
         cleared = sorted(self.faults)
         if cleared:
             log.warning("faults_acknowledged", faults=cleared, by=who)
+            if self.record is not None:
+                self.record.acknowledged(cleared, who)
         self.faults.clear()
         return cleared
 

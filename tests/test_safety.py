@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
@@ -128,3 +129,58 @@ def test_faults_latch_until_acknowledged_and_acknowledge_never_energises():
     assert s.acknowledge() == ["stale_frames"]
     assert s.mode is Mode.DISARMED
     assert s.arm(2.0)[0]
+
+
+class InterlockMachine(SupervisorMachine):
+    """The supervisor's events interleaved with cycles of arbitrary facts: no sequence yields
+    power above zero while any condition is false."""
+
+    @rule(level=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 0.5, 1.0])),
+          trusted=st.lists(st.booleans(), max_size=3), corr=st.floats(allow_nan=True),
+          err=st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True)),
+          fresh=st.booleans(), met=st.booleans(), drives=st.booleans())
+    def cycle(self, level, trusted, corr, err, fresh, met, drives):
+        i = InterlockInputs(self.s.irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives,
+                            tuple(self.s.faults))
+        v = evaluate(i)
+        if v.level > 0 or v.enable:
+            assert self.s.mode is Mode.IRRADIATING and not self.s.faults
+            assert 0 < level <= 1 and trusted and all(trusted) and corr >= 0.6
+            assert err is not None and err <= 1.5 and fresh and met and drives
+            assert v.level == level and not v.reasons
+        else:
+            assert v.level == 0.0 and not v.enable and v.reasons
+
+
+TestInterlocks = InterlockMachine.TestCase
+
+
+def test_the_treatment_record_keeps_every_event_and_its_totals(tmp_path):
+    import time as _time
+
+    from safety.record import TreatmentRecord, read
+
+    rec = TreatmentRecord(tmp_path, session="s1")
+    s = Supervisor(record=rec)
+    s.arm(0.0)
+    s.fire(0.1)
+    rec.power(0.5, True, ())
+    _time.sleep(0.05)
+    rec.power(0.5, True, ())  # unchanged: not a line, but the time counts
+    rec.power(0.0, False, ("servo_error_over_limit",), error_mm=1.7)
+    s.fault("drive_fault", "EMCY 0x2310")
+    s.acknowledge(who="nurse")
+    rec.close("operator stop")
+    lines = read(rec.path)
+    events = [e["event"] for e in lines]
+    assert events[0] == "session_start" and events[-1] == "session_end"
+    assert events.count("power") == 2 and "fault" in events and "acknowledge" in events
+    assert [e["new"] for e in lines if e["event"] == "mode"] == ["ARMED", "IRRADIATING", "DISARMED"]
+    off = [e for e in lines if e["event"] == "power"][1]
+    assert off["reasons"] == ["servo_error_over_limit"] and off["error_mm"] == 1.7
+    end = lines[-1]
+    assert end["why"] == "operator stop" and end["on_periods"] == 1 and end["faults"] == ["drive_fault"]
+    assert 0.05 <= end["irradiation_s"] < 0.5 and end["energy_level_s"] == pytest.approx(0.5 * end["irradiation_s"], rel=1e-3)
+    with open(rec.path, "a") as f:  # a power loss mid-write tears the last line: the rest stands
+        f.write('{"event": "pow')
+    assert read(rec.path) == lines

@@ -101,9 +101,16 @@ def test_servo_refuses_a_target_outside_the_joint_range():
         stages.servo(stages.ServoState(), _est([0, 0, 80.0]), np.zeros(3), KIN, vmax, 0.7, 1 / 30, True)
 
 
-@pytest.mark.parametrize("err, level", [([0.5, 0, 0], 0.5), ([1.6, 0, 0], 0.0), ([np.nan, 0, 0], 0.0)])
-def test_power_request_is_zero_beyond_the_limit(err, level):
-    assert stages.power_request(0.5, _est(err), 1.5) == level
+@pytest.mark.parametrize("err, level", [([0.5, 0, 0], 0.5), ([0.75, 0, 0], 0.5), ([1.125, 0, 0], 0.25),
+                                        ([1.5, 0, 0], 0.0), ([1.6, 0, 0], 0.0), ([np.nan, 0, 0], 0.0)])
+def test_power_law_full_then_scaled_down_with_the_error_and_zero_at_the_limit(err, level):
+    assert stages.power_request(0.5, _est(err), 1.5) == pytest.approx(level)
+
+
+@pytest.mark.parametrize("planned", [1.2, -0.1, float("nan"), float("inf"), True, "0.5"])
+def test_a_planned_level_outside_the_calibrated_range_is_rejected_not_clamped(planned):
+    with pytest.raises(ValueError, match="calibrated range"):
+        stages.power_request(planned, _est([0.1, 0, 0]), 1.5)
 
 
 def test_a_lost_plane_leaves_a_partial_follow_point_but_no_error():

@@ -1,0 +1,358 @@
+#!/usr/bin/env python3
+"""Fault-to-power-off time for every fault kind, measured at the simulated HIFU output module.
+
+The daemon (``Service``) runs in this process on the simulated room, with its HIFU output on a
+simulated Modbus TCP module in another process (``drivers.power.sim_modbus``, which logs every
+change of its outputs with its CLOCK_MONOTONIC time), axis X on a simulated CiA 402 drive
+(virtual CAN bus), axis Y on a simulated SCL drive (pty), axis Z in the room. The target is
+still (no breathing), so power is on whenever the operator has armed and fired. Each
+injection: power on, inject one fault, wait for the module's log to show power off (level 0
+or enable off), restore, acknowledge. The time is from the moment the faulty input reaches the
+daemon to the module's logged power-off:
+
+* correlation_drop: the first frame whose texture is gone (contact loss) is handed to the daemon
+* servo_error: the first frame with the target shifted by 3 mm is handed to the daemon
+* frozen_stream: the first repeated (identical) frame is handed to the daemon
+* stale_frames: the last frame before the stream stops (so this includes the limit: the cycle
+  watchdog's 1.8 frame periods, 60 ms at 30 fps, by design)
+* deadline_miss: the end of the stage that overran the cycle budget
+* drive_fault: the simulated CiA 402 drive faults (its EMCY goes on the bus)
+* heartbeat_lost: the drive's last heartbeat + the heartbeat age limit (the moment it is lost)
+* serial_silent: the SCL drive goes silent (so this includes the 100 ms reply timeout)
+* modbus_failure: the module starts refusing writes (the daemon then goes silent and the
+  module's own host watchdog, 100 ms, turns it off)
+* readback_mismatch: the module's level stops following its register
+* cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
+* process_killed: SIGKILL of a whole daemon process (the module's host watchdog)
+
+    python bench/safety.py --json bench/results/safety.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+# run as `python bench/safety.py`, this file's folder comes first on sys.path, and this file
+# would shadow the `safety` package: put the repository there instead
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+import canopen  # noqa: E402
+
+from drivers.imaging.fault_injection import Injector  # noqa: E402
+from drivers.motion.sim_cia402 import SimCia402Drive  # noqa: E402
+from drivers.motion.sim_scl import SimSclDrive  # noqa: E402
+from niuts_daemon import logs  # noqa: E402
+from niuts_daemon.config import parse_config  # noqa: E402
+from niuts_daemon.service import Service  # noqa: E402
+from niuts_daemon.stats import summarize, write_json  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+KINDS = ("correlation_drop", "servo_error", "frozen_stream", "stale_frames", "deadline_miss", "drive_fault",
+         "heartbeat_lost", "serial_silent", "modbus_failure", "readback_mismatch", "cycle_hung")
+
+
+class ModuleLog:
+    """Tails the output module's JSON-lines log."""
+
+    def __init__(self, path: Path):
+        self.f = open(path)
+        self.entries: list[dict] = []
+
+    def poll(self) -> None:
+        for line in self.f.readlines():
+            self.entries.append(json.loads(line))
+
+    def powered_at(self, t: float) -> bool:
+        self.poll()
+        before = [e for e in self.entries if e["t"] < t]
+        return bool(before) and before[-1]["enable"] and before[-1]["level"] > 0
+
+    async def off_after(self, t: float, timeout: float = 3.0) -> float | None:
+        if t is None:
+            return None
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            self.poll()
+            for e in self.entries:
+                if e["t"] >= t and not (e["enable"] and e["level"] > 0) and not e["why"].startswith("knob"):
+                    return e["t"]
+            await asyncio.sleep(0.001)
+        return None
+
+
+def config(module_port: int, can_channel: str, scl_port: str):
+    d = tomllib.loads((REPO / "config.toml").read_text())
+    d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
+    d["service"]["auto_follow"] = False
+    d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module_port}
+    bus = {"interface": "virtual", "channel": can_channel}
+    d["motion"]["axes"] = [
+        {"joint": "X", "drive": {"backend": "cia402", "bus": bus, "node_id": 2, "counts_per_unit": 1500.83}},
+        {"joint": "Y", "max_status_age_ms": 150.0, "drive": {"backend": "scl", "port": scl_port, "steps_per_unit": 100.0}},
+        {"joint": "Z", "drive": {"backend": "sim"}},
+    ]
+    return parse_config(d)
+
+
+class Bench:
+    def __init__(self, n: int):
+        self.n = n
+        self.tmp = Path(tempfile.mkdtemp(prefix="niuts-safety-"))
+        self.results: dict[str, list[float]] = {}
+        self.failures: dict[str, int] = {}
+        self.why: dict[str, list[str]] = {}
+        self.skipped: dict[str, int] = {}
+        self.kind_limit_s = 180.0
+
+    async def start_module(self) -> tuple[subprocess.Popen, int, ModuleLog]:
+        log = self.tmp / f"module-{time.monotonic_ns()}.jsonl"
+        proc = subprocess.Popen([sys.executable, "-m", "drivers.power.sim_modbus", "--log", str(log)], cwd=REPO,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        port = json.loads(proc.stdout.readline())["port"]
+        return proc, port, ModuleLog(log)
+
+    def knob(self, proc, cmd: str) -> float:
+        proc.stdin.write(cmd + "\n")
+        proc.stdin.flush()
+        return json.loads(proc.stdout.readline())["t"]
+
+    async def power_on(self, svc: Service, mlog=None, timeout: float = 5.0) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            for a in svc.axes:
+                try:
+                    if a.state.value == "fault" and hasattr(a, "reset_fault"):
+                        await a.reset_fault()
+                    if a.state.value == "inactive":
+                        await a.activate()
+                except Exception:
+                    pass
+            try:
+                if svc.power.state.value == "fault":
+                    await svc.power.connect()
+                if svc.power.state.value == "inactive":
+                    await svc.power.activate()
+            except Exception:
+                pass
+            if not svc.power.output[1]:
+                svc.supervisor.acknowledge()
+                if svc.supervisor.mode.value == "DISARMED":
+                    svc.supervisor.arm(time.monotonic())
+                if svc.supervisor.mode.value == "ARMED":
+                    svc.supervisor.fire(time.monotonic())
+            elif svc.supervisor.mode.value == "IRRADIATING" and (mlog is None or mlog.powered_at(time.monotonic())):
+                return True  # on, as the module itself says
+            await asyncio.sleep(0.01)
+        return False
+
+    def record(self, kind: str, t_inj: float | None, t_off: float | None, svc=None) -> None:
+        if t_inj is None or t_off is None:
+            self.failures[kind] = self.failures.get(kind, 0) + 1
+            why = "no injection" if t_inj is None else "power did not go off"
+            self.why.setdefault(kind, []).append(why)
+            return
+        self.results.setdefault(kind, []).append((t_off - t_inj) * 1e3)
+
+    async def run_kinds(self, kinds) -> None:
+        """Each kind in a fresh session (module, drives, daemon), so that no kind's aftermath
+        weighs on the next one's figures."""
+        for kind in kinds:
+            await self._session([kind])
+
+    async def _session(self, kinds) -> None:
+        proc, port, mlog = await self.start_module()
+        chan = f"bench-safety-{os.getpid()}"
+        net = canopen.Network()
+        net.connect(interface="virtual", channel=chan)
+        drive = SimCia402Drive(net, 2).start()
+        scl = SimSclDrive().start()
+        cfg = config(port, chan, scl.path)
+        self.missed = []
+        svc = Service(cfg, on_outcome=lambda o: self.missed.append(o.stage_ms) if not o.deadline_met and os.environ.get("NIUTS_BENCH_DEBUG") else None)
+        task = asyncio.create_task(svc.run())
+        while svc.cycle.latest is None:
+            if task.done():
+                raise SystemExit(f"service did not start: {task.result()}")
+            await asyncio.sleep(0.05)
+        injectors = []
+        for s in svc.sources:
+            s.inner = Injector(s.inner)
+            injectors.append(s.inner)
+        fwd = svc.cycle.kin.forward
+        slow = {"on": False, "t": None}
+
+        def forward(q):
+            if slow["on"]:
+                slow["on"] = False
+                time.sleep(cfg.service.cycle_budget_ms / 1000.0 + 0.002)
+                slow["t"] = time.monotonic()
+            return fwd(q)
+
+        svc.cycle.kin.forward = forward
+        x_axis = svc.axes[0]
+        try:
+            for kind in kinds:
+                attempts = 0
+                t_kind = time.monotonic()
+                while len(self.results.get(kind, [])) < self.n and attempts < 2 * self.n:
+                    attempts += 1
+                    if time.monotonic() - t_kind > self.kind_limit_s:
+                        self.why.setdefault(kind, []).append(f"stopped after {self.kind_limit_s:.0f} s")
+                        break
+                    if not await self.power_on(svc, mlog):
+                        self.failures[kind] = self.failures.get(kind, 0) + 1
+                        last = svc.cycle.latest
+                        self.why.setdefault(kind, []).append(
+                            f"power not on: {sorted(svc.supervisor.faults)} {last.verdict.reasons if last else ''} "
+                            f"{[(a.name, a.state.value, a.fault_reason) for a in svc.axes if a.state.value != 'active']} "
+                            f"power {svc.power.state.value}")
+                        continue
+                    await asyncio.sleep(0.02)
+                    t_inj, t_off = None, None
+                    if kind in ("correlation_drop", "servo_error", "frozen_stream"):
+                        mode = {"correlation_drop": "noise", "servo_error": "shift", "frozen_stream": "freeze"}[kind]
+                        for j in injectors:
+                            j.set(mode)
+                        t0 = time.monotonic()
+                        while any(j.t_first is None for j in injectors) and time.monotonic() - t0 < 1:
+                            await asyncio.sleep(0.001)
+                        t_inj = min(j.t_first for j in injectors if j.t_first is not None)
+                        t_off = await mlog.off_after(t_inj)
+                        for j in injectors:
+                            j.set(None)
+                        await asyncio.sleep(0.2)  # re-acquisition
+                    elif kind == "stale_frames":
+                        for j in injectors:
+                            j.set("withhold")
+                        t_inj = max(j.t_last_ok for j in injectors)
+                        t_off = await mlog.off_after(t_inj)
+                        for j in injectors:
+                            j.set(None)
+                        await asyncio.sleep(0.2)
+                    elif kind == "deadline_miss":
+                        slow["on"], slow["t"] = True, None
+                        t0 = time.monotonic()
+                        while slow["t"] is None and time.monotonic() - t0 < 1:
+                            await asyncio.sleep(0.001)
+                        t_inj = slow["t"]
+                        t_off = await mlog.off_after(t_inj)
+                    elif kind == "drive_fault":
+                        t_inj = time.monotonic()
+                        drive.inject_fault()
+                        t_off = await mlog.off_after(t_inj)
+                    elif kind == "heartbeat_lost":
+                        drive.mute_heartbeat()
+                        t_off = await mlog.off_after(time.monotonic())
+                        t_inj = (x_axis.t_heartbeat or 0.0) + x_axis.cfg.max_heartbeat_age_ms / 1000.0
+                        drive.mute_heartbeat(False)
+                        await asyncio.sleep(0.05)
+                    elif kind == "serial_silent":
+                        t_inj = time.monotonic()
+                        scl.mode = "silent"
+                        t_off = await mlog.off_after(t_inj)
+                        await asyncio.sleep(0.15)
+                        scl.mode = "ok"
+                    elif kind == "modbus_failure":
+                        t_inj = self.knob(proc, "fail on")
+                        t_off = await mlog.off_after(t_inj)
+                        self.knob(proc, "fail off")
+                    elif kind == "readback_mismatch":
+                        t_inj = self.knob(proc, "stuck on")
+                        t_off = await mlog.off_after(t_inj)
+                        self.knob(proc, "stuck off")
+                    elif kind == "cycle_hung":
+                        t_inj = time.monotonic()
+                        time.sleep(0.15)  # the event loop is blocked
+                        t_off = await mlog.off_after(t_inj)
+                    if t_inj is not None and not mlog.powered_at(t_inj):
+                        self.skipped[kind] = self.skipped.get(kind, 0) + 1  # already off (another fault): not a measurement
+                        if os.environ.get("NIUTS_BENCH_DEBUG"):
+                            print("skip", kind, round(t_inj, 4), [(round(e["t"], 4), e["level"], e["enable"], e["why"]) for e in mlog.entries[-4:]],
+                                  dict(svc.supervisor.faults), self.missed[-1:], flush=True)
+                        continue
+                    self.record(kind, t_inj, t_off)
+                print(f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+                      f"{self.skipped.get(kind, 0)} skipped (power already off)"
+                      + (f" ({self.why[kind][-1]})" if kind in self.why else ""), flush=True)
+        finally:
+            svc.stop_event.set()
+            await task
+            drive.stop()
+            net.disconnect()
+            scl.close()
+            proc.stdin.close()
+            proc.wait(timeout=10)
+
+    async def run_kills(self, n: int) -> None:
+        """SIGKILL of the whole daemon: only the module's host watchdog is left."""
+        proc, port, mlog = await self.start_module()
+        d = tomllib.loads((REPO / "config.toml").read_text())
+        d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
+        d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+        cfg_path = self.tmp / "kill.json"
+        cfg_path.write_text(parse_config(d).model_dump_json())
+        try:
+            for _ in range(n):
+                child = await asyncio.create_subprocess_exec(sys.executable, "-m", "tests.helpers.armed_daemon", str(cfg_path),
+                                                             cwd=REPO, stdout=asyncio.subprocess.PIPE)
+                try:
+                    line = await asyncio.wait_for(child.stdout.readline(), 60)
+                    if line.strip() != b"on":
+                        self.failures["process_killed"] = self.failures.get("process_killed", 0) + 1
+                        continue
+                    await asyncio.sleep(0.2)
+                    t_kill = time.monotonic()
+                    child.kill()
+                    await child.wait()
+                    self.record("process_killed", t_kill, await mlog.off_after(t_kill))
+                finally:
+                    if child.returncode is None:
+                        child.kill()
+                        await child.wait()
+                # the killed daemon's simulated room goes when its socket closes
+                await asyncio.sleep(0.5)
+        finally:
+            proc.stdin.close()
+            proc.wait(timeout=10)
+        print(f"  process_killed: {len(self.results.get('process_killed', []))} measured", flush=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
+    ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of the daemon")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset")
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    logs.configure("json", "error")
+    b = Bench(args.n)
+    t0 = time.monotonic()
+    kinds = [k for k in args.kinds.split(",") if k]
+    asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
+    if args.kills:
+        asyncio.run(b.run_kills(args.kills))
+    faults = {k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}}
+              for k, v in b.results.items()}
+    print(f"{'fault':<20}{'n':>5}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}{'failed':>8}")
+    for k, v in faults.items():
+        print(f"{k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p99_ms']:>9.2f}{v['max_ms']:>9.2f}{b.failures.get(k, 0):>8}")
+    print(f"total {time.monotonic() - t0:.0f} s")
+    if args.json:
+        write_json(args.json, {"faults": faults, "failed": b.failures, "why_failed": b.why, "skipped": b.skipped,
+                               "seconds": time.monotonic() - t0})
+    return 0 if not b.failures else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The focus data to the HIFU driver over a USB-UART (pyserial, non-blocking on the event loop):
+the framed protocol of :mod:`drivers.focus.protocol`. Every command's reply is awaited with a
+timeout and checked (the focus reply is the read-back of the applied offset); a NAK, a bad
+frame, garbage, silence or a late reply faults the driver with the reason."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import serial
+
+from niuts_daemon.errors import DeviceError
+
+from ..base import DeviceState
+from ..lifecycle import LifecycleMixin
+from . import protocol as P
+
+
+class UartFocusDriver(LifecycleMixin):
+    def __init__(self, *, ctx, backend=None):
+        self.cfg = backend if backend is not None else ctx.cfg.focus.driver
+        self.name = f"focus:uart({self.cfg.port})"
+        self.ser = None
+        self._dec = P.Decoder()
+        self._waiter: asyncio.Future | None = None
+        self._lock = asyncio.Lock()
+        self.offset = (0.0, 0.0, 0.0)
+
+    def _readable(self) -> None:
+        try:
+            data = self.ser.read(self.ser.in_waiting or 1)
+        except (serial.SerialException, OSError) as exc:
+            self._complete(exc=DeviceError(self.name, f"serial read failed: {exc}"))
+            return
+        try:
+            frames = self._dec.feed(data)
+        except P.ProtocolError as exc:
+            self._complete(exc=DeviceError(self.name, f"bad reply: {exc}"))
+            return
+        for f in frames:
+            self._complete(frame=f)
+
+    def _complete(self, frame=None, exc=None) -> None:
+        if self._waiter is not None and not self._waiter.done():
+            if exc is not None:
+                self._waiter.set_exception(exc)
+            else:
+                self._waiter.set_result(frame)
+
+    async def _request(self, cmd: int, payload: bytes = b"") -> tuple[int, bytes]:
+        async with self._lock:
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                self.ser.write(P.encode(cmd, payload))
+                async with asyncio.timeout(self.cfg.reply_timeout_ms / 1000.0):
+                    rc, rp = await self._waiter
+            except TimeoutError:
+                skipped = f" ({self._dec.skipped} stray bytes)" if self._dec.skipped else ""
+                raise DeviceError(self.name, f"no reply to command 0x{cmd:02X} within {self.cfg.reply_timeout_ms:g} ms{skipped}") from None
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceError(self.name, f"serial write failed: {exc}") from None
+            finally:
+                self._waiter = None
+        if rc == P.NAK:
+            code = rp[0] if rp else 0
+            raise DeviceError(self.name, f"HIFU driver refused command 0x{cmd:02X}: {P.NAK_TEXT.get(code, f'code {code}')}")
+        return rc, rp
+
+    async def connect(self) -> None:
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        try:
+            self.ser = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baudrate, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceError(self.name, f"cannot open serial port {self.cfg.port}: {exc}") from exc
+        asyncio.get_running_loop().add_reader(self.ser.fileno(), self._readable)
+        try:
+            rc, rp = await self._request(P.PING)
+            if rc != P.PONG or len(rp) != 1:
+                raise DeviceError(self.name, f"reply 0x{rc:02X} {rp.hex()} to PING is not PONG")
+            await self.set_focus((0.0, 0.0, 0.0), _connecting=True)
+        except BaseException:
+            self._close_port()
+            raise
+        self._set_state(DeviceState.INACTIVE)
+
+    async def set_focus(self, offset_mm, _connecting: bool = False) -> None:
+        if not _connecting:
+            self._require(DeviceState.ACTIVE)
+        off = tuple(float(v) for v in offset_mm)
+        if len(off) != 3 or not all(math.isfinite(v) for v in off):
+            raise DeviceError(self.name, f"bad focus offset {offset_mm!r}")
+        if any(abs(v) > self.cfg.range_mm for v in off):
+            raise DeviceError(self.name, f"focus offset {off} outside the steering range +-{self.cfg.range_mm:g} mm")
+        try:
+            rc, rp = await self._request(P.SET_FOCUS, P.offsets_payload(off))
+            if rc != P.FOCUS:
+                raise DeviceError(self.name, f"reply 0x{rc:02X} to SET_FOCUS is not FOCUS")
+            back = P.offsets(rp)
+            if any(abs(a - b) > P.UNIT_MM / 2 for a, b in zip(back, off)):
+                raise DeviceError(self.name, f"focus read-back {back} != {off}")
+        except DeviceError as exc:
+            self._fault(str(exc))
+            raise
+        self.offset = back
+
+    def _close_port(self) -> None:
+        if self.ser is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self.ser.fileno())
+            except (ValueError, OSError, RuntimeError):
+                pass
+            self.ser.close()
+            self.ser = None
+
+    async def close(self) -> None:
+        self._close_port()
+        self._set_state(DeviceState.CLOSED)

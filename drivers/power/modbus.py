@@ -1,0 +1,147 @@
+"""The HIFU output unit over Modbus TCP (pymodbus, async client): an analog output sets the
+amplifier drive level, a coil is the amplifier enable.
+
+* Every write is read back (the register and the coil) and compared; a mismatch, a Modbus
+  exception or a timeout faults the output, with the reason. Turning on writes the level
+  first, then the enable; turning off the enable first, then the level.
+* The module's own **host watchdog** is configured at connect (the timeout written and read
+  back) and must be confirmed before the output may be activated (armed): it is the off path
+  that does not depend on this process being alive. While active, the daemon writes every
+  cycle, which keeps the watchdog fed; a dead or hung daemon stops feeding it and the module
+  drives its outputs safe by itself.
+* :meth:`safe_off` (level 0, enable off) never raises, is shielded from cancellation and
+  bounded by the request timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import structlog
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ModbusException
+
+from niuts_daemon.config import ModbusPowerBackend
+from niuts_daemon.errors import DeviceError
+
+from ..base import DeviceState
+from ..lifecycle import LifecycleMixin
+
+log = structlog.get_logger("power")
+
+
+class ModbusPowerOutput(LifecycleMixin):
+    def __init__(self, *, ctx=None, hifu=None, backend: ModbusPowerBackend | None = None, name: str = "power:modbus"):
+        self.cfg: ModbusPowerBackend = backend if backend is not None else hifu.output
+        self.name = f"{name}({self.cfg.host}:{self.cfg.port})"
+        self.client: AsyncModbusTcpClient | None = None
+        self._output = (0.0, False)
+        self.watchdog_confirmed = False
+        self._lock = asyncio.Lock()
+
+    @property
+    def output(self) -> tuple[float, bool]:
+        return self._output
+
+    async def _call(self, what: str, coro):
+        try:
+            async with asyncio.timeout(self.cfg.timeout_s * 2):
+                r = await coro
+        except (TimeoutError, ModbusException, OSError) as exc:
+            raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from None
+        if r.isError():
+            raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
+        return r
+
+    async def connect(self, write_safe: bool = True) -> None:
+        """Connect, write the safe state (unless ``write_safe`` is False: a second connection
+        coming back while the first one drives the output) and set the host watchdog."""
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            return
+        c = self.cfg
+        self.client = AsyncModbusTcpClient(c.host, port=c.port, timeout=c.timeout_s, retries=0, reconnect_delay=0)  # we reconnect ourselves
+        try:
+            if not await self.client.connect():
+                raise DeviceError(self.name, f"cannot connect to the output module at {c.host}:{c.port}")
+            if write_safe:
+                await self._write(0.0, False)
+            raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
+            try:
+                await self._call("write host watchdog", self.client.write_register(c.watchdog_register, raw, device_id=c.device_id))
+                back = (await self._call("read host watchdog", self.client.read_holding_registers(
+                    c.watchdog_register, count=1, device_id=c.device_id))).registers[0]
+                self.watchdog_confirmed = back == raw
+                if not self.watchdog_confirmed:
+                    log.error("host_watchdog_unconfirmed", device=self.name, wrote=raw, read=back)
+            except DeviceError as exc:
+                log.error("host_watchdog_unconfirmed", device=self.name, error=str(exc))
+                self.watchdog_confirmed = False
+        except BaseException:
+            self.client.close()
+            self.client = None
+            raise
+        self._set_state(DeviceState.INACTIVE, host_watchdog_ms=c.watchdog_timeout_ms if self.watchdog_confirmed else None)
+
+    async def activate(self) -> None:
+        self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
+        if not self.watchdog_confirmed:
+            raise DeviceError(self.name, "the module's host watchdog could not be confirmed: refusing to arm")
+        self._set_state(DeviceState.ACTIVE)
+
+    async def _write(self, level: float, enable: bool) -> None:
+        c = self.cfg
+        raw = int(round(level * c.level_full_scale))
+        async with self._lock:
+            cl = self.client
+            steps = [("write enable", lambda: cl.write_coil(c.enable_coil, enable, device_id=c.device_id)),
+                     ("write level", lambda: cl.write_register(c.level_register, raw, device_id=c.device_id))]
+            for what, request in (steps if not enable else steps[::-1]):
+                await self._call(what, request())
+            lvl = (await self._call("read back level", self.client.read_holding_registers(
+                c.level_register, count=1, device_id=c.device_id))).registers[0]
+            en = bool((await self._call("read back enable", self.client.read_coils(
+                c.enable_coil, count=1, device_id=c.device_id))).bits[0])
+        if lvl != raw or en != enable:
+            self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")
+            raise DeviceError(self.name, f"read-back level {lvl}, enable {en} does not match the written level {raw}, enable {enable}")
+        self._output = (level, enable)
+
+    async def set_output(self, level: float, enable: bool) -> None:
+        if not (isinstance(level, (int, float)) and math.isfinite(level) and 0.0 <= level <= 1.0):
+            raise DeviceError(self.name, f"level {level!r} outside the calibrated range [0, 1]")
+        if level > 0 or enable:
+            self._require(DeviceState.ACTIVE)
+        if self.client is None:
+            raise DeviceError(self.name, "not connected (dropped after a failed safe off: the host watchdog holds the output safe)")
+        try:
+            await self._write(level, enable)
+        except DeviceError as exc:
+            self._fault(str(exc))
+            raise
+
+    async def safe_off(self) -> None:
+        """Level 0, enable off, read back. Never raises. When that fails, the connection is
+        dropped: a module that takes requests but not writes would otherwise be kept alive by
+        them, and its host watchdog, the next layer, acts only on silence."""
+        if self.client is None:
+            return
+        try:
+            await asyncio.shield(self._write(0.0, False))
+        except Exception as exc:
+            log.error("safe_off_failed", device=self.name, error=str(exc), then="silent: the host watchdog turns it off")
+            self._fault(f"safe off failed: {exc}")
+            client, self.client = self.client, None
+            client.close()
+
+    async def deactivate(self) -> None:
+        await self.safe_off()
+        if self._state is DeviceState.ACTIVE:
+            self._set_state(DeviceState.INACTIVE)
+
+    async def close(self) -> None:
+        await self.safe_off()
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        self._set_state(DeviceState.CLOSED)

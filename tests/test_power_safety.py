@@ -1,0 +1,248 @@
+"""The HIFU output path and its off paths, against the simulated Modbus output module:
+read-back, refused arming, write failure, the module's host watchdog (also after SIGKILL of
+the process that drives it), the cycle watchdog, and faults seen by the cycle."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+import tomllib
+
+import pytest
+
+from drivers.imaging.fault_injection import Injector
+from drivers.power.modbus import ModbusPowerOutput
+from drivers.power.sim_modbus import OutputModule, SimModbusModule
+from niuts_daemon.config import ModbusPowerBackend, parse_config
+from niuts_daemon.errors import DeviceError
+from niuts_daemon.service import Service
+
+from .conftest import DEFAULT_CONFIG, REPO
+
+
+@pytest.fixture
+async def module():
+    sim = await SimModbusModule(OutputModule()).start()
+    yield sim
+    await sim.stop()
+
+
+def _backend(port: int, **kw) -> ModbusPowerBackend:
+    return ModbusPowerBackend(host="127.0.0.1", port=port, **kw)
+
+
+async def test_connect_sets_the_host_watchdog_and_every_write_is_read_back(module):
+    m = module.module
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    try:
+        assert out.watchdog_confirmed and m.watchdog == 100
+        assert not m.powered
+        with pytest.raises(DeviceError):
+            await out.set_output(0.5, True)  # not armed (activated) yet
+        await out.activate()
+        await out.set_output(0.5, True)
+        assert m.level == round(0.5 * 32767) and m.enable and out.output == (0.5, True)
+        for bad in (1.5, -0.1, float("nan"), float("inf")):
+            with pytest.raises(DeviceError, match="calibrated range"):
+                await out.set_output(bad, True)
+        await out.safe_off()
+        assert not m.powered and not m.enable and m.level == 0
+    finally:
+        await out.close()
+
+
+async def test_an_unconfirmed_host_watchdog_refuses_to_arm(module):
+    out = ModbusPowerOutput(backend=_backend(module.port, watchdog_register=200))  # not in the module's map
+    await out.connect()
+    try:
+        assert not out.watchdog_confirmed
+        with pytest.raises(DeviceError, match="host watchdog could not be confirmed: refusing to arm"):
+            await out.activate()
+    finally:
+        await out.close()
+
+
+async def test_a_read_back_mismatch_faults_and_the_enable_still_goes_off(module):
+    m = module.module
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    await out.activate()
+    await out.set_output(0.5, True)
+    m.stuck_level = m.level  # the analog output stops following its register
+    with pytest.raises(DeviceError, match="read-back level"):
+        await out.set_output(0.3, True)
+    assert out.state.value == "fault"
+    await out.safe_off()
+    assert not m.enable and not m.powered
+    await out.close()
+
+
+async def test_a_failing_write_faults(module):
+    m = module.module
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    await out.activate()
+    m.fail_writes = True
+    with pytest.raises(DeviceError, match="Modbus exception 4"):
+        await out.set_output(0.5, True)
+    assert out.state.value == "fault" and not m.powered
+    m.fail_writes = False
+    await out.close()
+
+
+async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module):
+    m = module.module
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    await out.activate()
+    await out.set_output(0.5, True)
+    t_last = time.monotonic()  # ... and then nothing more, as from a hung or dead host
+    await asyncio.sleep(0.3)
+    off = [e for e in m.log if e["why"] == "host_watchdog"]
+    assert off and not m.powered and m.tripped
+    assert 0.1 <= off[0]["t"] - t_last < 0.2
+    await out.set_output(0.0, False)  # a write takes the outputs back from the watchdog
+    assert not m.tripped
+    await out.close()
+
+
+async def test_sigkill_of_the_process_driving_the_output_the_module_turns_power_off(module):
+    m = module.module
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "tests.helpers.power_client", str(module.port),
+                                                cwd=REPO, stdout=asyncio.subprocess.PIPE)
+    try:
+        assert (await asyncio.wait_for(proc.stdout.readline(), 20)).strip() == b"on"
+        await asyncio.sleep(0.3)
+        assert m.powered
+        t_kill = time.monotonic()
+        proc.kill()
+        await proc.wait()
+        await asyncio.sleep(0.3)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    off = [e for e in m.log if e["t"] > t_kill and not (e["enable"] and e["level"] > 0)]
+    assert off and off[0]["why"] == "host_watchdog" and not m.powered
+    assert off[0]["t"] - t_kill < 0.25  # 100 ms timeout + the last write's age; bench/safety.py measures it
+
+
+# -- the daemon with the Modbus output module in its own process -------------------------
+
+@pytest.fixture
+def module_proc(tmp_path):
+    log = tmp_path / "module.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "drivers.power.sim_modbus", "--log", str(log)], cwd=REPO,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    info = json.loads(proc.stdout.readline())
+    yield info["port"], log
+    proc.stdin.close()
+    proc.wait(timeout=10)
+
+
+def _module_log(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _cfg(port: int, records=None, **sim):
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+    d["sim"].update(sim)
+    if records is not None:
+        d["service"]["treatment_records"] = str(records)
+    return parse_config(d)
+
+
+async def _run(svc: Service, seconds: float, during):
+    task = asyncio.create_task(svc.run(duration=seconds))
+    t0 = time.monotonic()
+    while svc.cycle.latest is None:
+        assert not task.done() and time.monotonic() - t0 < 60, "service did not start cycling"
+        await asyncio.sleep(0.05)
+    await during(svc)
+    return await task
+
+
+async def _fire(s: Service, timeout: float = 15.0):
+    """Arm and fire as the operator would, again after any fault a loaded machine latches on
+    the way (a late frame, a warm-up deadline miss), until the output is on."""
+    await asyncio.sleep(0.5)
+    if s.power.state.value == "inactive":
+        await s.power.activate()
+    t0 = time.monotonic()
+    seen = {}
+    while not s.power.output[1]:
+        seen.update(s.supervisor.faults)
+        last = s.cycle.latest
+        assert time.monotonic() - t0 < timeout, f"power never came on: {seen} {s.supervisor.mode} {last.verdict.reasons if last else None} {last.estimate.error_norm if last and last.estimate else None}"
+        s.supervisor.acknowledge()
+        if s.supervisor.mode.value == "DISARMED":
+            s.supervisor.arm(time.monotonic())
+        if s.supervisor.mode.value == "ARMED":
+            s.supervisor.fire(time.monotonic())
+        await asyncio.sleep(0.02)
+
+
+async def test_a_hung_cycle_is_turned_off_by_the_watchdog_thread(module_proc):
+    port, log = module_proc
+    svc = Service(_cfg(port))
+    seen = {}
+
+    async def hang(s: Service):
+        await _fire(s)
+        seen["t_hang"] = time.monotonic()
+        time.sleep(0.5)  # the event loop is blocked: no cycle, no Modbus write from the loop
+        seen["faults"] = dict(s.supervisor.faults)
+
+    assert await _run(svc, 2.5, hang) == 0
+    off = [e for e in _module_log(log) if e["t"] > seen["t_hang"] and not (e["enable"] and e["level"] > 0)]
+    assert off, "power stayed on"
+    assert off[0]["t"] - seen["t_hang"] < 0.2  # ~62 ms + one write; bench/safety.py measures it
+    assert len(svc.watchdog.trips) >= 1
+    await asyncio.sleep(0)
+    assert "cycle_silent" in svc.supervisor.faults
+
+
+async def test_contact_loss_drops_correlation_and_power_goes_off_in_that_cycle(module_proc, tmp_path):
+    port, log = module_proc
+    cfg = _cfg(port, records=tmp_path / "records")
+    outs = []
+    svc = Service(cfg, on_outcome=outs.append)
+    injectors = []
+    for s in svc.sources:
+        s.inner = Injector(s.inner)
+        injectors.append(s.inner)
+    seen = {}
+
+    async def contact_loss(s: Service):
+        await _fire(s)
+        await asyncio.sleep(0.3)
+        for j in injectors:
+            j.set("noise")  # the anatomy is gone from both planes
+        await asyncio.sleep(0.5)
+        seen["t_inj"] = min(j.t_first for j in injectors)
+        for j in injectors:
+            j.set(None)
+        await asyncio.sleep(0.5)
+
+    assert await _run(svc, 3.0, contact_loss) == 0
+    t_inj = seen["t_inj"]
+    saw = next(o for o in outs if o.t_start >= t_inj)
+    assert {"correlation_low", "tracking_not_trusted"} & set(saw.verdict.reasons), saw.verdict.reasons
+    off = [e for e in _module_log(log) if e["t"] >= t_inj and not (e["enable"] and e["level"] > 0)]
+    assert off and off[0]["t"] <= saw.t_end + 0.002  # written by the cycle that saw the first bad frame
+    for o in outs:
+        if o.verdict.enable:  # never on without every condition
+            assert all(p.trusted for p in o.planes) and o.estimate.error_norm <= cfg.target.limit_mm
+    assert not _module_log(log)[-1]["enable"]  # and off after the orderly shutdown
+    from safety.record import read
+
+    [path] = (tmp_path / "records").glob("treatment-*.jsonl")
+    lines = read(path)
+    assert lines[-1]["event"] == "session_end" and lines[-1]["irradiation_s"] > 0
+    powered_off = [e for e in lines if e["event"] == "power" and not e["enable"]]
+    assert any({"correlation_low", "tracking_not_trusted"} & set(e["reasons"]) for e in powered_off)
