@@ -156,7 +156,7 @@ class Bench:
             await asyncio.sleep(0.01)
         return False
 
-    def record(self, kind: str, t_inj: float | None, t_off: float | None, svc=None) -> None:
+    def record(self, kind: str, t_inj: float | None, t_off: float | None) -> None:
         if t_inj is None or t_off is None:
             self.failures[kind] = self.failures.get(kind, 0) + 1
             why = "no injection" if t_inj is None else "power did not go off"
@@ -178,8 +178,7 @@ class Bench:
         drive = SimCia402Drive(net, 2).start()
         scl = SimSclDrive().start()
         cfg = config(port, chan, scl.path)
-        self.missed = []
-        svc = Service(cfg, on_outcome=lambda o: self.missed.append(o.stage_ms) if not o.deadline_met and os.environ.get("NIUTS_BENCH_DEBUG") else None)
+        svc = Service(cfg)
         task = asyncio.create_task(svc.run())
         while svc.cycle.latest is None:
             if task.done():
@@ -279,7 +278,7 @@ class Bench:
                         self.skipped[kind] = self.skipped.get(kind, 0) + 1  # already off (another fault): not a measurement
                         if os.environ.get("NIUTS_BENCH_DEBUG"):
                             print("skip", kind, round(t_inj, 4), [(round(e["t"], 4), e["level"], e["enable"], e["why"]) for e in mlog.entries[-4:]],
-                                  dict(svc.supervisor.faults), self.missed[-1:], flush=True)
+                                  dict(svc.supervisor.faults), flush=True)
                         continue
                     self.record(kind, t_inj, t_off)
                 print(f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "

@@ -8,16 +8,14 @@ import os
 import select
 import threading
 import time
-import tty
 
+from ..pty import close_fds, open_pty
 from . import protocol as P
 
 
 class SimFocusUart:
     def __init__(self, range_mm: float = 5.0):
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.path = os.ttyname(self._slave)
+        self._master, self._slave, self.path = open_pty()
         self.range_mm = range_mm
         self.offset = (0.0, 0.0, 0.0)
         self.mode = "ok"
@@ -33,11 +31,7 @@ class SimFocusUart:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        close_fds(self._master, self._slave)
 
     def _reply(self, cmd: int, payload: bytes) -> bytes:
         if cmd == P.SET_FOCUS:

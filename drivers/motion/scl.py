@@ -39,6 +39,7 @@ from ..lifecycle import LifecycleMixin, stop_task
 
 log = structlog.get_logger("scl")
 
+# status code (SC) bits, host command reference: enabled, drive fault, in position, moving, alarm
 SC_ENABLED, SC_FAULT, SC_IN_POSITION, SC_MOVING, SC_ALARM = 0x0001, 0x0004, 0x0008, 0x0010, 0x0200
 _INT = re.compile(r"^-?\d{1,10}$")
 _HEX4 = re.compile(r"^[0-9A-F]{4}$")

@@ -21,16 +21,14 @@ import random
 import select
 import threading
 import time
-import tty
 
-SC_ENABLED, SC_FAULT, SC_IN_POSITION, SC_MOVING, SC_ALARM = 0x0001, 0x0004, 0x0008, 0x0010, 0x0200
+from ..pty import close_fds, open_pty
+from .scl import SC_ALARM, SC_ENABLED, SC_FAULT, SC_IN_POSITION, SC_MOVING  # the status bits, as the driver reads them
 
 
 class SimSclDrive:
     def __init__(self, position_steps: int = 0, max_rps: float = 3.4, max_accel_rps2: float = 50.0):
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.path = os.ttyname(self._slave)
+        self._master, self._slave, self.path = open_pty()
         self.mode = "ok"
         self.slow_s = 0.3
         self.enabled = False
@@ -54,11 +52,7 @@ class SimSclDrive:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        close_fds(self._master, self._slave)
 
     def alarm(self, code: int = 0x0002) -> None:
         """A drive fault (default 0x0002, position limit): the motor is disabled."""

@@ -14,9 +14,10 @@ from __future__ import annotations
 import os
 import select
 import threading
-import tty
 
 import can
+
+from ..pty import close_fds, open_pty
 
 BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000, "S5": 250_000,
             "S6": 500_000, "S7": 800_000, "S8": 1_000_000}
@@ -55,9 +56,7 @@ class SlcanBridge:
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.path = os.ttyname(self._slave)
+        self._master, self._slave, self.path = open_pty()
         self.is_open = False
         self.listen_only = False
         self.bitrate: int | None = None
@@ -76,11 +75,7 @@ class SlcanBridge:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=2)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        close_fds(self._master, self._slave)
 
     def _write(self, data: bytes) -> None:
         with self._wlock:

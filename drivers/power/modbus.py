@@ -54,9 +54,8 @@ class ModbusPowerOutput(LifecycleMixin):
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
         return r
 
-    async def connect(self, write_safe: bool = True) -> None:
-        """Connect, write the safe state (unless ``write_safe`` is False: a second connection
-        coming back while the first one drives the output) and set the host watchdog."""
+    async def connect(self) -> None:
+        """Connect, write the safe state and set the host watchdog (read back)."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         c = self.cfg
@@ -64,8 +63,7 @@ class ModbusPowerOutput(LifecycleMixin):
         try:
             if not await self.client.connect():
                 raise DeviceError(self.name, f"cannot connect to the output module at {c.host}:{c.port}")
-            if write_safe:
-                await self._write(0.0, False)
+            await self._write(0.0, False)
             raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
             try:
                 await self._call("write host watchdog", self.client.write_register(c.watchdog_register, raw, device_id=c.device_id))
