@@ -68,8 +68,8 @@ class TreatmentRecord:
 
     def close(self, why: str) -> None:
         self.power(0.0, False, ("session_end",))
-        self.write("session_end", why=why, irradiation_s=round(self.irradiation_s, 4),
-                   energy_level_s=round(self.energy_level_s, 4), on_periods=self.on_periods, faults=self.faults)
+        self.write("session_end", why=why, irradiation_s=round(self.irradiation_s, 6),
+                   energy_level_s=round(self.energy_level_s, 6), on_periods=self.on_periods, faults=self.faults)
         os.close(self._fd)
 
 

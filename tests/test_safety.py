@@ -180,7 +180,7 @@ def test_the_treatment_record_keeps_every_event_and_its_totals(tmp_path):
     assert off["reasons"] == ["servo_error_over_limit"] and off["error_mm"] == 1.7
     end = lines[-1]
     assert end["why"] == "operator stop" and end["on_periods"] == 1 and end["faults"] == ["drive_fault"]
-    assert 0.05 <= end["irradiation_s"] < 0.5 and end["energy_level_s"] == pytest.approx(0.5 * end["irradiation_s"], rel=1e-3)
+    assert 0.05 <= end["irradiation_s"] < 0.5 and end["energy_level_s"] == pytest.approx(0.5 * end["irradiation_s"], abs=1e-5)
     with open(rec.path, "a") as f:  # a power loss mid-write tears the last line: the rest stands
         f.write('{"event": "pow')
     assert read(rec.path) == lines
