@@ -24,6 +24,7 @@ daemon to the module's logged power-off:
 * readback_mismatch: the module's level stops following its register
 * cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
 * process_killed: SIGKILL of a whole daemon process (the module's host watchdog)
+* sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
 
     python bench/safety.py --json bench/results/safety.json
 """
@@ -34,6 +35,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -122,10 +124,13 @@ class Bench:
         port = json.loads(proc.stdout.readline())["port"]
         return proc, port, ModuleLog(log)
 
-    def knob(self, proc, cmd: str) -> float:
-        proc.stdin.write(cmd + "\n")
-        proc.stdin.flush()
-        return json.loads(proc.stdout.readline())["t"]
+    async def knob(self, proc, cmd: str) -> float:
+        """A knob of the module (its reply is read in a thread: the daemon's loop runs on)."""
+        def ask() -> float:
+            proc.stdin.write(cmd + "\n")
+            proc.stdin.flush()
+            return json.loads(proc.stdout.readline())["t"]
+        return await asyncio.to_thread(ask)
 
     async def power_on(self, svc: Service, mlog=None, timeout: float = 5.0) -> bool:
         t_end = time.monotonic() + timeout
@@ -263,13 +268,13 @@ class Bench:
                         await asyncio.sleep(0.15)
                         scl.mode = "ok"
                     elif kind == "modbus_failure":
-                        t_inj = self.knob(proc, "fail on")
+                        t_inj = await self.knob(proc, "fail on")
                         t_off = await mlog.off_after(t_inj)
-                        self.knob(proc, "fail off")
+                        await self.knob(proc, "fail off")
                     elif kind == "readback_mismatch":
-                        t_inj = self.knob(proc, "stuck on")
+                        t_inj = await self.knob(proc, "stuck on")
                         t_off = await mlog.off_after(t_inj)
-                        self.knob(proc, "stuck off")
+                        await self.knob(proc, "stuck off")
                     elif kind == "cycle_hung":
                         t_inj = time.monotonic()
                         time.sleep(0.15)  # the event loop is blocked
@@ -293,8 +298,9 @@ class Bench:
             proc.stdin.close()
             proc.wait(timeout=10)
 
-    async def run_kills(self, n: int) -> None:
-        """SIGKILL of the whole daemon: only the module's host watchdog is left."""
+    async def run_kills(self, n: int, sig: int = signal.SIGKILL, kind: str = "process_killed") -> None:
+        """SIGKILL of the whole daemon: only the module's host watchdog is left. SIGTERM: the
+        daemon's orderly stop, power off first."""
         proc, port, mlog = await self.start_module()
         d = tomllib.loads((REPO / "config.toml").read_text())
         d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
@@ -308,13 +314,13 @@ class Bench:
                 try:
                     line = await asyncio.wait_for(child.stdout.readline(), 60)
                     if line.strip() != b"on":
-                        self.failures["process_killed"] = self.failures.get("process_killed", 0) + 1
+                        self.failures[kind] = self.failures.get(kind, 0) + 1
                         continue
                     await asyncio.sleep(0.2)
                     t_kill = time.monotonic()
-                    child.kill()
-                    await child.wait()
-                    self.record("process_killed", t_kill, await mlog.off_after(t_kill))
+                    child.send_signal(sig)
+                    self.record(kind, t_kill, await mlog.off_after(t_kill))
+                    await asyncio.wait_for(child.wait(), 30)
                 finally:
                     if child.returncode is None:
                         child.kill()
@@ -324,7 +330,7 @@ class Bench:
         finally:
             proc.stdin.close()
             proc.wait(timeout=10)
-        print(f"  process_killed: {len(self.results.get('process_killed', []))} measured", flush=True)
+        print(f"  {kind}: {len(self.results.get(kind, []))} measured", flush=True)
 
 
 def main() -> int:
@@ -341,6 +347,7 @@ def main() -> int:
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
     if args.kills:
         asyncio.run(b.run_kills(args.kills))
+        asyncio.run(b.run_kills(args.kills, signal.SIGTERM, "sigterm"))
     faults = {k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}}
               for k, v in b.results.items()}
     print(f"{'fault':<20}{'n':>5}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}{'failed':>8}")

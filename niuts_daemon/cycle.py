@@ -102,6 +102,8 @@ class Cycle:
         self.on_outcome = on_outcome
         self.cycle_hooks: list[Callable[[], None]] = []
         self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
+        self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
+        self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self.record = None  # the session's TreatmentRecord, when the service keeps one
         self._last_power = (0.0, False)
@@ -345,7 +347,9 @@ class Cycle:
                 error_limit_mm=self.cfg.target.limit_mm,
                 frames_fresh=fresh,
                 last_deadline_met=self.last_deadline_met and within_budget,
-                drives_ok=drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes),  # healthy and enabled
+                drives_ok=drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
+                and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
+                off_path_ready=self.watchdog is not None and self.watchdog.ready,
                 latched_faults=tuple(self.supervisor.faults),
             )
         )

@@ -83,7 +83,7 @@ class Service:
             self.record = TreatmentRecord(self.cfg.service.treatment_records)
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
-        for dev in self.axes:  # a drive fault turns power off now, not at the next frame
+        for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.on_fault = self._device_fault
         self.cycle.warm_up()
         for s in self.sources:
@@ -105,7 +105,7 @@ class Service:
 
     def _device_fault(self, dev, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
-        self.supervisor.fault("drive_fault", f"{dev.name}: {reason}")
+        self.supervisor.fault("focus_fault" if dev is self.focus else "drive_fault", f"{dev.name}: {reason}")
         asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (device fault)")
 
     def _start_watchdog(self) -> None:
@@ -132,9 +132,16 @@ class Service:
         def last() -> float | None:
             return self.cycle.alive_t
 
-        self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip)
+        def main_output_healthy() -> bool:  # read from the watchdog's thread: one attribute each
+            return self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and getattr(self.power, "client", True) is not None
+
+        self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip,
+                                      settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
+                                      output_healthy=main_output_healthy)
         self.watchdog.start()
         self.cycle.watchdog_tripped = self.watchdog.tripped
+        self.cycle.watchdog = self.watchdog
+        self.cycle.focus = self.focus
 
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
@@ -249,8 +256,11 @@ class Service:
         return rc
 
     def _signal(self, sig: signal.Signals) -> None:
+        """Orderly stop: disarm and write the safe state now, then let the cycle end."""
         log.warning("signal", signal=sig.name)
         self.stop_reason = f"signal {sig.name}"
+        self.supervisor.stop(who="service", reason=f"signal {sig.name}")
+        asyncio.get_running_loop().create_task(_bounded(self.power.safe_off(), "power_off"), name="power off (signal)")
         self.stop_event.set()
 
 

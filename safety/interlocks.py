@@ -24,6 +24,7 @@ class InterlockInputs:
     frames_fresh: bool
     last_deadline_met: bool
     drives_ok: bool
+    off_path_ready: bool  # the cycle watchdog runs and holds its own connection to the output
     latched_faults: tuple[str, ...]
 
 
@@ -62,6 +63,8 @@ def evaluate(i: InterlockInputs) -> Verdict:
         r.append("deadline_missed")
     if not i.drives_ok:
         r.append("drive_not_ok")
+    if not i.off_path_ready:
+        r.append("watchdog_not_ready")
     if i.latched_faults:
         r.append("fault_latched")
     if r:

@@ -94,6 +94,57 @@ async def test_a_failing_write_faults(module):
     await out.close()
 
 
+async def test_a_lost_link_is_a_device_error_not_a_crash(module):
+    """pymodbus raises ConnectionException at the call itself once the link is gone; that
+    escaped the guard once and crashed the cycle task (found by bench/safety.py)."""
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    await out.activate()
+    out.client.close()  # the cable is pulled: the client is not connected any more
+    with pytest.raises(DeviceError, match="write level|write enable|not connected"):
+        await out.set_output(0.5, True)
+    assert out.state.value == "fault"
+    await out.safe_off()  # never raises: it drops the link
+    assert out.client is None
+    await out.close()
+
+
+def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_that_refuses_writes():
+    from safety.watchdog import CycleWatchdog
+
+    async def scenario():
+        sim = await SimModbusModule(OutputModule()).start()
+        m = sim.module
+        alive = {"t": time.monotonic()}
+        healthy = {"ok": False}
+        wd = CycleWatchdog(lambda: alive["t"], lambda: ModbusPowerOutput(backend=_backend(sim.port), name="wd"),
+                           0.04, lambda detail: None, settle_s=0.02, output_healthy=lambda: healthy["ok"])
+        await asyncio.to_thread(wd.start)
+        try:
+            assert wd.ready
+            m.fail_writes = True
+            await asyncio.sleep(0.1)  # no sign of life: it trips, its safe off is refused, its link is dropped
+            assert wd.trips and not wd.ready
+            requests_before = m.last_request
+            for _ in range(30):  # the cycle lives again, but the main output is not healthy
+                alive["t"] = time.monotonic()
+                await asyncio.sleep(0.01)
+            assert not wd.ready and m.last_request == requests_before, "the watchdog fed the module"
+            m.fail_writes = False
+            healthy["ok"] = True  # the main output was reconnected and verified
+            for _ in range(100):
+                alive["t"] = time.monotonic()
+                await asyncio.sleep(0.01)
+                if wd.ready:
+                    break
+            assert wd.ready
+        finally:
+            await asyncio.to_thread(wd.stop)
+            await sim.stop()
+
+    asyncio.run(scenario())
+
+
 async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module):
     m = module.module
     out = ModbusPowerOutput(backend=_backend(module.port))

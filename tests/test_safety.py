@@ -15,7 +15,7 @@ from safety.supervisor import Mode, Supervisor
 GOOD = dict(
     irradiating=True, requested_level=0.5, planes_trusted=(True, True), min_correlation=0.9,
     correlation_threshold=0.6, servo_error_mm=0.4, error_limit_mm=1.5, frames_fresh=True,
-    last_deadline_met=True, drives_ok=True, latched_faults=(),
+    last_deadline_met=True, drives_ok=True, off_path_ready=True, latched_faults=(),
 )
 
 
@@ -27,7 +27,7 @@ def conditions_hold(i: InterlockInputs) -> bool:
         and len(i.planes_trusted) > 0 and all(i.planes_trusted)
         and math.isfinite(i.min_correlation) and i.min_correlation >= i.correlation_threshold
         and i.servo_error_mm is not None and math.isfinite(i.servo_error_mm) and i.servo_error_mm <= i.error_limit_mm
-        and i.frames_fresh and i.last_deadline_met and i.drives_ok and not i.latched_faults
+        and i.frames_fresh and i.last_deadline_met and i.drives_ok and i.off_path_ready and not i.latched_faults
     )
 
 
@@ -42,10 +42,10 @@ floats = st.floats(allow_nan=True, allow_infinity=True)
 @given(
     irradiating=st.booleans(), level=floats, trusted=st.lists(st.booleans(), max_size=2),
     corr=floats, err=st.one_of(st.none(), floats), fresh=st.booleans(), met=st.booleans(),
-    drives=st.booleans(), faults=st.lists(st.sampled_from(["stale_frames", "drive_fault"]), max_size=2),
+    drives=st.booleans(), wd=st.booleans(), faults=st.lists(st.sampled_from(["stale_frames", "drive_fault"]), max_size=2),
 )
-def test_power_is_on_only_when_every_condition_holds(irradiating, level, trusted, corr, err, fresh, met, drives, faults):
-    i = InterlockInputs(irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, tuple(faults))
+def test_power_is_on_only_when_every_condition_holds(irradiating, level, trusted, corr, err, fresh, met, drives, wd, faults):
+    i = InterlockInputs(irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, wd, tuple(faults))
     v = evaluate(i)
     if conditions_hold(i):
         assert v.level == level and v.enable and not v.reasons
@@ -54,8 +54,9 @@ def test_power_is_on_only_when_every_condition_holds(irradiating, level, trusted
 
 
 def test_every_failed_condition_is_named():
-    v = evaluate(InterlockInputs(**{**GOOD, "frames_fresh": False, "drives_ok": False, "servo_error_mm": 1.6}))
-    assert set(v.reasons) == {"frames_stale", "drive_not_ok", "servo_error_over_limit"}
+    v = evaluate(InterlockInputs(**{**GOOD, "frames_fresh": False, "drives_ok": False, "servo_error_mm": 1.6,
+                                         "off_path_ready": False}))
+    assert set(v.reasons) == {"frames_stale", "drive_not_ok", "servo_error_over_limit", "watchdog_not_ready"}
 
 
 class SupervisorMachine(RuleBasedStateMachine):
@@ -138,15 +139,15 @@ class InterlockMachine(SupervisorMachine):
     @rule(level=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 0.5, 1.0])),
           trusted=st.lists(st.booleans(), max_size=3), corr=st.floats(allow_nan=True),
           err=st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True)),
-          fresh=st.booleans(), met=st.booleans(), drives=st.booleans())
-    def cycle(self, level, trusted, corr, err, fresh, met, drives):
-        i = InterlockInputs(self.s.irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives,
+          fresh=st.booleans(), met=st.booleans(), drives=st.booleans(), wd=st.booleans())
+    def cycle(self, level, trusted, corr, err, fresh, met, drives, wd):
+        i = InterlockInputs(self.s.irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, wd,
                             tuple(self.s.faults))
         v = evaluate(i)
         if v.level > 0 or v.enable:
             assert self.s.mode is Mode.IRRADIATING and not self.s.faults
             assert 0 < level <= 1 and trusted and all(trusted) and corr >= 0.6
-            assert err is not None and err <= 1.5 and fresh and met and drives
+            assert err is not None and err <= 1.5 and fresh and met and drives and wd
             assert v.level == level and not v.reasons
         else:
             assert v.level == 0.0 and not v.enable and v.reasons

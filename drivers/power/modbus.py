@@ -44,10 +44,12 @@ class ModbusPowerOutput(LifecycleMixin):
     def output(self) -> tuple[float, bool]:
         return self._output
 
-    async def _call(self, what: str, coro):
+    async def _call(self, what: str, request):
+        """``request()`` makes the pymodbus call; it is made inside the guard, since pymodbus
+        raises ``ConnectionException`` at the call itself (not at the await) once the link is gone."""
         try:
             async with asyncio.timeout(self.cfg.timeout_s * 2):
-                r = await coro
+                r = await request()
         except (TimeoutError, ModbusException, OSError) as exc:
             raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from None
         if r.isError():
@@ -66,8 +68,8 @@ class ModbusPowerOutput(LifecycleMixin):
             await self._write(0.0, False)
             raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
             try:
-                await self._call("write host watchdog", self.client.write_register(c.watchdog_register, raw, device_id=c.device_id))
-                back = (await self._call("read host watchdog", self.client.read_holding_registers(
+                await self._call("write host watchdog", lambda: self.client.write_register(c.watchdog_register, raw, device_id=c.device_id))
+                back = (await self._call("read host watchdog", lambda: self.client.read_holding_registers(
                     c.watchdog_register, count=1, device_id=c.device_id))).registers[0]
                 self.watchdog_confirmed = back == raw
                 if not self.watchdog_confirmed:
@@ -92,13 +94,15 @@ class ModbusPowerOutput(LifecycleMixin):
         raw = int(round(level * c.level_full_scale))
         async with self._lock:
             cl = self.client
+            if cl is None:
+                raise DeviceError(self.name, "not connected")
             steps = [("write enable", lambda: cl.write_coil(c.enable_coil, enable, device_id=c.device_id)),
                      ("write level", lambda: cl.write_register(c.level_register, raw, device_id=c.device_id))]
             for what, request in (steps if not enable else steps[::-1]):
-                await self._call(what, request())
-            lvl = (await self._call("read back level", self.client.read_holding_registers(
+                await self._call(what, request)
+            lvl = (await self._call("read back level", lambda: cl.read_holding_registers(
                 c.level_register, count=1, device_id=c.device_id))).registers[0]
-            en = bool((await self._call("read back enable", self.client.read_coils(
+            en = bool((await self._call("read back enable", lambda: cl.read_coils(
                 c.enable_coil, count=1, device_id=c.device_id))).bits[0])
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")

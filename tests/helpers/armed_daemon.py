@@ -1,6 +1,6 @@
 """The real daemon (Service), armed and fired as an operator would, for the kill benchmark:
 ``python -m tests.helpers.armed_daemon CONFIG.json`` prints "on" when the HIFU output is on,
-then runs until it is killed."""
+then runs until it is killed or stopped (SIGTERM / SIGINT: its orderly stop)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ async def main(path: str) -> int:
     cfg = Config.model_validate_json(open(path).read())
     logs.configure("json", "error")
     svc = Service(cfg)
-    task = asyncio.create_task(svc.run())
+    task = asyncio.create_task(svc.run(handle_signals=True))
     while svc.cycle.latest is None:
         await asyncio.sleep(0.02)
     await asyncio.sleep(0.3)
