@@ -109,6 +109,21 @@ async def test_a_lost_link_is_a_device_error_not_a_crash(module):
     await out.close()
 
 
+async def test_two_safe_offs_that_fail_together_do_not_raise(module):
+    """Found by bench/safety.py under load: the cycle's and a device fault's safe offs failed
+    at once; the second found the link already dropped and crashed the cycle."""
+    m = module.module
+    out = ModbusPowerOutput(backend=_backend(module.port))
+    await out.connect()
+    await out.activate()
+    await out.set_output(0.5, True)
+    m.fail_writes = True
+    await asyncio.gather(out.safe_off(), out.safe_off(), out.safe_off())
+    assert out.client is None and out.state.value == "fault"
+    m.fail_writes = False
+    await out.close()
+
+
 def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_that_refuses_writes():
     from safety.watchdog import CycleWatchdog
 

@@ -134,7 +134,17 @@ class ModbusPowerOutput(LifecycleMixin):
             log.error("safe_off_failed", device=self.name, error=str(exc), then="silent: the host watchdog turns it off")
             self._fault(f"safe off failed: {exc}")
             client, self.client = self.client, None
-            client.close()
+            if client is not None:  # two safe offs that failed together: the first one dropped it
+                client.close()
+
+    async def reset_fault(self) -> None:
+        """After an acknowledged fault: a fresh connection, the safe state written and the host
+        watchdog confirmed again (INACTIVE: arming activates it)."""
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        self._set_state(DeviceState.UNCONFIGURED, why="reset after a fault")
+        await self.connect()
 
     async def deactivate(self) -> None:
         await self.safe_off()
