@@ -37,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
         from .template import TemplateError
 
         try:
-            svc = Service(cfg)
+            svc = Service(cfg, control=not args.no_control)
         except TemplateError as exc:
             print(f"niuts: {exc}", file=sys.stderr)
             return 1
@@ -175,7 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the controller in the foreground")
     run.add_argument("--config", metavar="FILE", help="configuration file (default: the built-in simulator config)")
     run.add_argument("--duration", type=float, metavar="S", help="stop cleanly after S seconds")
+    run.add_argument("--no-control", action="store_true", help="no control socket (niuts ctl cannot reach this run)")
     run.set_defaults(func=_run)
+
+    from . import ctl
+
+    ctl.build_parser(sub)
 
     so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
     so.add_argument("--config", metavar="FILE")
@@ -219,7 +224,18 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--lag", type=float, default=0.1, metavar="S")
     rec.add_argument("--config", metavar="FILE")
     rec.set_defaults(func=_sim_record)
+    room = ssub.add_parser("room", help="the simulated treatment room as its own process, every device on its real transport")
+    room.add_argument("--config", metavar="FILE", help="room configuration (patient, probes, robot); default the built-in one")
+    room.add_argument("--dir", default="niuts-room", help="where daemon.toml, room.json, truth.jsonl and the logs go")
+    room.add_argument("--faults", metavar="FILE", help="timed faults: a JSON list of {at_s, fault, arg}")
+    room.set_defaults(func=_sim_room)
     return ap
+
+
+def _sim_room(args: argparse.Namespace) -> int:
+    from drivers.simroom.hwroom import run_args
+
+    return run_args(args)
 
 
 def main(argv: list[str] | None = None) -> int:

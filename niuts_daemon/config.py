@@ -420,6 +420,30 @@ class SimConfig(Model):
     events: list["NoiseEvent"] = Field(default_factory=list, description="timed noise-factor changes")
 
 
+class ControlConfig(Model):
+    """The operator's control socket (``niuts ctl``): a Unix socket, newline-delimited JSON."""
+
+    socket: str | None = Field(None, description="socket path; default $RUNTIME_DIRECTORY/control.sock "
+                               "(systemd), else $XDG_RUNTIME_DIR/niuts/control.sock, else /tmp/niuts-UID/control.sock")
+    mode: int = Field(0o660, ge=0, le=0o777, description="the socket's file mode")
+    group: str | None = Field(None, description="group that owns the socket (who may connect at all)")
+    operator_users: list[str] = Field(default_factory=list, description="users (names or uids) allowed to arm, fire, acknowledge, load plans, shut down")
+    operator_groups: list[str] = Field(default_factory=list, description="groups (names or gids) allowed the same")
+    allow_service_user: bool = Field(True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)")
+    max_clients: int = Field(16, ge=1, le=256)
+    max_request_bytes: int = Field(16384, ge=256, le=1 << 20, description="a longer request line is refused and the connection closed")
+    rate_per_s: float = Field(50.0, gt=0, le=10000, description="requests per second per connection (STOP is never limited)")
+    rate_burst: int = Field(100, ge=1, le=100000)
+
+
+class RecordingConfig(Model):
+    """Session recordings (``niuts ctl record start``): HDF5 files, written off the cycle."""
+
+    directory: str = Field("recordings", min_length=1, description="where session files go (relative: to the working directory)")
+    queue_frames: int = Field(256, ge=8, le=100000, description="cycles buffered for the writer; beyond, frames are dropped from the recording (and the drop recorded)")
+    frames_every: int = Field(1, ge=1, le=1000, description="keep the images of every n-th cycle (the other data of every cycle)")
+
+
 class Config(Model):
     """The whole configuration file."""
 
@@ -433,6 +457,8 @@ class Config(Model):
     motion: MotionConfig
     hifu: HifuConfig
     focus: FocusConfig
+    control: ControlConfig = ControlConfig()
+    recording: RecordingConfig = RecordingConfig()
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")

@@ -33,7 +33,7 @@ from .errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from .geometry import image_to_ee
 from .kinematics import Kinematics
 from .prediction import BreathingPredictor
-from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, locate, power_request, servo
+from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, aim, locate, power_request, servo
 
 log = structlog.get_logger("cycle")
 
@@ -56,6 +56,8 @@ class CycleOutcome:
     verdict: Verdict
     true_error_mm: float | None = None
     speed_limited: bool = False
+    frames: tuple = ()  # the cycle's frames (references, not copies): for the session recorder
+    q: tuple[float, ...] = ()  # the joints as the drives reported them
 
 
 @dataclass
@@ -76,6 +78,7 @@ class Controls:
     tracking: bool = False
     following: bool = False
     planned_level: float = 0.0
+    aim_offset_mm: tuple[float, float, float] | None = None  # the current treatment spot, from the target
 
 
 class Cycle:
@@ -101,6 +104,7 @@ class Cycle:
         self.controls = controls
         self.on_outcome = on_outcome
         self.cycle_hooks: list[Callable[[], None]] = []
+        self.frame_taps: list[Callable[[list[Frame]], None]] = []  # e.g. the pre-operative clip's recorder
         self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
         self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
         self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
@@ -141,25 +145,35 @@ class Cycle:
     def _load_robust(self) -> None:
         """Load each plane's robust template file (clear errors name the file)."""
         from . import template as tm
-        from .tracker import PlaneTracker, TrackerParams
 
-        trackers, tpls = [], []
+        tpls = []
         for p in self.cfg.imaging.planes:
             t = tm.load(p.template_file)
             if t.image.shape[0] > p.height_px or t.image.shape[1] > p.width_px:
                 raise tm.TemplateError(f"{p.template_file}: template {t.size} larger than plane {p.name}'s frames")
+            tpls.append(t)
+        self.use_templates(tpls)
+
+    def use_templates(self, tpls) -> None:
+        """Track with these robust templates (one per plane) from the next cycle on: the
+        configured files at start-up, or the ones the operator built from the pre-operative clip."""
+        from .tracker import PlaneTracker, TrackerParams
+
+        trackers, plain = [], []
+        for t in tpls:
             params = TrackerParams(min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
                                    r_max_px=self.cfg.tracking.search_radius_px,
                                    max_jump_px=self.cfg.tracking.max_jump_px,
                                    reacquire_frames=self.cfg.tracking.reacquire_frames)
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here
-            # (breathing-pattern prediction in base coordinates is issue 4's open part).
+            # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            tpls.append(tracking.Template(t.image, tuple(t.roi[:2])))
+            plain.append(tracking.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
-        self._robust_templates = tuple(tpls)
+        self._robust_templates = tuple(plain)
+        self.tracks = ()
 
     def _track_robust(self, frames: list[Frame]) -> tuple[tracking.PlaneTrack, ...]:
         out = []
@@ -272,6 +286,9 @@ class Cycle:
         dt = self.period if self._last_capture is None else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
         self._last_capture = min(caps)
 
+        for tap in self.frame_taps:
+            tap(frames)
+
         # track
         p1 = time.perf_counter()
         if self.controls.tracking and self.robust is not None:
@@ -317,6 +334,10 @@ class Cycle:
                     self.predictor.add(min(caps), est.target_mm)
                 if est.trusted and self.predictor.ready:
                     predicted = self.predictor.predict(horizon)
+            off = self.controls.aim_offset_mm
+            est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
+            if predicted is not None and off is not None:
+                predicted = np.asarray(predicted, dtype=float) + np.asarray(off, dtype=float)
             self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, sv.gain, dt, following,
                                           t=min(caps), lead_s=horizon, smoothing=sv.velocity_smoothing,
                                           amax=self.amax, predicted=predicted)
@@ -382,7 +403,7 @@ class Cycle:
         truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
         out = CycleOutcome(self._seq, t0, time.monotonic(), stage_ms, cycle_s * 1e3, met, self.tracks, est, cmd,
-                           verdict, true_err, cmd.speed_limited)
+                           verdict, true_err, cmd.speed_limited, tuple(frames), tuple(float(x) for x in q))
         self.latest = out
         self.alive_t = out.t_end
         if self.on_outcome is not None:

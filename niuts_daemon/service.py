@@ -14,6 +14,7 @@ import gc
 import os
 import signal
 import time
+from pathlib import Path
 from collections.abc import Callable
 
 import numpy as np
@@ -38,8 +39,11 @@ SHUTDOWN_STEP_TIMEOUT_S = 2.0
 class Service:
     """One controller daemon over the devices its configuration names."""
 
-    def __init__(self, cfg: Config, on_outcome: Callable[[CycleOutcome], None] | None = None):
+    def __init__(self, cfg: Config, on_outcome: Callable[[CycleOutcome], None] | None = None, control: bool = False):
         self.cfg = cfg
+        self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
+        self.control = None
+        self.recorder = None
         self.ctx = registry.DeviceContext(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor()
@@ -60,6 +64,9 @@ class Service:
         self.watchdog = None
         self.record = None
         self.stop_reason = "shutdown"
+        from .operations import Operations
+
+        self.ops = Operations(self)
 
     @property
     def devices(self) -> list:
@@ -67,6 +74,9 @@ class Service:
 
     def _outcome(self, out: CycleOutcome) -> None:
         self._window.append(out)
+        self.ops.on_outcome(out)
+        if self.recorder is not None:
+            self.recorder.add(out, self.supervisor.mode.value, self.power.output)
         if self._on_outcome is not None:
             self._on_outcome(out)
 
@@ -95,6 +105,11 @@ class Service:
             for a in self.axes:
                 await a.activate()
             self.controls.following = True
+        if self.control_enabled:
+            from .control import ControlServer
+
+            self.control = ControlServer(self, self.cfg.control)
+            await self.control.start()
         # start-up made many long-lived objects: move them out of the collector's way, so that
         # full collections stay short and never stall the cycle (measured: 50+ ms otherwise)
         gc.collect()
@@ -143,9 +158,35 @@ class Service:
         self.cycle.watchdog = self.watchdog
         self.cycle.focus = self.focus
 
+    async def set_recording(self, on: bool) -> dict:
+        """Start or stop the session recording (HDF5, written off the cycle)."""
+        if on:
+            if self.recorder is not None:
+                return {"recording": self.recorder.status()}
+            from .session_record import SessionRecorder
+
+            rc = self.cfg.recording
+            path = Path(rc.directory) / f"session-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}.h5"
+            self.recorder = await asyncio.to_thread(SessionRecorder, path, self.cfg, rc.queue_frames, rc.frames_every)
+            self.supervisor.on_event = self.recorder.event
+            log.warning("recording_started", file=str(path))
+            return {"recording": self.recorder.status()}
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return {"recording": None}
+        self.supervisor.on_event = None
+        st = await asyncio.to_thread(rec.close)
+        log.warning("recording_stopped", **st)
+        return {"recording": st}
+
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
         await _bounded(self.power.safe_off(), "power_off")
+        if self.control is not None:
+            await _bounded(self.control.close(), "close control socket")
+            self.control = None
+        if self.recorder is not None:
+            await _bounded(self.set_recording(False), "close recording", timeout=30.0)
         if self.watchdog is not None:
             self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
         sdnotify.notify("STOPPING=1")

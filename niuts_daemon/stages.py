@@ -9,6 +9,8 @@ Nothing here does I/O or reads a clock; the loop passes time in.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 
@@ -200,6 +202,17 @@ def servo(
     return ServoState(q, target, t, vel, v), MotionCommand(q, limited, lag)
 
 
+def aim(est: TargetEstimate, offset_mm) -> TargetEstimate:
+    """The estimate re-aimed at a treatment spot ``offset_mm`` from the tracked target (base
+    frame): the servo error is then the focus's distance from the spot."""
+    if offset_mm is None or est.target_mm is None:
+        return est
+    off = np.asarray(offset_mm, dtype=float)
+    return dataclasses.replace(
+        est, target_mm=est.target_mm + off, error_mm=None if est.error_mm is None else est.error_mm + off,
+        follow_mm=None if est.follow_mm is None else est.follow_mm + off)
+
+
 def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, full_fraction: float = 0.5) -> float:
     """The level asked of safety: the paper's solution 2-1, HIFU power controlled by the servo
     error. The plan's level while the error is within ``full_fraction`` of the limit, scaled
@@ -223,4 +236,4 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
     return float(planned_level * (limit_mm - e) / (limit_mm - full))
 
 
-__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable"]
+__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable", "aim"]

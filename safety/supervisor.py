@@ -34,12 +34,15 @@ class Supervisor:
     faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
     armed_at: float | None = None
     record: object | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
+    on_event: object | None = None  # a callable(kind, **data), e.g. the session recorder's events
 
     def _to(self, mode: Mode, **why) -> None:
         if mode is not self.mode:
             log.warning("safety_mode", old=self.mode.value, new=mode.value, **why)
             if self.record is not None:
                 self.record.mode(self.mode.value, mode.value, **why)
+            if self.on_event is not None:
+                self.on_event("mode", old=self.mode.value, new=mode.value, **why)
             self.mode = mode
         if mode is not Mode.ARMED:
             self.armed_at = None
@@ -70,6 +73,8 @@ class Supervisor:
             log.error("fault_latched", fault=kind, detail=detail)
             if self.record is not None:
                 self.record.fault(kind, detail)
+            if self.on_event is not None:
+                self.on_event("fault", kind=kind, detail=detail)
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:

@@ -31,12 +31,14 @@ from .scanner import NoiseLevels, PlaneScanner
 from .wire import Decoder, WireError, encode_frame, encode_json
 
 
-def noise_at(cfg: Config, t: float) -> NoiseLevels:
-    """The noise levels in force at room time t: the standing levels, overridden by events."""
+def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels:
+    """The noise levels in force at room time t: the standing levels, overridden by events
+    (and by ``override``, the room's on-demand fault injection)."""
     lv = cfg.sim.noise.model_dump()
     for ev in cfg.sim.events:
         if ev.start_s <= t < ev.start_s + ev.duration_s:
             lv[ev.factor] = ev.level
+    lv.update(override or {})
     return NoiseLevels(**lv)
 
 
@@ -148,10 +150,10 @@ class Room:
         ee = self.kin.forward(self.actual)
         return [ee @ m for m in self.image_to_ee]
 
-    def render(self, t: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(target in base, one frame per plane) at room time t."""
         d = self.breathing.displacement(t)
-        nl = noise_at(self.cfg, t)
+        nl = noise_at(self.cfg, t, override)
         ee = self.kin.forward(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
         frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses())]
@@ -180,9 +182,9 @@ def render_worker(cfg_json: str, conn) -> None:
             return
         if req is None:
             return
-        _, t_rel, t_cap, q = req
+        _, t_rel, t_cap, q, *extra = req
         room.actual = np.asarray(q, dtype=float)
-        target, frames = room.render(t_rel)
+        target, frames = room.render(t_rel, extra[0] if extra else None)
         try:
             conn.send(("frames", t_cap, tuple(float(x) for x in target), frames))
         except (BrokenPipeError, OSError):  # the room is gone (shut down): so are we

@@ -1,0 +1,350 @@
+"""What the operator can ask of a running service: the control socket's commands, in one
+place, independent of the transport (``control.py`` is the socket).
+
+Every command returns a result dict or raises :class:`Refused` with a reason a person can act
+on. None of them can turn power on by itself: arming and firing only change the supervisor's
+mode, and the cycle's interlocks decide, every frame, whether power may be on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from drivers.base import DeviceState
+
+log = structlog.get_logger("operations")
+
+
+class Refused(Exception):
+    """A command that cannot be carried out now; the message says why."""
+
+
+@dataclass
+class PlanRun:
+    """A treatment plan: spots relative to the tracked target, each irradiated for its dwell
+    time (counted only while power is actually on)."""
+
+    name: str
+    spots: list[dict]
+    index: int = 0
+    dwell_done_s: float = 0.0
+    energy_level_s: float = 0.0
+    done: list[dict] = field(default_factory=list)
+    running: bool = False
+
+    @property
+    def current(self) -> dict | None:
+        return self.spots[self.index] if self.index < len(self.spots) else None
+
+    @property
+    def finished(self) -> bool:
+        return self.index >= len(self.spots)
+
+
+class TemplateJob:
+    """Record the pre-operative clip from the live frames, then build every plane's robust
+    template in a separate process (the build is seconds of CPU: in this process it would
+    hold the interpreter lock and delay the cycle)."""
+
+    def __init__(self, service, seconds: float, rois: list[tuple[int, int, int, int]]):
+        self.svc = service
+        self.seconds = seconds
+        self.rois = rois
+        self.n_planes = len(service.sources)
+        self.frames: list[list[np.ndarray]] = [[] for _ in range(self.n_planes)]
+        self.times: list[float] = []
+        self.phase = "recording"
+        self.progress = 0.0
+        self.error: str | None = None
+        self.done = asyncio.Event()
+        self.t0: float | None = None
+
+    def tap(self, frames) -> None:
+        """Called by the cycle with every frame pair (cheap: keeps references)."""
+        if self.phase != "recording":
+            return
+        t = frames[0].t_capture
+        if self.t0 is None:
+            self.t0 = t
+        for i, f in enumerate(frames):
+            self.frames[i].append(f.image)
+        self.times.append(t)
+        self.progress = min(1.0, (t - self.t0) / self.seconds)
+        if t - self.t0 >= self.seconds:
+            self.phase = "building"
+
+    def status(self) -> dict:
+        return {"phase": self.phase, "progress": round(self.progress, 3), "frames": len(self.times),
+                "seconds": self.seconds, "error": self.error}
+
+    async def run(self) -> list:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing
+
+        self.svc.cycle.frame_taps.append(self.tap)
+        try:
+            t_end = time.monotonic() + self.seconds * 2 + 5
+            while self.phase == "recording":
+                if time.monotonic() > t_end:
+                    raise Refused(f"the pre-operative clip got only {len(self.times)} frames in {self.seconds * 2 + 5:.0f} s")
+                await asyncio.sleep(0.1)
+        finally:
+            self.svc.cycle.frame_taps.remove(self.tap)
+        t = np.asarray(self.times) - self.times[0]
+        loop = asyncio.get_running_loop()
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futs = [loop.run_in_executor(pool, _build, self.frames[i], t, self.rois[i]) for i in range(self.n_planes)]
+            tpls = []
+            for i, f in enumerate(futs):
+                tpls.append(await f)
+                self.progress = (i + 1) / self.n_planes
+        self.frames = [[] for _ in range(self.n_planes)]  # the clip is not kept in memory
+        return tpls
+
+
+def _build(frames, t, roi):
+    from . import template
+
+    return template.build(frames, t, tuple(roi))
+
+
+class Operations:
+    def __init__(self, service):
+        self.svc = service
+        self.plan: PlanRun | None = None
+        self.template_job: TemplateJob | None = None
+        self.template_info: list[dict] | None = None
+        self._recent = collections.deque(maxlen=300)  # cycle times, ms
+        self._last_t_end: float | None = None
+
+    # -- called by the service with every cycle outcome ---------------------------------
+    def on_outcome(self, out) -> None:
+        self._recent.append(out.cycle_ms)
+        dt = 0.0 if self._last_t_end is None else min(out.t_end - self._last_t_end, 0.1)
+        self._last_t_end = out.t_end
+        p = self.plan
+        if p is None or not p.running:
+            return
+        sup = self.svc.supervisor
+        if not sup.irradiating:
+            return
+        if out.verdict.enable and out.verdict.level > 0:
+            p.dwell_done_s += dt
+            p.energy_level_s += out.verdict.level * dt
+        spot = p.current
+        if spot is not None and p.dwell_done_s >= spot["dwell_s"]:
+            done = {"index": p.index, **spot, "energy_level_s": round(p.energy_level_s, 4)}
+            p.done.append(done)
+            log.warning("spot_done", plan=p.name, **done)
+            if self.svc.record is not None:
+                self.svc.record.write("spot_done", plan=p.name, **done)
+            p.index += 1
+            p.dwell_done_s = p.energy_level_s = 0.0
+            self._aim()
+            if p.finished:
+                p.running = False
+                sup.stop(who="plan", reason="plan complete")
+                log.warning("plan_complete", plan=p.name, spots=len(p.done))
+                if self.svc.record is not None:
+                    self.svc.record.write("plan_complete", plan=p.name, spots=len(p.done))
+
+    def _aim(self) -> None:
+        c = self.svc.controls
+        spot = self.plan.current if self.plan is not None and self.plan.running else None
+        if spot is None:
+            c.aim_offset_mm = None
+            c.planned_level = 0.0 if self.plan is not None else self.svc.cfg.hifu.planned_level
+        else:
+            c.aim_offset_mm = tuple(float(x) for x in spot["offset_mm"])
+            c.planned_level = float(spot["level"])
+
+    # -- commands ------------------------------------------------------------------------
+    def status(self) -> dict:
+        svc = self.svc
+        last = svc.cycle.latest
+        sup = svc.supervisor
+        planes = []
+        for i, p in enumerate(svc.cfg.imaging.planes):
+            tr = last.planes[i] if last is not None and i < len(last.planes) else None
+            planes.append({"name": p.name, "state": tr.state if tr is not None else "idle",
+                           "correlation": _num(tr.score) if tr is not None else None})
+        est = last.estimate if last is not None else None
+        recent = sorted(self._recent)
+        d = {
+            "mode": sup.mode.value,
+            "faults": dict(sup.faults),
+            "tracking": svc.controls.tracking,
+            "following": svc.controls.following,
+            "planes": planes,
+            "servo_error_mm": _num(est.error_norm) if est is not None else None,
+            "limit_mm": svc.cfg.target.limit_mm,
+            "power": {"level": svc.power.output[0], "enable": svc.power.output[1]},
+            "verdict": list(last.verdict.reasons) if last is not None else ["no cycle yet"],
+            "cycle_ms": {"last": _num(last.cycle_ms) if last else None,
+                         "median": _num(recent[len(recent) // 2]) if recent else None,
+                         "p99": _num(recent[min(len(recent) - 1, int(0.99 * len(recent)))]) if recent else None,
+                         "budget": svc.cfg.service.cycle_budget_ms},
+            "counters": dict(vars(svc.cycle.counters)),
+            "devices": [{"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
+                        for dev in svc.devices],
+            "template": self.template_job.status() if self.template_job is not None else (
+                {"phase": "ready", "planes": self.template_info} if self.template_info else None),
+            "plan": self._plan_status(),
+            "recording": svc.recorder.status() if svc.recorder is not None else None,
+            "watchdog_ready": svc.watchdog.ready if svc.watchdog is not None else False,
+            "t": time.monotonic(),
+        }
+        if last is not None and last.true_error_mm is not None:
+            d["true_error_mm"] = _num(last.true_error_mm)
+        return d
+
+    def _plan_status(self) -> dict | None:
+        p = self.plan
+        if p is None:
+            return None
+        cur = p.current
+        return {"name": p.name, "spots": len(p.spots), "done": len(p.done), "running": p.running,
+                "spot": p.index if cur is not None else None,
+                "dwell_s": round(p.dwell_done_s, 3), "dwell_goal_s": cur["dwell_s"] if cur else None}
+
+    async def arm(self, who: str) -> dict:
+        svc = self.svc
+        if svc.power.state is DeviceState.INACTIVE:
+            await svc.power.activate()  # refuses when the module's host watchdog is unconfirmed
+        elif svc.power.state is not DeviceState.ACTIVE:
+            raise Refused(f"the HIFU output is {svc.power.state.value}: acknowledge to reconnect it")
+        if svc.watchdog is None or not svc.watchdog.ready:
+            raise Refused("the cycle watchdog has no connection to the HIFU output: power could not be cut independently")
+        ok, why = svc.supervisor.arm(time.monotonic(), who=who)
+        if not ok:
+            raise Refused(why)
+        return {"mode": svc.supervisor.mode.value, "expires_s": svc.supervisor.arm_timeout_s}
+
+    async def fire(self, who: str) -> dict:
+        svc = self.svc
+        if self.plan is not None and self.plan.finished:
+            raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
+        ok, why = svc.supervisor.fire(time.monotonic(), who=who)
+        if not ok:
+            raise Refused(why)
+        if self.plan is not None:
+            self.plan.running = True
+        self._aim()
+        return {"mode": svc.supervisor.mode.value, "plan": self._plan_status()}
+
+    def stop(self, who: str) -> dict:
+        """Power off and disarm now (synchronously: nothing queued runs before it)."""
+        svc = self.svc
+        svc.supervisor.stop(who=who, reason="operator stop")
+        svc.controls.planned_level = 0.0
+        if self.plan is not None:
+            self.plan.running = False
+        svc.controls.aim_offset_mm = None
+        asyncio.get_running_loop().create_task(svc.power.safe_off(), name="power off (stop)")
+        return {"mode": svc.supervisor.mode.value}
+
+    async def acknowledge(self, who: str) -> dict:
+        """Clear latched faults (never re-energises) and bring faulted devices back."""
+        svc = self.svc
+        cleared = svc.supervisor.acknowledge(who=who)
+        problems = []
+        for dev in svc.devices:
+            faulted = dev.state is DeviceState.FAULT or (dev is svc.power and getattr(dev, "client", True) is None)
+            if not faulted or not hasattr(dev, "reset_fault"):
+                continue
+            try:
+                await dev.reset_fault()
+                if dev in svc.axes and svc.controls.following and dev.state is DeviceState.INACTIVE:
+                    await dev.activate()
+            except Exception as exc:
+                problems.append(f"{dev.name}: {exc}")
+        svc.cycle.servo_state = type(svc.cycle.servo_state)()  # the servo restarts from the measured position
+        return {"cleared": cleared, "devices_not_recovered": problems}
+
+    async def follow(self, on: bool) -> dict:
+        svc = self.svc
+        if on:
+            for a in svc.axes:
+                if a.state is DeviceState.INACTIVE:
+                    await a.activate()
+                elif a.state is not DeviceState.ACTIVE:
+                    raise Refused(f"{a.name} is {a.state.value}: acknowledge first")
+            svc.cycle.servo_state = type(svc.cycle.servo_state)()
+        svc.controls.following = on
+        return {"following": on}
+
+    def track(self, on: bool) -> dict:
+        c = self.svc.controls
+        if not on:
+            self.stop("tracking stop")  # no irradiation without tracking
+        c.tracking = on
+        return {"tracking": on, "template": "robust" if self.svc.cycle.robust is not None else "first frame"}
+
+    def load_plan(self, name: str, spots: list[dict]) -> dict:
+        if self.plan is not None and self.plan.running and self.svc.supervisor.irradiating:
+            raise Refused(f"plan {self.plan.name!r} is running: stop first")
+        limit = 30.0
+        for i, s in enumerate(spots):
+            if not all(math.isfinite(x) and abs(x) <= limit for x in s["offset_mm"]):
+                raise Refused(f"spot {i}: offset out of range")
+        self.plan = PlanRun(name, [dict(s) for s in spots])
+        self._aim()
+        if self.svc.record is not None:
+            self.svc.record.write("plan_loaded", plan=name, spots=spots)
+        log.warning("plan_loaded", plan=name, spots=len(spots))
+        return {"plan": self._plan_status()}
+
+    async def template(self, seconds: float, rois, progress) -> dict:
+        svc = self.svc
+        if self.template_job is not None:
+            raise Refused("a template acquisition is already running")
+        if svc.supervisor.mode.value != "DISARMED":
+            raise Refused("stop irradiation before recording the pre-operative clip")
+        planes = svc.cfg.imaging.planes
+        rois = [tuple(r) for r in rois] if rois is not None else [tuple(p.roi_px) for p in planes]
+        if len(rois) != len(planes):
+            raise Refused(f"{len(rois)} ROIs for {len(planes)} planes")
+        job = self.template_job = TemplateJob(svc, seconds, rois)
+        task = asyncio.create_task(job.run(), name="template acquisition")
+        try:
+            while not task.done():
+                await asyncio.wait({task}, timeout=0.5)
+                await progress(job.status())
+            tpls = task.result()
+        except Exception as exc:
+            from .template import TemplateError
+
+            if isinstance(exc, (Refused, TemplateError)):
+                raise Refused(str(exc)) from None
+            raise
+        finally:
+            self.template_job = None
+            if not task.done():
+                task.cancel()
+        svc.cycle.use_templates(tpls)
+        self.template_info = [{"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)}
+                              for p, t in zip(planes, tpls)]
+        log.warning("robust_template_built", planes=self.template_info)
+        return {"planes": self.template_info}
+
+
+def _params(t) -> dict:
+    p = t.params
+    out = {"method": t.method, "breathing_hz": round(float(p.get("breathing_hz", math.nan)), 3)}
+    if "kept_fraction" in p:
+        out["mask_kept"] = round(float(p["kept_fraction"]), 3)
+    return out
+
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return round(x, 4) if math.isfinite(x) else None
