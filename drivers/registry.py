@@ -37,6 +37,9 @@ class DeviceContext:
         #: called by the control cycle once per cycle, after its writes (the CAN master's SYNC
         #: and heartbeat): a hung cycle stops them
         self.cycle_hooks: list = []
+        #: called every 10 ms while the cycle is alive but waiting for frames (the CAN
+        #: master's heartbeat alone: a late frame is not a dead master)
+        self.alive_hooks: list = []
 
     async def can_bus(self, bus_cfg):
         """The CAN bus named by ``bus_cfg``, opened once and shared by the drives on it."""
@@ -47,6 +50,7 @@ class DeviceContext:
         if bus is None:
             bus = self._buses[key] = CanBus(bus_cfg)
             self.cycle_hooks.append(bus.end_cycle)
+            self.alive_hooks.append(bus.alive)
         elif bus.cfg != bus_cfg:
             raise ValueError(f"CAN bus {key} is configured twice with different settings")
         return await bus.acquire()

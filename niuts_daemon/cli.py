@@ -178,9 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-control", action="store_true", help="no control socket (niuts ctl cannot reach this run)")
     run.set_defaults(func=_run)
 
-    from . import ctl
+    from . import ctl, report
 
     ctl.build_parser(sub)
+    report.add_parser(sub)
 
     so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
     so.add_argument("--config", metavar="FILE")

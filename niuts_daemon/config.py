@@ -81,6 +81,8 @@ class TargetConfig(Model):
     kind: Literal["stone", "tumour"] = "stone"
     error_limit_mm: float | None = Field(None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)")
     min_correlation: float = Field(0.6, gt=0, lt=1, description="correlation below which tracking is not trusted")
+    settle_cycles: int = Field(3, ge=1, le=100, description="the power law uses the largest servo error of the last "
+                               "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power")
 
     @model_validator(mode="after")
     def _limit_not_above_paper(self) -> "TargetConfig":
@@ -160,6 +162,7 @@ class ReplayFramesBackend(Model):
     speed: float = Field(1.0, gt=0, le=100, description="playback speed factor for pace = timestamps")
     loop: bool = Field(False, description="start again at the end")
     fps: float = Field(30.0, gt=0, le=1000, description="frame rate of a PNG/TIFF folder (it has no timestamps), Hz")
+    plane: str | None = Field(None, description="in a session recording (.h5): the plane to replay; default this plane's name")
 
 
 class V4l2FramesBackend(Model):
@@ -188,6 +191,9 @@ class IgtlFramesBackend(Model):
     device_name: str | None = Field("Image", description="IMAGE device name to use; None takes any")
     connect_timeout_s: float = Field(2.0, gt=0, le=60)
     reconnect_s: float = Field(1.0, gt=0, le=60, description="retry period after the server is lost, s")
+    clock: Literal["arrival", "sender"] = Field("arrival", description="capture time: the arrival time minus latency_ms, "
+                                                "or the message's timestamp when the sender stamps it with this host's CLOCK_MONOTONIC")
+    latency_ms: float = Field(0.0, ge=0, le=1000, description="acquisition-to-arrival latency of the scanner and link, ms (measured)")
 
 
 FramesBackend = Annotated[

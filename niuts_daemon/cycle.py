@@ -104,7 +104,8 @@ class Cycle:
         self.controls = controls
         self.on_outcome = on_outcome
         self.cycle_hooks: list[Callable[[], None]] = []
-        self.frame_taps: list[Callable[[list[Frame]], None]] = []  # e.g. the pre-operative clip's recorder
+        self.frame_taps: list[Callable[[list[Frame]], None]] = []
+        self.alive_hooks: list[Callable[[], None]] = []  # while waiting for frames (the CAN master's heartbeat)  # e.g. the pre-operative clip's recorder
         self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
         self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
         self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
@@ -135,6 +136,7 @@ class Cycle:
         if t.method == "robust":
             self._load_robust()
         self.servo_state = ServoState()
+        self._recent_err = collections.deque(maxlen=max(0, cfg.target.settle_cycles - 1))  # the previous cycles' servo errors
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -251,6 +253,11 @@ class Cycle:
                     raise TimeoutError
                 done, _ = await asyncio.wait({fut}, timeout=min(0.01, left))
                 self.alive_t = time.monotonic()
+                for hook in self.alive_hooks:
+                    try:
+                        hook()
+                    except Exception:  # a failing bus is the cycle's to trip on, at its end
+                        pass
                 if done:
                     return fut.result()
         finally:
@@ -345,10 +352,11 @@ class Cycle:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         try:
-            level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm)
+            level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm, recent=tuple(self._recent_err))
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
+        self._recent_err.append(est.error_norm)
         p4 = time.perf_counter()
         stage_ms["servo"] = (p4 - p3) * 1e3
 

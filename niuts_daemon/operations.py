@@ -10,9 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import json
 import math
+import os
+import queue
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import structlog
@@ -49,45 +53,69 @@ class PlanRun:
 
 
 class TemplateJob:
-    """Record the pre-operative clip from the live frames, then build every plane's robust
-    template in a separate process (the build is seconds of CPU: in this process it would
-    hold the interpreter lock and delay the cycle)."""
+    """Record the pre-operative clip from the live frames to disk, then build every plane's
+    robust template from it in a separate process.
 
-    def __init__(self, service, seconds: float, rois: list[tuple[int, int, int, int]]):
+    The cycle's tap only queues references to the frames; a writer thread appends them to one
+    raw file per plane (``DIR/preop-TIME/PLANE.u8`` with ``meta.json``: shape and capture
+    times), and the builder process maps those files. Nothing big is copied or pickled on the
+    event loop (58 MB of frames pickled to the builder stalled the cycle past its watchdog),
+    and the clip stays on disk with the treatment's other files."""
+
+    def __init__(self, service, seconds: float, rois: list[tuple[int, int, int, int]], directory: Path):
         self.svc = service
         self.seconds = seconds
         self.rois = rois
-        self.n_planes = len(service.sources)
-        self.frames: list[list[np.ndarray]] = [[] for _ in range(self.n_planes)]
+        self.planes = [p.name for p in service.cfg.imaging.planes]
+        self.dir = directory
         self.times: list[float] = []
         self.phase = "recording"
         self.progress = 0.0
         self.error: str | None = None
-        self.done = asyncio.Event()
         self.t0: float | None = None
+        self.shape: tuple[int, int] | None = None
+        self._q: queue.Queue = queue.Queue()
 
     def tap(self, frames) -> None:
-        """Called by the cycle with every frame pair (cheap: keeps references)."""
+        """Called by the cycle with every frame pair: queues references, nothing more."""
         if self.phase != "recording":
             return
         t = frames[0].t_capture
         if self.t0 is None:
             self.t0 = t
-        for i, f in enumerate(frames):
-            self.frames[i].append(f.image)
+            self.shape = frames[0].image.shape
+        if any(f.image.shape != self.shape for f in frames):
+            return  # a plane of another size cannot join the clip; the build would refuse it
+        self._q.put([f.image for f in frames])
         self.times.append(t)
         self.progress = min(1.0, (t - self.t0) / self.seconds)
         if t - self.t0 >= self.seconds:
             self.phase = "building"
+            self._q.put(None)
+
+    def _write(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        files = [open(self.dir / f"{name}.u8", "wb") for name in self.planes]
+        try:
+            while True:
+                item = self._q.get()
+                if item is None:
+                    return
+                for f, img in zip(files, item):
+                    f.write(memoryview(np.ascontiguousarray(img)))  # the write releases the GIL
+        finally:
+            for f in files:
+                f.close()
 
     def status(self) -> dict:
         return {"phase": self.phase, "progress": round(self.progress, 3), "frames": len(self.times),
-                "seconds": self.seconds, "error": self.error}
+                "seconds": self.seconds, "error": self.error, "clip": str(self.dir)}
 
     async def run(self) -> list:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
 
+        writer = asyncio.get_running_loop().run_in_executor(None, self._write)
         self.svc.cycle.frame_taps.append(self.tap)
         try:
             t_end = time.monotonic() + self.seconds * 2 + 5
@@ -97,22 +125,31 @@ class TemplateJob:
                 await asyncio.sleep(0.1)
         finally:
             self.svc.cycle.frame_taps.remove(self.tap)
+            self._q.put(None)
+            await writer
         t = np.asarray(self.times) - self.times[0]
+        (self.dir / "meta.json").write_text(json.dumps({"planes": self.planes, "shape": list(self.shape), "t0_monotonic": self.t0,
+                                                        "dtype": "uint8", "t_s": t.tolist(), "rois": self.rois}))
         loop = asyncio.get_running_loop()
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futs = [loop.run_in_executor(pool, _build, self.frames[i], t, self.rois[i]) for i in range(self.n_planes)]
+        # the build is seconds of CPU: at the lowest priority, so that the cycle (and, here, the
+        # simulated room) keep their cores on a 2-core machine
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=os.nice, initargs=(19,)) as pool:
             tpls = []
-            for i, f in enumerate(futs):
-                tpls.append(await f)
-                self.progress = (i + 1) / self.n_planes
-        self.frames = [[] for _ in range(self.n_planes)]  # the clip is not kept in memory
+            for i, name in enumerate(self.planes):
+                tpls.append(await loop.run_in_executor(pool, _build, str(self.dir / f"{name}.u8"),
+                                                       tuple(self.shape), t, self.rois[i]))
+                self.progress = (i + 1) / len(self.planes)
         return tpls
 
 
-def _build(frames, t, roi):
+def _build(path: str, shape, t, roi):
+    """In the builder process: the plane's clip from its raw file, then the robust template."""
     from . import template
 
-    return template.build(frames, t, tuple(roi))
+    n = len(t)
+    frames = np.fromfile(path, dtype=np.uint8, count=n * shape[0] * shape[1]).reshape(n, *shape)
+    return template.build(list(frames), t, tuple(roi))
 
 
 class Operations:
@@ -311,7 +348,8 @@ class Operations:
         rois = [tuple(r) for r in rois] if rois is not None else [tuple(p.roi_px) for p in planes]
         if len(rois) != len(planes):
             raise Refused(f"{len(rois)} ROIs for {len(planes)} planes")
-        job = self.template_job = TemplateJob(svc, seconds, rois)
+        clip = Path(svc.cfg.recording.directory) / f"preop-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        job = self.template_job = TemplateJob(svc, seconds, rois, clip)
         task = asyncio.create_task(job.run(), name="template acquisition")
         try:
             while not task.done():
@@ -331,8 +369,9 @@ class Operations:
         svc.cycle.use_templates(tpls)
         self.template_info = [{"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)}
                               for p, t in zip(planes, tpls)]
-        log.warning("robust_template_built", planes=self.template_info)
-        return {"planes": self.template_info}
+        log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir))
+        # the tracked target is the tissue under each ROI in the clip's first frame, captured at t0
+        return {"planes": self.template_info, "clip": str(job.dir), "clip_start_t": job.t0}
 
 
 def _params(t) -> dict:

@@ -60,6 +60,7 @@ class Service:
         self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
         self.cycle = Cycle(cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome)
         self.cycle.cycle_hooks = self.ctx.cycle_hooks
+        self.cycle.alive_hooks = self.ctx.alive_hooks
         self.stop_event = asyncio.Event()
         self.watchdog = None
         self.record = None
@@ -76,7 +77,12 @@ class Service:
         self._window.append(out)
         self.ops.on_outcome(out)
         if self.recorder is not None:
-            self.recorder.add(out, self.supervisor.mode.value, self.power.output)
+            try:
+                self.recorder.add(out, self.supervisor.mode.value, self.power.output)
+            except Exception as exc:  # the recording stops; the treatment does not
+                log.error("recording_failed", error=repr(exc))
+                self.recorder.error = repr(exc)
+                self.recorder = None
         if self._on_outcome is not None:
             self._on_outcome(out)
 

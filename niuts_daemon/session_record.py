@@ -100,8 +100,8 @@ class SessionRecorder:
             except queue.Full:
                 self.dropped.append(out.seq)
 
-    def event(self, kind: str, **data) -> None:
-        self._events.append(json.dumps({"t": time.monotonic(), "event": kind, **data}, default=str))
+    def event(self, _event: str, **data) -> None:
+        self._events.append(json.dumps({"t": time.monotonic(), "event": _event, **data}, default=str))
 
     def status(self) -> dict:
         return {"file": str(self.path), "cycles": self.cycles, "frames": self.frames_written,

@@ -213,7 +213,8 @@ def aim(est: TargetEstimate, offset_mm) -> TargetEstimate:
         follow_mm=None if est.follow_mm is None else est.follow_mm + off)
 
 
-def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, full_fraction: float = 0.5) -> float:
+def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, full_fraction: float = 0.5,
+                  recent: tuple[float | None, ...] = ()) -> float:
     """The level asked of safety: the paper's solution 2-1, HIFU power controlled by the servo
     error. The plan's level while the error is within ``full_fraction`` of the limit, scaled
     down linearly to zero at the limit, zero beyond it or when the error is unknown::
@@ -221,7 +222,9 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
         level = planned * clip((limit - e) / (limit - full_fraction * limit), 0, 1)
 
     A planned level outside the calibrated range [0, 1], NaN or inf is rejected (ValueError),
-    never clamped: a plan that asks for the impossible is a bad plan, not a small one."""
+    never clamped: a plan that asks for the impossible is a bad plan, not a small one.
+
+    ``recent``: the errors of the previous cycles (the settle window); the largest counts."""
     if isinstance(planned_level, bool) or not isinstance(planned_level, (int, float)) \
             or not math.isfinite(planned_level) or not 0.0 <= planned_level <= 1.0:
         raise ValueError(f"planned level {planned_level!r} is outside the calibrated range [0, 1]")
@@ -230,6 +233,10 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
     e = est.error_norm
     if e is None or not np.isfinite(e) or e >= limit_mm:
         return 0.0
+    for r in recent:  # the last cycles' errors (settling): the worst of them counts, an unknown one is no power
+        if r is None or not np.isfinite(r) or r >= limit_mm:
+            return 0.0
+        e = max(e, r)
     full = full_fraction * limit_mm
     if e <= full:
         return float(planned_level)

@@ -41,11 +41,20 @@ class Supervisor:
             log.warning("safety_mode", old=self.mode.value, new=mode.value, **why)
             if self.record is not None:
                 self.record.mode(self.mode.value, mode.value, **why)
-            if self.on_event is not None:
-                self.on_event("mode", old=self.mode.value, new=mode.value, **why)
+            self._notify("mode", old=self.mode.value, new=mode.value, **why)
             self.mode = mode
         if mode is not Mode.ARMED:
             self.armed_at = None
+
+    def _notify(self, event: str, **data) -> None:
+        """Tell an observer (the session recorder); an observer's failure never stops a
+        transition or a fault latch."""
+        if self.on_event is None:
+            return
+        try:
+            self.on_event(event, **data)
+        except Exception as exc:
+            log.error("observer_failed", event=event, error=repr(exc))
 
     def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
         if self.faults:
@@ -73,8 +82,7 @@ class Supervisor:
             log.error("fault_latched", fault=kind, detail=detail)
             if self.record is not None:
                 self.record.fault(kind, detail)
-            if self.on_event is not None:
-                self.on_event("fault", kind=kind, detail=detail)
+            self._notify("fault", kind=kind, detail=detail)
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:

@@ -122,3 +122,11 @@ def test_a_lost_plane_leaves_a_partial_follow_point_but_no_error():
     assert stages.power_request(0.5, est, 1.5) == 0.0
     none = stages.locate((lost, lost), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
     assert none.follow is None
+
+
+def test_the_power_law_takes_the_worst_error_of_the_settle_window():
+    est = _est([0.1, 0, 0])
+    assert stages.power_request(0.5, est, 1.5, recent=(0.2, 0.3)) == 0.5
+    assert stages.power_request(0.5, est, 1.5, recent=(0.2, 1.6)) == 0.0  # one cycle over the limit: off
+    assert stages.power_request(0.5, est, 1.5, recent=(None,)) == 0.0  # unknown: off
+    assert stages.power_request(0.5, est, 1.5, recent=(1.125,)) == pytest.approx(0.25)  # the worst sets the level

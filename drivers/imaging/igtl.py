@@ -43,8 +43,9 @@ def image_to_grey(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-async def read_image(reader: asyncio.StreamReader, device: str | None):
-    """Read messages until an IMAGE (of ``device``, when given) arrives; return (name, image)."""
+async def read_image(reader: asyncio.StreamReader, device: str | None, with_time: bool = False):
+    """Read messages until an IMAGE (of ``device``, when given) arrives; return (name, image)
+    (and the message's own timestamp, with ``with_time``)."""
     while True:
         header = await reader.readexactly(HEADER)
         try:
@@ -62,6 +63,8 @@ async def read_image(reader: asyncio.StreamReader, device: str | None):
             msg.unpack(fields, body)
         except Exception as exc:  # pyigtl raises struct.error, ValueError, and its own error for sub-volume images
             raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from None
+        if with_time:
+            return fields["device_name"], image_to_grey(msg.image), float(fields["timestamp"])
         return fields["device_name"], image_to_grey(msg.image)
 
 
@@ -73,6 +76,7 @@ class IgtlSource(FrameSourceBase):
         self._o = plane.source
         self._task: asyncio.Task | None = None
         self._writer: asyncio.StreamWriter | None = None
+        self._clock_warned = False
 
     async def _open(self):
         where = f"{self._o.host}:{self._o.port}"
@@ -101,7 +105,7 @@ class IgtlSource(FrameSourceBase):
                 log.warning("igtl_recovered", plane=self._plane.name)
                 lost = False
             try:
-                _, img = await read_image(reader, self._o.device_name)
+                _, img, t_sent = await read_image(reader, self._o.device_name, with_time=True)
             except (asyncio.IncompleteReadError, ConnectionError, OSError, DeviceProtocolError) as exc:
                 if not lost:
                     log.error("igtl_lost", plane=self._plane.name, error=str(exc) or type(exc).__name__)
@@ -109,7 +113,21 @@ class IgtlSource(FrameSourceBase):
                 self._close_writer()
                 reader = None
                 continue
-            self._push(self._frame(img, time.monotonic()))
+            now = time.monotonic()
+            if self._o.clock == "sender":
+                # the sender stamps the acquisition with this host's CLOCK_MONOTONIC (the same
+                # machine, or a synchronised clock): trust it only when it is plausible
+                if not (now - 1.0 <= t_sent <= now + 0.001):
+                    if not self._clock_warned:
+                        log.error("igtl_bad_timestamp", plane=self._plane.name, sent=t_sent, now=now,
+                                  then="arrival time minus latency_ms")
+                        self._clock_warned = True
+                    t_cap = now - self._o.latency_ms / 1000.0
+                else:
+                    t_cap = t_sent
+            else:
+                t_cap = now - self._o.latency_ms / 1000.0
+            self._push(self._frame(img, t_cap))
 
     def _close_writer(self) -> None:
         if self._writer is not None:

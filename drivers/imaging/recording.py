@@ -68,6 +68,29 @@ def _plus(path: Path) -> Recording:
     return rec
 
 
+def _session(path: Path, plane: str | None) -> Recording:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            names = [n for n in f.get("frames", {}) if not n.endswith(("_seq", "_t"))]
+            if plane is None and len(names) == 1:
+                plane = names[0]
+            if plane not in names:
+                raise FrameError(str(path), f"no frames of plane {plane!r} in this session (it has {names})")
+            ts = f["frames"][f"{plane}_t"][()]
+    except OSError as exc:
+        raise FrameError(str(path), f"not a readable HDF5 session recording: {exc}") from None
+    fps = float(1.0 / np.median(np.diff(ts))) if len(ts) > 1 and np.median(np.diff(ts)) > 0 else None
+
+    def it():
+        from niuts_daemon.session_record import frames_of
+
+        yield from frames_of(path, plane)
+
+    return Recording(path, "session", len(ts), fps, None, it)
+
+
 def _folder(path: Path, fps: float) -> Recording:
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
@@ -110,11 +133,14 @@ def _video(path: Path) -> Recording:
     return Recording(path, "video", n, fps, None, it)
 
 
-def open_recording(path: str | Path, fps: float = 30.0) -> Recording:
-    """Open a video file, a folder of PNG/TIFF frames, or a PLUS sequence (.mha / .nrrd)."""
+def open_recording(path: str | Path, fps: float = 30.0, plane: str | None = None) -> Recording:
+    """Open a video file, a folder of PNG/TIFF frames, a PLUS sequence (.mha / .nrrd), or one
+    plane of a session recording (.h5, ``niuts ctl record``)."""
     p = Path(path)
     if not p.exists():
         raise FrameError(str(p), "no such file or folder")
+    if p.suffix.lower() in (".h5", ".hdf5"):
+        return _session(p, plane)
     if p.is_dir():
         return _folder(p, fps)
     if p.suffix.lower() in PLUS_SUFFIXES:

@@ -33,7 +33,7 @@ class ReplaySource(FrameSourceBase):
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
-        self._rec = open_recording(self._opts.path, fps=self._opts.fps)
+        self._rec = open_recording(self._opts.path, fps=self._opts.fps, plane=self._opts.plane or self._plane.name)
         self._it = self._rec.frames()
         self._set_state(DeviceState.INACTIVE, recording=str(self._rec.path), kind=self._rec.kind, frames=self._rec.length)
 

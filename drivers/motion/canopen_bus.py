@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import canopen
@@ -37,6 +38,7 @@ class CanBus:
         self._lock = asyncio.Lock()
         self.connected = False
         self.cycles = 0
+        self._t_alive = 0.0
 
     async def run(self, fn, *args, **kwargs):
         """Run blocking canopen work (SDO transfers, connecting) in the bus's own thread."""
@@ -68,7 +70,17 @@ class CanBus:
             return
         self.network.send_message(0x80, b"")
         self.network.send_message(0x700 + self.cfg.master_node_id, bytes([NMT_OPERATIONAL]))
+        self._t_alive = time.monotonic()
         self.cycles += 1
+
+    def alive(self) -> None:
+        """While the cycle is alive but waiting (for frames): the master's heartbeat only, at
+        most every 20 ms. A hung process sends neither, and the drives fault on their own."""
+        now = time.monotonic()
+        if not self.connected or now - self._t_alive < 0.02:
+            return
+        self._t_alive = now
+        self.network.send_message(0x700 + self.cfg.master_node_id, bytes([NMT_OPERATIONAL]))
 
     async def release(self) -> None:
         async with self._lock:

@@ -169,7 +169,9 @@ class HardwareRoom:
         """The configuration of a daemon that drives exactly this room's devices."""
         d = json.loads(self.cfg.model_dump_json())
         for p in d["imaging"]["planes"]:
-            p["source"] = {"backend": "igtl", "host": "127.0.0.1", "port": self.images.port, "device_name": p["name"]}
+            # the room stamps each IMAGE with this host's CLOCK_MONOTONIC at acquisition
+            p["source"] = {"backend": "igtl", "host": "127.0.0.1", "port": self.images.port, "device_name": p["name"],
+                           "clock": "sender"}
         bus = {"interface": "slcan", "channel": self.bridge.path, "options": {"sleep_after_open": 0}}
         axes = {a["joint"]: a for a in d["motion"]["axes"]}
         for j, drive in self.cia.items():
