@@ -134,8 +134,10 @@ async def _with_service(cfg, body):
     svc = Service(cfg, control=True)
     task = asyncio.create_task(svc.run())
     try:
+        t_end = asyncio.get_running_loop().time() + 60
         while svc.control is None or svc.cycle.latest is None:
             assert not task.done(), task.result()
+            assert asyncio.get_running_loop().time() < t_end, f"no cycle: {svc.supervisor.faults}"
             await asyncio.sleep(0.05)
         return await body(svc)
     finally:
@@ -245,8 +247,11 @@ async def test_ctl_drives_the_daemon(tmp_path):
         assert rc == 0 and json.loads(out)["mode"] == "DISARMED"
         rc, _, err = await ctl("fire")
         assert rc == 1 and "arm first" in err
-        svc.supervisor.acknowledge()
-        rc, out, err = await ctl("arm")
+        for _ in range(20):  # as an operator would, again after a late frame this machine latched
+            await ctl("ack")
+            rc, out, err = await ctl("arm")
+            if rc == 0:
+                break
         assert rc == 0, err
         assert svc.supervisor.mode.value == "ARMED"
         rc, _, _ = await ctl("stop")

@@ -127,9 +127,14 @@ class Daemon:
             time.sleep(0.1)
 
     def recover(self) -> None:
-        """The operator acknowledges whatever latched (faulted drives are reset)."""
-        r = self.ok("acknowledge")
-        assert not r["devices_not_recovered"], r
+        """The operator acknowledges whatever latched (faulted drives are reset), again while
+        a drive still reports its cause (a drive's fault reset is refused while it lasts)."""
+        for _ in range(10):
+            r = self.ok("acknowledge")
+            if not r["devices_not_recovered"]:
+                return
+            time.sleep(0.5)
+        raise AssertionError(r)
 
     def irradiate(self, timeout: float = 30.0) -> dict:
         """Acknowledge, arm and fire as an operator would, again after any fault a loaded

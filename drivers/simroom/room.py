@@ -201,12 +201,28 @@ def serve(sock: socket.socket, cfg: Config) -> None:
     """
     room = Room(cfg, world=False)
     dec = Decoder()
-    sock.settimeout(1.0)  # bounds sendall() when the daemon stops reading
+    # Non-blocking, with an outgoing buffer: a message goes out whole or not at all. (A
+    # sendall() with a timeout, when the daemon stopped reading for a second, left half a
+    # message in the stream, and the daemon then read garbage lengths.)
+    sock.setblocking(False)
+    out = bytearray()
     ctx = multiprocessing.get_context("spawn")
     mine, theirs = ctx.Pipe()
     worker = ctx.Process(target=render_worker, args=(cfg.model_dump_json(), theirs), name="room-render", daemon=True)
     worker.start()
     theirs.close()
+
+    def flush() -> bool:
+        try:
+            while out:
+                n = sock.send(out)
+                del out[:n]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            return False
+        return True
+
     try:
         if mine.recv()[0] != "ready":
             return
@@ -217,27 +233,31 @@ def serve(sock: socket.socket, cfg: Config) -> None:
         busy = False
         while True:
             timeout = max(0.0, next_tick - time.monotonic()) if not busy else 0.005
-            readable, _, _ = select.select([sock, mine], [], [], timeout)
+            readable, writable, _ = select.select([sock, mine], [sock] if out else [], [], timeout)
             now = time.monotonic()
             room.step(now - last)
             last = now
+            if writable and not flush():
+                return
             if sock in readable:
                 try:
                     data = sock.recv(1 << 16)
+                except (BlockingIOError, InterruptedError):
+                    data = None
                 except OSError:
                     return
-                if not data:
+                if data is not None and not data:
                     return
                 try:
-                    for kind, obj in dec.feed(data):
+                    for kind, obj in dec.feed(data or b""):
                         if kind == "C":
                             reply = room.apply(obj)
                             if reply is not None:
-                                sock.sendall(encode_json(b"R", reply))
+                                out.extend(encode_json(b"R", reply))  # replies are never dropped
                 except (WireError, KeyError, ValueError, TypeError) as exc:
                     print(json.dumps({"event": "bad_command", "error": str(exc)}), file=sys.stderr, flush=True)
                     return
-                except OSError:
+                if not flush():
                     return
             if mine in readable:
                 try:
@@ -245,14 +265,13 @@ def serve(sock: socket.socket, cfg: Config) -> None:
                 except (EOFError, OSError):
                     return
                 busy = False
-                msg = encode_json(b"S", room.status(t_cap)) + b"".join(
-                    encode_frame(i, room.seq, t_cap, im, target) for i, im in enumerate(frames))
-                room.seq += 1
-                try:
-                    sock.sendall(msg)
-                except TimeoutError:
+                if len(out) > (1 << 20):
                     pass  # the daemon is not reading: this tick's frames are lost, as on a real grabber
-                except OSError:
+                else:
+                    out.extend(encode_json(b"S", room.status(t_cap)) + b"".join(
+                        encode_frame(i, room.seq, t_cap, im, target) for i, im in enumerate(frames)))
+                    room.seq += 1
+                if not flush():
                     return
             now = time.monotonic()
             if now >= next_tick:
