@@ -138,10 +138,13 @@ class Service:
         loop = asyncio.get_running_loop()
         out = self.cfg.hifu.output
         make = None
-        if out.backend == "modbus":
+        if out.backend == "modbus" and out.transport == "tcp":
             from drivers.power.modbus import ModbusPowerOutput
 
             make = functools.partial(ModbusPowerOutput, backend=out, name="power:watchdog")
+        # Modbus RTU: one serial line has one master, so the watchdog thread cannot hold a
+        # connection of its own; it asks the main loop (as for the simulated room's output),
+        # and a hung loop is left to the module's host watchdog.
 
         def trip(detail: str) -> None:
             def in_loop():

@@ -160,6 +160,32 @@ def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_
     asyncio.run(scenario())
 
 
+async def test_modbus_rtu_on_a_pty_read_back_and_host_watchdog():
+    """The same module as Modbus RTU on a serial line (a pty null-modem): the driver's own
+    serial client, CRC-framed requests, the read-back, and the host watchdog."""
+    sim = await SimModbusModule(OutputModule(), rtu=True).start()
+    m = sim.module
+    out = ModbusPowerOutput(backend=ModbusPowerBackend(transport="rtu", serial_port=sim.rtu_path, timeout_s=0.2))
+    try:
+        await out.connect()
+        assert out.watchdog_confirmed and m.watchdog == 100 and "/dev/pts/" in out.name
+        await out.activate()
+        await out.set_output(0.25, True)
+        assert m.level == round(0.25 * 32767) and m.enable
+        t_last = time.monotonic()
+        await asyncio.sleep(0.4)  # the host falls silent
+        off = [e for e in m.log if e["why"] == "host_watchdog"]
+        assert off and not m.powered and off[0]["t"] - t_last < 0.25
+    finally:
+        await out.close()
+        await sim.stop()
+
+
+def test_rtu_needs_a_serial_port():
+    with pytest.raises(ValueError, match="transport = rtu needs serial_port"):
+        ModbusPowerBackend(transport="rtu")
+
+
 async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module):
     m = module.module
     out = ModbusPowerOutput(backend=_backend(module.port))

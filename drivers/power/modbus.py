@@ -1,4 +1,4 @@
-"""The HIFU output unit over Modbus TCP (pymodbus, async client): an analog output sets the
+"""The HIFU output unit over Modbus TCP or RTU (pymodbus, async client): an analog output sets the
 amplifier drive level, a coil is the amplifier enable.
 
 * Every write is read back (the register and the coil) and compared; a mismatch, a Modbus
@@ -19,7 +19,8 @@ import asyncio
 import math
 
 import structlog
-from pymodbus.client import AsyncModbusTcpClient
+from pymodbus import FramerType
+from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from niuts_daemon.config import ModbusPowerBackend
@@ -34,8 +35,9 @@ log = structlog.get_logger("power")
 class ModbusPowerOutput(LifecycleMixin):
     def __init__(self, *, ctx=None, hifu=None, backend: ModbusPowerBackend | None = None, name: str = "power:modbus"):
         self.cfg: ModbusPowerBackend = backend if backend is not None else hifu.output
-        self.name = f"{name}({self.cfg.host}:{self.cfg.port})"
-        self.client: AsyncModbusTcpClient | None = None
+        where = self.cfg.serial_port if self.cfg.transport == "rtu" else f"{self.cfg.host}:{self.cfg.port}"
+        self.name = f"{name}({where})"
+        self.client: AsyncModbusTcpClient | AsyncModbusSerialClient | None = None
         self._output = (0.0, False)
         self.watchdog_confirmed = False
         self._lock = asyncio.Lock()
@@ -61,10 +63,14 @@ class ModbusPowerOutput(LifecycleMixin):
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         c = self.cfg
-        self.client = AsyncModbusTcpClient(c.host, port=c.port, timeout=c.timeout_s, retries=0, reconnect_delay=0)  # we reconnect ourselves
+        if c.transport == "rtu":
+            self.client = AsyncModbusSerialClient(c.serial_port, framer=FramerType.RTU, baudrate=c.baudrate, timeout=c.timeout_s,
+                                                  retries=0, reconnect_delay=0)
+        else:
+            self.client = AsyncModbusTcpClient(c.host, port=c.port, timeout=c.timeout_s, retries=0, reconnect_delay=0)  # we reconnect ourselves
         try:
             if not await self.client.connect():
-                raise DeviceError(self.name, f"cannot connect to the output module at {c.host}:{c.port}")
+                raise DeviceError(self.name, f"cannot connect to the output module at {self.name}")
             await self._write(0.0, False)
             raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
             try:

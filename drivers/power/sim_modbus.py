@@ -1,5 +1,5 @@
 """A simulated analog-output module for the HIFU amplifier, as a real Modbus TCP server
-(pymodbus) on 127.0.0.1: the register map of :class:`niuts_daemon.config.ModbusPowerBackend`,
+(pymodbus) on 127.0.0.1, or a Modbus RTU server on a pty: the register map of :class:`niuts_daemon.config.ModbusPowerBackend`,
 read-back of every output, and the module's own **host watchdog**.
 
 * Holding register ``level_register``: the drive level, 0 .. ``level_full_scale`` (raw).
@@ -15,9 +15,9 @@ Fault knobs: :attr:`fail_writes` (writes answer a Modbus exception), :attr:`stuc
 (the level register ignores writes and reads back that value: a read-back mismatch),
 :attr:`silent` (no answers at all).
 
-    python -m drivers.power.sim_modbus [--port 0] [--log FILE]
+    python -m drivers.power.sim_modbus [--port 0 | --rtu] [--log FILE]
 
-prints ``{"host": .., "port": ..}`` and serves until SIGTERM or stdin closes. Knobs on stdin,
+prints ``{"host": .., "port": ..}`` (or ``{"rtu": PATH}``) and serves until SIGTERM or stdin closes. Knobs on stdin,
 one per line: ``fail on|off``, ``stuck on|off``, ``silent on|off``.
 """
 
@@ -31,8 +31,9 @@ import sys
 import time
 from pathlib import Path
 
+from pymodbus import FramerType
 from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusTcpServer
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import SimData, SimDevice
 
 FC_READ_COILS, FC_READ_DI, FC_READ_HR, FC_READ_IR = 1, 2, 3, 4
@@ -144,21 +145,35 @@ class _Context:
 
 
 class SimModbusModule:
-    """Serve an :class:`OutputModule` as Modbus TCP on 127.0.0.1 (port 0: any free port)."""
+    """Serve an :class:`OutputModule` as Modbus TCP on 127.0.0.1 (port 0: any free port), or,
+    with ``rtu=True``, as Modbus RTU on one end of a pty null-modem (:attr:`rtu_path` is the
+    other end, the daemon's serial port)."""
 
-    def __init__(self, module: OutputModule, port: int = 0, tick_s: float = 0.002):
+    def __init__(self, module: OutputModule, port: int = 0, tick_s: float = 0.002, rtu: bool = False):
         self.module = module
         self.port = port
         self.tick_s = tick_s
-        self.server: ModbusTcpServer | None = None
+        self.rtu = rtu
+        self.rtu_path: str | None = None
+        self._cable = None
+        self.server: ModbusTcpServer | ModbusSerialServer | None = None
         self._tick: asyncio.Task | None = None
 
     async def start(self) -> "SimModbusModule":
         placeholder = SimDevice(0, simdata=[SimData(0, values=0)])
-        self.server = ModbusTcpServer(placeholder, address=("127.0.0.1", self.port), trace_packet=self._trace)
+        if self.rtu:
+            from drivers.pty import NullModem
+
+            self._cable = NullModem().start()
+            self.rtu_path = self._cable.path_b
+            self.server = ModbusSerialServer(placeholder, framer=FramerType.RTU, port=self._cable.path_a, baudrate=115200,
+                                             trace_packet=self._trace)
+        else:
+            self.server = ModbusTcpServer(placeholder, address=("127.0.0.1", self.port), trace_packet=self._trace)
         self.server.context = _Context(self.module)  # the module's own behaviour behind the real server
         await self.server.serve_forever(background=True)
-        self.port = self.server.transport.sockets[0].getsockname()[1] if self.port == 0 else self.port
+        if not self.rtu and self.port == 0:
+            self.port = self.server.transport.sockets[0].getsockname()[1]
         self._tick = asyncio.create_task(self._watchdog_loop(), name="sim-modbus-watchdog")
         return self
 
@@ -181,11 +196,13 @@ class SimModbusModule:
                 pass
         if self.server is not None:
             await self.server.shutdown()
+        if self._cable is not None:
+            self._cable.close()
 
 
 async def _main(args) -> int:
-    sim = await SimModbusModule(OutputModule(log_path=args.log), port=args.port).start()
-    print(json.dumps({"host": "127.0.0.1", "port": sim.port}), flush=True)
+    sim = await SimModbusModule(OutputModule(log_path=args.log), port=args.port, rtu=args.rtu).start()
+    print(json.dumps({"rtu": sim.rtu_path} if args.rtu else {"host": "127.0.0.1", "port": sim.port}), flush=True)
     done = asyncio.Event()
     loop = asyncio.get_running_loop()
     for s in (signal.SIGTERM, signal.SIGINT):
@@ -223,6 +240,7 @@ async def _main(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--rtu", action="store_true", help="Modbus RTU on a pty instead of TCP (prints the daemon's port path)")
     ap.add_argument("--log", metavar="FILE", help="append every output change as a JSON line")
     args = ap.parse_args(argv)
     if args.log:
