@@ -28,7 +28,8 @@ def main() -> int:
     args = ap.parse_args()
     work = Path(args.dir)
     shutil.rmtree(work, ignore_errors=True)
-    room = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(work)],
+    room = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(work),
+                             "--config", str(REPO / "examples" / "sim-room.toml")],
                             cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     info = json.loads(room.stdout.readline())
     daemon = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "run", "--config", info["config"]],

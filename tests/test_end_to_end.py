@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -27,25 +26,14 @@ LIMIT_MM = 1.5  # the default target is a stone
 SPOTS = [[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.0, 0.6, 0.0]]
 
 
-def room_config(path: Path) -> Path:
-    """The default room at 15 frames/s with a 25 ms cycle budget: in this test the room's
-    renderer, the room's devices and the daemon share the CI machine's 2 cores (and its steal
-    time), which no treatment PC does; bench/ measures the daemon's timing on its own."""
-    import tomli_w
-
-    d = tomllib.loads((REPO / "config.toml").read_text())
-    d["service"]["frame_rate_hz"] = 15.0
-    d["service"]["cycle_budget_ms"] = 25.0
-    d["service"]["watchdog_ms"] = 80.0
-    path.write_text(tomli_w.dumps(d))
-    return path
+ROOM_CONFIG = REPO / "examples" / "sim-room.toml"  # 15 frames/s, 25 ms budget: the room and the daemon share 2 cores
 
 
 class Room:
     def __init__(self, workdir: Path):
         self.dir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        cfg = room_config(workdir / "room.toml")
+        cfg = ROOM_CONFIG
         self.proc = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(workdir),
                                       "--config", str(cfg)],
                                      cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
