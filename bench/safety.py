@@ -70,10 +70,16 @@ class ModuleLog:
     def __init__(self, path: Path):
         self.f = open(path)
         self.entries: list[dict] = []
+        self._partial = ""
 
     def poll(self) -> None:
-        for line in self.f.readlines():
-            self.entries.append(json.loads(line))
+        """New whole lines only: the module may be in the middle of writing the last one."""
+        text = self._partial + self.f.read()
+        lines = text.split("\n")
+        self._partial = lines.pop()
+        for line in lines:
+            if line.strip():
+                self.entries.append(json.loads(line))
 
     def powered_at(self, t: float) -> bool:
         self.poll()

@@ -32,6 +32,10 @@ class LifecycleMixin:
     #: called (on the event loop) with (device, reason) when the device faults: the service
     #: turns power off at once rather than at the next frame's cycle
     on_fault = None
+    #: called from a driver's own listener thread (thread-safe) the moment it hears of a fault,
+    #: with the reason: the cycle watchdog's connection writes the safe state at once, without
+    #: waiting for the event loop (which may be in the middle of a cycle)
+    fast_off = None
 
     def _fault(self, reason: str) -> None:
         if self._state not in (DeviceState.FAULT, DeviceState.CLOSED):

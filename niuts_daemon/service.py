@@ -159,13 +159,20 @@ class Service:
         def main_output_healthy() -> bool:  # read from the watchdog's thread: one attribute each
             return self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and getattr(self.power, "client", True) is not None
 
+        def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
+            loop.call_soon_threadsafe(self.supervisor.fault, "drive_fault", reason)
+
         self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip,
                                       settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
-                                      output_healthy=main_output_healthy)
+                                      output_healthy=main_output_healthy, on_fast_off=fast_off)
         self.watchdog.start()
         self.cycle.watchdog_tripped = self.watchdog.tripped
         self.cycle.watchdog = self.watchdog
         self.cycle.focus = self.focus
+        for dev in self.axes:  # a driver that hears of a fault in its own thread turns power off through the watchdog
+            dev.fast_off = self.watchdog.request_off
+            if hasattr(dev, "heartbeat_overdue"):
+                self.watchdog.checks.append(dev.heartbeat_overdue)
 
     async def set_recording(self, on: bool) -> dict:
         """Start or stop the session recording (HDF5, written off the cycle)."""

@@ -36,9 +36,11 @@ log = structlog.get_logger("watchdog")
 class CycleWatchdog:
     def __init__(self, last_published: Callable[[], float | None], make_output: Callable[[], object] | None,
                  deadline_s: float, on_trip: Callable[[str], None], poll_s: float = 0.002,
-                 settle_s: float = 0.05, output_healthy: Callable[[], bool] = lambda: True):
+                 settle_s: float = 0.05, output_healthy: Callable[[], bool] = lambda: True,
+                 on_fast_off: Callable[[str], None] | None = None):
         self.last_published = last_published
         self.settle_s = settle_s
+        self.on_fast_off = on_fast_off  # latches the fault (through the main loop) after a fast off
         self.output_healthy = output_healthy
         self._out = None
         self.make_output = make_output  # None: no independent connection (the simulated room's output)
@@ -50,6 +52,13 @@ class CycleWatchdog:
         self.error: str | None = None
         self._stop = threading.Event()
         self._ready = threading.Event()
+        self._off_request = threading.Event()
+        self._off_reason = ""
+        self.fast_offs: list[tuple[float, str]] = []  # (written at, reason)
+        #: thread-safe checks run at every poll: each returns the reason to turn power off now
+        #: (e.g. a drive's heartbeat overdue, as its CAN listener heard it), or None
+        self.checks: list[Callable[[float], str | None]] = []
+        self._fired: set[str] = set()
         self._thread = threading.Thread(target=self._run, name="cycle-watchdog", daemon=True)
 
     def start(self, timeout: float = 5.0) -> None:
@@ -58,6 +67,14 @@ class CycleWatchdog:
             raise RuntimeError("the cycle watchdog did not start")
         if self.error:
             raise RuntimeError(f"the cycle watchdog cannot reach the power output: {self.error}")
+
+    def request_off(self, reason: str) -> None:
+        """Thread-safe: write the safe state through the watchdog's own connection at its next
+        poll (2 ms), whatever the event loop is doing. A driver's listener thread calls this
+        the moment it hears of a fault (an EMCY); the fault is latched through the loop as
+        usual, so power stays off."""
+        self._off_reason = reason
+        self._off_request.set()
 
     @property
     def ready(self) -> bool:
@@ -93,6 +110,28 @@ class CycleWatchdog:
                 await asyncio.sleep(self.poll_s)
                 t = self.last_published()
                 now = time.monotonic()
+                for check in self.checks:
+                    try:
+                        why = check(now)
+                    except Exception:
+                        why = None
+                    key = getattr(check, "__self__", check)
+                    if why and key not in self._fired:
+                        self._fired.add(key)
+                        self.request_off(why)
+                    elif not why:
+                        self._fired.discard(key)
+                if self._off_request.is_set():
+                    self._off_request.clear()
+                    if self.on_fast_off is not None:
+                        try:
+                            self.on_fast_off(self._off_reason)
+                        except Exception as exc:  # the main loop is gone (shutting down): the off write below still goes
+                            log.warning("watchdog_callback_failed", error=repr(exc))
+                    if out is not None and out.client is not None:
+                        await out.safe_off()
+                        self.fast_offs.append((time.monotonic(), self._off_reason))
+                        t_settle = time.monotonic() + self.settle_s  # over a cycle write in flight
                 if t_settle is not None and now >= t_settle:
                     t_settle = None
                     if out is not None:
@@ -128,7 +167,10 @@ class CycleWatchdog:
                     self.trips.append((now, time.monotonic()))
                     detail = f"no cycle for {(now - t) * 1e3:.0f} ms (limit {self.deadline_s * 1e3:.0f} ms)"
                     log.error("cycle_watchdog_trip", detail=detail, independent=out is not None)
-                    self.on_trip(detail)
+                    try:
+                        self.on_trip(detail)
+                    except Exception as exc:  # the main loop is gone: power is off already
+                        log.warning("watchdog_callback_failed", error=repr(exc))
         finally:
             if out is not None:
                 await out.close()

@@ -212,17 +212,20 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         d.ok("plan", name="faults", spots=[{"offset_mm": [0, 0, 0], "level": 0.4, "dwell_s": 600}])
         offs = {}
         for fault, arg in (("contact_loss", 1.5), ("drive_fault", "X"), ("cable_pull", 1.0)):
-            d.irradiate(timeout=45)
-            time.sleep(0.3)
-            t = room.inject(fault, arg)
-            if not room.power_on_at(t):
-                continue  # a loaded machine's own fault got there first: not this fault's measurement
-            t_off = room.off_after(t)
-            assert t_off is not None, f"{fault}: power stayed on"
-            offs[fault] = (t_off - t) * 1e3
-            s = d.wait_for(lambda s: s["mode"] == "DISARMED" and s["faults"], 5, f"{fault}: no latched fault")
-            time.sleep(1.6)  # the fault's duration
-        assert set(offs) >= {"drive_fault"}, offs
+            for _ in range(6):  # until the fault lands on power that is on (a loaded machine's own fault may come first)
+                d.irradiate(timeout=45)
+                time.sleep(0.3)
+                t = room.inject(fault, arg)
+                measured = room.power_on_at(t)
+                if measured:
+                    t_off = room.off_after(t)
+                    assert t_off is not None, f"{fault}: power stayed on"
+                    offs[fault] = (t_off - t) * 1e3
+                    d.wait_for(lambda s: s["mode"] == "DISARMED" and s["faults"], 5, f"{fault}: no latched fault")
+                time.sleep(1.6)  # the fault's duration
+                if measured:
+                    break
+        assert set(offs) == {"contact_loss", "drive_fault", "cable_pull"}, offs
         assert all(ms < 1200 for ms in offs.values()), offs  # cable pull: 2 frame periods; bench/safety.py measures it
 
         # SIGKILL of the daemon while irradiating: the module's own host watchdog

@@ -186,6 +186,45 @@ def test_rtu_needs_a_serial_port():
         ModbusPowerBackend(transport="rtu")
 
 
+def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
+    """request_off from another thread (a CAN listener hearing an EMCY): the safe state is
+    written at the watchdog's next poll, with the cycle alive and the loop busy."""
+    from safety.watchdog import CycleWatchdog
+
+    async def scenario():
+        sim = await SimModbusModule(OutputModule()).start()
+        m = sim.module
+        main = ModbusPowerOutput(backend=_backend(sim.port))
+        await main.connect()
+        await main.activate()
+        wd = CycleWatchdog(lambda: time.monotonic(), lambda: ModbusPowerOutput(backend=_backend(sim.port), name="wd"),
+                           0.04, lambda detail: None)
+        await asyncio.to_thread(wd.start)  # its connect writes the safe state: before power comes on
+        try:
+            await main.set_output(0.5, True)
+            assert m.powered
+            t0 = time.monotonic()
+            await asyncio.to_thread(wd.request_off, "axis:X: EMCY 0x2310")
+            for _ in range(100):
+                await asyncio.sleep(0.002)
+                if not m.powered:
+                    break
+            off = [e for e in m.log if e["t"] >= t0 and not (e["enable"] and e["level"] > 0)]
+            assert off and off[0]["t"] - t0 < 0.05
+            for _ in range(50):  # its read-back done, it books it
+                if wd.fast_offs:
+                    break
+                await asyncio.sleep(0.002)
+            assert wd.fast_offs[0][1] == "axis:X: EMCY 0x2310"
+            assert not wd.trips  # the cycle was alive: a fast off, not a watchdog trip
+        finally:
+            await asyncio.to_thread(wd.stop)
+            await main.close()
+            await sim.stop()
+
+    asyncio.run(scenario())
+
+
 async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module):
     m = module.module
     out = ModbusPowerOutput(backend=_backend(module.port))

@@ -78,6 +78,10 @@ class Cia402Axis(LifecycleMixin):
         sw = int(m["Statusword"].raw)
         pos = int(m["Position actual value"].raw) / self.k
         now = time.monotonic()
+        if self.fast_off is not None and self._state is DeviceState.ACTIVE and sw != self.statusword:
+            why = self._status_problem(sw)
+            if why:
+                self.fast_off(f"{self.name}: {why}")
         self._loop.call_soon_threadsafe(self._tpdo_in_loop, sw, pos, now)
 
     def _tpdo_in_loop(self, sw: int, pos: float, now: float) -> None:
@@ -92,6 +96,7 @@ class Cia402Axis(LifecycleMixin):
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now = time.monotonic()
+        self._t_hb_heard = now  # in this (the notifier's) thread: for heartbeat_overdue()
         state = data[0] & 0x7F if data else None
         self._loop.call_soon_threadsafe(self._heartbeat_in_loop, state, now)
 
@@ -102,7 +107,18 @@ class Cia402Axis(LifecycleMixin):
         elif state == 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             self._fault("drive rebooted (boot-up message)")
 
+    def heartbeat_overdue(self, now: float) -> str | None:
+        """Thread-safe, for the cycle watchdog's thread: the reason when this enabled drive's
+        heartbeat, as the CAN listener heard it, is older than its limit."""
+        t = getattr(self, "_t_hb_heard", None)
+        if self._state is not DeviceState.ACTIVE or t is None:
+            return None
+        age = now - t
+        return f"{self.name}: drive heartbeat {age * 1e3:.0f} ms old" if age > self.cfg.max_heartbeat_age_ms / 1000.0 else None
+
     def _on_emcy(self, err) -> None:
+        if self.fast_off is not None and int(err.code) != 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            self.fast_off(f"{self.name}: EMCY 0x{int(err.code):04X}")
         self._loop.call_soon_threadsafe(self._emcy_in_loop, int(err.code), err.get_desc() or "", int(err.register))
 
     def _emcy_in_loop(self, code: int, desc: str, register: int) -> None:
