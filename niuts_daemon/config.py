@@ -81,6 +81,8 @@ class TargetConfig(Model):
     kind: Literal["stone", "tumour"] = "stone"
     error_limit_mm: float | None = Field(None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)")
     min_correlation: float = Field(0.6, gt=0, lt=1, description="correlation below which tracking is not trusted")
+    estimate_margin_mm: float = Field(0.6, ge=0, le=2.0, description="how far the servo-error estimate itself may be off "
+                                      "(tracking, calibration, latency), mm: the power law reaches zero this much before the limit")
     settle_cycles: int = Field(3, ge=1, le=100, description="the power law uses the largest servo error of the last "
                                "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power")
 
@@ -89,6 +91,9 @@ class TargetConfig(Model):
         cap = ERROR_LIMIT_MM[self.kind]
         if self.error_limit_mm is not None and self.error_limit_mm > cap:
             raise ValueError(f"error_limit_mm {self.error_limit_mm} exceeds the {cap} mm limit for a {self.kind}")
+        limit = self.error_limit_mm if self.error_limit_mm is not None else cap
+        if self.estimate_margin_mm >= limit:
+            raise ValueError(f"estimate_margin_mm {self.estimate_margin_mm} leaves nothing of the {limit} mm limit")
         return self
 
     @property

@@ -352,7 +352,9 @@ class Cycle:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         try:
-            level = power_request(self.controls.planned_level, est, self.cfg.target.limit_mm, recent=tuple(self._recent_err))
+            tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
+            level = power_request(self.controls.planned_level, est, tc.limit_mm - tc.estimate_margin_mm,
+                                  recent=tuple(self._recent_err))
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
