@@ -127,6 +127,7 @@ class Client:
         self.operator = operator
         self.watch: asyncio.Task | None = None
         self.lock = asyncio.Lock()
+        self.who = f"{peer.user} (pid {peer.pid})"  # looked up once: a user-database lookup may block
 
     async def send(self, data: bytes) -> None:
         if self.writer.is_closing():
@@ -271,7 +272,7 @@ class ControlServer:
     async def _stop(self, client: Client, req) -> None:
         """Power off and disarm now, answer the STOP, then tell the requesters of every
         dropped queued command."""
-        who = f"{client.peer.user} (pid {client.peer.pid})"
+        who = client.who
         result = self.ops.stop(who)
         dropped = []
         while not self.queue.empty():
@@ -304,7 +305,7 @@ class ControlServer:
                 await client.send(P.reply_ok(req.id, P.clean(result)))
 
     async def _run(self, client: Client, req) -> dict:
-        who = f"{client.peer.user} (pid {client.peer.pid})"
+        who = client.who
         log.warning("control_command", cmd=req.cmd, by=who)
         o = self.ops
         if req.cmd == "arm":

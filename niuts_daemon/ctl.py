@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import sys
 import time
@@ -263,4 +262,4 @@ def run(args) -> int:
         conn.close()
 
 
-__all__ = ["Connection", "render_status", "build_parser", "run", "os"]
+__all__ = ["Connection", "render_status", "build_parser", "run"]

@@ -104,8 +104,7 @@ class Cycle:
         self.controls = controls
         self.on_outcome = on_outcome
         self.cycle_hooks: list[Callable[[], None]] = []
-        self.frame_taps: list[Callable[[list[Frame]], None]] = []
-        self.alive_hooks: list[Callable[[], None]] = []  # while waiting for frames (the CAN master's heartbeat)  # e.g. the pre-operative clip's recorder
+        self.alive_hooks: list[Callable[[], None]] = []  # while waiting for frames (the CAN master's heartbeat)
         self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
         self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
         self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
@@ -292,9 +291,6 @@ class Cycle:
             fresh = False
         dt = self.period if self._last_capture is None else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
         self._last_capture = min(caps)
-
-        for tap in self.frame_taps:
-            tap(frames)
 
         # track
         p1 = time.perf_counter()

@@ -71,13 +71,12 @@ class TemplateJob:
         self.times: list[float] = []
         self.phase = "recording"
         self.progress = 0.0
-        self.error: str | None = None
         self.t0: float | None = None
         self.shape: tuple[int, int] | None = None
         self._q: queue.Queue = queue.Queue()
 
     def tap(self, frames) -> None:
-        """Called by the cycle with every frame pair: queues references, nothing more."""
+        """Called with every cycle's frames (from the cycle outcome): queues references, nothing more."""
         if self.phase != "recording":
             return
         t = frames[0].t_capture
@@ -109,22 +108,22 @@ class TemplateJob:
 
     def status(self) -> dict:
         return {"phase": self.phase, "progress": round(self.progress, 3), "frames": len(self.times),
-                "seconds": self.seconds, "error": self.error, "clip": str(self.dir)}
+                "seconds": self.seconds, "clip": str(self.dir)}
 
     async def run(self) -> list:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
 
         writer = asyncio.get_running_loop().run_in_executor(None, self._write)
-        self.svc.cycle.frame_taps.append(self.tap)
-        try:
+        try:  # Operations.on_outcome hands this job every cycle's frames while it records
             t_end = time.monotonic() + self.seconds * 2 + 5
             while self.phase == "recording":
                 if time.monotonic() > t_end:
                     raise Refused(f"the pre-operative clip got only {len(self.times)} frames in {self.seconds * 2 + 5:.0f} s")
                 await asyncio.sleep(0.1)
         finally:
-            self.svc.cycle.frame_taps.remove(self.tap)
+            if self.phase == "recording":
+                self.phase = "stopped"  # no more frames taken
             self._q.put(None)
             await writer
         t = np.asarray(self.times) - self.times[0]
@@ -164,6 +163,8 @@ class Operations:
     # -- called by the service with every cycle outcome ---------------------------------
     def on_outcome(self, out) -> None:
         self._recent.append(out.cycle_ms)
+        if self.template_job is not None and out.frames:
+            self.template_job.tap(out.frames)
         dt = 0.0 if self._last_t_end is None else min(out.t_end - self._last_t_end, 0.1)
         self._last_t_end = out.t_end
         p = self.plan
@@ -327,10 +328,6 @@ class Operations:
     def load_plan(self, name: str, spots: list[dict]) -> dict:
         if self.plan is not None and self.plan.running and self.svc.supervisor.irradiating:
             raise Refused(f"plan {self.plan.name!r} is running: stop first")
-        limit = 30.0
-        for i, s in enumerate(spots):
-            if not all(math.isfinite(x) and abs(x) <= limit for x in s["offset_mm"]):
-                raise Refused(f"spot {i}: offset out of range")
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
         if self.svc.record is not None:

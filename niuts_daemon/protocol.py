@@ -147,6 +147,10 @@ def _safe_id(obj) -> object:
     return v
 
 
+def _no_constants(name: str):
+    raise ValueError(f"{name} is not JSON")  # Python's json takes NaN and Infinity; JSON does not
+
+
 def parse_request(line: bytes, max_bytes: int = 16384):
     """One request line -> a validated request; a :class:`RequestError` that names what is wrong."""
     if len(line) > max_bytes:
@@ -156,7 +160,7 @@ def parse_request(line: bytes, max_bytes: int = 16384):
     except UnicodeDecodeError as exc:
         raise RequestError("not_utf8", f"request is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
     try:
-        obj = json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(f"{c} is not JSON")))
+        obj = json.loads(text, parse_constant=_no_constants)
     except (ValueError, RecursionError) as exc:
         raise RequestError("not_json", f"request is not JSON: {exc}"[:300]) from None
     if not isinstance(obj, dict):

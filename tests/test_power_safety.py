@@ -20,6 +20,7 @@ from niuts_daemon.config import ModbusPowerBackend, parse_config
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.service import Service
 
+from .helpers.run import run_service
 from .conftest import DEFAULT_CONFIG, REPO
 
 
@@ -288,16 +289,6 @@ def _cfg(port: int, records=None, **sim):
     return parse_config(d)
 
 
-async def _run(svc: Service, seconds: float, during):
-    task = asyncio.create_task(svc.run(duration=seconds))
-    t0 = time.monotonic()
-    while svc.cycle.latest is None:
-        assert not task.done() and time.monotonic() - t0 < 60, "service did not start cycling"
-        await asyncio.sleep(0.05)
-    await during(svc)
-    return await task
-
-
 async def _fire(s: Service, timeout: float = 15.0):
     """Arm and fire as the operator would, again after any fault a loaded machine latches on
     the way (a late frame, a warm-up deadline miss), until the output is on."""
@@ -329,7 +320,7 @@ async def test_a_hung_cycle_is_turned_off_by_the_watchdog_thread(module_proc):
         time.sleep(0.5)  # the event loop is blocked: no cycle, no Modbus write from the loop
         seen["faults"] = dict(s.supervisor.faults)
 
-    assert await _run(svc, 2.5, hang) == 0
+    assert await run_service(svc, 2.5, hang) == 0
     off = [e for e in _module_log(log) if e["t"] > seen["t_hang"] and not (e["enable"] and e["level"] > 0)]
     assert off, "power stayed on"
     assert off[0]["t"] - seen["t_hang"] < 0.2  # ~62 ms + one write; bench/safety.py measures it
@@ -360,7 +351,7 @@ async def test_contact_loss_drops_correlation_and_power_goes_off_in_that_cycle(m
             j.set(None)
         await asyncio.sleep(0.5)
 
-    assert await _run(svc, 3.0, contact_loss) == 0
+    assert await run_service(svc, 3.0, contact_loss) == 0
     t_inj = seen["t_inj"]
     saw = next(o for o in outs if o.t_start >= t_inj)
     assert {"correlation_low", "tracking_not_trusted"} & set(saw.verdict.reasons), saw.verdict.reasons

@@ -17,6 +17,7 @@ from niuts_daemon import tracking
 from niuts_daemon.config import load_config
 from niuts_daemon.service import Service
 
+from .helpers.run import run_service
 from .conftest import DEFAULT_CONFIG
 
 
@@ -25,22 +26,10 @@ def cfg():
     return load_config(DEFAULT_CONFIG)
 
 
-async def _run_for(svc: Service, seconds: float, during=None):
-    """Run the service for ``seconds`` after start-up; ``during`` runs once it is cycling."""
-    task = asyncio.create_task(svc.run(duration=seconds))
-    if during is not None:
-        t0 = time.monotonic()
-        while svc.cycle.latest is None:
-            assert not task.done() and time.monotonic() - t0 < 60, "service did not start cycling"
-            await asyncio.sleep(0.05)
-        await during(svc)
-    return await task
-
-
 async def test_tracks_follows_and_keeps_power_off_while_disarmed(cfg):
     outs = []
     svc = Service(cfg, on_outcome=outs.append)
-    rc = await _run_for(svc, 4.0)
+    rc = await run_service(svc, 4.0)
     assert rc == 0
     assert len(outs) >= 90, "about 30 cycles per second"
     tracked = [o for o in outs if all(p.trusted for p in o.planes)]
@@ -69,7 +58,7 @@ async def test_power_goes_on_only_with_every_condition_met(cfg):
                 s.supervisor.fire(time.monotonic())
             await asyncio.sleep(0.05)
 
-    rc = await _run_for(svc, 4.0, arm_and_fire)
+    rc = await run_service(svc, 4.0, arm_and_fire)
     assert rc == 0
     on = [o for o in outs if o.verdict.enable]
     assert on, "power was allowed on at some point"
@@ -90,7 +79,7 @@ async def test_room_death_is_a_fault_not_a_crash(cfg):
         await asyncio.sleep(0.5)
         assert "frame_source_lost" in s.supervisor.faults or "stale_frames" in s.supervisor.faults
 
-    assert await _run_for(svc, 2.0, kill_room) == 0
+    assert await run_service(svc, 2.0, kill_room) == 0
 
 
 async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
@@ -111,7 +100,7 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
         finally:
             os.kill(room._proc.pid, signal.SIGCONT)
 
-    assert await _run_for(svc, 2.0, freeze) == 0
+    assert await run_service(svc, 2.0, freeze) == 0
     limit = cfg.service.stale_frame_periods * cfg.service.frame_period_s
     # the stall limit is exactly 2 frame periods ...
     assert svc.supervisor.faults["stale_frames"] == f"no frame within {limit * 1e3:.0f} ms"
@@ -133,7 +122,7 @@ async def test_unhandled_exception_powers_off_and_exits_nonzero(cfg, monkeypatch
 
     monkeypatch.setattr(tracking, "step", exploding)
     svc = Service(cfg)
-    rc = await _run_for(svc, 5.0)
+    rc = await run_service(svc, 5.0)
     assert rc == 1
     assert svc.power.output == (0.0, False)
 
@@ -197,7 +186,7 @@ async def test_one_probe_breast_configuration_tracks_and_follows():
     d["imaging"]["planes"] = d["imaging"]["planes"][:1]
     d["sim"]["breathing_pp_mm"] = [10.0, 0.0, 4.0]  # in the one plane: nothing to see out of it
     outs = []
-    rc = await _run_for(Service(parse_config(d), on_outcome=outs.append), 3.0)
+    rc = await run_service(Service(parse_config(d), on_outcome=outs.append), 3.0)
     assert rc == 0 and len(outs) > 60
     assert all(len(o.planes) == 1 for o in outs)
     assert np.mean([o.planes[0].trusted for o in outs]) > 0.9
@@ -221,7 +210,7 @@ async def test_a_corrupt_frame_in_a_replay_is_a_named_fault_not_a_crash(tmp_path
     d["imaging"]["planes"] = d["imaging"]["planes"][:1]
     d["imaging"]["planes"][0]["source"] = {"backend": "replay", "path": str(folder), "fps": 30.0}
     svc = Service(parse_config(d))
-    rc = await _run_for(svc, 2.0)
+    rc = await run_service(svc, 2.0)
     assert rc == 0
     assert "frame_error" in svc.supervisor.faults
     assert "020.png" in svc.supervisor.faults["frame_error"] and "frame 20" in svc.supervisor.faults["frame_error"]
@@ -251,7 +240,7 @@ async def test_robust_tracking_from_template_files(tmp_path):
         p["template_file"] = str(tmp_path / f"{p['name']}.npz")
     d["tracking"]["method"] = "robust"
     outs = []
-    rc = await _run_for(Service(parse_config(d), on_outcome=outs.append), 4.0)
+    rc = await run_service(Service(parse_config(d), on_outcome=outs.append), 4.0)
     assert rc == 0
     tracked = [o for o in outs if all(p.trusted for p in o.planes)]
     assert len(tracked) > 0.8 * len(outs)

@@ -39,7 +39,6 @@ import os
 import signal
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -380,4 +379,4 @@ def run_args(args) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-__all__ = ["HardwareRoom", "main", "tomllib"]
+__all__ = ["HardwareRoom", "main"]
