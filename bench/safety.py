@@ -245,7 +245,13 @@ class Bench:
                     elif kind == "stale_frames":
                         for j in injectors:
                             j.set("withhold")
-                        t_inj = max(j.t_last_ok for j in injectors)
+                        oks = [j.t_last_ok for j in injectors if j.t_last_ok is not None]
+                        if not oks:  # no frame has come through the injectors yet: nothing to measure from
+                            for j in injectors:
+                                j.set(None)
+                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                            continue
+                        t_inj = max(oks)
                         t_off = await mlog.off_after(t_inj)
                         for j in injectors:
                             j.set(None)
