@@ -127,21 +127,23 @@ class Service:
     def _device_fault(self, dev, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
         self.supervisor.fault("focus_fault" if dev is self.focus else "drive_fault", f"{dev.name}: {reason}")
+        if self.watchdog is not None:
+            self.watchdog.off_now(f"{dev.name}: {reason}")  # the trip line, now; the verified write follows
         asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (device fault)")
 
     def _start_watchdog(self) -> None:
         """The cycle watchdog, in its own thread with its own connection to the power output
-        (for the Modbus unit; the simulated room's output has one link, so there it asks the
-        main loop to write the safe state)."""
+        (the trip line, for a Modbus TCP unit; the simulated room's output has one link, so
+        there it asks the main loop to write the safe state)."""
         from safety.watchdog import CycleWatchdog
 
         loop = asyncio.get_running_loop()
         out = self.cfg.hifu.output
         make = None
         if out.backend == "modbus" and out.transport == "tcp":
-            from drivers.power.modbus import ModbusPowerOutput
+            from safety.tripline import TripLine
 
-            make = functools.partial(ModbusPowerOutput, backend=out, name="power:watchdog")
+            make = functools.partial(TripLine, out, name="power:watchdog")
         # Modbus RTU: one serial line has one master, so the watchdog thread cannot hold a
         # connection of its own; it asks the main loop (as for the simulated room's output),
         # and a hung loop is left to the module's host watchdog.

@@ -1,21 +1,31 @@
 """The cycle watchdog: beside the cycle, not inside it.
 
-It runs in a thread of its own, with its own event loop and **its own connection** to the
-power output, and reads only what the cycle publishes: its last sign of life (the end of a
-cycle, and every 10 ms while it waits for frames, since a wait is not a hang; stale frames
-are the cycle's own fault, at 2 frame periods). When the cycle has shown none for
-``deadline_s`` (a blocked event loop, a stage that never returns, a crashed task) it writes the safe state (level 0, enable off) through that connection, bounded by
-the request timeout, sets :attr:`tripped` (which the cycle checks before any power write) and
-latches a ``cycle_silent`` fault in the supervisor through the main loop. A cycle write that
-was already in flight when it tripped could land after its safe state, so it writes the safe
-state once more after ``settle_s`` (the cycle's write timeout). It re-arms when the cycle
-publishes again; the fault stays latched until the operator acknowledges it.
+It runs in a thread of its own (no event loop) with **its own connection** to the power
+output, a :class:`~safety.tripline.TripLine`, and reads only what the cycle publishes: its
+last sign of life. That is the end of a cycle, and every 10 ms while it waits for frames,
+since a wait is not a hang (stale frames are the cycle's own fault, at 2 frame periods).
+When the cycle has shown none for ``deadline_s`` (a blocked event loop, a stage that never
+returns, a crashed task), it:
 
-Its connection is part of the interlocks (:attr:`ready`): power may be on only while it is up.
-When a safe off through it fails (a module that refuses writes), it is dropped and got back only
-once the main output has been reconnected and verified (``output_healthy``), at most once a
-second: a watchdog that kept reconnecting to a module that refuses writes would keep feeding
-the module's host watchdog, the next layer, which acts only on silence.
+* writes the safe state (level 0, enable off) through that line, confirmed and read back;
+* sets :attr:`tripped`, which the cycle checks before any power write;
+* latches a ``cycle_silent`` fault in the supervisor through the main loop.
+
+A cycle write already in flight when it tripped could land after its safe state, so it writes
+the safe state once more after ``settle_s`` (the cycle's write timeout). It re-arms when the
+cycle publishes again; the fault stays latched until the operator acknowledges it.
+
+**Off from any thread.** :meth:`off_now` sends the safe state through the trip line in the
+caller's own thread, at once: the cycle calls it the moment a plane's frame or its verdict
+turns power off, and a driver's listener thread (:meth:`request_off`, which also latches the
+fault) the moment it hears an EMCY. This thread is woken to confirm that write and book it.
+The :attr:`checks` (e.g. a drive's heartbeat overdue) run at every poll, here.
+
+Its line is part of the interlocks (:attr:`ready`): power may be on only while it is up. When
+a safe off through it fails (a module that refuses writes), the line is dropped. It is made
+again only once the main output has been reconnected and verified (``output_healthy``), at
+most once a second. A watchdog that kept reconnecting to a module that refuses writes would
+keep feeding the module's host watchdog, the next layer, which acts only on silence.
 
 A blocked event loop or a wedged cycle task cannot stop it: the thread needs neither. A dead
 process stops it too, which is what the output module's own host watchdog is for.
@@ -23,7 +33,7 @@ process stops it too, which is what the output module's own host watchdog is for
 
 from __future__ import annotations
 
-import asyncio
+import collections
 import threading
 import time
 from collections.abc import Callable
@@ -34,31 +44,31 @@ log = structlog.get_logger("watchdog")
 
 
 class CycleWatchdog:
-    def __init__(self, last_published: Callable[[], float | None], make_output: Callable[[], object] | None,
+    def __init__(self, last_published: Callable[[], float | None], make_line: Callable[[], object] | None,
                  deadline_s: float, on_trip: Callable[[str], None], poll_s: float = 0.002,
                  settle_s: float = 0.05, output_healthy: Callable[[], bool] = lambda: True,
                  on_fast_off: Callable[[str], None] | None = None):
         self.last_published = last_published
         self.settle_s = settle_s
-        self.on_fast_off = on_fast_off  # latches the fault (through the main loop) after a fast off
+        self.on_fast_off = on_fast_off  # latches a driver's fault (through the main loop) after its off
         self.output_healthy = output_healthy
-        self._out = None
-        self.make_output = make_output  # None: no independent connection (the simulated room's output)
+        self._line = None
+        self.make_line = make_line  # None: no line of its own (the simulated room's output, Modbus RTU)
         self.deadline_s = deadline_s
         self.on_trip = on_trip
         self.poll_s = poll_s
         self.tripped = threading.Event()
-        self.trips: list[tuple[float, float]] = []  # (detected at, power-off written at), monotonic
+        self.trips: list[tuple[float, float]] = []  # (detected at, power-off confirmed at), monotonic
         self.error: str | None = None
         self._stop = threading.Event()
         self._ready = threading.Event()
-        self._off_request = threading.Event()
-        self._off_reason = ""
-        self.fast_offs: list[tuple[float, str]] = []  # (written at, reason)
+        self._wake = threading.Event()
+        self._offs: collections.deque[tuple[str, bool, bool]] = collections.deque()  # (reason, latch, sent)
+        self.fast_offs: list[tuple[float, str]] = []  # (confirmed at, reason)
         #: thread-safe checks run at every poll: each returns the reason to turn power off now
         #: (e.g. a drive's heartbeat overdue, as its CAN listener heard it), or None
         self.checks: list[Callable[[float], str | None]] = []
-        self._fired: set[str] = set()
+        self._fired: set = set()
         self._thread = threading.Thread(target=self._run, name="cycle-watchdog", daemon=True)
 
     def start(self, timeout: float = 5.0) -> None:
@@ -68,109 +78,126 @@ class CycleWatchdog:
         if self.error:
             raise RuntimeError(f"the cycle watchdog cannot reach the power output: {self.error}")
 
+    def off_now(self, reason: str) -> bool:
+        """Any thread: the safe state goes out through the trip line now, in this thread (one
+        non-blocking send); this watchdog's thread then confirms it. False when there is no
+        line (the caller's own verified write is then the off path)."""
+        line = self._line
+        sent = line is not None and line.trip(reason)
+        if line is not None:
+            self._offs.append((reason, False, sent))
+            self._wake.set()
+        return sent
+
     def request_off(self, reason: str) -> None:
-        """Thread-safe: write the safe state through the watchdog's own connection at its next
-        poll (2 ms), whatever the event loop is doing. A driver's listener thread calls this
-        the moment it hears of a fault (an EMCY); the fault is latched through the loop as
-        usual, so power stays off."""
-        self._off_reason = reason
-        self._off_request.set()
+        """Any thread: :meth:`off_now`, and the fault latched through the main loop as well
+        (a driver's listener thread hearing an EMCY), so that power stays off."""
+        line = self._line
+        sent = line is not None and line.trip(reason)
+        self._offs.append((reason, True, sent))
+        self._wake.set()
 
     @property
     def ready(self) -> bool:
-        """Running, and (for an output of its own) connected: the independent off path is there."""
+        """Running, and (for a line of its own) connected: the independent off path is there."""
         if not self._thread.is_alive() or self._stop.is_set() or self.error:
             return False
-        return self.make_output is None or (self._out is not None and self._out.client is not None)
+        return self.make_line is None or (self._line is not None and self._line.connected)
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=5)
 
     def _run(self) -> None:
-        asyncio.run(self._main())
-
-    async def _main(self) -> None:
-        out = None
-        try:
-            if self.make_output is not None:
-                out = self.make_output()
-                await out.connect()
-                self._out = out
-        except Exception as exc:
-            self.error = str(exc)
-            self._ready.set()
-            return
+        line = None
+        if self.make_line is not None:
+            try:
+                line = self.make_line()
+                line.connect()
+            except Exception as exc:
+                self.error = str(exc)
+                self._ready.set()
+                return
+            self._line = line
         self._ready.set()
+        try:
+            self._loop(line)
+        finally:
+            if line is not None:
+                line.close()
+
+    def _loop(self, line) -> None:
         seen = None
         t_retry = 0.0
         t_settle = None
-        try:
-            while not self._stop.is_set():
-                await asyncio.sleep(self.poll_s)
-                t = self.last_published()
-                now = time.monotonic()
-                for check in self.checks:
-                    try:
-                        why = check(now)
-                    except Exception:
-                        why = None
-                    key = getattr(check, "__self__", check)
-                    if why and key not in self._fired:
-                        self._fired.add(key)
-                        self.request_off(why)
-                    elif not why:
-                        self._fired.discard(key)
-                if self._off_request.is_set():
-                    self._off_request.clear()
-                    if self.on_fast_off is not None:
+        while not self._stop.is_set():
+            self._wake.wait(self.poll_s)
+            self._wake.clear()
+            now = time.monotonic()
+            for check in self.checks:
+                try:
+                    why = check(now)
+                except Exception:
+                    why = None
+                key = getattr(check, "__self__", check)
+                if why and key not in self._fired:
+                    self._fired.add(key)
+                    self.request_off(why)
+                elif not why:
+                    self._fired.discard(key)
+            if self._offs:
+                reasons = []
+                while self._offs:
+                    reason, latch, _sent = self._offs.popleft()
+                    reasons.append(reason)
+                    if latch and self.on_fast_off is not None:
                         try:
-                            self.on_fast_off(self._off_reason)
+                            self.on_fast_off(reason)
                         except Exception as exc:  # the main loop is gone (shutting down): the off write below still goes
                             log.warning("watchdog_callback_failed", error=repr(exc))
-                    if out is not None and out.client is not None:
-                        await out.safe_off()
-                        self.fast_offs.append((time.monotonic(), self._off_reason))
-                        t_settle = time.monotonic() + self.settle_s  # over a cycle write in flight
-                if t_settle is not None and now >= t_settle:
-                    t_settle = None
-                    if out is not None:
-                        await out.safe_off()  # over any cycle write that was in flight at the trip
-                if t is None:
-                    continue
-                if self.tripped.is_set():
-                    if seen is not None and t > seen:  # publishing again: re-arm (the fault stays latched)
-                        self.tripped.clear()
-                    continue
-                if out is not None and out.client is None:
-                    # its connection was dropped (a failed safe off): power is held off (not
-                    # ready) until it is back; get it back only once the main output is
-                    # healthy again, so that it never feeds a module that refuses writes
-                    if now >= t_retry and self.output_healthy():
-                        t_retry = now + 1.0
+                if line is not None and line.connected and line.safe_off():  # confirms the trip, writes again, reads back
+                    t = time.monotonic()
+                    self.fast_offs.extend((t, r) for r in reasons)
+                    t_settle = t + self.settle_s  # over a cycle write in flight
+            if t_settle is not None and now >= t_settle:
+                t_settle = None
+                if line is not None and line.connected:
+                    line.safe_off()  # over any cycle write that was in flight at the trip
+            t = self.last_published()
+            if t is None:
+                continue
+            if self.tripped.is_set():
+                if seen is not None and t > seen:  # publishing again: re-arm (the fault stays latched)
+                    self.tripped.clear()
+                continue
+            if line is not None and not line.connected:
+                # its line was dropped (a failed safe off): power is held off (not ready) until
+                # it is back; make it again only once the main output is healthy again, so that
+                # it never feeds a module that refuses writes
+                if now >= t_retry and self.output_healthy():
+                    t_retry = now + 1.0
+                    try:
+                        line.connect()  # writes the safe state: power is off here anyway
+                    except Exception:
+                        pass
+                continue
+            if now - t > self.deadline_s:
+                self.tripped.set()
+                seen = t
+                if line is not None:
+                    if not line.connected:
                         try:
-                            await asyncio.wait_for(out.connect(), 0.5)  # writes the safe state: power is off here anyway
+                            line.connect()  # connect writes the safe state
                         except Exception:
                             pass
-                    continue
-                if now - t > self.deadline_s:
-                    self.tripped.set()
-                    seen = t
-                    if out is not None:
-                        if out.client is None:
-                            try:
-                                await asyncio.wait_for(out.connect(), 0.2)  # connect writes the safe state
-                            except Exception:
-                                pass
-                        await out.safe_off()
-                        t_settle = time.monotonic() + self.settle_s
-                    self.trips.append((now, time.monotonic()))
-                    detail = f"no cycle for {(now - t) * 1e3:.0f} ms (limit {self.deadline_s * 1e3:.0f} ms)"
-                    log.error("cycle_watchdog_trip", detail=detail, independent=out is not None)
-                    try:
-                        self.on_trip(detail)
-                    except Exception as exc:  # the main loop is gone: power is off already
-                        log.warning("watchdog_callback_failed", error=repr(exc))
-        finally:
-            if out is not None:
-                await out.close()
+                    else:
+                        line.safe_off()
+                    t_settle = time.monotonic() + self.settle_s
+                self.trips.append((now, time.monotonic()))
+                detail = f"no cycle for {(now - t) * 1e3:.0f} ms (limit {self.deadline_s * 1e3:.0f} ms)"
+                log.error("cycle_watchdog_trip", detail=detail, independent=line is not None)
+                try:
+                    self.on_trip(detail)
+                except Exception as exc:  # the main loop is gone: power is off already
+                    log.warning("watchdog_callback_failed", error=repr(exc))
