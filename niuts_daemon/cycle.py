@@ -24,7 +24,7 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
-from safety.interlocks import InterlockInputs, Verdict, evaluate
+from safety.interlocks import InterlockInputs, Verdict, evaluate, screen_plane
 from safety.supervisor import Supervisor
 
 from . import tracking
@@ -33,7 +33,7 @@ from .errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from .geometry import image_to_ee
 from .kinematics import Kinematics
 from .prediction import BreathingPredictor
-from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, aim, locate, power_request, servo
+from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, aim, locate, plane_error, power_request, servo
 
 log = structlog.get_logger("cycle")
 
@@ -142,6 +142,8 @@ class Cycle:
         self._seq = 0
         self._last_capture: float | None = None
         self._stale_since: float | None = None
+        self._early: list | None = None  # per plane: (frame, its track, seconds spent), tracked as it came
+        self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
     def _load_robust(self) -> None:
         """Load each plane's robust template file (clear errors name the file)."""
@@ -176,14 +178,6 @@ class Cycle:
         self._robust_templates = tuple(plain)
         self.tracks = ()
 
-    def _track_robust(self, frames: list[Frame]) -> tuple[tracking.PlaneTrack, ...]:
-        out = []
-        for tr, f in zip(self.robust, frames):
-            o = tr.step(f.image, f.t_capture)
-            last = tr.last if tr.last is not None else (0.0, 0.0)
-            out.append(tracking.PlaneTrack(o.state, o.pos, o.score, last))
-        return tuple(out)
-
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does
         not pay for first-call costs (LAPACK and OpenCV initialisation) and miss its deadline."""
@@ -203,6 +197,7 @@ class Cycle:
     async def _trip(self, kind: str, detail: str) -> None:
         """Latch a fault and turn power off now (shielded from cancellation)."""
         self.counters.faults += 1
+        self._off_now(kind)
         self.supervisor.fault(kind, detail)
         self.servo_state = ServoState()  # restart from the measured position
         await asyncio.shield(self.power.safe_off())
@@ -211,7 +206,8 @@ class Cycle:
     async def _acquire(self) -> list[Frame] | None:
         try:
             deadline = time.monotonic() + self.stale_after
-            frames = list(await self._alive_wait(asyncio.gather(*(s.next_frame() for s in self.sources)), deadline))
+            self._early = [None] * len(self.sources) if self._can_track() else None
+            frames = list(await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline))
             # pair the planes: a frame older than its partner by more than the tolerance (one
             # source dropped a frame, the loop was late) is dropped and that source's next
             # frame awaited, once; only a skew that persists is a fault (in once())
@@ -219,7 +215,7 @@ class Cycle:
             late = [i for i, c in enumerate(caps) if max(caps) - c > self.pair_tol]
             if late:
                 self.counters.repaired += 1
-                newer = await self._alive_wait(asyncio.gather(*(self.sources[i].next_frame() for i in late)), deadline)
+                newer = await self._alive_wait(asyncio.gather(*(self._take(i) for i in late)), deadline)
                 for i, f in zip(late, newer):
                     frames[i] = f
             if self._stale_since is not None:
@@ -239,6 +235,56 @@ class Cycle:
             await self._trip("frame_source_lost", str(exc))
             await asyncio.sleep(self.period)  # the source is gone: do not spin
         return None
+
+    def _can_track(self) -> bool:
+        """Tracking with a template in every plane (not still waiting to take the first one)."""
+        return self.controls.tracking and (self.robust is not None or (
+            self.templates is not None and len(self.tracks) == len(self.sources)))
+
+    def _track_one(self, i: int, f: Frame) -> tracking.PlaneTrack:
+        if self.robust is not None:
+            tr = self.robust[i]
+            o = tr.step(f.image, f.t_capture)
+            return tracking.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
+        prev = self._early[i][1] if self._early is not None and self._early[i] is not None else self.tracks[i]
+        return tracking.step(prev, f.image, self.templates[i], self.track_params)
+
+    async def _take(self, i: int) -> Frame:
+        """Plane i's next frame, tracked the moment it comes (the other plane's frame may
+        still be on its way) and, while power may be on, screened alone: a plane that already
+        forbids power (lost, correlation low, its own view of the error past the limit) turns
+        it off at once through the trip line, before the rest of the cycle runs."""
+        f = await self.sources[i].next_frame()
+        if self._early is not None and self._can_track():
+            p = time.perf_counter()
+            tr = self._track_one(i, f)
+            self._early[i] = (f, tr, time.perf_counter() - p)
+            if self._power_may_be_on():
+                tpl = (self._robust_templates if self.robust is not None else self.templates)[i]
+                off = self.controls.aim_offset_mm
+                off_ee = None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
+                tc = self.cfg.target
+                why = screen_plane(tr.trusted, tr.score, tc.min_correlation,
+                                   plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, off_ee) if tr.trusted else None,
+                                   tc.limit_mm - tc.estimate_margin_mm)
+                if why is not None:
+                    self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
+        return f
+
+    def _check_budget(self, p_start: float) -> None:
+        """At each stage's end: a cycle already past its budget will miss its deadline (the
+        verdict and the latch follow at its end); while power may be on, off now."""
+        if time.perf_counter() - p_start > self.budget and self._power_may_be_on():
+            self._off_now("deadline_missed")
+
+    def _power_may_be_on(self) -> bool:
+        return self._last_power[1] or self._last_power[0] > 0
+
+    def _off_now(self, why: str) -> None:
+        """While power may be on: the safe state out at once through the watchdog's trip line
+        (one send from this thread), ahead of the cycle's own verified write."""
+        if self.watchdog is not None and self._power_may_be_on():
+            self.watchdog.off_now(why)
 
     async def _alive_wait(self, aw, deadline: float):
         """Await ``aw`` until ``deadline`` (TimeoutError after), publishing :attr:`alive_t`
@@ -294,9 +340,20 @@ class Cycle:
 
         # track
         p1 = time.perf_counter()
-        if self.controls.tracking and self.robust is not None:
-            self.templates = self._robust_templates
-            self.tracks = self._track_robust(frames)
+        early_s = 0.0  # tracking done as the frames came, before this cycle's start
+        if self._can_track():
+            if self.robust is not None:
+                self.templates = self._robust_templates
+            tracks = []
+            for i, f in enumerate(frames):
+                e = self._early[i] if self._early is not None else None
+                if e is not None and e[0] is f:
+                    tracks.append(e[1])
+                    early_s += e[2]
+                else:
+                    tracks.append(self._track_one(i, f))
+            self.tracks = tuple(tracks)
+            self._early = None
         elif self.controls.tracking:
             if self.templates is None:
                 try:
@@ -307,16 +364,14 @@ class Cycle:
                 else:
                     self.tracks = tuple(tracking.start(t) for t in self.templates)
                     log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
-            else:
-                self.tracks = tuple(
-                    tracking.step(tr, f.image, tpl, self.track_params) for tr, f, tpl in zip(self.tracks, frames, self.templates)
-                )
         p2 = time.perf_counter()
-        stage_ms["track"] = (p2 - p1) * 1e3
+        stage_ms["track"] = (p2 - p1 + early_s) * 1e3
+        self._check_budget(p0 - early_s)
 
         # locate: robot pose from the drives' own reports
         q, drives_ok, why = self._read_axes(t0)
         base_from_ee = self.kin.forward(self._q_at(min(caps), q))
+        self._base_rot = base_from_ee[:3, :3]
         if self.templates is not None and self.tracks:
             est = locate(self.tracks, self.templates, self.geoms, base_from_ee, self.focus_in_ee,
                          self.cfg.tracking.max_depth_disagreement_mm)
@@ -324,6 +379,7 @@ class Cycle:
             focus = (base_from_ee @ np.append(self.focus_in_ee, 1.0))[:3]
             est = TargetEstimate(False, None, None, focus, math.nan, math.nan, "not tracking")
         p3 = time.perf_counter()
+        self._check_budget(p0 - early_s)
         stage_ms["locate"] = (p3 - p2) * 1e3
 
         # servo
@@ -339,6 +395,10 @@ class Cycle:
                     predicted = self.predictor.predict(horizon)
             off = self.controls.aim_offset_mm
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
+            if est.error_mm is not None:  # each plane's own view of the error: power is judged by the worst
+                off_ee = None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
+                est = dataclasses.replace(est, plane_errors_mm=tuple(
+                    plane_error(tr, tpl, g, self.focus_in_ee, off_ee) for tr, tpl, g in zip(self.tracks, self.templates, self.geoms)))
             if predicted is not None and off is not None:
                 predicted = np.asarray(predicted, dtype=float) + np.asarray(off, dtype=float)
             self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, sv.gain, dt, following,
@@ -354,15 +414,16 @@ class Cycle:
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
-        self._recent_err.append(est.error_norm)
+        self._recent_err.append(est.worst_error_mm)
         p4 = time.perf_counter()
+        self._check_budget(p0 - early_s)
         stage_ms["servo"] = (p4 - p3) * 1e3
 
         # safety verdict: the last stage before any write
         self.supervisor.tick(t0)
         if not drives_ok:
             await self._trip("drive_fault", why)
-        within_budget = (time.monotonic() - t0) <= self.budget
+        within_budget = (time.perf_counter() - p0 + early_s) <= self.budget
         verdict = evaluate(
             InterlockInputs(
                 irradiating=self.supervisor.irradiating,
@@ -370,7 +431,7 @@ class Cycle:
                 planes_trusted=tuple(t.trusted for t in self.tracks) if self.tracks else (),
                 min_correlation=est.min_score,
                 correlation_threshold=self.cfg.target.min_correlation,
-                servo_error_mm=est.error_norm,
+                servo_error_mm=est.worst_error_mm,
                 error_limit_mm=self.cfg.target.limit_mm,
                 frames_fresh=fresh,
                 last_deadline_met=self.last_deadline_met and within_budget,
@@ -380,6 +441,8 @@ class Cycle:
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
+        if not verdict.enable:
+            self._off_now(",".join(verdict.reasons))  # before the motion commands and the verified write
         p5 = time.perf_counter()
         stage_ms["safety"] = (p5 - p4) * 1e3
 
@@ -399,7 +462,7 @@ class Cycle:
         p6 = time.perf_counter()
         stage_ms["write"] = (p6 - p5) * 1e3
 
-        cycle_s = p6 - p0
+        cycle_s = p6 - p0 + early_s
         met = cycle_s <= self.budget
         self.counters.cycles += 1
         if not met:

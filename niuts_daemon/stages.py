@@ -45,6 +45,7 @@ class TargetEstimate:
     min_score: float
     why: str = ""
     follow_mm: np.ndarray | None = None  # where to steer: the target, or what the trusted planes see
+    plane_errors_mm: tuple[float | None, ...] = ()  # each plane's own view of the error (plane_error)
 
     @property
     def follow(self) -> np.ndarray | None:
@@ -56,6 +57,16 @@ class TargetEstimate:
     @property
     def error_norm(self) -> float | None:
         return None if self.error_mm is None else float(np.linalg.norm(self.error_mm))
+
+    @property
+    def worst_error_mm(self) -> float | None:
+        """The error that power is judged by: the combined estimate's, or a plane's own view
+        of it where that is larger (planes that disagree count against power, not for it).
+        None when any is unknown."""
+        e = self.error_norm
+        if e is None or any(p is None for p in self.plane_errors_mm):
+            return None
+        return max((e, *self.plane_errors_mm))
 
 
 def locate(
@@ -93,6 +104,25 @@ def locate(
         return TargetEstimate(False, None, None, focus, disagreement, min_score,
                               f"planes disagree by {disagreement:.2f} mm")
     return TargetEstimate(True, e, focus + e, focus, disagreement, min_score)
+
+
+def plane_error(track: PlaneTrack, template: Template, geom: PlaneGeom, focus_in_ee: np.ndarray,
+                offset_in_ee: np.ndarray | None = None) -> float | None:
+    """One plane's own view of the servo error, mm: the in-plane distance from the focus to
+    its match (plus ``offset_in_ee``, the treatment spot's offset from the target, in the
+    end-effector frame). It is the 3-D error projected onto the plane, so it never exceeds
+    it: one plane alone can tell that the error is over the limit, before the other plane's
+    frame is in (the cycle's early screen). Both points are on the probe, so the robot's pose
+    does not enter. None when the plane has no match."""
+    c = track.center(template)
+    if c is None:
+        return None
+    m = geom.ee_from_image
+    d = (m @ np.array([c[0] * geom.spacing[0], c[1] * geom.spacing[1], 0.0, 1.0]))[:3] - focus_in_ee
+    if offset_in_ee is not None:
+        d = d + offset_in_ee
+    n = m[:3, 2]
+    return float(np.linalg.norm(d - n * float(n @ d)))
 
 
 def _solve(tracks, templates, geoms, base_from_ee, focus):
@@ -224,13 +254,14 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
     A planned level outside the calibrated range [0, 1], NaN or inf is rejected (ValueError),
     never clamped: a plan that asks for the impossible is a bad plan, not a small one.
 
-    ``recent``: the errors of the previous cycles (the settle window); the largest counts."""
+    ``recent``: the errors of the previous cycles (the settle window); the largest counts.
+    The error is :attr:`TargetEstimate.worst_error_mm`."""
     if isinstance(planned_level, bool) or not isinstance(planned_level, (int, float)) \
             or not math.isfinite(planned_level) or not 0.0 <= planned_level <= 1.0:
         raise ValueError(f"planned level {planned_level!r} is outside the calibrated range [0, 1]")
     if not (math.isfinite(limit_mm) and limit_mm > 0 and 0.0 <= full_fraction < 1.0):
         raise ValueError(f"bad power law: limit {limit_mm!r} mm, full-power fraction {full_fraction!r}")
-    e = est.error_norm
+    e = est.worst_error_mm
     if e is None or not np.isfinite(e) or e >= limit_mm:
         return 0.0
     for r in recent:  # the last cycles' errors (settling): the worst of them counts, an unknown one is no power
@@ -243,4 +274,4 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
     return float(planned_level * (limit_mm - e) / (limit_mm - full))
 
 
-__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable", "aim"]
+__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable", "aim", "plane_error"]

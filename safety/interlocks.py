@@ -70,3 +70,20 @@ def evaluate(i: InterlockInputs) -> Verdict:
     if r:
         return Verdict(0.0, False, tuple(r))
     return Verdict(float(i.requested_level), True, ())
+
+
+def screen_plane(trusted: bool, score: float, correlation_threshold: float, plane_error_mm: float | None,
+                 power_limit_mm: float) -> str | None:
+    """One plane's frame, judged alone the moment it is tracked (the other plane's may still be
+    on its way): the reason it already forbids power, or None. Each reason implies a failed
+    condition of :func:`evaluate` for the whole cycle: a plane not trusted, its correlation
+    under the threshold, or its own view of the servo error (never more than the 3-D error)
+    at or past ``power_limit_mm``, where the power law gives zero. So an early off is never
+    undone by the cycle's verdict."""
+    if not trusted:
+        return "tracking_not_trusted"
+    if not (math.isfinite(score) and score >= correlation_threshold):
+        return "correlation_low"
+    if plane_error_mm is None or not math.isfinite(plane_error_mm) or plane_error_mm >= power_limit_mm:
+        return "servo_error_over_limit"
+    return None

@@ -19,6 +19,7 @@ from drivers.power.sim_modbus import OutputModule, SimModbusModule
 from niuts_daemon.config import ModbusPowerBackend, parse_config
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.service import Service
+from safety.tripline import TripLine
 
 from .helpers.run import run_service
 from .conftest import DEFAULT_CONFIG, REPO
@@ -133,7 +134,7 @@ def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_
         m = sim.module
         alive = {"t": time.monotonic()}
         healthy = {"ok": False}
-        wd = CycleWatchdog(lambda: alive["t"], lambda: ModbusPowerOutput(backend=_backend(sim.port), name="wd"),
+        wd = CycleWatchdog(lambda: alive["t"], lambda: TripLine(_backend(sim.port), name="wd"),
                            0.04, lambda detail: None, settle_s=0.02, output_healthy=lambda: healthy["ok"])
         await asyncio.to_thread(wd.start)
         try:
@@ -188,8 +189,9 @@ def test_rtu_needs_a_serial_port():
 
 
 def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
-    """request_off from another thread (a CAN listener hearing an EMCY): the safe state is
-    written at the watchdog's next poll, with the cycle alive and the loop busy."""
+    """request_off from another thread (a CAN listener hearing an EMCY): the enable off goes
+    out from that thread at once, and the watchdog thread confirms it and books it, with the
+    cycle alive."""
     from safety.watchdog import CycleWatchdog
 
     async def scenario():
@@ -198,8 +200,9 @@ def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
         main = ModbusPowerOutput(backend=_backend(sim.port))
         await main.connect()
         await main.activate()
-        wd = CycleWatchdog(lambda: time.monotonic(), lambda: ModbusPowerOutput(backend=_backend(sim.port), name="wd"),
-                           0.04, lambda detail: None)
+        latched = []
+        wd = CycleWatchdog(lambda: time.monotonic(), lambda: TripLine(_backend(sim.port), name="wd"),
+                           0.04, lambda detail: None, on_fast_off=latched.append)
         await asyncio.to_thread(wd.start)  # its connect writes the safe state: before power comes on
         try:
             await main.set_output(0.5, True)
@@ -216,8 +219,9 @@ def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
                 if wd.fast_offs:
                     break
                 await asyncio.sleep(0.002)
-            assert wd.fast_offs[0][1] == "axis:X: EMCY 0x2310"
+            assert wd.fast_offs[0][1] == "axis:X: EMCY 0x2310" and latched == ["axis:X: EMCY 0x2310"]
             assert not wd.trips  # the cycle was alive: a fast off, not a watchdog trip
+            assert m.level == 0 and not m.enable  # the watchdog's own safe off: the level too
         finally:
             await asyncio.to_thread(wd.stop)
             await main.close()
@@ -368,3 +372,109 @@ async def test_contact_loss_drops_correlation_and_power_goes_off_in_that_cycle(m
     assert lines[-1]["event"] == "session_end" and lines[-1]["irradiation_s"] > 0
     powered_off = [e for e in lines if e["event"] == "power" and not e["enable"]]
     assert any({"correlation_low", "tracking_not_trusted"} & set(e["reasons"]) for e in powered_off)
+
+
+def test_the_trip_line_turns_power_off_from_any_thread_with_one_request():
+    """A trip is the enable off, sent at once from the calling thread (no event loop); a trip
+    while it is in flight sends nothing more; the owner then checks the reply, writes the
+    level 0 and reads both back."""
+    async def scenario():
+        sim = await SimModbusModule(OutputModule()).start()
+        m = sim.module
+        main = ModbusPowerOutput(backend=_backend(sim.port))
+        await main.connect()
+        await main.activate()
+        line = TripLine(_backend(sim.port))
+        await asyncio.to_thread(line.connect)
+        try:
+            await main.set_output(0.5, True)
+            assert m.powered
+            t0 = time.monotonic()
+            sent = await asyncio.to_thread(lambda: (line.trip("test"), line.trip("again")))
+            assert sent == (True, True) and line.trips == 2  # connect's safe off, then "test"; "again" found it in flight
+            for _ in range(200):
+                if not m.enable:
+                    break
+                await asyncio.sleep(0.001)
+            assert not m.enable and m.level == round(0.5 * 32767)  # the enable alone: that is what turns it off
+            off = [e for e in m.log if e["t"] >= t0]
+            assert off and off[0]["t"] - t0 < 0.05
+            assert await asyncio.to_thread(line.safe_off)
+            assert m.level == 0 and not m.enable and line.connected
+        finally:
+            await asyncio.to_thread(line.close)
+            await main.close()
+            await sim.stop()
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.parametrize("answer, why", [
+    ("coil_on", "enable off: the module has 1, not 0"),  # the FC5 echo, with the coil still on
+    ("garbage", "garbage from the module"),  # a frame of an unknown function code
+    ("other_tid", "a reply to transaction"),
+])
+def test_a_trip_line_whose_module_answers_wrong_is_dropped_with_the_reason(answer, why):
+    """A 'module' that answers the enable-off write wrongly: the owner's check names what was
+    wrong and drops the line (power is then held off by the interlocks, watchdog_not_ready)."""
+    async def scenario():
+        async def handle(reader, writer):
+            while True:
+                try:
+                    req = await reader.readexactly(12)
+                except asyncio.IncompleteReadError:
+                    return
+                if answer == "coil_on":
+                    writer.write(req[:10] + b"\xff\x00")
+                elif answer == "garbage":
+                    writer.write(req[:4] + b"\x00\x03\x01\x63\x00")
+                else:
+                    writer.write(b"\x12\x34" + req[2:])
+                await writer.drain()
+
+        from structlog.testing import capture_logs
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        line = TripLine(_backend(server.sockets[0].getsockname()[1]))
+        try:
+            with capture_logs() as logs, pytest.raises(DeviceError, match="safe state could not be written"):
+                await asyncio.to_thread(line.connect)
+            assert not line.connected and not line.trip("after")
+        finally:
+            server.close()
+            await server.wait_closed()
+        return logs
+
+    logs = asyncio.run(scenario())
+    failed = [e for e in logs if e["event"] == "tripline_failed"]
+    assert failed and why in failed[0]["error"], failed
+
+
+async def test_one_plane_losing_contact_turns_power_off_through_the_trip_line_before_the_cycle_ends(module_proc):
+    """Contact lost under the centre probe only: its frame alone forbids power, so the early
+    screen sends the enable off through the trip line as soon as that frame is tracked (the
+    module's log shows the enable off with the level still up: the verified level 0 comes
+    after), and the reason names the plane."""
+    port, log = module_proc
+    svc = Service(_cfg(port))
+    centre = svc.sources[0]
+    centre.inner = Injector(centre.inner)
+    seen = {}
+
+    async def loss(s: Service):
+        await _fire(s)
+        await asyncio.sleep(0.3)
+        centre.inner.set("noise")
+        await asyncio.sleep(0.3)
+        seen["t_inj"] = centre.inner.t_first
+        seen["fast_offs"] = list(s.watchdog.fast_offs)
+        centre.inner.set(None)
+        await asyncio.sleep(0.3)
+
+    assert await run_service(svc, 2.0, loss) == 0
+    t_inj = seen["t_inj"]
+    after = [e for e in _module_log(log) if e["t"] >= t_inj]
+    first_off = next(e for e in after if not (e["enable"] and e["level"] > 0))
+    assert not first_off["enable"] and first_off["level"] > 0, after[:3]
+    assert any(r.startswith("center: ") and ("tracking_not_trusted" in r or "correlation_low" in r)
+               for t, r in seen["fast_offs"] if t >= t_inj), seen["fast_offs"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -130,3 +132,49 @@ def test_the_power_law_takes_the_worst_error_of_the_settle_window():
     assert stages.power_request(0.5, est, 1.5, recent=(0.2, 1.6)) == 0.0  # one cycle over the limit: off
     assert stages.power_request(0.5, est, 1.5, recent=(None,)) == 0.0  # unknown: off
     assert stages.power_request(0.5, est, 1.5, recent=(1.125,)) == pytest.approx(0.25)  # the worst sets the level
+
+
+def test_a_planes_own_view_of_the_error_is_its_in_plane_part_and_counts_for_power():
+    """plane_error is the 3-D error projected onto the plane (never more than it); power is
+    judged by the worst of it and the combined estimate, so planes that disagree on depth
+    count against power."""
+    f0 = _focus_pixel_topleft()
+    centre, lateral = _track(f0 + 0.6 / 0.3, f0 + 0.4 / 0.3), _track(f0, f0 - 0.2 / 0.3)  # depths +0.4 / -0.2 mm
+    assert stages.plane_error(centre, TPL, GEOMS[0], FOCUS) == pytest.approx(np.hypot(0.6, 0.4))
+    assert stages.plane_error(lateral, TPL, GEOMS[1], FOCUS) == pytest.approx(0.2)
+    # an aimed spot 0.6 mm along -x from the target: the centre plane (x, depth) sees the x error cancel
+    assert stages.plane_error(centre, TPL, GEOMS[0], FOCUS, np.array([-0.6, 0.0, 0.0])) == pytest.approx(0.4)
+    # ... and the lateral plane (y, depth) does not see x at all
+    assert stages.plane_error(lateral, TPL, GEOMS[1], FOCUS, np.array([-0.6, 0.0, 0.0])) == pytest.approx(0.2)
+    est = stages.locate((centre, lateral), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    assert est.trusted and est.error_norm == pytest.approx(np.hypot(0.6, 0.1))  # depth averaged
+    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip((centre, lateral), GEOMS))
+    est = dataclasses.replace(est, plane_errors_mm=errs)
+    assert est.worst_error_mm == pytest.approx(np.hypot(0.6, 0.4)) and est.worst_error_mm > est.error_norm
+    assert stages.power_request(0.5, est, 0.72) == 0.0  # the centre plane alone is past 0.72 mm
+    assert stages.power_request(0.5, est, 1.5) == 0.5
+    assert stages.plane_error(tracking.PlaneTrack("lost", None, 0.2, (0.0, 0.0)), TPL, GEOMS[0], FOCUS) is None
+    assert dataclasses.replace(est, plane_errors_mm=(None, 0.1)).worst_error_mm is None
+
+
+@settings(max_examples=200, deadline=None)
+@given(e=st.tuples(*(st.floats(-5, 5) for _ in range(3))), depth_skew=st.floats(-0.7, 0.7),
+       limit=st.floats(0.3, 2.5), score=st.floats(0.0, 1.0))
+def test_an_early_off_by_one_plane_is_never_undone_by_the_cycles_verdict(e, depth_skew, limit, score):
+    """Whatever the planes see: when the early screen of one plane forbids power, the power
+    law on the whole estimate gives zero (or the verdict fails on trust or correlation)."""
+    from safety.interlocks import screen_plane
+
+    e = np.asarray(e)
+    f0 = _focus_pixel_topleft()
+    tracks = (_track(f0 + e[0] / 0.3, f0 + (e[2] + depth_skew) / 0.3, score), _track(f0 + e[1] / 0.3, f0 + e[2] / 0.3, score))
+    est = stages.locate(tracks, (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
+    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip(tracks, GEOMS))
+    if est.error_mm is not None:
+        est = dataclasses.replace(est, plane_errors_mm=errs)
+    for tr, err in zip(tracks, errs):
+        why = screen_plane(tr.trusted, tr.score, 0.5, err, limit)
+        if why == "servo_error_over_limit":
+            assert stages.power_request(0.5, est, limit) == 0.0
+        elif why == "correlation_low":
+            assert est.min_score < 0.5
