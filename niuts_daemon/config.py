@@ -434,6 +434,8 @@ class SimConfig(Model):
     breathing_period_s: float = Field(4.0, ge=1.0, le=20.0, description="mean respiratory period, s")
     breathing_shape_n: int = Field(2, ge=1, le=6, description="Lujan cos^2n exponent n (larger: longer exhale pause)")
     period_jitter: float = Field(0.1, ge=0, le=0.5, description="cycle-to-cycle relative variation of period and amplitude")
+    drift_mm: float = Field(1.0, ge=0, le=10, description="amplitude of the slow baseline drift (a random direction), mm")
+    drift_period_s: float = Field(120.0, ge=10, le=3600, description="period of that drift, s")
     stone: bool = Field(False, description="a 3 mm kidney stone at the focus, casting an acoustic shadow")
     rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
     noise: "NoiseConfig" = Field(default_factory=lambda: NoiseConfig())

@@ -80,7 +80,8 @@ class Room:
         self.cfg = cfg
         s = cfg.sim
         self.breathing = Breathing(
-            BreathingParams(tuple(s.breathing_pp_mm), s.breathing_period_s, s.breathing_shape_n, s.period_jitter, seed=s.seed)
+            BreathingParams(tuple(s.breathing_pp_mm), s.breathing_period_s, s.breathing_shape_n, s.period_jitter,
+                            drift_mm=s.drift_mm, drift_period_s=s.drift_period_s, seed=s.seed)
         )
         self.kin = kinematics.build(cfg.robot)
         self.joints = [j.name for j in cfg.robot.joints]
