@@ -26,6 +26,12 @@ daemon to the module's logged power-off:
 * process_killed: SIGKILL of a whole daemon process (the module's host watchdog)
 * sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
 
+The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
+it stands for dedicated hardware, which answers within a fraction of a millisecond. At normal
+scheduling it is a Python process that waits for a CPU behind the room's renderer on a 2-core
+machine, and that wait (up to 4 ms, measured) would be counted as the daemon's. The daemon
+runs at normal scheduling here, without the real-time slot its systemd unit gives it.
+
     python bench/safety.py --json bench/results/safety.json
 """
 
@@ -102,6 +108,7 @@ class ModuleLog:
 def config(module_port: int, can_channel: str, scl_port: str):
     d = tomllib.loads((REPO / "config.toml").read_text())
     d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
+    d["sim"]["drift_mm"] = 0.0  # still: the robot does not follow here, and a 1 mm drift takes the error past the power law's zero
     d["service"]["auto_follow"] = False
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module_port}
     bus = {"interface": "virtual", "channel": can_channel}
@@ -114,8 +121,10 @@ def config(module_port: int, can_channel: str, scl_port: str):
 
 
 class Bench:
-    def __init__(self, n: int):
+    def __init__(self, n: int, module_fifo: int = 60):
         self.n = n
+        self.module_fifo = module_fifo
+        self.module_sched: set[str] = set()
         self.tmp = Path(tempfile.mkdtemp(prefix="niuts-safety-"))
         self.results: dict[str, list[float]] = {}
         self.failures: dict[str, int] = {}
@@ -125,10 +134,12 @@ class Bench:
 
     async def start_module(self) -> tuple[subprocess.Popen, int, ModuleLog]:
         log = self.tmp / f"module-{time.monotonic_ns()}.jsonl"
-        proc = subprocess.Popen([sys.executable, "-m", "drivers.power.sim_modbus", "--log", str(log)], cwd=REPO,
+        proc = subprocess.Popen([sys.executable, "-m", "drivers.power.sim_modbus", "--log", str(log),
+                                 "--fifo", str(self.module_fifo)], cwd=REPO,
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        port = json.loads(proc.stdout.readline())["port"]
-        return proc, port, ModuleLog(log)
+        ready = json.loads(proc.stdout.readline())
+        self.module_sched.add(ready["sched"])
+        return proc, ready["port"], ModuleLog(log)
 
     async def knob(self, proc, cmd: str) -> float:
         """A knob of the module (its reply is read in a thread: the daemon's loop runs on)."""
@@ -199,6 +210,9 @@ class Bench:
         for s in svc.sources:
             s.inner = Injector(s.inner)
             injectors.append(s.inner)
+        t0 = time.monotonic()  # the cycle's frames in flight when they were put in came past them: wait for theirs
+        while any(j.t_last_ok is None for j in injectors) and time.monotonic() - t0 < 5:
+            await asyncio.sleep(0.01)
         fwd = svc.cycle.kin.forward
         slow = {"on": False, "t": None}
 
@@ -345,15 +359,23 @@ class Bench:
         print(f"  {kind}: {len(self.results.get(kind, []))} measured", flush=True)
 
 
+def _sched_name() -> str:
+    pol = os.sched_getscheduler(0)
+    return {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(pol, str(pol))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
     ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of the daemon")
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset")
+    ap.add_argument("--module-fifo", type=int, default=60, metavar="PRIO",
+                    help="SCHED_FIFO priority of the simulated output module, which stands for dedicated "
+                         "hardware (0: normal scheduling, a Python process waiting for a CPU)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     logs.configure("json", "error")
-    b = Bench(args.n)
+    b = Bench(args.n, args.module_fifo)
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
@@ -365,10 +387,11 @@ def main() -> int:
     print(f"{'fault':<20}{'n':>5}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}{'failed':>8}")
     for k, v in faults.items():
         print(f"{k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p99_ms']:>9.2f}{v['max_ms']:>9.2f}{b.failures.get(k, 0):>8}")
-    print(f"total {time.monotonic() - t0:.0f} s")
+    sched = {"daemon": _sched_name(), "module": sorted(b.module_sched)}
+    print(f"total {time.monotonic() - t0:.0f} s; scheduling: daemon {sched['daemon']}, simulated module {', '.join(sched['module'])}")
     if args.json:
         write_json(args.json, {"faults": faults, "failed": b.failures, "why_failed": b.why, "skipped": b.skipped,
-                               "seconds": time.monotonic() - t0})
+                               "seconds": time.monotonic() - t0, "scheduling": sched})
     return 0 if not b.failures else 1
 
 

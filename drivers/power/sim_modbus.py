@@ -15,9 +15,12 @@ Fault knobs: :attr:`fail_writes` (writes answer a Modbus exception), :attr:`stuc
 (the level register ignores writes and reads back that value: a read-back mismatch),
 :attr:`silent` (no answers at all).
 
-    python -m drivers.power.sim_modbus [--port 0 | --rtu] [--log FILE]
+    python -m drivers.power.sim_modbus [--port 0 | --rtu] [--log FILE] [--fifo PRIO]
 
-prints ``{"host": .., "port": ..}`` (or ``{"rtu": PATH}``) and serves until SIGTERM or stdin closes. Knobs on stdin,
+prints ``{"host": .., "port": ..}`` (or ``{"rtu": PATH}``), with ``"sched"`` (the scheduling
+it got), and serves until SIGTERM or stdin closes. ``--fifo``: run at SCHED_FIFO, the way a
+module answers as dedicated hardware does rather than as a Python process waiting for a CPU
+on a busy machine (falls back to normal scheduling, and says so, where that is not allowed). Knobs on stdin,
 one per line: ``fail on|off``, ``stuck on|off``, ``silent on|off``.
 """
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import signal
 import sys
 import time
@@ -200,9 +204,10 @@ class SimModbusModule:
             self._cable.close()
 
 
-async def _main(args) -> int:
+async def _main(args, sched: str) -> int:
     sim = await SimModbusModule(OutputModule(log_path=args.log), port=args.port, rtu=args.rtu).start()
-    print(json.dumps({"rtu": sim.rtu_path} if args.rtu else {"host": "127.0.0.1", "port": sim.port}), flush=True)
+    where = {"rtu": sim.rtu_path} if args.rtu else {"host": "127.0.0.1", "port": sim.port}
+    print(json.dumps({**where, "sched": sched}), flush=True)
     done = asyncio.Event()
     loop = asyncio.get_running_loop()
     for s in (signal.SIGTERM, signal.SIGINT):
@@ -242,10 +247,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--rtu", action="store_true", help="Modbus RTU on a pty instead of TCP (prints the daemon's port path)")
     ap.add_argument("--log", metavar="FILE", help="append every output change as a JSON line")
+    ap.add_argument("--fifo", type=int, default=0, metavar="PRIO", help="run at SCHED_FIFO with this priority (1-99)")
     args = ap.parse_args(argv)
     if args.log:
         Path(args.log).parent.mkdir(parents=True, exist_ok=True)
-    return asyncio.run(_main(args))
+    sched = "other"
+    if args.fifo:
+        try:  # before any thread or loop exists: all of them inherit it
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
+            sched = f"fifo {args.fifo}"
+        except (OSError, AttributeError) as exc:
+            sched = f"other (SCHED_FIFO refused: {exc})"
+    return asyncio.run(_main(args, sched))
 
 
 if __name__ == "__main__":
