@@ -330,6 +330,7 @@ class Bench:
         proc, port, mlog = await self.start_module()
         d = tomllib.loads((REPO / "config.toml").read_text())
         d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
+        d["sim"]["drift_mm"] = 0.0
         d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
         cfg_path = self.tmp / "kill.json"
         cfg_path.write_text(parse_config(d).model_dump_json())
@@ -338,9 +339,13 @@ class Bench:
                 child = await asyncio.create_subprocess_exec(sys.executable, "-m", "tests.helpers.armed_daemon", str(cfg_path),
                                                              cwd=REPO, stdout=asyncio.subprocess.PIPE)
                 try:
-                    line = await asyncio.wait_for(child.stdout.readline(), 60)
+                    try:
+                        line = await asyncio.wait_for(child.stdout.readline(), 60)
+                    except TimeoutError:
+                        line = b"(no power within 60 s)"
                     if line.strip() != b"on":
                         self.failures[kind] = self.failures.get(kind, 0) + 1
+                        self.why.setdefault(kind, []).append(f"the daemon did not come on: {line.strip().decode(errors='replace')}")
                         continue
                     await asyncio.sleep(0.2)
                     t_kill = time.monotonic()

@@ -158,15 +158,16 @@ class Service:
         def last() -> float | None:
             return self.cycle.alive_t
 
-        def main_output_healthy() -> bool:  # read from the watchdog's thread: one attribute each
-            return self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and getattr(self.power, "client", True) is not None
+        def main_output_epoch() -> int | None:  # read from the watchdog's thread: one attribute each
+            healthy = self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and getattr(self.power, "client", True) is not None
+            return getattr(self.power, "connects", 0) if healthy else None
 
         def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
             loop.call_soon_threadsafe(self.supervisor.fault, "drive_fault", reason)
 
         self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip,
                                       settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
-                                      output_healthy=main_output_healthy, on_fast_off=fast_off)
+                                      output_epoch=main_output_epoch, on_fast_off=fast_off)
         self.watchdog.start()
         self.cycle.watchdog_tripped = self.watchdog.tripped
         self.cycle.watchdog = self.watchdog

@@ -23,9 +23,11 @@ The :attr:`checks` (e.g. a drive's heartbeat overdue) run at every poll, here.
 
 Its line is part of the interlocks (:attr:`ready`): power may be on only while it is up. When
 a safe off through it fails (a module that refuses writes), the line is dropped. It is made
-again only once the main output has been reconnected and verified (``output_healthy``), at
-most once a second. A watchdog that kept reconnecting to a module that refuses writes would
-keep feeding the module's host watchdog, the next layer, which acts only on silence.
+again only once the main output has been reconnected and verified since (``output_epoch``,
+the main output's count of verified connects, None while it is not healthy), or, while the
+main output is healthy, every ``retry_s``. A watchdog that kept reconnecting to a module that
+refuses writes would keep feeding the module's host watchdog, the next layer, which acts only
+on silence.
 
 A blocked event loop or a wedged cycle task cannot stop it: the thread needs neither. A dead
 process stops it too, which is what the output module's own host watchdog is for.
@@ -46,12 +48,13 @@ log = structlog.get_logger("watchdog")
 class CycleWatchdog:
     def __init__(self, last_published: Callable[[], float | None], make_line: Callable[[], object] | None,
                  deadline_s: float, on_trip: Callable[[str], None], poll_s: float = 0.002,
-                 settle_s: float = 0.05, output_healthy: Callable[[], bool] = lambda: True,
-                 on_fast_off: Callable[[str], None] | None = None):
+                 settle_s: float = 0.05, output_epoch: Callable[[], int | None] = lambda: 0,
+                 on_fast_off: Callable[[str], None] | None = None, retry_s: float = 5.0):
         self.last_published = last_published
         self.settle_s = settle_s
         self.on_fast_off = on_fast_off  # latches a driver's fault (through the main loop) after its off
-        self.output_healthy = output_healthy
+        self.output_epoch = output_epoch
+        self.retry_s = retry_s
         self._line = None
         self.make_line = make_line  # None: no line of its own (the simulated room's output, Modbus RTU)
         self.deadline_s = deadline_s
@@ -130,6 +133,8 @@ class CycleWatchdog:
     def _loop(self, line) -> None:
         seen = None
         t_retry = 0.0
+        dropped_at = None  # when this thread first saw its line down
+        epoch_seen = None  # the main output's epoch then, or at the last attempt
         t_settle = None
         while not self._stop.is_set():
             self._wake.wait(self.poll_s)
@@ -175,13 +180,17 @@ class CycleWatchdog:
                 # its line was dropped (a failed safe off): power is held off (not ready) until
                 # it is back; make it again only once the main output is healthy again, so that
                 # it never feeds a module that refuses writes
-                if now >= t_retry and self.output_healthy():
-                    t_retry = now + 1.0
+                epoch = self.output_epoch()
+                if dropped_at is None:  # not at once: the main output may not have seen the failure yet
+                    dropped_at, epoch_seen, t_retry = now, epoch, now + self.retry_s
+                if epoch is not None and (epoch != epoch_seen or now >= t_retry):
+                    t_retry, epoch_seen = now + self.retry_s, epoch
                     try:
                         line.connect()  # writes the safe state: power is off here anyway
                     except Exception:
                         pass
                 continue
+            dropped_at = None
             if now - t > self.deadline_s:
                 self.tripped.set()
                 seen = t

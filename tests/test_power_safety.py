@@ -133,9 +133,9 @@ def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_
         sim = await SimModbusModule(OutputModule()).start()
         m = sim.module
         alive = {"t": time.monotonic()}
-        healthy = {"ok": False}
+        main = {"epoch": 0}  # the main output: not healthy (None), or its count of verified connects
         wd = CycleWatchdog(lambda: alive["t"], lambda: TripLine(_backend(sim.port), name="wd"),
-                           0.04, lambda detail: None, settle_s=0.02, output_healthy=lambda: healthy["ok"])
+                           0.04, lambda detail: None, settle_s=0.02, output_epoch=lambda: main["epoch"], retry_s=5.0)
         await asyncio.to_thread(wd.start)
         try:
             assert wd.ready
@@ -143,12 +143,14 @@ def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_
             await asyncio.sleep(0.1)  # no sign of life: it trips, its safe off is refused, its link is dropped
             assert wd.trips and not wd.ready
             requests_before = m.last_request
-            for _ in range(30):  # the cycle lives again, but the main output is not healthy
+            for i in range(30):  # the cycle lives again; the main output, not re-made since, then faults
                 alive["t"] = time.monotonic()
                 await asyncio.sleep(0.01)
+                if i == 15:
+                    main["epoch"] = None
             assert not wd.ready and m.last_request == requests_before, "the watchdog fed the module"
             m.fail_writes = False
-            healthy["ok"] = True  # the main output was reconnected and verified
+            main["epoch"] = 1  # the main output was reconnected and verified: at once, not at the next retry
             for _ in range(100):
                 alive["t"] = time.monotonic()
                 await asyncio.sleep(0.01)

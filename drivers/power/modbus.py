@@ -40,6 +40,7 @@ class ModbusPowerOutput(LifecycleMixin):
         self.client: AsyncModbusTcpClient | AsyncModbusSerialClient | None = None
         self._output = (0.0, False)
         self.watchdog_confirmed = False
+        self.connects = 0
         self._lock = asyncio.Lock()
 
     @property
@@ -87,6 +88,7 @@ class ModbusPowerOutput(LifecycleMixin):
             self.client.close()
             self.client = None
             raise
+        self.connects += 1  # the cycle watchdog re-makes its own line only after a verified connect
         self._set_state(DeviceState.INACTIVE, host_watchdog_ms=c.watchdog_timeout_ms if self.watchdog_confirmed else None)
 
     async def activate(self) -> None:
