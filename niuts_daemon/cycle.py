@@ -515,6 +515,8 @@ class Cycle:
     async def _write_power(self, verdict: Verdict) -> None:
         if self.watchdog_tripped is not None and self.watchdog_tripped.is_set() and (verdict.level > 0 or verdict.enable):
             verdict = Verdict(0.0, False, ("cycle_watchdog",))  # the watchdog turned power off: it stays off
+        if self.watchdog is not None and self.watchdog.off_pending and (verdict.level > 0 or verdict.enable):
+            verdict = Verdict(0.0, False, ("fast_off_pending",))  # a driver asked for off; its fault is on its way to the loop
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))

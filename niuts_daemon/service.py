@@ -143,7 +143,8 @@ class Service:
         if out.backend == "modbus" and out.transport == "tcp":
             from safety.tripline import TripLine
 
-            make = functools.partial(TripLine, out, name="power:watchdog")
+            make = functools.partial(TripLine, out, name="power:watchdog",
+                                     settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01)
         # Modbus RTU: one serial line has one master, so the watchdog thread cannot hold a
         # connection of its own; it asks the main loop (as for the simulated room's output),
         # and a hung loop is left to the module's host watchdog.
@@ -163,7 +164,10 @@ class Service:
             return getattr(self.power, "connects", 0) if healthy else None
 
         def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
-            loop.call_soon_threadsafe(self.supervisor.fault, "drive_fault", reason)
+            def latch():
+                self.supervisor.fault("drive_fault", reason)
+                self.watchdog.offs_latched += 1  # the cycle's power writes may go on again (the fault holds power off)
+            loop.call_soon_threadsafe(latch)
 
         self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip,
                                       settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,

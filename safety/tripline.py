@@ -45,11 +45,16 @@ from niuts_daemon.errors import DeviceError
 log = structlog.get_logger("tripline")
 
 
+class ReadBackMismatch(DeviceError):
+    """The module read back something other than the safe state."""
+
+
 class TripLine:
-    def __init__(self, cfg: ModbusPowerBackend, name: str = "power:tripline"):
+    def __init__(self, cfg: ModbusPowerBackend, name: str = "power:tripline", settle_s: float = 0.03):
         if cfg.transport != "tcp":
             raise ValueError("a trip line needs Modbus TCP (an RTU line has one master)")
         self.cfg = cfg
+        self.settle_s = settle_s  # how long another master's write in flight may take to land (the cycle's write timeout)
         self.name = f"{name}({cfg.host}:{cfg.port})"
         self._sock: socket.socket | None = None
         self._send_lock = threading.Lock()
@@ -121,20 +126,34 @@ class TripLine:
 
     def safe_off(self) -> bool:
         """The enable off (a trip), the level 0, each reply checked, and both read back. Never
-        raises; on failure the line is dropped (False)."""
+        raises; on failure the line is dropped (False).
+
+        A read-back that is not the safe state may be the cycle's own write, in flight on the
+        main connection when the trip went out (the fault not yet latched in its loop): the
+        safe state is written and read back again, for up to ``settle_s``. Only a module that
+        still does not read back safe after that, or a wrong reply to a write, drops the line."""
         c = self.cfg
+        t_end = time.monotonic() + self.settle_s
         try:
-            if not self.trip("safe off"):
-                raise DeviceError(self.name, "not connected")
-            self._settle()
-            self._request("level 0", WriteSingleRegisterRequest(address=c.level_register, registers=[0], dev_id=c.device_id), 6)
-            self._request("read back level", ReadHoldingRegistersRequest(address=c.level_register, count=1, dev_id=c.device_id), 3)
-            self._request("read back enable", ReadCoilsRequest(address=c.enable_coil, count=1, dev_id=c.device_id), 1)
+            while True:
+                if not self.trip("safe off"):
+                    raise DeviceError(self.name, "not connected")
+                self._settle()
+                self._request("level 0", WriteSingleRegisterRequest(address=c.level_register, registers=[0], dev_id=c.device_id), 6)
+                try:
+                    self._request("read back level", ReadHoldingRegistersRequest(address=c.level_register, count=1, dev_id=c.device_id), 3)
+                    self._request("read back enable", ReadCoilsRequest(address=c.enable_coil, count=1, dev_id=c.device_id), 1)
+                except ReadBackMismatch as exc:
+                    if time.monotonic() < t_end:
+                        log.warning("tripline_rewrite", device=self.name, why=str(exc))
+                        time.sleep(0.002)
+                        continue
+                    raise
+                return True
         except DeviceError as exc:
             log.error("tripline_failed", device=self.name, error=str(exc))
             self.drop(str(exc))
             return False
-        return True
 
     def _request(self, what: str, pdu, fc: int, value: int = 0) -> None:
         """One request (after whatever is in flight), and its reply checked."""
@@ -195,7 +214,7 @@ class TripLine:
             raise DeviceError(self.name, f"{what}: a reply of function {pdu.function_code}, not {fc}")
         got = int(bool(pdu.bits[0])) if fc in (1, 5) else int(pdu.registers[0])
         if got != value:
-            raise DeviceError(self.name, f"{what}: the module has {got}, not {value}")
+            raise (ReadBackMismatch if fc in (1, 3) else DeviceError)(self.name, f"{what}: the module has {got}, not {value}")
 
     def drop(self, why: str) -> None:
         with self._send_lock:

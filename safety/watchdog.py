@@ -68,6 +68,11 @@ class CycleWatchdog:
         self._wake = threading.Event()
         self._offs: collections.deque[tuple[str, bool, bool]] = collections.deque()  # (reason, latch, sent)
         self.fast_offs: list[tuple[float, str]] = []  # (confirmed at, reason)
+        #: request_off calls, and how many of them the main loop has latched (on_fast_off's job):
+        #: while they differ, the cycle writes no power (it may not have seen the fault yet)
+        self.offs_requested = 0
+        self.offs_latched = 0
+        self._count_lock = threading.Lock()
         #: thread-safe checks run at every poll: each returns the reason to turn power off now
         #: (e.g. a drive's heartbeat overdue, as its CAN listener heard it), or None
         self.checks: list[Callable[[float], str | None]] = []
@@ -94,11 +99,20 @@ class CycleWatchdog:
 
     def request_off(self, reason: str) -> None:
         """Any thread: :meth:`off_now`, and the fault latched through the main loop as well
-        (a driver's listener thread hearing an EMCY), so that power stays off."""
+        (a driver's listener thread hearing an EMCY), so that power stays off. Until the loop
+        has latched it (``on_fast_off`` adds one to :attr:`offs_latched`), :attr:`off_pending`
+        holds the cycle's power writes off."""
         line = self._line
         sent = line is not None and line.trip(reason)
+        with self._count_lock:
+            self.offs_requested += 1
         self._offs.append((reason, True, sent))
         self._wake.set()
+
+    @property
+    def off_pending(self) -> bool:
+        """A driver asked for power off and the main loop has not latched it yet."""
+        return self.offs_requested != self.offs_latched
 
     @property
     def ready(self) -> bool:

@@ -480,3 +480,41 @@ async def test_one_plane_losing_contact_turns_power_off_through_the_trip_line_be
     assert not first_off["enable"] and first_off["level"] > 0, after[:3]
     assert any(r.startswith("center: ") and ("tracking_not_trusted" in r or "correlation_low" in r)
                for t, r in seen["fast_offs"] if t >= t_inj), seen["fast_offs"]
+
+
+@pytest.mark.parametrize("lies, kept", [(1, True), (10**6, False)])
+def test_a_trip_lines_read_back_that_is_not_safe_is_rewritten_for_settle_s_then_dropped(lies, kept):
+    """A read-back that is not the safe state may be the cycle's own write landing after the
+    trip: the line writes the safe state again and reads back for up to settle_s. A module
+    that keeps reading back 'on' (it does not take the writes) drops the line."""
+    class Lying(OutputModule):  # the enable reads back on for the first `lies` reads
+        def __init__(self):
+            super().__init__()
+            self.lies = lies
+
+        def get(self, fc, address, count):
+            if fc == 1 and self.lies > 0:
+                self.lies -= 1
+                return [True]
+            return super().get(fc, address, count)
+
+    async def scenario():
+        from structlog.testing import capture_logs
+
+        sim = await SimModbusModule(Lying()).start()
+        line = TripLine(_backend(sim.port), settle_s=0.03)
+        try:
+            with capture_logs() as logs:
+                try:
+                    await asyncio.to_thread(line.connect)
+                except DeviceError:
+                    pass
+            return line.connected, [e["event"] for e in logs]
+        finally:
+            await asyncio.to_thread(line.close)
+            await sim.stop()
+
+    connected, events = asyncio.run(scenario())
+    assert connected == kept
+    assert "tripline_rewrite" in events
+    assert ("tripline_dropped" in events) != kept
