@@ -241,12 +241,12 @@ class Cycle:
         return self.controls.tracking and (self.robust is not None or (
             self.templates is not None and len(self.tracks) == len(self.sources)))
 
-    def _track_one(self, i: int, f: Frame) -> tracking.PlaneTrack:
+    def _track_one(self, i: int, f: Frame, early: list | None = None) -> tracking.PlaneTrack:
         if self.robust is not None:
             tr = self.robust[i]
             o = tr.step(f.image, f.t_capture)
             return tracking.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
-        prev = self._early[i][1] if self._early is not None and self._early[i] is not None else self.tracks[i]
+        prev = early[i][1] if early is not None and early[i] is not None else self.tracks[i]
         return tracking.step(prev, f.image, self.templates[i], self.track_params)
 
     async def _take(self, i: int) -> Frame:
@@ -254,11 +254,13 @@ class Cycle:
         still be on its way) and, while power may be on, screened alone: a plane that already
         forbids power (lost, correlation low, its own view of the error past the limit) turns
         it off at once through the trip line, before the rest of the cycle runs."""
+        early = self._early
         f = await self.sources[i].next_frame()
-        if self._early is not None and self._can_track():
+        # not for a wait that outlived its cycle (its partner failed): that cycle has moved on
+        if early is not None and early is self._early and self._can_track():
             p = time.perf_counter()
-            tr = self._track_one(i, f)
-            self._early[i] = (f, tr, time.perf_counter() - p)
+            tr = self._track_one(i, f, early)
+            early[i] = (f, tr, time.perf_counter() - p)
             if self._power_may_be_on():
                 tpl = (self._robust_templates if self.robust is not None else self.templates)[i]
                 off = self.controls.aim_offset_mm
