@@ -25,7 +25,7 @@ Its line is part of the interlocks (:attr:`ready`): power may be on only while i
 a safe off through it fails (a module that refuses writes), the line is dropped. It is made
 again only once the main output has been reconnected and verified since (``output_epoch``,
 the main output's count of verified connects, None while it is not healthy), or, while the
-main output is healthy, every ``retry_s``. A watchdog that kept reconnecting to a module that
+main output is healthy, every ``retry_s`` (1 s). A watchdog that kept reconnecting to a module that
 refuses writes would keep feeding the module's host watchdog, the next layer, which acts only
 on silence.
 
@@ -49,7 +49,7 @@ class CycleWatchdog:
     def __init__(self, last_published: Callable[[], float | None], make_line: Callable[[], object] | None,
                  deadline_s: float, on_trip: Callable[[str], None], poll_s: float = 0.002,
                  settle_s: float = 0.05, output_epoch: Callable[[], int | None] = lambda: 0,
-                 on_fast_off: Callable[[str], None] | None = None, retry_s: float = 5.0):
+                 on_fast_off: Callable[[str], None] | None = None, retry_s: float = 1.0):
         self.last_published = last_published
         self.settle_s = settle_s
         self.on_fast_off = on_fast_off  # latches a driver's fault (through the main loop) after its off
@@ -201,8 +201,8 @@ class CycleWatchdog:
                     t_retry, epoch_seen = now + self.retry_s, epoch
                     try:
                         line.connect()  # writes the safe state: power is off here anyway
-                    except Exception:
-                        pass
+                    except Exception as exc:
+                        log.warning("tripline_reconnect_failed", error=str(exc), retry_s=self.retry_s)
                 continue
             dropped_at = None
             if now - t > self.deadline_s:
