@@ -263,15 +263,19 @@ class Cycle:
             early[i] = (f, tr, time.perf_counter() - p)
             if self._power_may_be_on():
                 tpl = (self._robust_templates if self.robust is not None else self.templates)[i]
-                off = self.controls.aim_offset_mm
-                off_ee = None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
                 tc = self.cfg.target
                 why = screen_plane(tr.trusted, tr.score, tc.min_correlation,
-                                   plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, off_ee) if tr.trusted else None,
+                                   plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
                                    tc.limit_mm - tc.estimate_margin_mm)
                 if why is not None:
                     self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
         return f
+
+    def _offset_in_ee(self) -> np.ndarray | None:
+        """The treatment spot's offset from the target, in the end-effector frame (this
+        cycle's orientation once located; the last cycle's before that)."""
+        off = self.controls.aim_offset_mm
+        return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
     def _check_budget(self, p_start: float) -> None:
         """At each stage's end: a cycle already past its budget will miss its deadline (the
@@ -398,7 +402,7 @@ class Cycle:
             off = self.controls.aim_offset_mm
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
             if est.error_mm is not None:  # each plane's own view of the error: power is judged by the worst
-                off_ee = None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
+                off_ee = self._offset_in_ee()
                 est = dataclasses.replace(est, plane_errors_mm=tuple(
                     plane_error(tr, tpl, g, self.focus_in_ee, off_ee) for tr, tpl, g in zip(self.tracks, self.templates, self.geoms)))
             if predicted is not None and off is not None:
@@ -443,7 +447,7 @@ class Cycle:
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
-        if not verdict.enable:
+        if not verdict.enable and self._power_may_be_on():
             self._off_now(",".join(verdict.reasons))  # before the motion commands and the verified write
         p5 = time.perf_counter()
         stage_ms["safety"] = (p5 - p4) * 1e3

@@ -110,8 +110,8 @@ def plane_error(track: PlaneTrack, template: Template, geom: PlaneGeom, focus_in
                 offset_in_ee: np.ndarray | None = None) -> float | None:
     """One plane's own view of the servo error, mm: the in-plane distance from the focus to
     its match (plus ``offset_in_ee``, the treatment spot's offset from the target, in the
-    end-effector frame). It is the 3-D error projected onto the plane, so it never exceeds
-    it: one plane alone can tell that the error is over the limit, before the other plane's
+    end-effector frame). For a true match it is the 3-D error projected onto the plane, so it
+    never exceeds the true error: one plane alone can tell that the error is over the limit, before the other plane's
     frame is in (the cycle's early screen). Both points are on the probe, so the robot's pose
     does not enter. None when the plane has no match."""
     c = track.center(template)

@@ -194,13 +194,16 @@ class TripLine:
             if not chunk:
                 raise DeviceError(self.name, "the module closed the connection")
             self._buf += chunk
-            try:
-                used, pdu = self._framer.handleFrame(self._buf, 0, 0)
-            except Exception as exc:  # pymodbus: a frame it cannot decode
-                raise DeviceError(self.name, f"garbage from the module: {exc}") from None
-            self._buf = self._buf[used:]
-            if pdu is not None:
-                self._check(pdu)
+            while self._buf and self._inflight is not None:  # bytes it skipped may come before a whole frame
+                try:
+                    used, pdu = self._framer.handleFrame(self._buf, 0, 0)
+                except Exception as exc:  # pymodbus: a frame it cannot decode
+                    raise DeviceError(self.name, f"garbage from the module: {exc}") from None
+                self._buf = self._buf[used:]
+                if pdu is not None:
+                    self._check(pdu)
+                elif not used:
+                    break  # a partial frame: read more
 
     def _check(self, pdu) -> None:
         with self._send_lock:

@@ -66,7 +66,7 @@ class CycleWatchdog:
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._wake = threading.Event()
-        self._offs: collections.deque[tuple[str, bool, bool]] = collections.deque()  # (reason, latch, sent)
+        self._offs: collections.deque[tuple[str, bool]] = collections.deque()  # (reason, latch it)
         self.fast_offs: list[tuple[float, str]] = []  # (confirmed at, reason)
         #: request_off calls, and how many of them the main loop has latched (on_fast_off's job):
         #: while they differ, the cycle writes no power (it may not have seen the fault yet)
@@ -90,24 +90,24 @@ class CycleWatchdog:
         """Any thread: the safe state goes out through the trip line now, in this thread (one
         non-blocking send); this watchdog's thread then confirms it. False when there is no
         line (the caller's own verified write is then the off path)."""
-        line = self._line
-        sent = line is not None and line.trip(reason)
-        if line is not None:
-            self._offs.append((reason, False, sent))
-            self._wake.set()
-        return sent
+        return self._off(reason, latch=False)
 
     def request_off(self, reason: str) -> None:
         """Any thread: :meth:`off_now`, and the fault latched through the main loop as well
         (a driver's listener thread hearing an EMCY), so that power stays off. Until the loop
         has latched it (``on_fast_off`` adds one to :attr:`offs_latched`), :attr:`off_pending`
         holds the cycle's power writes off."""
-        line = self._line
-        sent = line is not None and line.trip(reason)
         with self._count_lock:
             self.offs_requested += 1
-        self._offs.append((reason, True, sent))
-        self._wake.set()
+        self._off(reason, latch=True)
+
+    def _off(self, reason: str, latch: bool) -> bool:
+        line = self._line
+        sent = line is not None and line.trip(reason)
+        if line is not None or latch:  # this thread confirms the write, and books the latch
+            self._offs.append((reason, latch))
+            self._wake.set()
+        return sent
 
     @property
     def off_pending(self) -> bool:
@@ -147,7 +147,7 @@ class CycleWatchdog:
     def _loop(self, line) -> None:
         seen = None
         t_retry = 0.0
-        dropped_at = None  # when this thread first saw its line down
+        drop_seen = False  # this thread has seen its line down (since it was last up)
         epoch_seen = None  # the main output's epoch then, or at the last attempt
         t_settle = None
         while not self._stop.is_set():
@@ -168,7 +168,7 @@ class CycleWatchdog:
             if self._offs:
                 reasons = []
                 while self._offs:
-                    reason, latch, _sent = self._offs.popleft()
+                    reason, latch = self._offs.popleft()
                     reasons.append(reason)
                     if latch and self.on_fast_off is not None:
                         try:
@@ -195,8 +195,8 @@ class CycleWatchdog:
                 # it is back; make it again only once the main output is healthy again, so that
                 # it never feeds a module that refuses writes
                 epoch = self.output_epoch()
-                if dropped_at is None:  # not at once: the main output may not have seen the failure yet
-                    dropped_at, epoch_seen, t_retry = now, epoch, now + self.retry_s
+                if not drop_seen:  # not at once: the main output may not have seen the failure yet
+                    drop_seen, epoch_seen, t_retry = True, epoch, now + self.retry_s
                 if epoch is not None and (epoch != epoch_seen or now >= t_retry):
                     t_retry, epoch_seen = now + self.retry_s, epoch
                     try:
@@ -204,7 +204,7 @@ class CycleWatchdog:
                     except Exception as exc:
                         log.warning("tripline_reconnect_failed", error=str(exc), retry_s=self.retry_s)
                 continue
-            dropped_at = None
+            drop_seen = False
             if now - t > self.deadline_s:
                 self.tripped.set()
                 seen = t

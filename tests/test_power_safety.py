@@ -36,6 +36,15 @@ def _backend(port: int, **kw) -> ModbusPowerBackend:
     return ModbusPowerBackend(host="127.0.0.1", port=port, **kw)
 
 
+async def _module_and_active_output() -> tuple[SimModbusModule, ModbusPowerOutput]:
+    """A simulated module, and the main output connected to it and activated (allowed to energise)."""
+    sim = await SimModbusModule(OutputModule()).start()
+    main = ModbusPowerOutput(backend=_backend(sim.port))
+    await main.connect()
+    await main.activate()
+    return sim, main
+
+
 async def test_connect_sets_the_host_watchdog_and_every_write_is_read_back(module):
     m = module.module
     out = ModbusPowerOutput(backend=_backend(module.port))
@@ -197,11 +206,8 @@ def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
     from safety.watchdog import CycleWatchdog
 
     async def scenario():
-        sim = await SimModbusModule(OutputModule()).start()
+        sim, main = await _module_and_active_output()
         m = sim.module
-        main = ModbusPowerOutput(backend=_backend(sim.port))
-        await main.connect()
-        await main.activate()
         latched = []
         wd = CycleWatchdog(lambda: time.monotonic(), lambda: TripLine(_backend(sim.port), name="wd"),
                            0.04, lambda detail: None, on_fast_off=latched.append)
@@ -381,11 +387,8 @@ def test_the_trip_line_turns_power_off_from_any_thread_with_one_request():
     while it is in flight sends nothing more; the owner then checks the reply, writes the
     level 0 and reads both back."""
     async def scenario():
-        sim = await SimModbusModule(OutputModule()).start()
+        sim, main = await _module_and_active_output()
         m = sim.module
-        main = ModbusPowerOutput(backend=_backend(sim.port))
-        await main.connect()
-        await main.activate()
         line = TripLine(_backend(sim.port))
         await asyncio.to_thread(line.connect)
         try:
