@@ -221,7 +221,11 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
                     t_off = room.off_after(t)
                     assert t_off is not None, f"{fault}: power stayed on"
                     offs[fault] = (t_off - t) * 1e3
-                    d.wait_for(lambda s: s["mode"] == "DISARMED" and s["faults"], 5, f"{fault}: no latched fault")
+                    if fault == "contact_loss":  # not a latched fault: power stays off while tracking is lost, and the verdict says so
+                        d.wait_for(lambda s: {"tracking_not_trusted", "correlation_low"} & set(s["verdict"]), 5,
+                                   f"{fault}: the verdict does not name the loss")
+                    else:
+                        d.wait_for(lambda s: s["mode"] == "DISARMED" and s["faults"], 5, f"{fault}: no latched fault")
                 time.sleep(1.6)  # the fault's duration
                 if measured:
                     break
