@@ -16,6 +16,11 @@ import asyncio
 import os
 import platform
 import sys
+from pathlib import Path
+
+# `python bench/X.py` puts bench/ first on sys.path, where bench/safety.py would shadow the
+# `safety` package: drop that folder, so the installed project is what runs
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import numpy as np
 
@@ -31,9 +36,12 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--config", default=None, help="configuration file (default: the built-in simulator)")
     ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
-    ap.add_argument("--fifo", action="store_true",
-                    help="run the daemon under SCHED_FIFO (as systemd/niuts.service does; the simulator "
-                         "processes it starts stay at normal priority); needs root or CAP_SYS_NICE")
+    ap.add_argument(
+        "--fifo",
+        action="store_true",
+        help="run the daemon under SCHED_FIFO (as systemd/niuts.service does; the simulator "
+        "processes it starts stay at normal priority); needs root or CAP_SYS_NICE",
+    )
     args = ap.parse_args()
     if args.fifo:
         os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(50))
@@ -48,7 +56,7 @@ def main() -> int:
     def keep(o) -> None:
         if n[0] < cap:
             rec[n[0], : len(STAGES)] = [o.stage_ms[s] for s in STAGES]
-            rec[n[0], len(STAGES):] = (o.cycle_ms, o.deadline_met, all(p.trusted for p in o.planes))
+            rec[n[0], len(STAGES) :] = (o.cycle_ms, o.deadline_met, all(p.trusted for p in o.planes))
             n[0] += 1
 
     async def run() -> int:
@@ -82,8 +90,10 @@ def main() -> int:
         "sched_fifo": bool(args.fifo),
         "python": platform.python_version(),
     }
-    print(f"{len(r)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
-          f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind}{', SCHED_FIFO' if args.fifo else ''})")
+    print(
+        f"{len(r)} cycles, {res['planes']} planes at {cfg.service.frame_rate_hz:g} fps, "
+        f"{args.minutes:g} min, budget {cfg.service.cycle_budget_ms:g} ms ({loop_kind}{', SCHED_FIFO' if args.fifo else ''})"
+    )
     print(f"{'stage':<10}{'median ms':>11}{'p99 ms':>10}{'max ms':>10}")
     for name, s in [*res["stages_ms"].items(), ("cycle", res["cycle_ms"])]:
         print(f"{name:<10}{s['median']:>11.3f}{s['p99']:>10.3f}{s['max']:>10.3f}")

@@ -16,14 +16,19 @@ import argparse
 import asyncio
 import sys
 import time
+from pathlib import Path
+
+# `python bench/X.py` puts bench/ first on sys.path, where bench/safety.py would shadow the
+# `safety` package: drop that folder, so the installed project is what runs
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import cv2
 
-from drivers.simroom.room import Room, noise_at
 from niuts_daemon import logs
 from niuts_daemon.config import load_config
 from niuts_daemon.service import Service
 from niuts_daemon.stats import summarize, write_json
+from simroom.room import Room, noise_at
 
 
 def render_times(cfg, n: int) -> dict:
@@ -56,18 +61,24 @@ def latencies(cfg, seconds: float) -> dict:
     orig = [s.next_frame for s in svc.sources]
 
     for s, nf in zip(svc.sources, orig):
+
         async def wrapped(nf=nf):
             f = await nf()
             frames.append((f.t_capture, f.t_received, time.monotonic()))
             return f
+
         s.next_frame = wrapped
 
     asyncio.run(svc.run(duration=seconds))
     cap_arr = [(r - c) * 1e3 for c, r, _ in frames]
     arr_cyc = [(g - r) * 1e3 for c, r, g in frames]
     cap_cyc = [o.stage_ms["acquire"] for o in rows]
-    return {"capture_to_arrival_ms": summarize(cap_arr), "arrival_to_cycle_ms": summarize(arr_cyc),
-            "capture_to_cycle_ms": summarize(cap_cyc), "cycles": len(rows)}
+    return {
+        "capture_to_arrival_ms": summarize(cap_arr),
+        "arrival_to_cycle_ms": summarize(arr_cyc),
+        "capture_to_cycle_ms": summarize(cap_cyc),
+        "cycles": len(rows),
+    }
 
 
 def main() -> int:

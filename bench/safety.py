@@ -2,7 +2,7 @@
 """Fault-to-power-off time for every fault kind, measured at the simulated HIFU output module.
 
 The daemon (``Service``) runs in this process on the simulated room, with its HIFU output on a
-simulated Modbus TCP module in another process (``drivers.power.sim_modbus``, which logs every
+simulated Modbus TCP module in another process (``simroom.devices.modbus_module``, which logs every
 change of its outputs with its CLOCK_MONOTONIC time), axis X on a simulated CiA 402 drive
 (virtual CAN bus), axis Y on a simulated SCL drive (pty), axis Z in the room. The target is
 still (no breathing), so power is on whenever the operator has armed and fired. Each
@@ -49,25 +49,34 @@ import time
 import tomllib
 from pathlib import Path
 
-# run as `python bench/safety.py`, this file's folder comes first on sys.path, and this file
-# would shadow the `safety` package: put the repository there instead
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
+# `python bench/X.py` puts bench/ first on sys.path, where bench/safety.py would shadow the
+# `safety` package: drop that folder, so the installed project is what runs
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import canopen  # noqa: E402
 
 from drivers.imaging.fault_injection import Injector  # noqa: E402
-from drivers.motion.sim_cia402 import SimCia402Drive  # noqa: E402
-from drivers.motion.sim_scl import SimSclDrive  # noqa: E402
 from niuts_daemon import logs  # noqa: E402
 from niuts_daemon.config import parse_config  # noqa: E402
 from niuts_daemon.service import Service  # noqa: E402
 from niuts_daemon.stats import summarize, write_json  # noqa: E402
+from simroom.devices.cia402_drive import SimCia402Drive  # noqa: E402
+from simroom.devices.scl_drive import SimSclDrive  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("correlation_drop", "servo_error", "frozen_stream", "stale_frames", "deadline_miss", "drive_fault",
-         "heartbeat_lost", "serial_silent", "modbus_failure", "readback_mismatch", "cycle_hung")
+KINDS = (
+    "correlation_drop",
+    "servo_error",
+    "frozen_stream",
+    "stale_frames",
+    "deadline_miss",
+    "drive_fault",
+    "heartbeat_lost",
+    "serial_silent",
+    "modbus_failure",
+    "readback_mismatch",
+    "cycle_hung",
+)
 
 
 class ModuleLog:
@@ -108,13 +117,19 @@ class ModuleLog:
 def config(module_port: int, can_channel: str, scl_port: str):
     d = tomllib.loads((REPO / "config.toml").read_text())
     d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
-    d["sim"]["drift_mm"] = 0.0  # still: the robot does not follow here, and a 1 mm drift takes the error past the power law's zero
+    d["sim"]["drift_mm"] = (
+        0.0  # still: the robot does not follow here, and a 1 mm drift takes the error past the power law's zero
+    )
     d["service"]["auto_follow"] = False
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module_port}
     bus = {"interface": "virtual", "channel": can_channel}
     d["motion"]["axes"] = [
         {"joint": "X", "drive": {"backend": "cia402", "bus": bus, "node_id": 2, "counts_per_unit": 1500.83}},
-        {"joint": "Y", "max_status_age_ms": 150.0, "drive": {"backend": "scl", "port": scl_port, "steps_per_unit": 100.0}},
+        {
+            "joint": "Y",
+            "max_status_age_ms": 150.0,
+            "drive": {"backend": "scl", "port": scl_port, "steps_per_unit": 100.0},
+        },
         {"joint": "Z", "drive": {"backend": "sim"}},
     ]
     return parse_config(d)
@@ -134,19 +149,25 @@ class Bench:
 
     async def start_module(self) -> tuple[subprocess.Popen, int, ModuleLog]:
         log = self.tmp / f"module-{time.monotonic_ns()}.jsonl"
-        proc = subprocess.Popen([sys.executable, "-m", "drivers.power.sim_modbus", "--log", str(log),
-                                 "--fifo", str(self.module_fifo)], cwd=REPO,
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "simroom.devices.modbus_module", "--log", str(log), "--fifo", str(self.module_fifo)],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         ready = json.loads(proc.stdout.readline())
         self.module_sched.add(ready["sched"])
         return proc, ready["port"], ModuleLog(log)
 
     async def knob(self, proc, cmd: str) -> float:
         """A knob of the module (its reply is read in a thread: the daemon's loop runs on)."""
+
         def ask() -> float:
             proc.stdin.write(cmd + "\n")
             proc.stdin.flush()
             return json.loads(proc.stdout.readline())["t"]
+
         return await asyncio.to_thread(ask)
 
     async def power_on(self, svc: Service, mlog=None, timeout: float = 5.0) -> bool:
@@ -240,7 +261,8 @@ class Bench:
                         self.why.setdefault(kind, []).append(
                             f"power not on: {sorted(svc.supervisor.faults)} {last.verdict.reasons if last else ''} "
                             f"{[(a.name, a.state.value, a.fault_reason) for a in svc.axes if a.state.value != 'active']} "
-                            f"power {svc.power.state.value}")
+                            f"power {svc.power.state.value}"
+                        )
                         continue
                     await asyncio.sleep(0.02)
                     t_inj, t_off = None, None
@@ -306,15 +328,26 @@ class Bench:
                         time.sleep(0.15)  # the event loop is blocked
                         t_off = await mlog.off_after(t_inj)
                     if t_inj is not None and not mlog.powered_at(t_inj):
-                        self.skipped[kind] = self.skipped.get(kind, 0) + 1  # already off (another fault): not a measurement
+                        self.skipped[kind] = (
+                            self.skipped.get(kind, 0) + 1
+                        )  # already off (another fault): not a measurement
                         if os.environ.get("NIUTS_BENCH_DEBUG"):
-                            print("skip", kind, round(t_inj, 4), [(round(e["t"], 4), e["level"], e["enable"], e["why"]) for e in mlog.entries[-4:]],
-                                  dict(svc.supervisor.faults), flush=True)
+                            print(
+                                "skip",
+                                kind,
+                                round(t_inj, 4),
+                                [(round(e["t"], 4), e["level"], e["enable"], e["why"]) for e in mlog.entries[-4:]],
+                                dict(svc.supervisor.faults),
+                                flush=True,
+                            )
                         continue
                     self.record(kind, t_inj, t_off)
-                print(f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
-                      f"{self.skipped.get(kind, 0)} skipped (power already off)"
-                      + (f" ({self.why[kind][-1]})" if kind in self.why else ""), flush=True)
+                print(
+                    f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+                    f"{self.skipped.get(kind, 0)} skipped (power already off)"
+                    + (f" ({self.why[kind][-1]})" if kind in self.why else ""),
+                    flush=True,
+                )
         finally:
             svc.stop_event.set()
             await task
@@ -336,8 +369,14 @@ class Bench:
         cfg_path.write_text(parse_config(d).model_dump_json())
         try:
             for _ in range(n):
-                child = await asyncio.create_subprocess_exec(sys.executable, "-m", "tests.helpers.armed_daemon", str(cfg_path),
-                                                             cwd=REPO, stdout=asyncio.subprocess.PIPE)
+                child = await asyncio.create_subprocess_exec(
+                    sys.executable,
+                    "-m",
+                    "tests.helpers.armed_daemon",
+                    str(cfg_path),
+                    cwd=REPO,
+                    stdout=asyncio.subprocess.PIPE,
+                )
                 try:
                     try:
                         line = await asyncio.wait_for(child.stdout.readline(), 60)
@@ -345,7 +384,9 @@ class Bench:
                         line = b"(no power within 60 s)"
                     if line.strip() != b"on":
                         self.failures[kind] = self.failures.get(kind, 0) + 1
-                        self.why.setdefault(kind, []).append(f"the daemon did not come on: {line.strip().decode(errors='replace')}")
+                        self.why.setdefault(kind, []).append(
+                            f"the daemon did not come on: {line.strip().decode(errors='replace')}"
+                        )
                         continue
                     await asyncio.sleep(0.2)
                     t_kill = time.monotonic()
@@ -374,9 +415,14 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
     ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of the daemon")
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset")
-    ap.add_argument("--module-fifo", type=int, default=60, metavar="PRIO",
-                    help="SCHED_FIFO priority of the simulated output module, which stands for dedicated "
-                         "hardware (0: normal scheduling, a Python process waiting for a CPU)")
+    ap.add_argument(
+        "--module-fifo",
+        type=int,
+        default=60,
+        metavar="PRIO",
+        help="SCHED_FIFO priority of the simulated output module, which stands for dedicated "
+        "hardware (0: normal scheduling, a Python process waiting for a CPU)",
+    )
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     logs.configure("json", "error")
@@ -387,16 +433,30 @@ def main() -> int:
     if args.kills:
         asyncio.run(b.run_kills(args.kills))
         asyncio.run(b.run_kills(args.kills, signal.SIGTERM, "sigterm"))
-    faults = {k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}}
-              for k, v in b.results.items()}
+    faults = {
+        k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}} for k, v in b.results.items()
+    }
     print(f"{'fault':<20}{'n':>5}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}{'failed':>8}")
     for k, v in faults.items():
-        print(f"{k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p99_ms']:>9.2f}{v['max_ms']:>9.2f}{b.failures.get(k, 0):>8}")
+        print(
+            f"{k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p99_ms']:>9.2f}{v['max_ms']:>9.2f}{b.failures.get(k, 0):>8}"
+        )
     sched = {"daemon": _sched_name(), "module": sorted(b.module_sched)}
-    print(f"total {time.monotonic() - t0:.0f} s; scheduling: daemon {sched['daemon']}, simulated module {', '.join(sched['module'])}")
+    print(
+        f"total {time.monotonic() - t0:.0f} s; scheduling: daemon {sched['daemon']}, simulated module {', '.join(sched['module'])}"
+    )
     if args.json:
-        write_json(args.json, {"faults": faults, "failed": b.failures, "why_failed": b.why, "skipped": b.skipped,
-                               "seconds": time.monotonic() - t0, "scheduling": sched})
+        write_json(
+            args.json,
+            {
+                "faults": faults,
+                "failed": b.failures,
+                "why_failed": b.why,
+                "skipped": b.skipped,
+                "seconds": time.monotonic() - t0,
+                "scheduling": sched,
+            },
+        )
     return 0 if not b.failures else 1
 
 

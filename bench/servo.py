@@ -5,7 +5,7 @@ Runs the whole daemon (``Service``) on the simulated room for ``--seconds`` per 
 patient breathes (Lujan cos^2n, 15 and 25 mm peak-to-peak along the body axis), both probes
 image the target, the tracker finds it, the servo moves the axes (45.2 mm/s, 500 mm/s^2), and
 the probes move with them. Per case, with and without prediction (the breathing-pattern
-forecast of :mod:`niuts_daemon.prediction`; for reference the velocity feed-forward; and
+forecast of :mod:`niuts_daemon.tracking.forecast`; for reference the velocity feed-forward; and
 none: the goal is the last measured target):
 
 * servo error: |HIFU focus - true target| from the room's ground truth, RMS and max (mm),
@@ -25,6 +25,10 @@ import asyncio
 import sys
 import tomllib
 from pathlib import Path
+
+# `python bench/X.py` puts bench/ first on sys.path, where bench/safety.py would shadow the
+# `safety` package: drop that folder, so the installed project is what runs
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import numpy as np
 
@@ -74,8 +78,16 @@ def run_case(pp_mm: float, prediction: str, seconds: float, settle: float) -> di
         if o.true_error_mm is None or o.estimate is None:
             return
         cmd = o.command.setpoint
-        rows.append((o.t_start, o.true_error_mm, bool(o.estimate.trusted), bool(o.speed_limited),
-                     *(o.estimate.focus_mm), *(cmd if cmd is not None else [np.nan] * 3)))
+        rows.append(
+            (
+                o.t_start,
+                o.true_error_mm,
+                bool(o.estimate.trusted),
+                bool(o.speed_limited),
+                *(o.estimate.focus_mm),
+                *(cmd if cmd is not None else [np.nan] * 3),
+            )
+        )
 
     rc = asyncio.run(Service(cfg, on_outcome=keep).run(duration=seconds))
     if rc != 0:
@@ -89,9 +101,14 @@ def run_case(pp_mm: float, prediction: str, seconds: float, settle: float) -> di
     focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm)
     dt = cfg.service.frame_period_s
     return {
-        "breathing_pp_mm": pp_mm, "prediction": prediction, "cycles": int(keep_.sum()),
-        "rms_mm": float(np.sqrt(np.mean(err**2))), "max_mm": float(err.max()), "p95_mm": float(np.percentile(err, 95)),
-        "trusted_pct": float(r[keep_, 2].mean() * 100), "speed_limited_pct": float(r[keep_, 3].mean() * 100),
+        "breathing_pp_mm": pp_mm,
+        "prediction": prediction,
+        "cycles": int(keep_.sum()),
+        "rms_mm": float(np.sqrt(np.mean(err**2))),
+        "max_mm": float(err.max()),
+        "p95_mm": float(np.percentile(err, 95)),
+        "trusted_pct": float(r[keep_, 2].mean() * 100),
+        "speed_limited_pct": float(r[keep_, 3].mean() * 100),
         "command_to_motion_ms": lag_ms(cmd[ok] + focus_in_ee, focus[ok], dt) if ok.sum() > 20 else None,
     }
 
@@ -104,11 +121,15 @@ def main() -> int:
     args = ap.parse_args()
     logs.configure("json", "error")
     cases = [run_case(pp, pr, args.seconds + args.settle, args.settle) for pp in (15.0, 25.0) for pr in PREDICTION]
-    print(f"{'breathing':>10}{'prediction':>12}{'RMS mm':>9}{'p95 mm':>9}{'max mm':>9}{'trusted %':>11}{'limited %':>11}{'cmd->motion ms':>16}")
+    print(
+        f"{'breathing':>10}{'prediction':>12}{'RMS mm':>9}{'p95 mm':>9}{'max mm':>9}{'trusted %':>11}{'limited %':>11}{'cmd->motion ms':>16}"
+    )
     for c in cases:
         lat = "-" if c["command_to_motion_ms"] is None else f"{c['command_to_motion_ms']:.1f}"
-        print(f"{c['breathing_pp_mm']:>8.0f}mm{c['prediction']:>12}{c['rms_mm']:>9.3f}{c['p95_mm']:>9.3f}"
-              f"{c['max_mm']:>9.3f}{c['trusted_pct']:>11.1f}{c['speed_limited_pct']:>11.1f}{lat:>16}")
+        print(
+            f"{c['breathing_pp_mm']:>8.0f}mm{c['prediction']:>12}{c['rms_mm']:>9.3f}{c['p95_mm']:>9.3f}"
+            f"{c['max_mm']:>9.3f}{c['trusted_pct']:>11.1f}{c['speed_limited_pct']:>11.1f}{lat:>16}"
+        )
     if args.json:
         write_json(args.json, {"seconds": args.seconds, "cases": cases})
     return 0

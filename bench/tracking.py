@@ -24,17 +24,21 @@ import time
 import tomllib
 from pathlib import Path
 
+# `python bench/X.py` puts bench/ first on sys.path, where bench/safety.py would shadow the
+# `safety` package: drop that folder, so the installed project is what runs
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
 import cv2
 import numpy as np
 
 from drivers.imaging.plus import read_sequence
-from drivers.simroom.room import Room
-from niuts_daemon import template as tm
 from niuts_daemon.config import parse_config
-from niuts_daemon.ncc import PreparedTemplate, peak
-from niuts_daemon.offline import track_frames
 from niuts_daemon.stats import summarize, write_json
-from niuts_daemon.tracker import PlaneTracker, TrackerParams
+from niuts_daemon.tracking import template as tm
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+from niuts_daemon.tracking.offline import track_frames
+from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+from simroom.room import Room
 
 REPO = Path(__file__).resolve().parents[1]
 USTC = REPO.parent / "shared" / "data" / "plus" / "TestImages" / "USTC_FrameGrabber_TemplateTranslationData.igs.mha"
@@ -43,10 +47,15 @@ METHODS = ("plain", "robust", "robust+bank")
 
 SCENARIOS = {
     "breath15_nf1-3": dict(breathing_pp_mm=[15.0, 1.5, 6.0], noise=dict(nf1=0.15, nf3=0.3)),
-    "breath25_nf1-6": dict(breathing_pp_mm=[25.0, 2.0, 8.0], breathing_period_s=3.5,
-                           noise=dict(nf1=0.2, nf3=0.3, nf5=0.2),
-                           events=[dict(factor="nf6", start_s=42.0, duration_s=1.0, level=1.0),
-                                   dict(factor="nf4", start_s=50.0, duration_s=3.0, level=0.7)]),
+    "breath25_nf1-6": dict(
+        breathing_pp_mm=[25.0, 2.0, 8.0],
+        breathing_period_s=3.5,
+        noise=dict(nf1=0.2, nf3=0.3, nf5=0.2),
+        events=[
+            dict(factor="nf6", start_s=42.0, duration_s=1.0, level=1.0),
+            dict(factor="nf4", start_s=50.0, duration_s=3.0, level=0.7),
+        ],
+    ),
 }
 
 
@@ -93,15 +102,22 @@ def evaluate(room: Room, n_small: int, n_large: int, rng) -> dict:
                 elif m == "robust":
                     tr = PlaneTracker(robust.image, robust.mask, TrackerParams(), robust.ml_xy, FPS)
                 else:
-                    tr = PlaneTracker(robust.image, robust.mask, TrackerParams(), robust.ml_xy, FPS, entries=robust.entries())
+                    tr = PlaneTracker(
+                        robust.image, robust.mask, TrackerParams(), robust.ml_xy, FPS, entries=robust.entries()
+                    )
                 outs = track_frames(tr, live, tlive)
-                err = np.array([np.inf if o.pos is None else np.hypot(*(np.asarray(o.pos) - truth[i])) * 0.3
-                                for i, o in enumerate(outs)])
+                err = np.array(
+                    [
+                        np.inf if o.pos is None else np.hypot(*(np.asarray(o.pos) - truth[i])) * 0.3
+                        for i, o in enumerate(outs)
+                    ]
+                )
                 per[m][size_class].append(err)
                 fin = err[np.isfinite(err)]
                 if fin.size and fin.max() > 2.5:  # name the templates behind a wrong trusted position
-                    worst[m].append({"roi": [x, y, w, w], "trusted_over_2_5mm": int((fin > 2.5).sum()),
-                                     "max_mm": float(fin.max())})
+                    worst[m].append(
+                        {"roi": [x, y, w, w], "trusted_over_2_5mm": int((fin > 2.5).sum()), "max_mm": float(fin.max())}
+                    )
     res = {"refused": refused, "wrong_trusted": worst}
     for m in METHODS:
         res[m] = {}
@@ -112,7 +128,8 @@ def evaluate(room: Room, n_small: int, n_large: int, rng) -> dict:
             e = np.concatenate(errs)
             fin = e[np.isfinite(e)]
             res[m][size_class] = {
-                "templates": len(errs), "frames": int(e.size),
+                "templates": len(errs),
+                "frames": int(e.size),
                 "miss_rate_pct": float(np.mean(e > 1.5) * 100),
                 "mean_mm": float(fin.mean()) if fin.size else None,
                 "p95_mm": float(np.percentile(fin, 95)) if fin.size else None,
@@ -130,7 +147,7 @@ def speed(rng, reps: int) -> dict:
     mask = (rng.random((64, 64)) > 0.25).astype(np.uint8)
     out = {}
     # +-40 px window around the template
-    region_of = lambda f: f[78:78 + 144, 128:128 + 144]  # noqa: E731
+    region_of = lambda f: f[78 : 78 + 144, 128 : 128 + 144]  # noqa: E731
     prep = PreparedTemplate(tpl, mask, (144, 144))
     ours, ocv, same = [], [], 0
     for k in range(reps):
@@ -144,7 +161,11 @@ def speed(rng, reps: int) -> dict:
         _, _, _, loc = cv2.minMaxLoc(s)
         ocv.append((time.perf_counter() - t0) * 1e3)
         same += (round(x), round(y)) == loc
-    out["window_masked_64"] = {"ours_ms": summarize(ours), "opencv_ms": summarize(ocv), "same_position_pct": 100 * same / reps}
+    out["window_masked_64"] = {
+        "ours_ms": summarize(ours),
+        "opencv_ms": summarize(ocv),
+        "same_position_pct": 100 * same / reps,
+    }
     btpl = big[0][236:300, 288:352].copy()
     tr = PlaneTracker(btpl, mask)
     ours, ocv, same = [], [], 0
@@ -160,7 +181,11 @@ def speed(rng, reps: int) -> dict:
         _, _, _, loc = cv2.minMaxLoc(s)
         ocv.append((time.perf_counter() - t0) * 1e3)
         same += abs(round(x) - loc[0]) <= 0 and abs(round(y) - loc[1]) <= 0
-    out["full_frame_masked_64_640x480"] = {"ours_ms": summarize(ours), "opencv_ms": summarize(ocv), "same_position_pct": 100 * same / n}
+    out["full_frame_masked_64_640x480"] = {
+        "ours_ms": summarize(ours),
+        "opencv_ms": summarize(ocv),
+        "same_position_pct": 100 * same / n,
+    }
     return out
 
 
@@ -182,7 +207,9 @@ def ustc() -> dict | None:
         if x < 0 or y < 0 or x + 32 > f0.shape[1] or y + 32 > f0.shape[0]:
             continue
         tpl = f0[y : y + 32, x : x + 32].copy()
-        tr = PlaneTracker(tpl, None, TrackerParams(predict=False, min_peak_margin=0.0, min_peak_drop=0.0, max_jump_px=20))
+        tr = PlaneTracker(
+            tpl, None, TrackerParams(predict=False, min_peak_margin=0.0, min_peak_drop=0.0, max_jump_px=20)
+        )
         outs = track_frames(tr, list(seq.frames), seq.timestamps - seq.timestamps[0])
         ok = np.array([o.pos is not None for o in outs])
         if ok.sum() < 0.8 * len(outs):
@@ -196,13 +223,23 @@ def ustc() -> dict | None:
         resid = mm - A @ coef
         if np.ptp(xy, axis=0).max() < 0.5:  # does not move at all: a screen marker, not a wire echo
             continue
-        wires.append({"roi": [x, y, 32, 32], "scale_mm_per_mm": [float(v) for v in coef[0]],
-                      "residual_rms_mm": float(np.sqrt((resid ** 2).sum(axis=1).mean())),
-                      "residual_max_mm": float(np.sqrt((resid ** 2).sum(axis=1)).max()), "frames": int(ok.sum())})
+        wires.append(
+            {
+                "roi": [x, y, 32, 32],
+                "scale_mm_per_mm": [float(v) for v in coef[0]],
+                "residual_rms_mm": float(np.sqrt((resid**2).sum(axis=1).mean())),
+                "residual_max_mm": float(np.sqrt((resid**2).sum(axis=1)).max()),
+                "frames": int(ok.sum()),
+            }
+        )
     # PLUS's own calibration of this stepper: TemplateTranslationAxisOrientation = (-0.0025, 0.0374, 1)
     # in image (x, y, out-of-plane): a parallel wire's echo should move 0.0374 mm in y per mm.
-    return {"file": USTC.name, "encoder_range_mm": float(np.ptp(pos)), "wires": wires,
-            "plus_translation_axis_xy_per_mm": [-0.00250472, 0.0373949]}
+    return {
+        "file": USTC.name,
+        "encoder_range_mm": float(np.ptp(pos)),
+        "wires": wires,
+        "plus_translation_axis_xy_per_mm": [-0.00250472, 0.0373949],
+    }
 
 
 def main() -> int:
@@ -222,17 +259,23 @@ def main() -> int:
         for m in METHODS:
             for size_class, s in r[m].items():
                 f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-                print(f"  {m:<13}{size_class:<7}{s['templates']:>3}{s['miss_rate_pct']:>8.1f}{f(s['mean_mm']):>9}"
-                      f"{f(s['p95_mm']):>8}{f(s['max_mm']):>8}{s['trusted_over_2_5mm']:>8}")
+                print(
+                    f"  {m:<13}{size_class:<7}{s['templates']:>3}{s['miss_rate_pct']:>8.1f}{f(s['mean_mm']):>9}"
+                    f"{f(s['p95_mm']):>8}{f(s['max_mm']):>8}{s['trusted_over_2_5mm']:>8}"
+                )
     for k, v in res["speed"].items():
-        print(f"speed {k}: ours {v['ours_ms']['median']:.3f} / {v['ours_ms']['p99']:.3f} ms, OpenCV "
-              f"{v['opencv_ms']['median']:.3f} / {v['opencv_ms']['p99']:.3f} ms (median / p99), "
-              f"same position {v['same_position_pct']:.0f} %")
+        print(
+            f"speed {k}: ours {v['ours_ms']['median']:.3f} / {v['ours_ms']['p99']:.3f} ms, OpenCV "
+            f"{v['opencv_ms']['median']:.3f} / {v['opencv_ms']['p99']:.3f} ms (median / p99), "
+            f"same position {v['same_position_pct']:.0f} %"
+        )
     if res["ustc"]:
         for w in res["ustc"]["wires"]:
-            print(f"USTC wire at {w['roi'][:2]}: scale ({w['scale_mm_per_mm'][0]:+.4f}, {w['scale_mm_per_mm'][1]:+.4f}) mm/mm, "
-                  f"residual {w['residual_rms_mm']:.3f} mm RMS, "
-                  f"{w['residual_max_mm']:.3f} mm max over {w['frames']} frames (encoder range {res['ustc']['encoder_range_mm']:.1f} mm)")
+            print(
+                f"USTC wire at {w['roi'][:2]}: scale ({w['scale_mm_per_mm'][0]:+.4f}, {w['scale_mm_per_mm'][1]:+.4f}) mm/mm, "
+                f"residual {w['residual_rms_mm']:.3f} mm RMS, "
+                f"{w['residual_max_mm']:.3f} mm max over {w['frames']} frames (encoder range {res['ustc']['encoder_range_mm']:.1f} mm)"
+            )
     if args.json:
         write_json(args.json, res)
     return 0

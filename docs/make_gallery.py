@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Render the simulator gallery: both planes with each noise factor, and the ground-truth motion.
 
-    pip install -e '.[plot]' && python docs/make_gallery.py    # writes docs/gallery/*.png
+pip install -e '.[plot]' && python docs/make_gallery.py    # writes docs/gallery/*.png
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.simroom.room import Room
-from drivers.simroom.scanner import NoiseLevels
 from niuts_daemon.config import parse_config
+from simroom.room import Room
+from simroom.scanner import NoiseLevels
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "gallery"

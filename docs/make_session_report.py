@@ -19,7 +19,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from niuts_daemon.ctl import Connection  # noqa: E402
+from niuts_daemon.operator.client import Connection  # noqa: E402
 
 
 def main() -> int:
@@ -28,12 +28,30 @@ def main() -> int:
     args = ap.parse_args()
     work = Path(args.dir)
     shutil.rmtree(work, ignore_errors=True)
-    room = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(work),
-                             "--config", str(REPO / "examples" / "sim-room.toml")],
-                            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    room = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "niuts_daemon.cli",
+            "sim",
+            "room",
+            "--dir",
+            str(work),
+            "--config",
+            str(REPO / "examples" / "sim-room.toml"),
+        ],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     info = json.loads(room.stdout.readline())
-    daemon = subprocess.Popen([sys.executable, "-m", "niuts_daemon.cli", "run", "--config", info["config"]],
-                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=open(work / "daemon.log", "w"))
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", info["config"]],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=open(work / "daemon.log", "w"),
+    )
     try:
         for _ in range(300):
             try:
@@ -76,8 +94,14 @@ def main() -> int:
         ok("follow", on=True)
         time.sleep(3)
         ok("record", on=True)
-        ok("plan", name="two spots", spots=[{"offset_mm": [0, 0, 0], "level": 0.6, "dwell_s": 4},
-                                             {"offset_mm": [1.0, 0, 0], "level": 0.6, "dwell_s": 30}])
+        ok(
+            "plan",
+            name="two spots",
+            spots=[
+                {"offset_mm": [0, 0, 0], "level": 0.6, "dwell_s": 4},
+                {"offset_mm": [1.0, 0, 0], "level": 0.6, "dwell_s": 30},
+            ],
+        )
         fire_until_on()
         time.sleep(6)
         inject("contact_loss", 1.5)

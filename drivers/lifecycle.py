@@ -6,9 +6,8 @@ import asyncio
 
 import structlog
 
+from drivers.base import DeviceState
 from niuts_daemon.errors import DeviceError, DeviceNotConnected
-
-from .base import DeviceState
 
 log = structlog.get_logger("device")
 

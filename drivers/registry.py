@@ -19,8 +19,11 @@ BACKENDS: dict[str, dict[str, str]] = {
         "v4l2": "drivers.imaging.v4l2:V4l2Source",
         "igtl": "drivers.imaging.igtl:IgtlSource",
     },
-    "axis": {"sim": "drivers.motion.sim:SimAxis", "cia402": "drivers.motion.canopen_axis:Cia402Axis",
-             "scl": "drivers.motion.scl:SclAxis"},
+    "axis": {
+        "sim": "drivers.motion.sim:SimAxis",
+        "cia402": "drivers.motion.canopen_axis:Cia402Axis",
+        "scl": "drivers.motion.scl:SclAxis",
+    },
     "power": {"sim": "drivers.power.sim:SimPowerOutput", "modbus": "drivers.power.modbus:ModbusPowerOutput"},
     "focus": {"sim": "drivers.focus.sim:SimFocusDriver", "uart": "drivers.focus.uart:UartFocusDriver"},
 }
@@ -59,7 +62,7 @@ class DeviceContext:
         """The simulated room, started once on first use (concurrent callers wait for it)."""
         async with self._room_lock:
             if self._room is None:
-                from drivers.simroom.link import RoomLink
+                from drivers.roomlink.link import RoomLink
 
                 room = RoomLink(self.cfg)
                 await room.start()

@@ -1,12 +1,12 @@
 """The ``niuts`` command line.
 
-    niuts run [--config FILE] [--duration S]     run the controller in the foreground
-    niuts config check [FILE]                    validate a configuration file and exit
-    niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
-    niuts robot ik|fk|workspace ...              the kinematic models
-    niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
-    niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
-    niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
+niuts run [--config FILE] [--duration S]     run the controller in the foreground
+niuts config check [FILE]                    validate a configuration file and exit
+niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
+niuts robot ik|fk|workspace ...              the kinematic models
+niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
+niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
+niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
 """
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ import argparse
 import asyncio
 import sys
 
-from .config import DEFAULT_CONFIG_PATH, load_config
-from .errors import ConfigError
+from niuts_daemon.config import DEFAULT_CONFIG_PATH, load_config
+from niuts_daemon.errors import ConfigError
 
 
 def _run(args: argparse.Namespace) -> int:
-    from . import logs
-    from .service import Service
+    from niuts_daemon import logs
+    from niuts_daemon.service import Service
 
     try:
         cfg = load_config(args.config)
@@ -34,7 +34,7 @@ def _run(args: argparse.Namespace) -> int:
         return 2
 
     async def main() -> int:
-        from .template import TemplateError
+        from niuts_daemon.tracking.template import TemplateError
 
         try:
             svc = Service(cfg, control=not args.no_control)
@@ -73,7 +73,9 @@ def _safe_off(args: argparse.Namespace) -> int:
         try:
             await dev.connect()  # connect writes level 0 / enable off and reads it back
         except DeviceError as exc:
-            print(f"niuts: safe-off FAILED: {exc}; the module's host watchdog is the remaining off path", file=sys.stderr)
+            print(
+                f"niuts: safe-off FAILED: {exc}; the module's host watchdog is the remaining off path", file=sys.stderr
+            )
             return 1
         finally:
             if dev.client is not None:
@@ -92,15 +94,17 @@ def _config_check(args: argparse.Namespace) -> int:
         print(str(exc), file=sys.stderr)
         return 1
     planes = ", ".join(f"{p.name} ({p.source.backend})" for p in cfg.imaging.planes)
-    print(f"{path or DEFAULT_CONFIG_PATH}: OK: {len(cfg.imaging.planes)} plane(s): {planes}; "
-          f"robot {cfg.robot.model}; target {cfg.target.kind} (limit {cfg.target.limit_mm} mm)")
+    print(
+        f"{path or DEFAULT_CONFIG_PATH}: OK: {len(cfg.imaging.planes)} plane(s): {planes}; "
+        f"robot {cfg.robot.model}; target {cfg.target.kind} (limit {cfg.target.limit_mm} mm)"
+    )
     return 0
 
 
 def _sim_record(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from drivers.simroom.record import record
+    from simroom.clips import record
 
     try:
         cfg = load_config(args.config)
@@ -115,10 +119,14 @@ def _sim_record(args: argparse.Namespace) -> int:
         if sys.stderr.isatty() and (k % 10 == 0 or k == n):
             print(f"\rrendering frame {k}/{n}", end="" if k < n else "\n", file=sys.stderr, flush=True)
 
-    meta = record(cfg, args.seconds, Path(args.out), fps=args.fps, follow=args.follow, lag_s=args.lag, progress=progress)
+    meta = record(
+        cfg, args.seconds, Path(args.out), fps=args.fps, follow=args.follow, lag_s=args.lag, progress=progress
+    )
     r = meta["render_ms_per_frame"]
-    print(f"{args.out}: {meta['frames']} frames x {len(meta['planes'])} planes at {meta['fps']:g} fps; "
-          f"render {r['median']:.1f} ms/frame median; ROI {meta['suggested_roi_px']}")
+    print(
+        f"{args.out}: {meta['frames']} frames x {len(meta['planes'])} planes at {meta['fps']:g} fps; "
+        f"render {r['median']:.1f} ms/frame median; ROI {meta['suggested_roi_px']}"
+    )
     return 0
 
 
@@ -133,8 +141,8 @@ def _roi(text: str) -> tuple[int, int, int, int]:
 
 
 def _template_build(args: argparse.Namespace) -> int:
-    from . import offline, template
-    from .errors import FrameError
+    from niuts_daemon.errors import FrameError
+    from niuts_daemon.tracking import offline, template
 
     try:
         t = offline.build_template(args.video, args.roi, args.method, fps=args.fps)
@@ -144,14 +152,16 @@ def _template_build(args: argparse.Namespace) -> int:
     template.save(t, args.out)
     p = t.params
     extra = f", mask keeps {p['kept_fraction'] * 100:.0f} % (v_th {p['v_th']:.1f})" if t.method == "robust" else ""
-    print(f"{args.out}: {t.method} template {t.size[0]}x{t.size[1]} from {len(t.t)} frames, breathing "
-          f"{p['breathing_hz']:.2f} Hz, power above 1 Hz {p['power_above_1hz'] * 100:.2f} %{extra}")
+    print(
+        f"{args.out}: {t.method} template {t.size[0]}x{t.size[1]} from {len(t.t)} frames, breathing "
+        f"{p['breathing_hz']:.2f} Hz, power above 1 Hz {p['power_above_1hz'] * 100:.2f} %{extra}"
+    )
     return 0
 
 
 def _track(args: argparse.Namespace) -> int:
-    from . import offline, template
-    from .errors import FrameError
+    from niuts_daemon.errors import FrameError
+    from niuts_daemon.tracking import offline, template
 
     try:
         t = template.load(args.template)
@@ -178,7 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-control", action="store_true", help="no control socket (niuts ctl cannot reach this run)")
     run.set_defaults(func=_run)
 
-    from . import ctl, report
+    from niuts_daemon.operator import client as ctl
+    from niuts_daemon.records import report
 
     ctl.build_parser(sub)
     report.add_parser(sub)
@@ -210,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--fps", type=float, default=30.0, help="frame rate of a PNG/TIFF folder (it has no timestamps)")
     tr.set_defaults(func=_track)
 
-    from . import robot_cli
+    from niuts_daemon.robot import cli as robot_cli
 
     robot_cli.add_parser(sub)
 
@@ -220,13 +231,21 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--seconds", type=float, required=True, metavar="S")
     rec.add_argument("--out", required=True, metavar="DIR")
     rec.add_argument("--fps", type=float, default=None, help="frame rate (default: service.frame_rate_hz)")
-    rec.add_argument("--follow", choices=("none", "truth"), default="none",
-                     help="keep the probes still, or move them with the target (lagging by --lag)")
+    rec.add_argument(
+        "--follow",
+        choices=("none", "truth"),
+        default="none",
+        help="keep the probes still, or move them with the target (lagging by --lag)",
+    )
     rec.add_argument("--lag", type=float, default=0.1, metavar="S")
     rec.add_argument("--config", metavar="FILE")
     rec.set_defaults(func=_sim_record)
-    room = ssub.add_parser("room", help="the simulated treatment room as its own process, every device on its real transport")
-    room.add_argument("--config", metavar="FILE", help="room configuration (patient, probes, robot); default the built-in one")
+    room = ssub.add_parser(
+        "room", help="the simulated treatment room as its own process, every device on its real transport"
+    )
+    room.add_argument(
+        "--config", metavar="FILE", help="room configuration (patient, probes, robot); default the built-in one"
+    )
     room.add_argument("--dir", default="niuts-room", help="where daemon.toml, room.json, truth.jsonl and the logs go")
     room.add_argument("--faults", metavar="FILE", help="timed faults: a JSON list of {at_s, fault, arg}")
     room.set_defaults(func=_sim_room)
@@ -234,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _sim_room(args: argparse.Namespace) -> int:
-    from drivers.simroom.hwroom import run_args
+    from simroom.hwroom import run_args
 
     return run_args(args)
 

@@ -19,7 +19,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from niuts_daemon.errors import ConfigError
 
 #: The servo-error limits of the NIUTS paper (eq. 4 and 5), in mm. A configured limit may
 #: be tighter, never looser.
@@ -55,9 +55,18 @@ class ServiceConfig(Model):
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
     stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
-    treatment_records: str | None = Field(None, description="directory for the per-session treatment record (JSON lines, fsync'd); none: no record")
-    watchdog_ms: float = Field(40.0, ge=10.0, le=1000.0, description="the cycle watchdog turns power off when the cycle shows no sign of life for this long, ms")
-    pair_tolerance_ms: float = Field(8.0, gt=0, le=100, description="max capture-time skew between the planes of one cycle, ms")
+    treatment_records: str | None = Field(
+        None, description="directory for the per-session treatment record (JSON lines, fsync'd); none: no record"
+    )
+    watchdog_ms: float = Field(
+        40.0,
+        ge=10.0,
+        le=1000.0,
+        description="the cycle watchdog turns power off when the cycle shows no sign of life for this long, ms",
+    )
+    pair_tolerance_ms: float = Field(
+        8.0, gt=0, le=100, description="max capture-time skew between the planes of one cycle, ms"
+    )
     summary_interval_s: float = Field(1.0, gt=0, le=60, description="period of the summary log line, s")
     auto_track: bool = Field(True, description="start tracking as soon as the first frame arrives")
     auto_follow: bool = Field(True, description="start following (moving the robot) once tracking is trusted")
@@ -79,15 +88,27 @@ class TargetConfig(Model):
     """What is being treated; sets the servo-error limit beyond which power is zero."""
 
     kind: Literal["stone", "tumour"] = "stone"
-    error_limit_mm: float | None = Field(None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)")
+    error_limit_mm: float | None = Field(
+        None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)"
+    )
     min_correlation: float = Field(0.6, gt=0, lt=1, description="correlation below which tracking is not trusted")
-    estimate_margin_mm: float = Field(0.6, ge=0, le=2.0, description="how far the servo-error estimate itself may be off "
-                                      "(tracking, calibration, latency), mm: the power law reaches zero this much before the limit")
-    settle_cycles: int = Field(3, ge=1, le=100, description="the power law uses the largest servo error of the last "
-                               "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power")
+    estimate_margin_mm: float = Field(
+        0.6,
+        ge=0,
+        le=2.0,
+        description="how far the servo-error estimate itself may be off "
+        "(tracking, calibration, latency), mm: the power law reaches zero this much before the limit",
+    )
+    settle_cycles: int = Field(
+        3,
+        ge=1,
+        le=100,
+        description="the power law uses the largest servo error of the last "
+        "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power",
+    )
 
     @model_validator(mode="after")
-    def _limit_not_above_paper(self) -> "TargetConfig":
+    def _limit_not_above_paper(self) -> TargetConfig:
         cap = ERROR_LIMIT_MM[self.kind]
         if self.error_limit_mm is not None and self.error_limit_mm > cap:
             raise ValueError(f"error_limit_mm {self.error_limit_mm} exceeds the {cap} mm limit for a {self.kind}")
@@ -108,10 +129,12 @@ class JointLimit(Model):
     min: float
     max: float
     max_speed: float = Field(gt=0, description="joint speed limit, mm/s (linear) or deg/s (rotary)")
-    max_accel: float | None = Field(None, gt=0, description="joint acceleration limit for the servo, mm/s^2 or deg/s^2 (none: speed limit only)")
+    max_accel: float | None = Field(
+        None, gt=0, description="joint acceleration limit for the servo, mm/s^2 or deg/s^2 (none: speed limit only)"
+    )
 
     @model_validator(mode="after")
-    def _ordered(self) -> "JointLimit":
+    def _ordered(self) -> JointLimit:
         if not self.min < self.max:
             raise ValueError(f"joint {self.name}: min {self.min} must be below max {self.max}")
         return self
@@ -130,7 +153,12 @@ class FiveDofDesign(Model):
     fx: float = Field(40.0, description="focus F from joint A along link A-C, mm")
     fy: float = Field(164.0, description="focus F from joint A across link A-C, mm")
     omega_deg: float = Field(90.0, description="angle between the HIFU beam and link A-C, deg")
-    min_singularity_deg: float = Field(5.0, ge=0, lt=90, description="refuse poses this close to a singular configuration (A, C, B aligned; a link A-J4 or B-J5 on the rail or upright), deg")
+    min_singularity_deg: float = Field(
+        5.0,
+        ge=0,
+        lt=90,
+        description="refuse poses this close to a singular configuration (A, C, B aligned; a link A-J4 or B-J5 on the rail or upright), deg",
+    )
 
 
 class RobotConfig(Model):
@@ -140,10 +168,12 @@ class RobotConfig(Model):
     five_dof: FiveDofDesign = Field(default_factory=FiveDofDesign, description="design of the five_dof_parallel model")
     joints: list[JointLimit] = Field(min_length=1)
     home: list[float] = Field(description="joint values at start-up and after homing (mm / deg)")
-    focus_in_ee_mm: list[float] = Field(min_length=3, max_length=3, description="HIFU focus in the end-effector frame, mm")
+    focus_in_ee_mm: list[float] = Field(
+        min_length=3, max_length=3, description="HIFU focus in the end-effector frame, mm"
+    )
 
     @model_validator(mode="after")
-    def _home_inside(self) -> "RobotConfig":
+    def _home_inside(self) -> RobotConfig:
         if len(self.home) != len(self.joints):
             raise ValueError(f"home has {len(self.home)} values for {len(self.joints)} joints")
         for j, h in zip(self.joints, self.home):
@@ -163,11 +193,15 @@ class ReplayFramesBackend(Model):
 
     backend: Literal["replay"] = "replay"
     path: str = Field(min_length=1, description="video file, frame folder, or .igs.mha / .igs.nrrd file")
-    pace: Literal["timestamps", "fast"] = Field("timestamps", description="real time at the recording's timestamps, or as fast as read")
+    pace: Literal["timestamps", "fast"] = Field(
+        "timestamps", description="real time at the recording's timestamps, or as fast as read"
+    )
     speed: float = Field(1.0, gt=0, le=100, description="playback speed factor for pace = timestamps")
     loop: bool = Field(False, description="start again at the end")
     fps: float = Field(30.0, gt=0, le=1000, description="frame rate of a PNG/TIFF folder (it has no timestamps), Hz")
-    plane: str | None = Field(None, description="in a session recording (.h5): the plane to replay; default this plane's name")
+    plane: str | None = Field(
+        None, description="in a session recording (.h5): the plane to replay; default this plane's name"
+    )
 
 
 class V4l2FramesBackend(Model):
@@ -175,14 +209,18 @@ class V4l2FramesBackend(Model):
 
     backend: Literal["v4l2"] = "v4l2"
     device: str = Field("/dev/video0", description="device path; ignored when usb_vendor is set")
-    usb_vendor: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}$", description="USB vendor id (hex), e.g. 2b77 for Epiphan")
+    usb_vendor: str | None = Field(
+        None, pattern=r"^[0-9a-fA-F]{4}$", description="USB vendor id (hex), e.g. 2b77 for Epiphan"
+    )
     usb_product: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}$", description="USB product id (hex)")
     usb_serial: str | None = Field(None, description="USB serial number, to tell two grabbers apart")
     width: int = Field(1920, ge=16, le=8192, description="capture width, px")
     height: int = Field(1080, ge=16, le=8192, description="capture height, px")
     fps: float = Field(30.0, gt=0, le=240, description="capture rate, Hz")
     fourcc: str = Field("YUYV", min_length=4, max_length=4, description="pixel format: YUYV, MJPG, GREY, ...")
-    clip_px: list[Annotated[int, Field(ge=0)]] | None = Field(None, min_length=4, max_length=4, description="x, y, w, h of the scanner's image area on its screen, px")
+    clip_px: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None, min_length=4, max_length=4, description="x, y, w, h of the scanner's image area on its screen, px"
+    )
     studio_swing: bool = Field(False, description="expand 16-235 levels to 0-255")
     reconnect_s: float = Field(1.0, gt=0, le=60, description="retry period after the grabber is lost, s")
 
@@ -196,9 +234,14 @@ class IgtlFramesBackend(Model):
     device_name: str | None = Field("Image", description="IMAGE device name to use; None takes any")
     connect_timeout_s: float = Field(2.0, gt=0, le=60)
     reconnect_s: float = Field(1.0, gt=0, le=60, description="retry period after the server is lost, s")
-    clock: Literal["arrival", "sender"] = Field("arrival", description="capture time: the arrival time minus latency_ms, "
-                                                "or the message's timestamp when the sender stamps it with this host's CLOCK_MONOTONIC")
-    latency_ms: float = Field(0.0, ge=0, le=1000, description="acquisition-to-arrival latency of the scanner and link, ms (measured)")
+    clock: Literal["arrival", "sender"] = Field(
+        "arrival",
+        description="capture time: the arrival time minus latency_ms, "
+        "or the message's timestamp when the sender stamps it with this host's CLOCK_MONOTONIC",
+    )
+    latency_ms: float = Field(
+        0.0, ge=0, le=1000, description="acquisition-to-arrival latency of the scanner and link, ms (measured)"
+    )
 
 
 FramesBackend = Annotated[
@@ -213,10 +256,18 @@ class PlaneConfig(Model):
     source: FramesBackend
     width_px: int = Field(400, ge=32, le=4096)
     height_px: int = Field(300, ge=32, le=4096)
-    spacing_mm: list[Annotated[float, Field(gt=0, le=5)]] = Field(min_length=2, max_length=2, description="pixel size (u, v), mm/px")
-    image_to_probe: Matrix4 = Field(description="pose of the image frame (mm, origin at the top-left pixel) in the probe frame")
-    roi_px: list[Annotated[int, Field(ge=0)]] = Field(min_length=4, max_length=4, description="template ROI x, y, w, h in px")
-    template_file: str | None = Field(None, description="robust template (.npz from `niuts template build`) for tracking.method = robust")
+    spacing_mm: list[Annotated[float, Field(gt=0, le=5)]] = Field(
+        min_length=2, max_length=2, description="pixel size (u, v), mm/px"
+    )
+    image_to_probe: Matrix4 = Field(
+        description="pose of the image frame (mm, origin at the top-left pixel) in the probe frame"
+    )
+    roi_px: list[Annotated[int, Field(ge=0)]] = Field(
+        min_length=4, max_length=4, description="template ROI x, y, w, h in px"
+    )
+    template_file: str | None = Field(
+        None, description="robust template (.npz from `niuts template build`) for tracking.method = robust"
+    )
 
     @field_validator("image_to_probe")
     @classmethod
@@ -224,7 +275,7 @@ class PlaneConfig(Model):
         return _check_rigid(m, "image_to_probe")
 
     @model_validator(mode="after")
-    def _roi_inside(self) -> "PlaneConfig":
+    def _roi_inside(self) -> PlaneConfig:
         x, y, w, h = self.roi_px
         if w < 8 or h < 8:
             raise ValueError(f"roi_px {self.roi_px}: template must be at least 8x8 px")
@@ -245,7 +296,7 @@ class ImagingConfig(Model):
         return _check_rigid(m, "probe_to_ee")
 
     @model_validator(mode="after")
-    def _unique(self) -> "ImagingConfig":
+    def _unique(self) -> ImagingConfig:
         names = [p.name for p in self.planes]
         if len(set(names)) != len(names):
             raise ValueError(f"plane names must be unique, got {names}")
@@ -256,21 +307,33 @@ class TrackingConfig(Model):
     """Template tracking."""
 
     method: Literal["plain", "robust"] = Field(
-        "plain", description="plain: the first frame's ROI (eq. 1-3); robust: each plane's template_file (NIUTS robust template, phase bank, prediction)")
+        "plain",
+        description="plain: the first frame's ROI (eq. 1-3); robust: each plane's template_file (NIUTS robust template, phase bank, prediction)",
+    )
     search_radius_px: int = Field(40, ge=2, le=400, description="search window half-size around the last position, px")
-    reacquire_frames: int = Field(3, ge=1, le=100, description="consistent frames needed before a re-acquired target is trusted")
+    reacquire_frames: int = Field(
+        3, ge=1, le=100, description="consistent frames needed before a re-acquired target is trusted"
+    )
     max_jump_px: float = Field(12.0, gt=0, description="a frame-to-frame jump larger than this is a loss, px")
-    max_depth_disagreement_mm: float = Field(1.5, gt=0, description="two planes disagreeing on depth by more is a loss, mm")
+    max_depth_disagreement_mm: float = Field(
+        1.5, gt=0, description="two planes disagreeing on depth by more is a loss, mm"
+    )
 
 
 class ServoConfig(Model):
     """Visual servo: focus follows the target."""
 
     gain: float = Field(0.7, gt=0, le=1, description="fraction of the remaining error corrected per cycle")
-    lead_s: float = Field(0.02, ge=0, le=0.5, description="feed-forward horizon beyond the frame's age: command-to-motion latency, s")
-    velocity_smoothing: float = Field(0.3, gt=0, le=1, description="weight of the newest velocity sample (exponential smoothing)")
+    lead_s: float = Field(
+        0.02, ge=0, le=0.5, description="feed-forward horizon beyond the frame's age: command-to-motion latency, s"
+    )
+    velocity_smoothing: float = Field(
+        0.3, gt=0, le=1, description="weight of the newest velocity sample (exponential smoothing)"
+    )
     prediction: Literal["pattern", "velocity", "none"] = Field(
-        "pattern", description="goal across the latency: the breathing-pattern forecast, the velocity feed-forward, or the last measured target")
+        "pattern",
+        description="goal across the latency: the breathing-pattern forecast, the velocity feed-forward, or the last measured target",
+    )
 
 
 class SimAxisBackend(Model):
@@ -282,12 +345,20 @@ class SimAxisBackend(Model):
 class CanBusConfig(Model):
     """A CAN bus through python-can: any interface it has (socketcan, pcan, kvaser, slcan, virtual, ...)."""
 
-    interface: str = Field(min_length=1, description="python-can interface name, e.g. socketcan, pcan, kvaser, slcan, virtual")
-    channel: str = Field(min_length=1, description="interface channel: can0, PCAN_USBBUS1, /dev/ttyACM0 (slcan), or a virtual bus name")
+    interface: str = Field(
+        min_length=1, description="python-can interface name, e.g. socketcan, pcan, kvaser, slcan, virtual"
+    )
+    channel: str = Field(
+        min_length=1, description="interface channel: can0, PCAN_USBBUS1, /dev/ttyACM0 (slcan), or a virtual bus name"
+    )
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
     master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
-    master_heartbeat_consumer_ms: int = Field(100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms")
-    options: dict[str, str | int | float | bool] = Field(default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan")
+    master_heartbeat_consumer_ms: int = Field(
+        100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms"
+    )
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan"
+    )
 
 
 class Cia402AxisBackend(Model):
@@ -296,17 +367,27 @@ class Cia402AxisBackend(Model):
     backend: Literal["cia402"] = "cia402"
     bus: CanBusConfig
     node_id: int = Field(ge=1, le=127)
-    counts_per_unit: float = Field(gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg")
+    counts_per_unit: float = Field(
+        gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg"
+    )
     heartbeat_ms: int = Field(20, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
     max_heartbeat_age_ms: float = Field(100.0, gt=0, description="a drive heartbeat older than this is a fault, ms")
     tpdo_period_ms: int = Field(10, ge=1, le=1000, description="TPDO1 (statusword, actual position) event timer, ms")
     following_error_window: float = Field(2.0, gt=0, description="following error window (0x6065), mm or deg")
     following_error_time_ms: int = Field(50, ge=0, le=65535, description="following error time out (0x6066), ms")
-    max_speed: float | None = Field(None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed")
+    max_speed: float | None = Field(
+        None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed"
+    )
     max_accel: float = Field(500.0, gt=0, description="drive's acceleration limit (0x6083), units/s^2")
-    comm_loss_option: int = Field(1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop")
-    quick_stop_option: int = Field(2, ge=1, le=3, description="0x605A: stop on the quick stop ramp, then switch on disabled")
-    fault_reaction_option: int = Field(2, ge=0, le=2, description="0x605E: 0 coast, 1 slow-down ramp, 2 quick stop ramp")
+    comm_loss_option: int = Field(
+        1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop"
+    )
+    quick_stop_option: int = Field(
+        2, ge=1, le=3, description="0x605A: stop on the quick stop ramp, then switch on disabled"
+    )
+    fault_reaction_option: int = Field(
+        2, ge=0, le=2, description="0x605E: 0 coast, 1 slow-down ramp, 2 quick stop ramp"
+    )
     sdo_timeout_s: float = Field(0.5, gt=0, le=10)
     enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
 
@@ -317,7 +398,9 @@ class SclAxisBackend(Model):
     backend: Literal["scl"] = "scl"
     port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyS0 or /dev/serial/by-id/...")
     baudrate: int = Field(9600, description="SCL drives: 9600 by default, up to 115200")
-    steps_per_rev: int = Field(36000, ge=200, le=409600, description="electronic gearing (EG); Table 2: 36000 pulses/rev for J1")
+    steps_per_rev: int = Field(
+        36000, ge=200, le=409600, description="electronic gearing (EG); Table 2: 36000 pulses/rev for J1"
+    )
     steps_per_unit: float = Field(100.0, gt=0, description="steps per degree (rotary) or mm (linear)")
     max_accel: float = Field(3600.0, gt=0, description="acceleration and deceleration, units/s^2")
     reply_timeout_ms: float = Field(100.0, gt=0, le=5000, description="every reply must come within this, ms")
@@ -352,23 +435,33 @@ class ModbusPowerBackend(Model):
     digital output (its enable) and a host watchdog (communication timeout -> safe outputs)."""
 
     backend: Literal["modbus"] = "modbus"
-    transport: Literal["tcp", "rtu"] = Field("tcp", description="Modbus TCP (host, port) or RTU on a serial line (serial_port, baudrate)")
+    transport: Literal["tcp", "rtu"] = Field(
+        "tcp", description="Modbus TCP (host, port) or RTU on a serial line (serial_port, baudrate)"
+    )
     host: str = Field("127.0.0.1", min_length=1, description="TCP: the module's address, e.g. 192.168.1.20")
     port: int = Field(502, ge=1, le=65535, description="TCP port")
     serial_port: str | None = Field(None, min_length=1, description="RTU: the serial device, e.g. /dev/ttyUSB1")
     baudrate: int = Field(115200, ge=1200, le=921600, description="RTU line speed, bit/s (8N1)")
     device_id: int = Field(1, ge=0, le=247, description="Modbus unit id")
     level_register: int = Field(0, ge=0, le=65535, description="holding register of the analog output")
-    level_full_scale: int = Field(32767, ge=1, le=65535, description="raw value at the calibrated full scale (level 1.0)")
+    level_full_scale: int = Field(
+        32767, ge=1, le=65535, description="raw value at the calibrated full scale (level 1.0)"
+    )
     enable_coil: int = Field(0, ge=0, le=65535, description="coil of the amplifier enable")
     watchdog_register: int = Field(100, ge=0, le=65535, description="holding register of the host watchdog timeout")
-    watchdog_unit_ms: float = Field(1.0, gt=0, description="unit of that register, ms (e.g. 100 for modules that count in 0.1 s)")
-    watchdog_timeout_ms: float = Field(100.0, gt=0, le=10000, description="outputs go safe when the module hears nothing for this long, ms")
-    watchdog_tripped_input: int = Field(0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe")
+    watchdog_unit_ms: float = Field(
+        1.0, gt=0, description="unit of that register, ms (e.g. 100 for modules that count in 0.1 s)"
+    )
+    watchdog_timeout_ms: float = Field(
+        100.0, gt=0, le=10000, description="outputs go safe when the module hears nothing for this long, ms"
+    )
+    watchdog_tripped_input: int = Field(
+        0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe"
+    )
     timeout_s: float = Field(0.05, gt=0, le=5, description="one request's timeout, s")
 
     @model_validator(mode="after")
-    def _rtu_needs_a_port(self) -> "ModbusPowerBackend":
+    def _rtu_needs_a_port(self) -> ModbusPowerBackend:
         if self.transport == "rtu" and not self.serial_port:
             raise ValueError("transport = rtu needs serial_port")
         return self
@@ -429,41 +522,69 @@ class SimConfig(Model):
 
     seed: int = Field(1, ge=0)
     breathing_pp_mm: list[Annotated[float, Field(ge=0, le=60)]] = Field(
-        [15.0, 3.0, 6.0], min_length=3, max_length=3, description="peak-to-peak respiratory motion along robot x, y, z, mm"
+        [15.0, 3.0, 6.0],
+        min_length=3,
+        max_length=3,
+        description="peak-to-peak respiratory motion along robot x, y, z, mm",
     )
     breathing_period_s: float = Field(4.0, ge=1.0, le=20.0, description="mean respiratory period, s")
     breathing_shape_n: int = Field(2, ge=1, le=6, description="Lujan cos^2n exponent n (larger: longer exhale pause)")
-    period_jitter: float = Field(0.1, ge=0, le=0.5, description="cycle-to-cycle relative variation of period and amplitude")
-    drift_mm: float = Field(1.0, ge=0, le=10, description="amplitude of the slow baseline drift (a random direction), mm")
+    period_jitter: float = Field(
+        0.1, ge=0, le=0.5, description="cycle-to-cycle relative variation of period and amplitude"
+    )
+    drift_mm: float = Field(
+        1.0, ge=0, le=10, description="amplitude of the slow baseline drift (a random direction), mm"
+    )
     drift_period_s: float = Field(120.0, ge=10, le=3600, description="period of that drift, s")
     stone: bool = Field(False, description="a 3 mm kidney stone at the focus, casting an acoustic shadow")
     rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
-    noise: "NoiseConfig" = Field(default_factory=lambda: NoiseConfig())
-    events: list["NoiseEvent"] = Field(default_factory=list, description="timed noise-factor changes")
+    noise: NoiseConfig = Field(default_factory=lambda: NoiseConfig())
+    events: list[NoiseEvent] = Field(default_factory=list, description="timed noise-factor changes")
 
 
 class ControlConfig(Model):
     """The operator's control socket (``niuts ctl``): a Unix socket, newline-delimited JSON."""
 
-    socket: str | None = Field(None, description="socket path; default $RUNTIME_DIRECTORY/control.sock "
-                               "(systemd), else $XDG_RUNTIME_DIR/niuts/control.sock, else /tmp/niuts-UID/control.sock")
+    socket: str | None = Field(
+        None,
+        description="socket path; default $RUNTIME_DIRECTORY/control.sock "
+        "(systemd), else $XDG_RUNTIME_DIR/niuts/control.sock, else /tmp/niuts-UID/control.sock",
+    )
     mode: int = Field(0o660, ge=0, le=0o777, description="the socket's file mode")
     group: str | None = Field(None, description="group that owns the socket (who may connect at all)")
-    operator_users: list[str] = Field(default_factory=list, description="users (names or uids) allowed to arm, fire, acknowledge, load plans, shut down")
+    operator_users: list[str] = Field(
+        default_factory=list,
+        description="users (names or uids) allowed to arm, fire, acknowledge, load plans, shut down",
+    )
     operator_groups: list[str] = Field(default_factory=list, description="groups (names or gids) allowed the same")
-    allow_service_user: bool = Field(True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)")
+    allow_service_user: bool = Field(
+        True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)"
+    )
     max_clients: int = Field(16, ge=1, le=256)
-    max_request_bytes: int = Field(16384, ge=256, le=1 << 20, description="a longer request line is refused and the connection closed")
-    rate_per_s: float = Field(50.0, gt=0, le=10000, description="requests per second per connection (STOP is never limited)")
+    max_request_bytes: int = Field(
+        16384, ge=256, le=1 << 20, description="a longer request line is refused and the connection closed"
+    )
+    rate_per_s: float = Field(
+        50.0, gt=0, le=10000, description="requests per second per connection (STOP is never limited)"
+    )
     rate_burst: int = Field(100, ge=1, le=100000)
 
 
 class RecordingConfig(Model):
     """Session recordings (``niuts ctl record start``): HDF5 files, written off the cycle."""
 
-    directory: str = Field("recordings", min_length=1, description="where session files go (relative: to the working directory)")
-    queue_frames: int = Field(256, ge=8, le=100000, description="cycles buffered for the writer; beyond, frames are dropped from the recording (and the drop recorded)")
-    frames_every: int = Field(1, ge=1, le=1000, description="keep the images of every n-th cycle (the other data of every cycle)")
+    directory: str = Field(
+        "recordings", min_length=1, description="where session files go (relative: to the working directory)"
+    )
+    queue_frames: int = Field(
+        256,
+        ge=8,
+        le=100000,
+        description="cycles buffered for the writer; beyond, frames are dropped from the recording (and the drop recorded)",
+    )
+    frames_every: int = Field(
+        1, ge=1, le=1000, description="keep the images of every n-th cycle (the other data of every cycle)"
+    )
 
 
 class Config(Model):
@@ -484,7 +605,7 @@ class Config(Model):
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")
-    def _robust_needs_templates(self) -> "Config":
+    def _robust_needs_templates(self) -> Config:
         if self.tracking.method == "robust":
             missing = [p.name for p in self.imaging.planes if not p.template_file]
             if missing:
@@ -492,7 +613,7 @@ class Config(Model):
         return self
 
     @model_validator(mode="after")
-    def _axes_cover_joints(self) -> "Config":
+    def _axes_cover_joints(self) -> Config:
         joints = [j.name for j in self.robot.joints]
         axes = [a.joint for a in self.motion.axes]
         missing = [j for j in joints if j not in axes]
@@ -535,7 +656,9 @@ def _describe(err: dict) -> str:
     msg = err["msg"]
     if kind.endswith("_type") or kind.endswith("_parsing"):
         return f"{key}: wrong type: {msg} (got {err.get('input')!r})"
-    return f"{key}: {msg}" + (f" (got {err['input']!r})" if kind not in ("value_error", "assertion_error") and "input" in err else "")
+    return f"{key}: {msg}" + (
+        f" (got {err['input']!r})" if kind not in ("value_error", "assertion_error") and "input" in err else ""
+    )
 
 
 def parse_config(data: dict, path: str = "<config>") -> Config:

@@ -24,16 +24,25 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
+from niuts_daemon.config import Config
+from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
+from niuts_daemon.robot.chain import image_to_ee
+from niuts_daemon.robot.kinematics import Kinematics
+from niuts_daemon.stages import (
+    MotionCommand,
+    PlaneGeom,
+    ServoState,
+    TargetEstimate,
+    aim,
+    locate,
+    plane_error,
+    power_request,
+    servo,
+)
+from niuts_daemon.tracking import plain
+from niuts_daemon.tracking.forecast import BreathingPredictor
 from safety.interlocks import InterlockInputs, Verdict, evaluate, screen_plane
 from safety.supervisor import Supervisor
-
-from . import tracking
-from .config import Config
-from .errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
-from .geometry import image_to_ee
-from .kinematics import Kinematics
-from .prediction import BreathingPredictor
-from .stages import MotionCommand, PlaneGeom, ServoState, TargetEstimate, aim, locate, plane_error, power_request, servo
 
 log = structlog.get_logger("cycle")
 
@@ -50,7 +59,7 @@ class CycleOutcome:
     stage_ms: dict[str, float]
     cycle_ms: float
     deadline_met: bool
-    planes: tuple[tracking.PlaneTrack, ...]
+    planes: tuple[plain.PlaneTrack, ...]
     estimate: TargetEstimate | None
     command: MotionCommand
     verdict: Verdict
@@ -128,14 +137,18 @@ class Cycle:
         self.predictor = BreathingPredictor(1.0 / s.frame_period_s) if cfg.servo.prediction == "pattern" else None
         self.max_age = [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes]
         t = cfg.tracking
-        self.track_params = tracking.TrackParams(t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames)
-        self.templates: tuple[tracking.Template, ...] | None = None
-        self.tracks: tuple[tracking.PlaneTrack, ...] = ()
-        self.robust = None  # one PlaneTracker per plane when tracking.method = robust
+        self.track_params = plain.TrackParams(
+            t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames
+        )
+        self.templates: tuple[plain.Template, ...] | None = None
+        self.tracks: tuple[plain.PlaneTrack, ...] = ()
+        self.robust = None  # one PlaneTracker per plane when plain.method = robust
         if t.method == "robust":
             self._load_robust()
         self.servo_state = ServoState()
-        self._recent_err = collections.deque(maxlen=max(0, cfg.target.settle_cycles - 1))  # the previous cycles' servo errors
+        self._recent_err = collections.deque(
+            maxlen=max(0, cfg.target.settle_cycles - 1)
+        )  # the previous cycles' servo errors
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -147,7 +160,7 @@ class Cycle:
 
     def _load_robust(self) -> None:
         """Load each plane's robust template file (clear errors name the file)."""
-        from . import template as tm
+        from niuts_daemon.tracking import template as tm
 
         tpls = []
         for p in self.cfg.imaging.planes:
@@ -160,20 +173,22 @@ class Cycle:
     def use_templates(self, tpls) -> None:
         """Track with these robust templates (one per plane) from the next cycle on: the
         configured files at start-up, or the ones the operator built from the pre-operative clip."""
-        from .tracker import PlaneTracker, TrackerParams
+        from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
 
         trackers, plain = [], []
         for t in tpls:
-            params = TrackerParams(min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
-                                   r_max_px=self.cfg.tracking.search_radius_px,
-                                   max_jump_px=self.cfg.tracking.max_jump_px,
-                                   reacquire_frames=self.cfg.tracking.reacquire_frames)
+            params = TrackerParams(
+                min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
+                r_max_px=self.cfg.tracking.search_radius_px,
+                max_jump_px=self.cfg.tracking.max_jump_px,
+                reacquire_frames=self.cfg.tracking.reacquire_frames,
+            )
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here
             # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            plain.append(tracking.Template(t.image, tuple(t.roi[:2])))
+            plain.append(plain.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
         self._robust_templates = tuple(plain)
         self.tracks = ()
@@ -184,14 +199,17 @@ class Cycle:
         rng = np.random.default_rng(0)
         for p in self.cfg.imaging.planes:
             img = rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8)
-            tpl = tracking.Template.from_roi(img, tuple(p.roi_px))
-            tracking.step(tracking.start(tpl), img, tpl, self.track_params)
-            tracking.search_frame(img, tpl)
-        tpls = tuple(tracking.Template.from_roi(
-            rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8), tuple(p.roi_px))
-            for p in self.cfg.imaging.planes)
+            tpl = plain.Template.from_roi(img, tuple(p.roi_px))
+            plain.step(plain.start(tpl), img, tpl, self.track_params)
+            plain.search_frame(img, tpl)
+        tpls = tuple(
+            plain.Template.from_roi(
+                rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8), tuple(p.roi_px)
+            )
+            for p in self.cfg.imaging.planes
+        )
         q = np.asarray(self.cfg.robot.home, dtype=float)
-        locate(tuple(tracking.start(t) for t in tpls), tpls, self.geoms, self.kin.forward(q), self.focus_in_ee, 1e9)
+        locate(tuple(plain.start(t) for t in tpls), tpls, self.geoms, self.kin.forward(q), self.focus_in_ee, 1e9)
 
     # -- faults -----------------------------------------------------------------------
     async def _trip(self, kind: str, detail: str) -> None:
@@ -207,7 +225,9 @@ class Cycle:
         try:
             deadline = time.monotonic() + self.stale_after
             self._early = [None] * len(self.sources) if self._can_track() else None
-            frames = list(await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline))
+            frames = list(
+                await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline)
+            )
             # pair the planes: a frame older than its partner by more than the tolerance (one
             # source dropped a frame, the loop was late) is dropped and that source's next
             # frame awaited, once; only a skew that persists is a fault (in once())
@@ -238,16 +258,17 @@ class Cycle:
 
     def _can_track(self) -> bool:
         """Tracking with a template in every plane (not still waiting to take the first one)."""
-        return self.controls.tracking and (self.robust is not None or (
-            self.templates is not None and len(self.tracks) == len(self.sources)))
+        return self.controls.tracking and (
+            self.robust is not None or (self.templates is not None and len(self.tracks) == len(self.sources))
+        )
 
-    def _track_one(self, i: int, f: Frame, early: list | None = None) -> tracking.PlaneTrack:
+    def _track_one(self, i: int, f: Frame, early: list | None = None) -> plain.PlaneTrack:
         if self.robust is not None:
             tr = self.robust[i]
             o = tr.step(f.image, f.t_capture)
-            return tracking.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
+            return plain.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
         prev = early[i][1] if early is not None and early[i] is not None else self.tracks[i]
-        return tracking.step(prev, f.image, self.templates[i], self.track_params)
+        return plain.step(prev, f.image, self.templates[i], self.track_params)
 
     async def _take(self, i: int) -> Frame:
         """Plane i's next frame, tracked the moment it comes (the other plane's frame may
@@ -264,9 +285,13 @@ class Cycle:
             if self._power_may_be_on():
                 tpl = (self._robust_templates if self.robust is not None else self.templates)[i]
                 tc = self.cfg.target
-                why = screen_plane(tr.trusted, tr.score, tc.min_correlation,
-                                   plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
-                                   tc.limit_mm - tc.estimate_margin_mm)
+                why = screen_plane(
+                    tr.trusted,
+                    tr.score,
+                    tc.min_correlation,
+                    plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
+                    tc.limit_mm - tc.estimate_margin_mm,
+                )
                 if why is not None:
                     self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
         return f
@@ -341,7 +366,11 @@ class Cycle:
         if self._last_capture is not None and min(caps) < self._last_capture:
             await self._trip("frame_error", "capture timestamps went backwards")
             fresh = False
-        dt = self.period if self._last_capture is None else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
+        dt = (
+            self.period
+            if self._last_capture is None
+            else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
+        )
         self._last_capture = min(caps)
 
         # track
@@ -363,12 +392,12 @@ class Cycle:
         elif self.controls.tracking:
             if self.templates is None:
                 try:
-                    self.templates = tuple(tracking.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois))
+                    self.templates = tuple(plain.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois))
                 except ValueError as exc:
                     await self._trip("template", str(exc))
                     self.controls.tracking = False
                 else:
-                    self.tracks = tuple(tracking.start(t) for t in self.templates)
+                    self.tracks = tuple(plain.start(t) for t in self.templates)
                     log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
         p2 = time.perf_counter()
         stage_ms["track"] = (p2 - p1 + early_s) * 1e3
@@ -379,8 +408,14 @@ class Cycle:
         base_from_ee = self.kin.forward(self._q_at(min(caps), q))
         self._base_rot = base_from_ee[:3, :3]
         if self.templates is not None and self.tracks:
-            est = locate(self.tracks, self.templates, self.geoms, base_from_ee, self.focus_in_ee,
-                         self.cfg.tracking.max_depth_disagreement_mm)
+            est = locate(
+                self.tracks,
+                self.templates,
+                self.geoms,
+                base_from_ee,
+                self.focus_in_ee,
+                self.cfg.tracking.max_depth_disagreement_mm,
+            )
         else:
             focus = (base_from_ee @ np.append(self.focus_in_ee, 1.0))[:3]
             est = TargetEstimate(False, None, None, focus, math.nan, math.nan, "not tracking")
@@ -403,20 +438,38 @@ class Cycle:
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
             if est.error_mm is not None:  # each plane's own view of the error: power is judged by the worst
                 off_ee = self._offset_in_ee()
-                est = dataclasses.replace(est, plane_errors_mm=tuple(
-                    plane_error(tr, tpl, g, self.focus_in_ee, off_ee) for tr, tpl, g in zip(self.tracks, self.templates, self.geoms)))
+                est = dataclasses.replace(
+                    est,
+                    plane_errors_mm=tuple(
+                        plane_error(tr, tpl, g, self.focus_in_ee, off_ee)
+                        for tr, tpl, g in zip(self.tracks, self.templates, self.geoms)
+                    ),
+                )
             if predicted is not None and off is not None:
                 predicted = np.asarray(predicted, dtype=float) + np.asarray(off, dtype=float)
-            self.servo_state, cmd = servo(self.servo_state, est, q, self.kin, self.vmax, sv.gain, dt, following,
-                                          t=min(caps), lead_s=horizon, smoothing=sv.velocity_smoothing,
-                                          amax=self.amax, predicted=predicted)
+            self.servo_state, cmd = servo(
+                self.servo_state,
+                est,
+                q,
+                self.kin,
+                self.vmax,
+                sv.gain,
+                dt,
+                following,
+                t=min(caps),
+                lead_s=horizon,
+                smoothing=sv.velocity_smoothing,
+                amax=self.amax,
+                predicted=predicted,
+            )
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
-            level = power_request(self.controls.planned_level, est, tc.limit_mm - tc.estimate_margin_mm,
-                                  recent=tuple(self._recent_err))
+            level = power_request(
+                self.controls.planned_level, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err)
+            )
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
@@ -441,7 +494,8 @@ class Cycle:
                 error_limit_mm=self.cfg.target.limit_mm,
                 frames_fresh=fresh,
                 last_deadline_met=self.last_deadline_met and within_budget,
-                drives_ok=drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
+                drives_ok=drives_ok
+                and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
                 off_path_ready=self.watchdog is not None and self.watchdog.ready,
                 latched_faults=tuple(self.supervisor.faults),
@@ -477,8 +531,22 @@ class Cycle:
         self.last_deadline_met = met
         truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
-        out = CycleOutcome(self._seq, t0, time.monotonic(), stage_ms, cycle_s * 1e3, met, self.tracks, est, cmd,
-                           verdict, true_err, cmd.speed_limited, tuple(frames), tuple(float(x) for x in q))
+        out = CycleOutcome(
+            self._seq,
+            t0,
+            time.monotonic(),
+            stage_ms,
+            cycle_s * 1e3,
+            met,
+            self.tracks,
+            est,
+            cmd,
+            verdict,
+            true_err,
+            cmd.speed_limited,
+            tuple(frames),
+            tuple(float(x) for x in q),
+        )
         self.latest = out
         self.alive_t = out.t_end
         if self.on_outcome is not None:
@@ -519,10 +587,16 @@ class Cycle:
         return q
 
     async def _write_power(self, verdict: Verdict) -> None:
-        if self.watchdog_tripped is not None and self.watchdog_tripped.is_set() and (verdict.level > 0 or verdict.enable):
+        if (
+            self.watchdog_tripped is not None
+            and self.watchdog_tripped.is_set()
+            and (verdict.level > 0 or verdict.enable)
+        ):
             verdict = Verdict(0.0, False, ("cycle_watchdog",))  # the watchdog turned power off: it stays off
         if self.watchdog is not None and self.watchdog.off_pending and (verdict.level > 0 or verdict.enable):
-            verdict = Verdict(0.0, False, ("fast_off_pending",))  # a driver asked for off; its fault is on its way to the loop
+            verdict = Verdict(
+                0.0, False, ("fast_off_pending",)
+            )  # a driver asked for off; its fault is on its way to the loop
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))

@@ -107,19 +107,26 @@ class TemplateJob:
                 f.close()
 
     def status(self) -> dict:
-        return {"phase": self.phase, "progress": round(self.progress, 3), "frames": len(self.times),
-                "seconds": self.seconds, "clip": str(self.dir)}
+        return {
+            "phase": self.phase,
+            "progress": round(self.progress, 3),
+            "frames": len(self.times),
+            "seconds": self.seconds,
+            "clip": str(self.dir),
+        }
 
     async def run(self) -> list:
-        from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
         writer = asyncio.get_running_loop().run_in_executor(None, self._write)
         try:  # Operations.on_outcome hands this job every cycle's frames while it records
             t_end = time.monotonic() + self.seconds * 2 + 5
             while self.phase == "recording":
                 if time.monotonic() > t_end:
-                    raise Refused(f"the pre-operative clip got only {len(self.times)} frames in {self.seconds * 2 + 5:.0f} s")
+                    raise Refused(
+                        f"the pre-operative clip got only {len(self.times)} frames in {self.seconds * 2 + 5:.0f} s"
+                    )
                 await asyncio.sleep(0.1)
         finally:
             if self.phase == "recording":
@@ -127,24 +134,38 @@ class TemplateJob:
             self._q.put(None)
             await writer
         t = np.asarray(self.times) - self.times[0]
-        (self.dir / "meta.json").write_text(json.dumps({"planes": self.planes, "shape": list(self.shape), "t0_monotonic": self.t0,
-                                                        "dtype": "uint8", "t_s": t.tolist(), "rois": self.rois}))
+        (self.dir / "meta.json").write_text(
+            json.dumps(
+                {
+                    "planes": self.planes,
+                    "shape": list(self.shape),
+                    "t0_monotonic": self.t0,
+                    "dtype": "uint8",
+                    "t_s": t.tolist(),
+                    "rois": self.rois,
+                }
+            )
+        )
         loop = asyncio.get_running_loop()
         # the build is seconds of CPU: at the lowest priority, so that the cycle (and, here, the
         # simulated room) keep their cores on a 2-core machine
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=os.nice, initargs=(19,)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=os.nice, initargs=(19,)
+        ) as pool:
             tpls = []
             for i, name in enumerate(self.planes):
-                tpls.append(await loop.run_in_executor(pool, _build, str(self.dir / f"{name}.u8"),
-                                                       tuple(self.shape), t, self.rois[i]))
+                tpls.append(
+                    await loop.run_in_executor(
+                        pool, _build, str(self.dir / f"{name}.u8"), tuple(self.shape), t, self.rois[i]
+                    )
+                )
                 self.progress = (i + 1) / len(self.planes)
         return tpls
 
 
 def _build(path: str, shape, t, roi):
     """In the builder process: the plane's clip from its raw file, then the robust template."""
-    from . import template
+    from niuts_daemon.tracking import template
 
     n = len(t)
     frames = np.fromfile(path, dtype=np.uint8, count=n * shape[0] * shape[1]).reshape(n, *shape)
@@ -211,8 +232,13 @@ class Operations:
         planes = []
         for i, p in enumerate(svc.cfg.imaging.planes):
             tr = last.planes[i] if last is not None and i < len(last.planes) else None
-            planes.append({"name": p.name, "state": tr.state if tr is not None else "idle",
-                           "correlation": _num(tr.score) if tr is not None else None})
+            planes.append(
+                {
+                    "name": p.name,
+                    "state": tr.state if tr is not None else "idle",
+                    "correlation": _num(tr.score) if tr is not None else None,
+                }
+            )
         est = last.estimate if last is not None else None
         recent = sorted(self._recent)
         d = {
@@ -225,15 +251,20 @@ class Operations:
             "limit_mm": svc.cfg.target.limit_mm,
             "power": {"level": svc.power.output[0], "enable": svc.power.output[1]},
             "verdict": list(last.verdict.reasons) if last is not None else ["no cycle yet"],
-            "cycle_ms": {"last": _num(last.cycle_ms) if last else None,
-                         "median": _num(recent[len(recent) // 2]) if recent else None,
-                         "p99": _num(recent[min(len(recent) - 1, int(0.99 * len(recent)))]) if recent else None,
-                         "budget": svc.cfg.service.cycle_budget_ms},
+            "cycle_ms": {
+                "last": _num(last.cycle_ms) if last else None,
+                "median": _num(recent[len(recent) // 2]) if recent else None,
+                "p99": _num(recent[min(len(recent) - 1, int(0.99 * len(recent)))]) if recent else None,
+                "budget": svc.cfg.service.cycle_budget_ms,
+            },
             "counters": dict(vars(svc.cycle.counters)),
-            "devices": [{"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
-                        for dev in svc.devices],
-            "template": self.template_job.status() if self.template_job is not None else (
-                {"phase": "ready", "planes": self.template_info} if self.template_info else None),
+            "devices": [
+                {"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
+                for dev in svc.devices
+            ],
+            "template": self.template_job.status()
+            if self.template_job is not None
+            else ({"phase": "ready", "planes": self.template_info} if self.template_info else None),
             "plan": self._plan_status(),
             "recording": svc.recorder.status() if svc.recorder is not None else None,
             "watchdog_ready": svc.watchdog.ready if svc.watchdog is not None else False,
@@ -248,9 +279,15 @@ class Operations:
         if p is None:
             return None
         cur = p.current
-        return {"name": p.name, "spots": len(p.spots), "done": len(p.done), "running": p.running,
-                "spot": p.index if cur is not None else None,
-                "dwell_s": round(p.dwell_done_s, 3), "dwell_goal_s": cur["dwell_s"] if cur else None}
+        return {
+            "name": p.name,
+            "spots": len(p.spots),
+            "done": len(p.done),
+            "running": p.running,
+            "spot": p.index if cur is not None else None,
+            "dwell_s": round(p.dwell_done_s, 3),
+            "dwell_goal_s": cur["dwell_s"] if cur else None,
+        }
 
     async def arm(self, who: str) -> dict:
         svc = self.svc
@@ -259,7 +296,9 @@ class Operations:
         elif svc.power.state is not DeviceState.ACTIVE:
             raise Refused(f"the HIFU output is {svc.power.state.value}: acknowledge to reconnect it")
         if svc.watchdog is None or not svc.watchdog.ready:
-            raise Refused("the cycle watchdog has no connection to the HIFU output: power could not be cut independently")
+            raise Refused(
+                "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
+            )
         ok, why = svc.supervisor.arm(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)
@@ -354,7 +393,7 @@ class Operations:
                 await progress(job.status())
             tpls = task.result()
         except Exception as exc:
-            from .template import TemplateError
+            from niuts_daemon.tracking.template import TemplateError
 
             if isinstance(exc, (Refused, TemplateError)):
                 raise Refused(str(exc)) from None
@@ -364,8 +403,9 @@ class Operations:
             if not task.done():
                 task.cancel()
         svc.cycle.use_templates(tpls)
-        self.template_info = [{"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)}
-                              for p, t in zip(planes, tpls)]
+        self.template_info = [
+            {"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)} for p, t in zip(planes, tpls)
+        ]
         log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir))
         # the tracked target is the tissue under each ROI in the clip's first frame, captured at t0
         return {"planes": self.template_info, "clip": str(job.dir), "clip_start_t": job.t0}

@@ -14,8 +14,8 @@ import gc
 import os
 import signal
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import structlog
@@ -23,13 +23,13 @@ import structlog
 from drivers import registry
 from drivers.base import DeviceState
 from drivers.imaging.health import MonitoredSource
+from niuts_daemon import sdnotify
+from niuts_daemon.config import Config
+from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
+from niuts_daemon.errors import NiutsError
+from niuts_daemon.robot import kinematics
+from niuts_daemon.stats import summarize
 from safety.supervisor import Supervisor
-
-from . import kinematics, sdnotify
-from .config import Config
-from .cycle import Controls, Cycle, CycleOutcome
-from .errors import NiutsError
-from .stats import summarize
 
 log = structlog.get_logger("service")
 
@@ -55,17 +55,21 @@ class Service:
             for i, p in enumerate(cfg.imaging.planes)
         ]
         by_joint = {a.joint: a for a in cfg.motion.axes}
-        self.axes = [registry.create("axis", by_joint[j].drive.backend, self.ctx, axis=by_joint[j]) for j in self.kin.joint_names]
+        self.axes = [
+            registry.create("axis", by_joint[j].drive.backend, self.ctx, axis=by_joint[j]) for j in self.kin.joint_names
+        ]
         self.power = registry.create("power", cfg.hifu.output.backend, self.ctx, hifu=cfg.hifu)
         self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
-        self.cycle = Cycle(cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome)
+        self.cycle = Cycle(
+            cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome
+        )
         self.cycle.cycle_hooks = self.ctx.cycle_hooks
         self.cycle.alive_hooks = self.ctx.alive_hooks
         self.stop_event = asyncio.Event()
         self.watchdog = None
         self.record = None
         self.stop_reason = "shutdown"
-        from .operations import Operations
+        from niuts_daemon.operations import Operations
 
         self.ops = Operations(self)
 
@@ -94,7 +98,7 @@ class Service:
             for dev in self.devices[1:]:
                 await dev.connect()
         if self.cfg.service.treatment_records:
-            from safety.record import TreatmentRecord
+            from niuts_daemon.records.treatment import TreatmentRecord
 
             self.record = TreatmentRecord(self.cfg.service.treatment_records)
             self.supervisor.record = self.cycle.record = self.record
@@ -112,7 +116,7 @@ class Service:
                 await a.activate()
             self.controls.following = True
         if self.control_enabled:
-            from .control import ControlServer
+            from niuts_daemon.operator.server import ControlServer
 
             self.control = ControlServer(self, self.cfg.control)
             await self.control.start()
@@ -121,8 +125,13 @@ class Service:
         gc.collect()
         gc.freeze()
         sdnotify.notify("READY=1")  # only now: every device is connected and verified
-        log.info("ready", mode=self.supervisor.mode.value, planes=[p.name for p in self.cfg.imaging.planes],
-                 joints=list(self.kin.joint_names), following=self.controls.following)
+        log.info(
+            "ready",
+            mode=self.supervisor.mode.value,
+            planes=[p.name for p in self.cfg.imaging.planes],
+            joints=list(self.kin.joint_names),
+            following=self.controls.following,
+        )
 
     def _device_fault(self, dev, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
@@ -141,10 +150,11 @@ class Service:
         out = self.cfg.hifu.output
         make = None
         if out.backend == "modbus" and out.transport == "tcp":
-            from safety.tripline import TripLine
+            from drivers.power.tripline import TripLine
 
-            make = functools.partial(TripLine, out, name="power:watchdog",
-                                     settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01)
+            make = functools.partial(
+                TripLine, out, name="power:watchdog", settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01
+            )
         # Modbus RTU: one serial line has one master, so the watchdog thread cannot hold a
         # connection of its own; it asks the main loop (as for the simulated room's output),
         # and a hung loop is left to the module's host watchdog.
@@ -154,24 +164,35 @@ class Service:
                 self.supervisor.fault("cycle_silent", detail)
                 if make is None:
                     asyncio.ensure_future(self.power.safe_off())
+
             loop.call_soon_threadsafe(in_loop)
 
         def last() -> float | None:
             return self.cycle.alive_t
 
         def main_output_epoch() -> int | None:  # read from the watchdog's thread: one attribute each
-            healthy = self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and getattr(self.power, "client", True) is not None
+            healthy = (
+                self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE)
+                and getattr(self.power, "client", True) is not None
+            )
             return getattr(self.power, "connects", 0) if healthy else None
 
         def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
             def latch():
                 self.supervisor.fault("drive_fault", reason)
                 self.watchdog.offs_latched += 1  # the cycle's power writes may go on again (the fault holds power off)
+
             loop.call_soon_threadsafe(latch)
 
-        self.watchdog = CycleWatchdog(last, make, self.cfg.service.watchdog_ms / 1000.0, trip,
-                                      settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
-                                      output_epoch=main_output_epoch, on_fast_off=fast_off)
+        self.watchdog = CycleWatchdog(
+            last,
+            make,
+            self.cfg.service.watchdog_ms / 1000.0,
+            trip,
+            settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
+            output_epoch=main_output_epoch,
+            on_fast_off=fast_off,
+        )
         self.watchdog.start()
         self.cycle.watchdog_tripped = self.watchdog.tripped
         self.cycle.watchdog = self.watchdog
@@ -186,7 +207,7 @@ class Service:
         if on:
             if self.recorder is not None:
                 return {"recording": self.recorder.status()}
-            from .session_record import SessionRecorder
+            from niuts_daemon.records.session import SessionRecorder
 
             rc = self.cfg.recording
             path = Path(rc.directory) / f"session-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}.h5"
@@ -238,7 +259,11 @@ class Service:
         while True:
             await asyncio.sleep(0.25)
             last = self.cycle.latest
-            if last is not None and time.monotonic() - last.t_end < 2 * period + self.cycle.budget and last.deadline_met:
+            if (
+                last is not None
+                and time.monotonic() - last.t_end < 2 * period + self.cycle.budget
+                and last.deadline_met
+            ):
                 sdnotify.notify("WATCHDOG=1")
 
     def summary(self, window: list[CycleOutcome]) -> dict:
@@ -315,8 +340,14 @@ class Service:
                 for sig in (signal.SIGTERM, signal.SIGINT):
                     loop.remove_signal_handler(sig)
             c = self.cycle.counters
-            log.info("stopped", rc=rc, cycles=c.cycles, deadline_misses=c.deadline_misses, stale_waits=c.stale,
-                     faults=c.faults)
+            log.info(
+                "stopped",
+                rc=rc,
+                cycles=c.cycles,
+                deadline_misses=c.deadline_misses,
+                stale_waits=c.stale,
+                faults=c.faults,
+            )
         return rc
 
     def _signal(self, sig: signal.Signals) -> None:

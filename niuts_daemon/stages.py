@@ -10,15 +10,14 @@ Nothing here does I/O or reads a clock; the loop passes time in.
 from __future__ import annotations
 
 import dataclasses
-
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import Unreachable
-from .kinematics import Kinematics
-from .tracking import PlaneTrack, Template
+from niuts_daemon.errors import Unreachable
+from niuts_daemon.robot.kinematics import Kinematics
+from niuts_daemon.tracking.plain import PlaneTrack, Template
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,8 +91,9 @@ def locate(
         kept = [i for i, t in enumerate(tracks) if t.trusted]
         follow = None
         if kept:
-            e, _, _ = _solve([tracks[i] for i in kept], [templates[i] for i in kept], [geoms[i] for i in kept],
-                             base_from_ee, focus)
+            e, _, _ = _solve(
+                [tracks[i] for i in kept], [templates[i] for i in kept], [geoms[i] for i in kept], base_from_ee, focus
+            )
             follow = focus + e if np.all(np.isfinite(e)) else None
         return TargetEstimate(False, None, None, focus, float("nan"), min_score, f"planes not trusted: {lost}", follow)
     e, projs, points = _solve(tracks, templates, geoms, base_from_ee, focus)
@@ -101,13 +101,19 @@ def locate(
     if not np.all(np.isfinite(e)):
         return TargetEstimate(False, None, None, focus, disagreement, min_score, "non-finite estimate")
     if disagreement > max_disagreement_mm:
-        return TargetEstimate(False, None, None, focus, disagreement, min_score,
-                              f"planes disagree by {disagreement:.2f} mm")
+        return TargetEstimate(
+            False, None, None, focus, disagreement, min_score, f"planes disagree by {disagreement:.2f} mm"
+        )
     return TargetEstimate(True, e, focus + e, focus, disagreement, min_score)
 
 
-def plane_error(track: PlaneTrack, template: Template, geom: PlaneGeom, focus_in_ee: np.ndarray,
-                offset_in_ee: np.ndarray | None = None) -> float | None:
+def plane_error(
+    track: PlaneTrack,
+    template: Template,
+    geom: PlaneGeom,
+    focus_in_ee: np.ndarray,
+    offset_in_ee: np.ndarray | None = None,
+) -> float | None:
     """One plane's own view of the servo error, mm: the in-plane distance from the focus to
     its match (plus ``offset_in_ee``, the treatment spot's offset from the target, in the
     end-effector frame). For a true match it is the 3-D error projected onto the plane, so it
@@ -187,7 +193,7 @@ def servo(
 
     It follows ``est.follow``: the target, or while a plane is re-acquiring, what the other
     planes still see. The goal is ``predicted`` (the breathing-pattern forecast across the
-    capture-to-motion latency, :mod:`niuts_daemon.prediction`) when given, else the target
+    capture-to-motion latency, :mod:`niuts_daemon.tracking.forecast`) when given, else the target
     ``lead_s`` ahead on its smoothed velocity. The joints move a fraction ``gain`` of the way
     to the goal's joint solution per cycle, as a joint velocity that never exceeds the speed
     limit ``vmax``, changes by at most ``amax * dt`` per cycle, and is never more than the
@@ -239,12 +245,20 @@ def aim(est: TargetEstimate, offset_mm) -> TargetEstimate:
         return est
     off = np.asarray(offset_mm, dtype=float)
     return dataclasses.replace(
-        est, target_mm=est.target_mm + off, error_mm=None if est.error_mm is None else est.error_mm + off,
-        follow_mm=None if est.follow_mm is None else est.follow_mm + off)
+        est,
+        target_mm=est.target_mm + off,
+        error_mm=None if est.error_mm is None else est.error_mm + off,
+        follow_mm=None if est.follow_mm is None else est.follow_mm + off,
+    )
 
 
-def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, full_fraction: float = 0.5,
-                  recent: tuple[float | None, ...] = ()) -> float:
+def power_request(
+    planned_level: float,
+    est: TargetEstimate,
+    limit_mm: float,
+    full_fraction: float = 0.5,
+    recent: tuple[float | None, ...] = (),
+) -> float:
     """The level asked of safety: the paper's solution 2-1, HIFU power controlled by the servo
     error. The plan's level while the error is within ``full_fraction`` of the limit, scaled
     down linearly to zero at the limit, zero beyond it or when the error is unknown::
@@ -256,8 +270,12 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
 
     ``recent``: the errors of the previous cycles (the settle window); the largest counts.
     The error is :attr:`TargetEstimate.worst_error_mm`."""
-    if isinstance(planned_level, bool) or not isinstance(planned_level, (int, float)) \
-            or not math.isfinite(planned_level) or not 0.0 <= planned_level <= 1.0:
+    if (
+        isinstance(planned_level, bool)
+        or not isinstance(planned_level, (int, float))
+        or not math.isfinite(planned_level)
+        or not 0.0 <= planned_level <= 1.0
+    ):
         raise ValueError(f"planned level {planned_level!r} is outside the calibrated range [0, 1]")
     if not (math.isfinite(limit_mm) and limit_mm > 0 and 0.0 <= full_fraction < 1.0):
         raise ValueError(f"bad power law: limit {limit_mm!r} mm, full-power fraction {full_fraction!r}")
@@ -274,4 +292,15 @@ def power_request(planned_level: float, est: TargetEstimate, limit_mm: float, fu
     return float(planned_level * (limit_mm - e) / (limit_mm - full))
 
 
-__all__ = ["PlaneGeom", "TargetEstimate", "locate", "ServoState", "MotionCommand", "servo", "power_request", "Unreachable", "aim", "plane_error"]
+__all__ = [
+    "PlaneGeom",
+    "TargetEstimate",
+    "locate",
+    "ServoState",
+    "MotionCommand",
+    "servo",
+    "power_request",
+    "Unreachable",
+    "aim",
+    "plane_error",
+]

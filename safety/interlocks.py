@@ -72,8 +72,9 @@ def evaluate(i: InterlockInputs) -> Verdict:
     return Verdict(float(i.requested_level), True, ())
 
 
-def screen_plane(trusted: bool, score: float, correlation_threshold: float, plane_error_mm: float | None,
-                 power_limit_mm: float) -> str | None:
+def screen_plane(
+    trusted: bool, score: float, correlation_threshold: float, plane_error_mm: float | None, power_limit_mm: float
+) -> str | None:
     """One plane's frame, judged alone the moment it is tracked (the other plane's may still be
     on its way): the reason it already forbids power, or None. Each reason implies a failed
     condition of :func:`evaluate` for the whole cycle: a plane not trusted, its correlation

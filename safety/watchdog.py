@@ -1,7 +1,7 @@
 """The cycle watchdog: beside the cycle, not inside it.
 
 It runs in a thread of its own (no event loop) with **its own connection** to the power
-output, a :class:`~safety.tripline.TripLine`, and reads only what the cycle publishes: its
+output, a :class:`~drivers.power.tripline.TripLine`, and reads only what the cycle publishes: its
 last sign of life. That is the end of a cycle, and every 10 ms while it waits for frames,
 since a wait is not a hang (stale frames are the cycle's own fault, at 2 frame periods).
 When the cycle has shown none for ``deadline_s`` (a blocked event loop, a stage that never
@@ -46,10 +46,18 @@ log = structlog.get_logger("watchdog")
 
 
 class CycleWatchdog:
-    def __init__(self, last_published: Callable[[], float | None], make_line: Callable[[], object] | None,
-                 deadline_s: float, on_trip: Callable[[str], None], poll_s: float = 0.002,
-                 settle_s: float = 0.05, output_epoch: Callable[[], int | None] = lambda: 0,
-                 on_fast_off: Callable[[str], None] | None = None, retry_s: float = 1.0):
+    def __init__(
+        self,
+        last_published: Callable[[], float | None],
+        make_line: Callable[[], object] | None,
+        deadline_s: float,
+        on_trip: Callable[[str], None],
+        poll_s: float = 0.002,
+        settle_s: float = 0.05,
+        output_epoch: Callable[[], int | None] = lambda: 0,
+        on_fast_off: Callable[[str], None] | None = None,
+        retry_s: float = 1.0,
+    ):
         self.last_published = last_published
         self.settle_s = settle_s
         self.on_fast_off = on_fast_off  # latches a driver's fault (through the main loop) after its off
@@ -173,9 +181,13 @@ class CycleWatchdog:
                     if latch and self.on_fast_off is not None:
                         try:
                             self.on_fast_off(reason)
-                        except Exception as exc:  # the main loop is gone (shutting down): the off write below still goes
+                        except (
+                            Exception
+                        ) as exc:  # the main loop is gone (shutting down): the off write below still goes
                             log.warning("watchdog_callback_failed", error=repr(exc))
-                if line is not None and line.connected and line.safe_off():  # confirms the trip, writes again, reads back
+                if (
+                    line is not None and line.connected and line.safe_off()
+                ):  # confirms the trip, writes again, reads back
                     t = time.monotonic()
                     self.fast_offs.extend((t, r) for r in reasons)
                     t_settle = t + self.settle_s  # over a cycle write in flight

@@ -5,14 +5,10 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from niuts_daemon import logs
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO / "config.toml"
 
 
 @pytest.fixture(autouse=True)

@@ -21,8 +21,12 @@ STX, ETX = 0x02, 0x03
 SET_FOCUS, GET_FOCUS, PING = 0x10, 0x11, 0x12
 FOCUS, PONG, NAK = 0x90, 0x92, 0x15
 NAK_RANGE, NAK_CRC, NAK_UNKNOWN, NAK_LENGTH = 1, 2, 3, 4
-NAK_TEXT = {NAK_RANGE: "offset out of the steering range", NAK_CRC: "bad CRC or framing",
-            NAK_UNKNOWN: "unknown command", NAK_LENGTH: "bad length"}
+NAK_TEXT = {
+    NAK_RANGE: "offset out of the steering range",
+    NAK_CRC: "bad CRC or framing",
+    NAK_UNKNOWN: "unknown command",
+    NAK_LENGTH: "bad length",
+}
 UNIT_MM = 0.01
 MAX_PAYLOAD = 32
 

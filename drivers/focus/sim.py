@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.errors import DeviceError
 
 

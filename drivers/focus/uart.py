@@ -10,11 +10,10 @@ import math
 
 import serial
 
+from drivers.base import DeviceState
+from drivers.focus import protocol as P
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.errors import DeviceError
-
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
-from . import protocol as P
 
 
 class UartFocusDriver(LifecycleMixin):
@@ -57,14 +56,18 @@ class UartFocusDriver(LifecycleMixin):
                     rc, rp = await self._waiter
             except TimeoutError:
                 skipped = f" ({self._dec.skipped} stray bytes)" if self._dec.skipped else ""
-                raise DeviceError(self.name, f"no reply to command 0x{cmd:02X} within {self.cfg.reply_timeout_ms:g} ms{skipped}") from None
+                raise DeviceError(
+                    self.name, f"no reply to command 0x{cmd:02X} within {self.cfg.reply_timeout_ms:g} ms{skipped}"
+                ) from None
             except (serial.SerialException, OSError) as exc:
                 raise DeviceError(self.name, f"serial write failed: {exc}") from None
             finally:
                 self._waiter = None
         if rc == P.NAK:
             code = rp[0] if rp else 0
-            raise DeviceError(self.name, f"HIFU driver refused command 0x{cmd:02X}: {P.NAK_TEXT.get(code, f'code {code}')}")
+            raise DeviceError(
+                self.name, f"HIFU driver refused command 0x{cmd:02X}: {P.NAK_TEXT.get(code, f'code {code}')}"
+            )
         return rc, rp
 
     async def connect(self) -> None:

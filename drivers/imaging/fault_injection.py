@@ -49,7 +49,9 @@ class Injector:
         if mode == "withhold":
             await self._resume.wait()
             return await self.inner.next_frame()
-        if mode is None or (mode == "freeze" and self._prev is None):  # nothing to repeat yet: this one is the frozen image
+        if mode is None or (
+            mode == "freeze" and self._prev is None
+        ):  # nothing to repeat yet: this one is the frozen image
             self._prev = f
             self.t_last_ok = time.monotonic()
             return f

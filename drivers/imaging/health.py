@@ -15,9 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import structlog
 
+from drivers.base import Frame, FrameSource
 from niuts_daemon.errors import FrameError
-
-from ..base import Frame, FrameSource
 
 log = structlog.get_logger("frames")
 
@@ -65,7 +64,10 @@ class FrameHealth:
         if img.dtype != self._dtype or img.ndim != 2:
             return "frame_format_change", f"pixel format {img.dtype}/{img.ndim}-D, expected {self._dtype}/2-D"
         if img.shape != self._shape:
-            return "frame_size_change", f"size {img.shape[1]}x{img.shape[0]}, expected {self._shape[1]}x{self._shape[0]}"
+            return (
+                "frame_size_change",
+                f"size {img.shape[1]}x{img.shape[0]}, expected {self._shape[1]}x{self._shape[0]}",
+            )
         prev = self._prev
         if prev is not None and f.t_capture < prev.t_capture:
             return "frame_time_backwards", f"capture time {f.t_capture:.6f} < previous {prev.t_capture:.6f}"

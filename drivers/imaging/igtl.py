@@ -17,12 +17,11 @@ import numpy as np
 import pyigtl
 import structlog
 
+from drivers.base import DeviceState
+from drivers.imaging.source import FrameSourceBase
+from drivers.lifecycle import stop_task
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
-
-from ..base import DeviceState
-from ..lifecycle import stop_task
-from .source import FrameSourceBase
 
 log = structlog.get_logger("igtl")
 
@@ -84,7 +83,9 @@ class IgtlSource(FrameSourceBase):
             async with asyncio.timeout(self._o.connect_timeout_s):
                 return await asyncio.open_connection(self._o.host, self._o.port)
         except (OSError, TimeoutError) as exc:
-            raise DeviceNotConnected(self.name, f"cannot connect to OpenIGTLink server {where}: {exc or 'timeout'}") from None
+            raise DeviceNotConnected(
+                self.name, f"cannot connect to OpenIGTLink server {where}: {exc or 'timeout'}"
+            ) from None
 
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -119,8 +120,13 @@ class IgtlSource(FrameSourceBase):
                 # machine, or a synchronised clock): trust it only when it is plausible
                 if not (now - 1.0 <= t_sent <= now + 0.001):
                     if not self._clock_warned:
-                        log.error("igtl_bad_timestamp", plane=self._plane.name, sent=t_sent, now=now,
-                                  then="arrival time minus latency_ms")
+                        log.error(
+                            "igtl_bad_timestamp",
+                            plane=self._plane.name,
+                            sent=t_sent,
+                            now=now,
+                            then="arrival time minus latency_ms",
+                        )
                         self._clock_warned = True
                     t_cap = now - self._o.latency_ms / 1000.0
                 else:

@@ -156,8 +156,9 @@ def read_sequence(path: str | Path) -> Sequence:
         raw = body
     if len(raw) < frame_bytes * n:
         k = len(raw) // frame_bytes
-        raise FrameError(str(path), f"truncated: {len(raw)} of {frame_bytes * n} pixel bytes; "
-                         f"frame {k} of {n} is incomplete", k)
+        raise FrameError(
+            str(path), f"truncated: {len(raw)} of {frame_bytes * n} pixel bytes; frame {k} of {n} is incomplete", k
+        )
     frames = np.frombuffer(raw, dtype=dtype, count=w * h * n).reshape(n, h, w)
     frames = _to_mf(frames, orient, path)
     per_frame: list[dict[str, str]] = [dict() for _ in range(n)]
@@ -186,8 +187,14 @@ def _to_mf(frames: np.ndarray, orient: str, path: Path) -> np.ndarray:
     return frames
 
 
-def write_sequence(path: str | Path, frames: np.ndarray, timestamps, spacing=(1.0, 1.0),
-                   frame_fields: list[dict[str, str]] | None = None, compress: bool = True) -> None:
+def write_sequence(
+    path: str | Path,
+    frames: np.ndarray,
+    timestamps,
+    spacing=(1.0, 1.0),
+    frame_fields: list[dict[str, str]] | None = None,
+    compress: bool = True,
+) -> None:
     """Write frames (N, H, W uint8, MF orientation) as a PLUS ``.igs.mha`` sequence."""
     frames = np.ascontiguousarray(frames, dtype=np.uint8)
     n, h, w = frames.shape
@@ -195,10 +202,18 @@ def write_sequence(path: str | Path, frames: np.ndarray, timestamps, spacing=(1.
     if compress:
         body = zlib.compress(body, 6)
     lines = [
-        "ObjectType = Image", "NDims = 3", "BinaryData = True", "BinaryDataByteOrderMSB = False",
-        f"CompressedData = {compress}", f"CompressedDataSize = {len(body)}" if compress else None,
-        "TransformMatrix = 1 0 0 0 1 0 0 0 1", "Offset = 0 0 0", f"ElementSpacing = {spacing[0]} {spacing[1]} 1",
-        f"DimSize = {w} {h} {n}", "ElementType = MET_UCHAR", "UltrasoundImageOrientation = MF",
+        "ObjectType = Image",
+        "NDims = 3",
+        "BinaryData = True",
+        "BinaryDataByteOrderMSB = False",
+        f"CompressedData = {compress}",
+        f"CompressedDataSize = {len(body)}" if compress else None,
+        "TransformMatrix = 1 0 0 0 1 0 0 0 1",
+        "Offset = 0 0 0",
+        f"ElementSpacing = {spacing[0]} {spacing[1]} 1",
+        f"DimSize = {w} {h} {n}",
+        "ElementType = MET_UCHAR",
+        "UltrasoundImageOrientation = MF",
     ]
     for i in range(n):
         lines.append(f"Seq_Frame{i:04d}_Timestamp = {float(timestamps[i]):.6f}")

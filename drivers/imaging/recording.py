@@ -15,9 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.imaging.plus import read_sequence
 from niuts_daemon.errors import FrameError
-
-from .plus import read_sequence
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 PLUS_SUFFIXES = (".mha", ".nrrd")
@@ -84,7 +83,7 @@ def _session(path: Path, plane: str | None) -> Recording:
     fps = float(1.0 / np.median(np.diff(ts))) if len(ts) > 1 and np.median(np.diff(ts)) > 0 else None
 
     def it():
-        from niuts_daemon.session_record import frames_of
+        from niuts_daemon.records.session import frames_of
 
         yield from frames_of(path, plane)
 

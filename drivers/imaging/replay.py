@@ -7,13 +7,12 @@ import time
 
 import numpy as np
 
+from drivers.base import DeviceState, Frame
+from drivers.imaging.recording import open_recording
+from drivers.imaging.source import FrameSourceBase
+from drivers.lifecycle import stop_task
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected, FrameError
-
-from ..base import DeviceState, Frame
-from ..lifecycle import stop_task
-from .source import FrameSourceBase
-from .recording import open_recording
 
 
 class ReplaySource(FrameSourceBase):
@@ -35,7 +34,9 @@ class ReplaySource(FrameSourceBase):
             return
         self._rec = open_recording(self._opts.path, fps=self._opts.fps, plane=self._opts.plane or self._plane.name)
         self._it = self._rec.frames()
-        self._set_state(DeviceState.INACTIVE, recording=str(self._rec.path), kind=self._rec.kind, frames=self._rec.length)
+        self._set_state(
+            DeviceState.INACTIVE, recording=str(self._rec.path), kind=self._rec.kind, frames=self._rec.length
+        )
 
     def _next_raw(self) -> tuple[float, np.ndarray] | None:
         try:
@@ -46,8 +47,13 @@ class ReplaySource(FrameSourceBase):
             self._it = self._rec.frames()
             _, t, img = next(self._it)
         if img.shape != (self._plane.height_px, self._plane.width_px):
-            raise FrameError(str(self._rec.path), f"frame size {img.shape[1]}x{img.shape[0]} != configured "
-                             f"{self._plane.width_px}x{self._plane.height_px}", self._seq, kind="frame_size_change")
+            raise FrameError(
+                str(self._rec.path),
+                f"frame size {img.shape[1]}x{img.shape[0]} != configured "
+                f"{self._plane.width_px}x{self._plane.height_px}",
+                self._seq,
+                kind="frame_size_change",
+            )
         return t, img
 
     async def _pace(self) -> None:

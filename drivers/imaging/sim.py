@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+from drivers.base import DeviceState, Frame
+from drivers.imaging.source import FrameSourceBase
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import FrameError
-
-from ..base import DeviceState, Frame
-from .source import FrameSourceBase
 
 
 class SimFrameSource(FrameSourceBase):
@@ -32,6 +31,10 @@ class SimFrameSource(FrameSourceBase):
     async def next_frame(self) -> Frame:
         f = await super().next_frame()
         if f.image.shape != (self._plane.height_px, self._plane.width_px):
-            raise FrameError(self._plane.name, f"size {f.image.shape[::-1]} != configured "
-                             f"{(self._plane.width_px, self._plane.height_px)}", f.seq, kind="frame_size_change")
+            raise FrameError(
+                self._plane.name,
+                f"size {f.image.shape[::-1]} != configured {(self._plane.width_px, self._plane.height_px)}",
+                f.seq,
+                kind="frame_size_change",
+            )
         return f

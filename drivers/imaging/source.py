@@ -12,11 +12,10 @@ import time
 
 import numpy as np
 
+from drivers.base import DeviceState, Frame
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected
-
-from ..base import DeviceState, Frame
-from ..lifecycle import LifecycleMixin
 
 
 class FrameSourceBase(LifecycleMixin):

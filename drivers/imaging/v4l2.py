@@ -22,11 +22,10 @@ import cv2
 import numpy as np
 import structlog
 
+from drivers.base import DeviceState
+from drivers.imaging.source import FrameSourceBase
 from niuts_daemon.config import PlaneConfig
 from niuts_daemon.errors import DeviceNotConnected
-
-from ..base import DeviceState
-from .source import FrameSourceBase
 
 log = structlog.get_logger("v4l2")
 
@@ -47,7 +46,12 @@ def resolve_device(opts, sysfs: Path = Path("/sys")) -> str:
             continue
         serial = (usb / "serial").read_text().strip() if (usb / "serial").exists() else None
         index = (node / "index").read_text().strip() if (node / "index").exists() else "0"
-        if vid == want[0] and (not want[1] or pid == want[1]) and (want[2] is None or serial == want[2]) and index == "0":
+        if (
+            vid == want[0]
+            and (not want[1] or pid == want[1])
+            and (want[2] is None or serial == want[2])
+            and index == "0"
+        ):
             found.append(f"/dev/{node.name}")
     if not found:
         ids = f"{opts.usb_vendor}:{opts.usb_product or '*'}" + (f" serial {opts.usb_serial}" if opts.usb_serial else "")

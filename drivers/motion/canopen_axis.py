@@ -25,22 +25,20 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from pathlib import Path
 
 import canopen
 import structlog
 
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin, stop_task
+from drivers.motion import cia402
+from drivers.motion.cia402 import Command, State
 from niuts_daemon.config import AxisConfig
 from niuts_daemon.errors import DeviceError
 
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin, stop_task
-from . import cia402
-from .cia402 import Command, State
-
 log = structlog.get_logger("cia402")
 
-EDS = Path(__file__).with_name("niuts_cia402.eds")
+EDS = cia402.EDS_PATH
 PROFILE_402 = 402
 
 
@@ -114,10 +112,18 @@ class Cia402Axis(LifecycleMixin):
         if self._state is not DeviceState.ACTIVE or t is None:
             return None
         age = now - t
-        return f"{self.name}: drive heartbeat {age * 1e3:.0f} ms old" if age > self.cfg.max_heartbeat_age_ms / 1000.0 else None
+        return (
+            f"{self.name}: drive heartbeat {age * 1e3:.0f} ms old"
+            if age > self.cfg.max_heartbeat_age_ms / 1000.0
+            else None
+        )
 
     def _on_emcy(self, err) -> None:
-        if self.fast_off is not None and int(err.code) != 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+        if (
+            self.fast_off is not None
+            and int(err.code) != 0
+            and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE)
+        ):
             self.fast_off(f"{self.name}: EMCY 0x{int(err.code):04X}")
         self._loop.call_soon_threadsafe(self._emcy_in_loop, int(err.code), err.get_desc() or "", int(err.register))
 
@@ -165,7 +171,9 @@ class Cia402Axis(LifecycleMixin):
                 async with asyncio.timeout(max(1.0, 4 * self.cfg.sdo_timeout_s)):
                     await self._bootup.wait()
             except TimeoutError:
-                raise DeviceError(self.name, "no boot-up message after NMT reset communication: is the drive powered and on this bus?") from None
+                raise DeviceError(
+                    self.name, "no boot-up message after NMT reset communication: is the drive powered and on this bus?"
+                ) from None
             self._bootup = None
             await self.bus.run(self._configure_blocking)
             node.nmt.send_command(0x01)  # start: OPERATIONAL
@@ -179,7 +187,10 @@ class Cia402Axis(LifecycleMixin):
             t_end = time.monotonic() + 3 * self.cfg.heartbeat_ms / 1000.0 + 0.2
             while self.nmt_reported != 0x05:  # its heartbeat must say it is operational
                 if time.monotonic() > t_end:
-                    raise DeviceError(self.name, f"drive's heartbeat reports NMT state {self.nmt_reported}, not operational, after NMT start")
+                    raise DeviceError(
+                        self.name,
+                        f"drive's heartbeat reports NMT state {self.nmt_reported}, not operational, after NMT start",
+                    )
                 await asyncio.sleep(0.002)
         except BaseException:
             await self._teardown()
@@ -273,16 +284,21 @@ class Cia402Axis(LifecycleMixin):
                 while (state := self._drive_state()) is not goal:
                     if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                         code = self.emcy[-1][0] if self.emcy else None
-                        raise DeviceError(self.name, f"drive is in {state.value}" + (f" (EMCY 0x{code:04X})" if code else "")
-                                          + ": acknowledge the fault first")
+                        raise DeviceError(
+                            self.name,
+                            f"drive is in {state.value}"
+                            + (f" (EMCY 0x{code:04X})" if code else "")
+                            + ": acknowledge the fault first",
+                        )
                     cmd = path.get(state)
                     self._status_changed.clear()
                     if cmd is not None:
                         self._send(cmd.value, int(round(self.position * self.k)))
                     await self._status_changed.wait()
         except TimeoutError:
-            raise DeviceError(self.name, f"did not reach {goal.value} within {timeout:g} s "
-                              f"(stuck in {self._drive_state().value})") from None
+            raise DeviceError(
+                self.name, f"did not reach {goal.value} within {timeout:g} s (stuck in {self._drive_state().value})"
+            ) from None
 
     async def activate(self) -> None:
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
@@ -296,7 +312,9 @@ class Cia402Axis(LifecycleMixin):
         if not math.isfinite(setpoint):
             raise DeviceError(self.name, f"refusing non-finite setpoint {setpoint!r}")
         if not self.limit.min <= setpoint <= self.limit.max:
-            raise DeviceError(self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]")
+            raise DeviceError(
+                self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]"
+            )
         self._send(Command.ENABLE_OPERATION.value, int(round(setpoint * self.k)))
 
     def actual(self) -> tuple[float, float]:
@@ -337,8 +355,11 @@ class Cia402Axis(LifecycleMixin):
                     await self._status_changed.wait()
         except TimeoutError:
             raise DeviceError(self.name, "fault reset not accepted: the cause is still present") from None
-        await self._walk({s: Command.DISABLE_VOLTAGE for s in State if s is not State.SWITCH_ON_DISABLED},
-                         State.SWITCH_ON_DISABLED, self.cfg.enable_timeout_s)  # disabled, confirmed
+        await self._walk(
+            {s: Command.DISABLE_VOLTAGE for s in State if s is not State.SWITCH_ON_DISABLED},
+            State.SWITCH_ON_DISABLED,
+            self.cfg.enable_timeout_s,
+        )  # disabled, confirmed
         self.emcy.clear()
         self.fault_reason = None
         self._set_state(DeviceState.INACTIVE)

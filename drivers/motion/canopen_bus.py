@@ -46,14 +46,16 @@ class CanBus:
             raise DeviceError(self.name, "bus is not open")
         return await asyncio.get_running_loop().run_in_executor(self._exec, functools.partial(fn, *args, **kwargs))
 
-    async def acquire(self) -> "CanBus":
+    async def acquire(self) -> CanBus:
         """Open the bus on first use; every user calls :meth:`release` once."""
         async with self._lock:
             if not self.connected:
                 self._exec = ThreadPoolExecutor(1, thread_name_prefix=f"canbus-{self.cfg.channel}")
                 c = self.cfg
                 try:
-                    await self.run(self.network.connect, interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options)
+                    await self.run(
+                        self.network.connect, interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options
+                    )
                 except Exception as exc:
                     self._exec.shutdown(wait=False)
                     self._exec = None

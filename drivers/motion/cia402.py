@@ -3,13 +3,17 @@ the drive's transition table, and the master's path to Operation Enabled.
 
 Both sides use these tables: the driver (:mod:`drivers.motion.canopen_axis`) to decode what a
 drive reports and choose the next command, the simulated drive
-(:mod:`drivers.motion.sim_cia402`) to react to commands like a real one. Numbers follow
+(:mod:`simroom.devices.cia402_drive`) to react to commands like a real one. Numbers follow
 CiA 402-2 (IEC 61800-7-201) section 6 ("device control").
 """
 
 from __future__ import annotations
 
 import enum
+from pathlib import Path
+
+#: the object dictionary of the drives this project speaks to (driver and simulated drive alike)
+EDS_PATH = Path(__file__).with_name("niuts_cia402.eds")
 
 
 class State(enum.Enum):
@@ -77,20 +81,20 @@ CONTROLWORD = (
 S, C = State, Command
 #: the drive's transitions: (state, command) -> state (CiA 402 figure 20, transitions 2-12, 15, 16)
 TRANSITIONS = {
-    (S.SWITCH_ON_DISABLED, C.SHUTDOWN): S.READY_TO_SWITCH_ON,          # 2
-    (S.READY_TO_SWITCH_ON, C.SWITCH_ON): S.SWITCHED_ON,                # 3
-    (S.READY_TO_SWITCH_ON, C.ENABLE_OPERATION): S.SWITCHED_ON,         # 3 (a drive passes through)
-    (S.SWITCHED_ON, C.ENABLE_OPERATION): S.OPERATION_ENABLED,          # 4
-    (S.OPERATION_ENABLED, C.SWITCH_ON): S.SWITCHED_ON,                 # 5 disable operation
-    (S.SWITCHED_ON, C.SHUTDOWN): S.READY_TO_SWITCH_ON,                 # 6
-    (S.READY_TO_SWITCH_ON, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,   # 7
-    (S.READY_TO_SWITCH_ON, C.QUICK_STOP): S.SWITCH_ON_DISABLED,        # 7
-    (S.OPERATION_ENABLED, C.SHUTDOWN): S.READY_TO_SWITCH_ON,           # 8
-    (S.OPERATION_ENABLED, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,    # 9
-    (S.SWITCHED_ON, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,          # 10
-    (S.SWITCHED_ON, C.QUICK_STOP): S.SWITCH_ON_DISABLED,               # 10
-    (S.OPERATION_ENABLED, C.QUICK_STOP): S.QUICK_STOP_ACTIVE,          # 11
-    (S.QUICK_STOP_ACTIVE, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,    # 12
+    (S.SWITCH_ON_DISABLED, C.SHUTDOWN): S.READY_TO_SWITCH_ON,  # 2
+    (S.READY_TO_SWITCH_ON, C.SWITCH_ON): S.SWITCHED_ON,  # 3
+    (S.READY_TO_SWITCH_ON, C.ENABLE_OPERATION): S.SWITCHED_ON,  # 3 (a drive passes through)
+    (S.SWITCHED_ON, C.ENABLE_OPERATION): S.OPERATION_ENABLED,  # 4
+    (S.OPERATION_ENABLED, C.SWITCH_ON): S.SWITCHED_ON,  # 5 disable operation
+    (S.SWITCHED_ON, C.SHUTDOWN): S.READY_TO_SWITCH_ON,  # 6
+    (S.READY_TO_SWITCH_ON, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,  # 7
+    (S.READY_TO_SWITCH_ON, C.QUICK_STOP): S.SWITCH_ON_DISABLED,  # 7
+    (S.OPERATION_ENABLED, C.SHUTDOWN): S.READY_TO_SWITCH_ON,  # 8
+    (S.OPERATION_ENABLED, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,  # 9
+    (S.SWITCHED_ON, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,  # 10
+    (S.SWITCHED_ON, C.QUICK_STOP): S.SWITCH_ON_DISABLED,  # 10
+    (S.OPERATION_ENABLED, C.QUICK_STOP): S.QUICK_STOP_ACTIVE,  # 11
+    (S.QUICK_STOP_ACTIVE, C.DISABLE_VOLTAGE): S.SWITCH_ON_DISABLED,  # 12
 }
 
 #: the master's path to Operation Enabled: state -> the command that moves it one step on

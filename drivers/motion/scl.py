@@ -31,11 +31,10 @@ import time
 import serial
 import structlog
 
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin, stop_task
 from niuts_daemon.config import AxisConfig
 from niuts_daemon.errors import DeviceError
-
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin, stop_task
 
 log = structlog.get_logger("scl")
 
@@ -143,9 +142,11 @@ class SclAxis(LifecycleMixin):
         head = f"{cmd}="
         if reply.startswith("?"):
             raise SclError(self.name, f"drive refused {cmd!r} ({reply})")
-        if not reply.startswith(head) or not form.match(reply[len(head):]):
-            raise SclError(self.name, f"reply {reply!r} to {cmd!r} is not {head}<{'integer' if form is _INT else 'hex word'}>")
-        return reply[len(head):]
+        if not reply.startswith(head) or not form.match(reply[len(head) :]):
+            raise SclError(
+                self.name, f"reply {reply!r} to {cmd!r} is not {head}<{'integer' if form is _INT else 'hex word'}>"
+            )
+        return reply[len(head) :]
 
     async def _read_state(self) -> None:
         pos = int(await self._query("IE", _INT))
@@ -210,7 +211,9 @@ class SclAxis(LifecycleMixin):
         if not math.isfinite(setpoint):
             raise DeviceError(self.name, f"refusing non-finite setpoint {setpoint!r}")
         if not self.limit.min <= setpoint <= self.limit.max:
-            raise DeviceError(self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]")
+            raise DeviceError(
+                self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]"
+            )
         self._setpoint = int(round(setpoint * self.k))
 
     def actual(self) -> tuple[float, float]:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import math
 import time
 
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import AxisConfig
 from niuts_daemon.errors import DeviceError
-
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
 
 
 class SimAxis(LifecycleMixin):

@@ -23,11 +23,10 @@ from pymodbus import FramerType
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import ModbusPowerBackend
 from niuts_daemon.errors import DeviceError
-
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
 
 log = structlog.get_logger("power")
 
@@ -65,19 +64,34 @@ class ModbusPowerOutput(LifecycleMixin):
             return
         c = self.cfg
         if c.transport == "rtu":
-            self.client = AsyncModbusSerialClient(c.serial_port, framer=FramerType.RTU, baudrate=c.baudrate, timeout=c.timeout_s,
-                                                  retries=0, reconnect_delay=0)
+            self.client = AsyncModbusSerialClient(
+                c.serial_port,
+                framer=FramerType.RTU,
+                baudrate=c.baudrate,
+                timeout=c.timeout_s,
+                retries=0,
+                reconnect_delay=0,
+            )
         else:
-            self.client = AsyncModbusTcpClient(c.host, port=c.port, timeout=c.timeout_s, retries=0, reconnect_delay=0)  # we reconnect ourselves
+            self.client = AsyncModbusTcpClient(
+                c.host, port=c.port, timeout=c.timeout_s, retries=0, reconnect_delay=0
+            )  # we reconnect ourselves
         try:
             if not await self.client.connect():
                 raise DeviceError(self.name, f"cannot connect to the output module at {self.name}")
             await self._write(0.0, False)
             raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
             try:
-                await self._call("write host watchdog", lambda: self.client.write_register(c.watchdog_register, raw, device_id=c.device_id))
-                back = (await self._call("read host watchdog", lambda: self.client.read_holding_registers(
-                    c.watchdog_register, count=1, device_id=c.device_id))).registers[0]
+                await self._call(
+                    "write host watchdog",
+                    lambda: self.client.write_register(c.watchdog_register, raw, device_id=c.device_id),
+                )
+                back = (
+                    await self._call(
+                        "read host watchdog",
+                        lambda: self.client.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
+                    )
+                ).registers[0]
                 self.watchdog_confirmed = back == raw
                 if not self.watchdog_confirmed:
                     log.error("host_watchdog_unconfirmed", device=self.name, wrote=raw, read=back)
@@ -89,7 +103,9 @@ class ModbusPowerOutput(LifecycleMixin):
             self.client = None
             raise
         self.connects += 1  # the cycle watchdog re-makes its own line only after a verified connect
-        self._set_state(DeviceState.INACTIVE, host_watchdog_ms=c.watchdog_timeout_ms if self.watchdog_confirmed else None)
+        self._set_state(
+            DeviceState.INACTIVE, host_watchdog_ms=c.watchdog_timeout_ms if self.watchdog_confirmed else None
+        )
 
     async def activate(self) -> None:
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
@@ -104,17 +120,30 @@ class ModbusPowerOutput(LifecycleMixin):
             cl = self.client
             if cl is None:
                 raise DeviceError(self.name, "not connected")
-            steps = [("write enable", lambda: cl.write_coil(c.enable_coil, enable, device_id=c.device_id)),
-                     ("write level", lambda: cl.write_register(c.level_register, raw, device_id=c.device_id))]
-            for what, request in (steps if not enable else steps[::-1]):
+            steps = [
+                ("write enable", lambda: cl.write_coil(c.enable_coil, enable, device_id=c.device_id)),
+                ("write level", lambda: cl.write_register(c.level_register, raw, device_id=c.device_id)),
+            ]
+            for what, request in steps if not enable else steps[::-1]:
                 await self._call(what, request)
-            lvl = (await self._call("read back level", lambda: cl.read_holding_registers(
-                c.level_register, count=1, device_id=c.device_id))).registers[0]
-            en = bool((await self._call("read back enable", lambda: cl.read_coils(
-                c.enable_coil, count=1, device_id=c.device_id))).bits[0])
+            lvl = (
+                await self._call(
+                    "read back level",
+                    lambda: cl.read_holding_registers(c.level_register, count=1, device_id=c.device_id),
+                )
+            ).registers[0]
+            en = bool(
+                (
+                    await self._call(
+                        "read back enable", lambda: cl.read_coils(c.enable_coil, count=1, device_id=c.device_id)
+                    )
+                ).bits[0]
+            )
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")
-            raise DeviceError(self.name, f"read-back level {lvl}, enable {en} does not match the written level {raw}, enable {enable}")
+            raise DeviceError(
+                self.name, f"read-back level {lvl}, enable {en} does not match the written level {raw}, enable {enable}"
+            )
         self._output = (level, enable)
 
     async def set_output(self, level: float, enable: bool) -> None:
@@ -123,7 +152,9 @@ class ModbusPowerOutput(LifecycleMixin):
         if level > 0 or enable:
             self._require(DeviceState.ACTIVE)
         if self.client is None:
-            raise DeviceError(self.name, "not connected (dropped after a failed safe off: the host watchdog holds the output safe)")
+            raise DeviceError(
+                self.name, "not connected (dropped after a failed safe off: the host watchdog holds the output safe)"
+            )
         try:
             await self._write(level, enable)
         except DeviceError as exc:
@@ -139,7 +170,9 @@ class ModbusPowerOutput(LifecycleMixin):
         try:
             await asyncio.shield(self._write(0.0, False))
         except Exception as exc:
-            log.error("safe_off_failed", device=self.name, error=str(exc), then="silent: the host watchdog turns it off")
+            log.error(
+                "safe_off_failed", device=self.name, error=str(exc), then="silent: the host watchdog turns it off"
+            )
             self._fault(f"safe off failed: {exc}")
             client, self.client = self.client, None
             if client is not None:  # two safe offs that failed together: the first one dropped it

@@ -7,11 +7,10 @@ import math
 
 import structlog
 
+from drivers.base import DeviceState
+from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import HifuConfig
 from niuts_daemon.errors import DeviceError
-
-from ..base import DeviceState
-from ..lifecycle import LifecycleMixin
 
 log = structlog.get_logger("power")
 
@@ -41,7 +40,12 @@ class SimPowerOutput(LifecycleMixin):
     async def _write(self, level: float, enable: bool) -> None:
         reply = await self._room.request({"op": "power", "level": level, "enable": enable}, self._timeout)
         back = reply.get("power")
-        if not (isinstance(back, list) and len(back) == 2 and math.isclose(back[0], level, abs_tol=1e-6) and back[1] == enable):
+        if not (
+            isinstance(back, list)
+            and len(back) == 2
+            and math.isclose(back[0], level, abs_tol=1e-6)
+            and back[1] == enable
+        ):
             self._fault(f"read-back {back!r} != written {[level, enable]!r}")
             raise DeviceError(self.name, f"read-back {back!r} does not match the written {[level, enable]!r}")
         self._output = (level, enable)

@@ -1,6 +1,6 @@
 """A pyigtl OpenIGTLink server sending IMAGE messages, run as its own process by the tests.
 
-    python -m tests.helpers.igtl_server PORT [FPS] [DEVICE]
+python -m tests.helpers.igtl_server PORT [FPS] [DEVICE]
 """
 
 import sys

@@ -1,0 +1,298 @@
+"""``niuts ctl``: the operator's client for the control socket.
+
+    niuts ctl status                 the state, readable (--json: the reply as JSON)
+    niuts ctl watch                  a live view: mode, correlation per plane, servo error, power, timing
+    niuts ctl template [--seconds 30] [--roi X,Y,W,H ...]   record the pre-operative clip, build the template
+    niuts ctl track on|off           niuts ctl follow on|off
+    niuts ctl plan FILE              load a treatment plan (JSON or TOML: name, [[spots]] offset_mm, level, dwell_s)
+    niuts ctl arm                    niuts ctl fire        niuts ctl stop        niuts ctl ack
+    niuts ctl record on|off          niuts ctl shutdown
+
+Exit status: 0 done, 1 refused or failed (the reason is printed), 2 bad usage, 3 no daemon.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 1, 2, 3
+
+
+class CtlError(Exception):
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+class Connection:
+    """A blocking NDJSON connection to the daemon."""
+
+    def __init__(self, path: str, timeout: float = 10.0):
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout)
+        try:
+            self.sock.connect(path)
+        except (FileNotFoundError, ConnectionRefusedError) as exc:
+            raise CtlError(f"no daemon at {path} ({exc.strerror}): is `niuts run` running?", EXIT_NO_DAEMON) from None
+        except PermissionError:
+            raise CtlError(
+                f"{path}: permission denied (the socket's group decides who may connect)", EXIT_NO_DAEMON
+            ) from None
+        self.f = self.sock.makefile("rb")
+        self.n = 0
+
+    def send(self, cmd: str, **args) -> int:
+        self.n += 1
+        self.sock.sendall((json.dumps({"id": self.n, "cmd": cmd, **args}) + "\n").encode())
+        return self.n
+
+    def read(self) -> dict:
+        line = self.f.readline()
+        if not line:
+            raise CtlError("the daemon closed the connection", EXIT_NO_DAEMON)
+        return json.loads(line)
+
+    def call(self, cmd: str, **args) -> dict:
+        rid = self.send(cmd, **args)
+        while True:
+            r = self.read()
+            if r.get("id") == rid and "ok" in r:
+                return r
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _socket_path(args) -> str:
+    if args.socket:
+        return args.socket
+    if args.config:
+        from niuts_daemon.config import load_config
+
+        cfg = load_config(args.config)
+        if cfg.control.socket:
+            return cfg.control.socket
+    from niuts_daemon.operator.server import default_socket_path
+
+    return str(default_socket_path())
+
+
+def _check(r: dict) -> dict:
+    if not r.get("ok"):
+        e = r.get("error", {})
+        raise CtlError(f"{e.get('message', 'failed')} [{e.get('code', '?')}]", EXIT_REFUSED)
+    return r.get("result", {})
+
+
+def _fmt(x, unit="", nd=2) -> str:
+    return "-" if x is None else f"{x:.{nd}f}{unit}"
+
+
+def render_status(s: dict) -> str:
+    """The status as a few lines a person can follow during a treatment."""
+    lines = []
+    faults = ", ".join(f"{k} ({v})" for k, v in s.get("faults", {}).items()) or "none"
+    pw = s.get("power", {})
+    power = f"ON level {pw.get('level', 0):.2f}" if pw.get("enable") and pw.get("level", 0) > 0 else "off"
+    lines.append(f"mode {s.get('mode')}   power {power}   faults: {faults}")
+    lines.append(
+        f"tracking {'on' if s.get('tracking') else 'off'}   following {'on' if s.get('following') else 'off'}   "
+        f"watchdog {'ready' if s.get('watchdog_ready') else 'NOT READY'}"
+    )
+    for p in s.get("planes", []):
+        lines.append(f"  plane {p['name']:<10} {p['state']:<12} correlation {_fmt(p.get('correlation'), nd=3)}")
+    lim = s.get("limit_mm")
+    err = s.get("servo_error_mm")
+    lines.append(
+        f"servo error {_fmt(err, ' mm')} (limit {_fmt(lim, ' mm', 1)})"
+        + (f"   true error {_fmt(s['true_error_mm'], ' mm')}" if s.get("true_error_mm") is not None else "")
+    )
+    c = s.get("cycle_ms", {})
+    cnt = s.get("counters", {})
+    lines.append(
+        f"cycle {_fmt(c.get('last'), ' ms')} (median {_fmt(c.get('median'))}, p99 {_fmt(c.get('p99'))}, "
+        f"budget {_fmt(c.get('budget'), nd=1)})   cycles {cnt.get('cycles', 0)}, misses {cnt.get('deadline_misses', 0)}"
+    )
+    if s.get("verdict"):
+        lines.append(f"power off because: {', '.join(s['verdict'])}")
+    t = s.get("template")
+    if t:
+        lines.append(f"template: {t.get('phase')}" + (f" {t['progress'] * 100:.0f} %" if "progress" in t else ""))
+    p = s.get("plan")
+    if p:
+        spot = (
+            f"spot {p['spot'] + 1}/{p['spots']}, {p['dwell_s']:.1f}/{p['dwell_goal_s']:.1f} s"
+            if p.get("spot") is not None
+            else "complete"
+        )
+        lines.append(
+            f"plan {p['name']!r}: {p['done']}/{p['spots']} spots done, {spot}{'' if p['running'] else ' (not running)'}"
+        )
+    r = s.get("recording")
+    if r:
+        lines.append(
+            f"recording {r['file']}: {r['cycles']} cycles, {r['frames']} frames, {r['frames_dropped']} dropped"
+        )
+    bad = [d for d in s.get("devices", []) if d["state"] not in ("active", "inactive")]
+    for d in bad:
+        lines.append(f"  device {d['name']}: {d['state']}" + (f" ({d['reason']})" if d.get("reason") else ""))
+    return "\n".join(lines)
+
+
+def _watch(conn: Connection, args) -> int:
+    rid = conn.send("watch", hz=args.hz)
+    tty = sys.stdout.isatty() and not args.json
+    try:
+        while True:
+            r = conn.read()
+            if r.get("id") != rid:
+                continue
+            if "ok" in r:
+                _check(r)
+                continue
+            s = r.get("event", {})
+            if args.json:
+                print(json.dumps(s), flush=True)
+            elif tty:
+                sys.stdout.write("\x1b[H\x1b[2J" + time.strftime("%H:%M:%S ") + render_status(s) + "\n")
+                sys.stdout.flush()
+            else:
+                print(render_status(s) + "\n", flush=True)
+    except KeyboardInterrupt:
+        return 0
+
+
+def _template(conn: Connection, args) -> int:
+    rois = [[int(v) for v in r.split(",")] for r in args.roi] if args.roi else None
+    req = {"seconds": args.seconds}
+    if rois:
+        req["rois"] = rois
+    rid = conn.send("template", **req)
+    conn.sock.settimeout(args.seconds * 3 + 120)
+    while True:
+        r = conn.read()
+        if r.get("id") != rid:
+            continue
+        if "ok" in r:
+            _check(r)  # started
+            continue
+        if "progress" in r:
+            p = r["progress"]
+            if not args.json:
+                bar = "#" * int(p["progress"] * 30)
+                print(
+                    f"\r{p['phase']:<10} [{bar:<30}] {p['progress'] * 100:3.0f} %  {p['frames']} frames",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            continue
+        if "done" in r:
+            if not args.json:
+                print(file=sys.stderr)
+                for pl in r["done"]["planes"]:
+                    print(
+                        f"{pl['plane']}: {pl['method']} template {pl['size'][0]}x{pl['size'][1]} from {pl['frames']} frames, "
+                        f"breathing {pl['breathing_hz']} Hz"
+                        + (f", mask keeps {pl['mask_kept'] * 100:.0f} %" if "mask_kept" in pl else "")
+                    )
+            else:
+                print(json.dumps(r["done"]))
+            return 0
+
+
+def _load_plan(path: str) -> dict:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise CtlError(f"{path}: {exc.strerror}", EXIT_USAGE) from None
+    try:
+        d = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise CtlError(f"{path}: not a plan ({exc})", EXIT_USAGE) from None
+    if not isinstance(d, dict) or "spots" not in d:
+        raise CtlError(f"{path}: a plan has a list of spots (offset_mm, level, dwell_s)", EXIT_USAGE)
+    return {"name": d.get("name", p.stem), "spots": d["spots"]}
+
+
+def build_parser(sub) -> None:
+    ctl = sub.add_parser(
+        "ctl",
+        help="drive a running daemon over its control socket",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ctl.add_argument("--socket", help="control socket path (default: from --config, else the runtime directory)")
+    ctl.add_argument("--config", help="the daemon's configuration file (for its socket path)")
+    ctl.add_argument("--json", action="store_true", help="print replies as JSON (for scripts)")
+    cs = ctl.add_subparsers(dest="ctl_command", required=True, metavar="COMMAND")
+    cs.add_parser("status", help="the state")
+    w = cs.add_parser("watch", help="a live view")
+    w.add_argument("--hz", type=float, default=5.0)
+    t = cs.add_parser("template", help="record the pre-operative clip and build the robust template")
+    t.add_argument("--seconds", type=float, default=30.0)
+    t.add_argument(
+        "--roi", action="append", metavar="X,Y,W,H", help="per plane, in order (default: the configured ROIs)"
+    )
+    for name in ("track", "follow", "record"):
+        p = cs.add_parser(name, help=f"{name} on or off")
+        p.add_argument("on", choices=["on", "off"])
+    p = cs.add_parser("plan", help="load a treatment plan file")
+    p.add_argument("file")
+    for name, h in (
+        ("arm", "arm (first step)"),
+        ("fire", "fire (second step): irradiation may start"),
+        ("stop", "stop irradiation now"),
+        ("ack", "acknowledge latched faults"),
+        ("shutdown", "stop the daemon"),
+    ):
+        cs.add_parser(name, help=h)
+    ctl.set_defaults(func=run)
+
+
+def run(args) -> int:
+    try:
+        conn = Connection(_socket_path(args))
+    except CtlError as exc:
+        print(f"niuts ctl: {exc}", file=sys.stderr)
+        return exc.code
+    try:
+        c = args.ctl_command
+        if c == "watch":
+            return _watch(conn, args)
+        if c == "template":
+            return _template(conn, args)
+        if c in ("track", "follow", "record"):
+            res = _check(conn.call(c, on=args.on == "on"))
+        elif c == "plan":
+            res = _check(conn.call("plan", **_load_plan(args.file)))
+        elif c == "ack":
+            res = _check(conn.call("acknowledge"))
+        else:
+            res = _check(conn.call(c))
+        if args.json:
+            print(json.dumps(res))
+        elif c == "status":
+            print(render_status(res))
+        else:
+            print(f"{c}: ok" + (f" {json.dumps(res)}" if res else ""))
+        return 0
+    except CtlError as exc:
+        print(f"niuts ctl: {c}: {exc}", file=sys.stderr)
+        return exc.code
+    except (OSError, TimeoutError) as exc:
+        print(f"niuts ctl: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    finally:
+        conn.close()
+
+
+__all__ = ["Connection", "render_status", "build_parser", "run"]

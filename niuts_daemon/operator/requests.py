@@ -1,0 +1,240 @@
+"""The control socket's protocol: newline-delimited JSON, one request per line, each answered
+with one reply line carrying the request's ``id`` (``watch`` and long operations also send
+``event`` / ``progress`` lines with that id before, or instead of, the end).
+
+Request::
+
+    {"id": 7, "cmd": "arm"}
+    {"id": "a", "cmd": "plan", "spots": [{"offset_mm": [0, 0, 0], "level": 0.5, "dwell_s": 3}]}
+
+Reply::
+
+    {"id": 7, "ok": true, "result": {...}}
+    {"id": 7, "ok": false, "error": {"code": "refused", "message": "..."}}
+
+:func:`parse_request` is pure: bytes in, a validated request (a pydantic model) or a
+:class:`RequestError` out, whatever the bytes are (it is fuzzed with Hypothesis).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+
+Id = Annotated[str, Field(max_length=64)] | Annotated[int, Field(ge=-(2**53), le=2**53)] | None
+
+
+class _Req(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+    id: Id = None
+
+
+class Status(_Req):
+    cmd: Literal["status"]
+
+
+class Watch(_Req):
+    """A stream of status events at ``hz`` until the connection closes or ``unwatch``."""
+
+    cmd: Literal["watch"]
+    hz: float = Field(5.0, ge=0.2, le=30.0)
+
+
+class Unwatch(_Req):
+    cmd: Literal["unwatch"]
+
+
+Roi = Annotated[list[Annotated[int, Field(ge=0, le=10000)]], Field(min_length=4, max_length=4)]
+
+
+class Template(_Req):
+    """Record the pre-operative clip (the target still, the patient breathing freely) and build
+    the robust template of every plane from it (NIUTS steps 1-3)."""
+
+    cmd: Literal["template"]
+    seconds: float = Field(30.0, ge=2.0, le=120.0)
+    rois: list[Roi] | None = Field(None, description="x, y, w, h per plane; default the configured ROIs")
+
+
+class Track(_Req):
+    cmd: Literal["track"]
+    on: bool
+
+
+class Follow(_Req):
+    cmd: Literal["follow"]
+    on: bool
+
+
+class Arm(_Req):
+    cmd: Literal["arm"]
+
+
+class Fire(_Req):
+    cmd: Literal["fire"]
+
+
+class Stop(_Req):
+    """Accepted in every state, answered before anything else queued: power off, disarm, end the
+    plan's irradiation, drop queued commands. Tracking and following go on."""
+
+    cmd: Literal["stop"]
+
+
+class Acknowledge(_Req):
+    cmd: Literal["acknowledge"]
+
+
+class Spot(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    offset_mm: Annotated[list[float], Field(min_length=3, max_length=3)] = Field(
+        description="the spot relative to the tracked target, base frame, mm"
+    )
+    level: float = Field(gt=0.0, le=1.0, description="HIFU level, fraction of the calibrated full scale")
+    dwell_s: float = Field(gt=0.0, le=600.0, description="irradiation time at the spot (counted only while on), s")
+
+    @field_validator("offset_mm")
+    @classmethod
+    def _finite_and_near(cls, v: list[float]) -> list[float]:
+        if not all(math.isfinite(x) and abs(x) <= 30.0 for x in v):
+            raise ValueError("every offset must be finite and within 30 mm of the target")
+        return v
+
+
+class Plan(_Req):
+    cmd: Literal["plan"]
+    name: Annotated[str, Field(max_length=200)] = "plan"
+    spots: Annotated[list[Spot], Field(min_length=1, max_length=1000)]
+
+
+class Record(_Req):
+    cmd: Literal["record"]
+    on: bool
+
+
+class Shutdown(_Req):
+    cmd: Literal["shutdown"]
+
+
+Request = Annotated[
+    Status | Watch | Unwatch | Template | Track | Follow | Arm | Fire | Stop | Acknowledge | Plan | Record | Shutdown,
+    Field(discriminator="cmd"),
+]
+COMMANDS = (
+    "status",
+    "watch",
+    "unwatch",
+    "template",
+    "track",
+    "follow",
+    "arm",
+    "fire",
+    "stop",
+    "acknowledge",
+    "plan",
+    "record",
+    "shutdown",
+)
+OPERATOR_ONLY = frozenset({"template", "track", "follow", "arm", "fire", "acknowledge", "plan", "record", "shutdown"})
+"""Commands that change what the robot or the HIFU does: only for the configured operators.
+Anyone who may connect may ask for status, watch, and STOP."""
+
+_adapter = TypeAdapter(Request)
+
+
+class RequestError(Exception):
+    """A request that cannot be taken: ``code`` for scripts, ``message`` for people."""
+
+    def __init__(self, code: str, message: str, id: object = None):
+        super().__init__(message)
+        self.code, self.message, self.id = code, message, id
+
+
+def _safe_id(obj) -> object:
+    v = obj.get("id") if isinstance(obj, dict) else None
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (str, int))
+        or (isinstance(v, str) and len(v) > 64)
+        or (isinstance(v, int) and abs(v) > 2**53)
+    ):
+        return None
+    return v
+
+
+def _no_constants(name: str):
+    raise ValueError(f"{name} is not JSON")  # Python's json takes NaN and Infinity; JSON does not
+
+
+def parse_request(line: bytes, max_bytes: int = 16384):
+    """One request line -> a validated request; a :class:`RequestError` that names what is wrong."""
+    if len(line) > max_bytes:
+        raise RequestError("too_large", f"request of {len(line)} bytes is over the limit of {max_bytes}")
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RequestError("not_utf8", f"request is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    try:
+        obj = json.loads(text, parse_constant=_no_constants)
+    except (ValueError, RecursionError) as exc:
+        raise RequestError("not_json", f"request is not JSON: {exc}"[:300]) from None
+    if not isinstance(obj, dict):
+        raise RequestError("not_object", f"a request is a JSON object, not {type(obj).__name__}")
+    rid = _safe_id(obj)
+    cmd = obj.get("cmd")
+    if not isinstance(cmd, str):
+        raise RequestError("invalid", 'a request needs "cmd", a string', rid)
+    if cmd not in COMMANDS:
+        raise RequestError("unknown_command", f"unknown command {cmd[:40]!r}; known: {', '.join(COMMANDS)}", rid)
+    try:
+        return _adapter.validate_python(obj)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"][1:]) or "request"
+        raise RequestError("invalid", f"{cmd}: {where}: {first['msg']}"[:300], rid) from None
+
+
+def reply_ok(rid, result: dict | None = None) -> bytes:
+    return _line({"id": rid, "ok": True, "result": result or {}})
+
+
+def reply_error(rid, code: str, message: str) -> bytes:
+    return _line({"id": rid, "ok": False, "error": {"code": code, "message": message}})
+
+
+def event(rid, kind: str, data: dict) -> bytes:
+    return _line({"id": rid, kind: data})
+
+
+def _line(obj: dict) -> bytes:
+    return (json.dumps(obj, default=_default, allow_nan=False) + "\n").encode()
+
+
+def _default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return [_finite(x) for x in o.tolist()]
+    if isinstance(o, (np.floating, np.integer)):
+        return _finite(o.item())
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    return str(o)
+
+
+def _finite(x):
+    return x if not isinstance(x, float) or math.isfinite(x) else None
+
+
+def clean(obj):
+    """NaN and inf -> None, recursively (JSON has neither)."""
+    if isinstance(obj, float):
+        return _finite(obj)
+    if isinstance(obj, dict):
+        return {k: clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    return obj

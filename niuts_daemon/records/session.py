@@ -1,0 +1,259 @@
+"""Session recordings: every cycle's tracker outputs, servo error, verdict, power, joints and
+commands, the frames of every plane, and the events (faults, mode changes, operator commands),
+with CLOCK_MONOTONIC timestamps, in one HDF5 file (h5py) that any HDF5 tool can open.
+
+Recording never blocks the cycle: the cycle hands each outcome to :meth:`SessionRecorder.add`,
+which only appends to in-memory queues; a writer thread does the HDF5 work. The frames' queue
+is bounded: when the disk cannot keep up, frames are dropped from the recording and each
+drop is recorded (``/frames_dropped``, the cycle numbers); the per-cycle numbers are small and
+are always kept.
+
+Layout::
+
+    /cycles          table: t, seq, cycle_ms, deadline_met, mode, power_level, power_enable,
+                     servo_error_mm, error_x/y/z, target_x/y/z, focus_x/y/z, true_error_mm,
+                     q_0.., setpoint_0.., and per plane score_P, state_P, u_P, v_P
+    /verdicts        the reasons power was off, per cycle (a string, "" when on)
+    /frames/P        (n, height, width) uint8, chunked and compressed; /frames/P_seq, P_t
+    /frames_dropped  cycle numbers whose frames were dropped
+    /events          JSON lines (string dataset)
+    attrs            config (JSON), started (wall clock), planes
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import structlog
+
+log = structlog.get_logger("recording")
+
+MODES = {"DISARMED": 0, "ARMED": 1, "IRRADIATING": 2}
+STATES = {"idle": 0, "tracking": 1, "reacquiring": 2, "lost": 3}
+
+
+def _state_code(s) -> int:
+    v = getattr(s, "value", s)
+    return STATES.get(str(v), 9)
+
+
+class SessionRecorder:
+    def __init__(self, path: str | Path, cfg, queue_frames: int = 256, frames_every: int = 1):
+        import h5py
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.cfg = cfg
+        self.planes = [p.name for p in cfg.imaging.planes]
+        self.joints = [j.name for j in cfg.robot.joints]
+        self.frames_every = frames_every
+        self._rows: collections.deque = collections.deque()
+        self._frames: queue.Queue = queue.Queue(maxsize=queue_frames)
+        self._events: collections.deque = collections.deque()
+        self.dropped: list[int] = []
+        self.cycles = 0
+        self.frames_written = 0
+        self._stop = threading.Event()
+        self.error: str | None = None
+        self._f = h5py.File(self.path, "w")
+        self._f.attrs["config"] = cfg.model_dump_json()
+        self._f.attrs["started"] = time.time()
+        self._f.attrs["planes"] = json.dumps(self.planes)
+        self._f.attrs["joints"] = json.dumps(self.joints)
+        self._thread = threading.Thread(target=self._run, name="session-recorder", daemon=True)
+        self._thread.start()
+
+    # -- the cycle's side: never blocks -----------------------------------------------------
+    def add(self, out, mode: str, power: tuple[float, bool]) -> None:
+        est = out.estimate
+        row = {
+            "t": out.t_end,
+            "seq": out.seq,
+            "cycle_ms": out.cycle_ms,
+            "deadline_met": out.deadline_met,
+            "mode": MODES.get(mode, 9),
+            "power_level": power[0],
+            "power_enable": power[1],
+            "servo_error_mm": _f(est.error_norm if est is not None else None),
+            "true_error_mm": _f(out.true_error_mm),
+        }
+        for name, v in (
+            ("error", est.error_mm if est is not None else None),
+            ("target", est.target_mm if est is not None else None),
+            ("focus", est.focus_mm if est is not None else None),
+        ):
+            for k, c in enumerate("xyz"):
+                row[f"{name}_{c}"] = _f(v[k] if v is not None else None)
+        for k in range(len(self.joints)):
+            row[f"q_{k}"] = _f(out.q[k] if k < len(out.q) else None)
+            sp = out.command.setpoint
+            row[f"setpoint_{k}"] = _f(sp[k] if sp is not None else None)
+        for k, name in enumerate(self.planes):
+            tr = out.planes[k] if k < len(out.planes) else None
+            row[f"score_{name}"] = _f(tr.score if tr is not None else None)
+            row[f"state_{name}"] = _state_code(tr.state) if tr is not None else 0
+            pos = tr.pos if tr is not None else None
+            row[f"u_{name}"] = _f(pos[0] if pos is not None else None)
+            row[f"v_{name}"] = _f(pos[1] if pos is not None else None)
+        self._rows.append((row, ",".join(out.verdict.reasons)))
+        self.cycles += 1
+        if out.frames and out.seq % self.frames_every == 0:
+            try:
+                self._frames.put_nowait((out.seq, out.t_end, [f.image for f in out.frames]))
+            except queue.Full:
+                self.dropped.append(out.seq)
+
+    def event(self, _event: str, **data) -> None:
+        self._events.append(json.dumps({"t": time.monotonic(), "event": _event, **data}, default=str))
+
+    def status(self) -> dict:
+        return {
+            "file": str(self.path),
+            "cycles": self.cycles,
+            "frames": self.frames_written,
+            "frames_dropped": len(self.dropped),
+            "error": self.error,
+        }
+
+    def close(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=30)
+        return self.status()
+
+    # -- the writer thread ----------------------------------------------------------------
+    def _run(self) -> None:
+        f = self._f
+        tables: dict[str, object] = {}
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                self._write_rows(f, tables)
+                self._write_events(f)
+                try:
+                    seq, t, images = self._frames.get(timeout=0.05)
+                except queue.Empty:
+                    if stopping:
+                        break
+                    continue
+                for name, img in zip(self.planes, images):
+                    self._append_frame(f, name, seq, t, img)
+                self.frames_written += 1
+                if stopping and self._frames.empty():
+                    break
+            self._write_rows(f, tables)
+            self._write_events(f)
+            d = f.create_dataset("frames_dropped", data=np.asarray(self.dropped, dtype=np.int64))
+            d.attrs["why"] = "the writer could not keep up; the cycle is never held up for the recording"
+        except Exception as exc:  # a full disk, an I/O error: the recording stops, the treatment does not
+            self.error = repr(exc)
+            log.error("recording_failed", file=str(self.path), error=self.error)
+        finally:
+            try:
+                f.close()
+            except Exception:
+                pass
+
+    def _write_rows(self, f, tables) -> None:
+        rows = []
+        while self._rows:
+            rows.append(self._rows.popleft())
+        if not rows:
+            return
+        keys = list(rows[0][0].keys())
+        if "cycles" not in f:
+            g = f.create_group("cycles")
+            for k in keys:
+                g.create_dataset(k, shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+            f.create_dataset("verdicts", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(1024,))
+        g = f["cycles"]
+        n0 = g[keys[0]].shape[0]
+        for k in keys:
+            d = g[k]
+            d.resize((n0 + len(rows),))
+            d[n0:] = np.asarray([float(r[0][k]) for r in rows])
+        v = f["verdicts"]
+        v.resize((n0 + len(rows),))
+        v[n0:] = [r[1] for r in rows]
+
+    def _write_events(self, f) -> None:
+        ev = []
+        while self._events:
+            ev.append(self._events.popleft())
+        if not ev:
+            return
+        if "events" not in f:
+            f.create_dataset("events", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(256,))
+        d = f["events"]
+        n0 = d.shape[0]
+        d.resize((n0 + len(ev),))
+        d[n0:] = ev
+
+    def _append_frame(self, f, name, seq, t, img) -> None:
+        g = f.require_group("frames")
+        if name not in g:
+            h, w = img.shape
+            g.create_dataset(
+                name, shape=(0, h, w), maxshape=(None, h, w), dtype="u1", chunks=(1, h, w), compression="lzf"
+            )
+            g.create_dataset(f"{name}_seq", shape=(0,), maxshape=(None,), dtype="i8", chunks=(1024,))
+            g.create_dataset(f"{name}_t", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+        d, ds, dt = g[name], g[f"{name}_seq"], g[f"{name}_t"]
+        n = d.shape[0]
+        d.resize((n + 1,) + d.shape[1:])
+        d[n] = img
+        ds.resize((n + 1,))
+        ds[n] = seq
+        dt.resize((n + 1,))
+        dt[n] = t
+
+
+def _str_dtype():
+    import h5py
+
+    return h5py.string_dtype("utf-8")
+
+
+def _f(x) -> float:
+    if x is None:
+        return float("nan")
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def read_session(path: str | Path) -> dict:
+    """A session file as numpy arrays: {"cycles": {col: array}, "verdicts", "events", "planes",
+    "frames_dropped", "config"} (frames stay in the file: :func:`frames_of`)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        out = {
+            "cycles": {k: f["cycles"][k][()] for k in f["cycles"]} if "cycles" in f else {},
+            "verdicts": [v.decode() if isinstance(v, bytes) else v for v in f["verdicts"][()]]
+            if "verdicts" in f
+            else [],
+            "events": [json.loads(e) for e in f["events"][()]] if "events" in f else [],
+            "planes": json.loads(f.attrs["planes"]),
+            "frames_dropped": f["frames_dropped"][()] if "frames_dropped" in f else np.zeros(0, int),
+            "config": json.loads(f.attrs["config"]),
+        }
+    return out
+
+
+def frames_of(path: str | Path, plane: str):
+    """Iterate (index, t_s, image) of one plane's recorded frames (for replay)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "frames" not in f or plane not in f["frames"]:
+            raise KeyError(f"{path}: no frames of plane {plane!r}")
+        d, dt = f["frames"][plane], f["frames"][f"{plane}_t"][()]
+        for i in range(d.shape[0]):
+            yield i, float(dt[i] - dt[0]), np.asarray(d[i])

@@ -1,0 +1,106 @@
+"""Kinematic models: joint values <-> end-effector pose. Pure, two-way, limit-checked.
+
+A model is anything with the :class:`Kinematics` interface, chosen by ``robot.model``; a new
+robot is one new class registered in :data:`MODELS`. Lengths are mm, angles degrees.
+
+* :class:`XyzStage`: the NIUTS bed-type system, a Cartesian stage.
+* :class:`niuts_daemon.robot.five_dof.FiveDofParallel`: the 5-DOF parallel-link HIFU robot of the
+  breast paper (eq. 1-4, Tables 2 and 3).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from niuts_daemon.config import JointLimit, RobotConfig
+from niuts_daemon.errors import Unreachable
+
+
+class Kinematics(Protocol):
+    """A robot's kinematics."""
+
+    joint_names: tuple[str, ...]
+
+    def forward(self, q: np.ndarray) -> np.ndarray:
+        """4x4 pose of the end-effector in the base frame for joint values q."""
+
+    def solve_focus(self, focus_base: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+        """Joint values putting the HIFU focus at ``focus_base`` (mm), keeping q_ref's beam
+        orientation. Raises Unreachable, never returns a non-finite or out-of-range value."""
+
+    def check(self, q: np.ndarray) -> None:
+        """Raise Unreachable when any joint value is non-finite or outside its range."""
+
+
+class JointLimits:
+    """Range and speed of every joint, in model order."""
+
+    def __init__(self, robot: RobotConfig):
+        self.names = tuple(j.name for j in robot.joints)
+        self.lo = np.array([j.min for j in robot.joints], dtype=float)
+        self.hi = np.array([j.max for j in robot.joints], dtype=float)
+        self.vmax = np.array([j.max_speed for j in robot.joints], dtype=float)
+
+    def check(self, q: np.ndarray) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.shape != self.lo.shape:
+            raise Unreachable(f"expected {len(self.lo)} joint values, got {q.shape}")
+        for name, v, lo, hi in zip(self.names, q, self.lo, self.hi):
+            if not math.isfinite(v):
+                raise Unreachable(f"joint {name} would be {v!r}")
+            if not lo <= v <= hi:
+                raise Unreachable(f"joint {name} = {v:.3f} outside its range [{lo:g}, {hi:g}]")
+
+
+class XyzStage:
+    """The NIUTS bed-type system: a Cartesian stage, joints X, Y, Z = end-effector position."""
+
+    def __init__(self, robot: RobotConfig):
+        self.limits = JointLimits(robot)
+        self.joint_names = self.limits.names
+        if len(self.joint_names) != 3:
+            raise ValueError(f"xyz_stage needs 3 joints, got {self.joint_names}")
+        self.focus_in_ee = np.asarray(robot.focus_in_ee_mm, dtype=float)
+
+    def forward(self, q: np.ndarray) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, 3] = q
+        return m
+
+    def solve_focus(self, focus_base: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+        q = np.asarray(focus_base, dtype=float) - self.focus_in_ee
+        self.check(q)
+        return q
+
+    def check(self, q: np.ndarray) -> None:
+        self.limits.check(q)
+
+
+def xyz_robot() -> RobotConfig:
+    """A Cartesian stage with the linear axes' 45.2 mm/s, focus at the end-effector origin."""
+    joints = [JointLimit(name=n, min=-100.0, max=100.0, max_speed=45.2) for n in "XYZ"]
+    return RobotConfig(model="xyz_stage", joints=joints, home=[0.0, 0.0, 0.0], focus_in_ee_mm=[0.0, 0.0, 0.0])
+
+
+def _five_dof(robot: RobotConfig):
+    from niuts_daemon.robot.five_dof import FiveDofParallel
+
+    return FiveDofParallel(robot)
+
+
+def _five_dof_robot() -> RobotConfig:
+    from niuts_daemon.robot import five_dof
+
+    return five_dof.robot()
+
+
+MODELS = {"xyz_stage": XyzStage, "five_dof_parallel": _five_dof}
+DEFAULT_ROBOTS = {"five_dof_parallel": _five_dof_robot, "xyz_stage": xyz_robot}  # built-in robots, for the CLI
+
+
+def build(robot: RobotConfig) -> Kinematics:
+    """The kinematic model named by the configuration."""
+    return MODELS[robot.model](robot)

@@ -1,0 +1,347 @@
+"""Online NIUTS tracking in one plane: prediction, a sized search window, loss and re-acquisition.
+
+* **Prediction** from the quasi-periodic motion. The maximum-likelihood trajectory of the
+  pre-operative recording is the breathing pattern; the last ``history_s`` of the live
+  trajectory (as displacements from its newest point) is matched against every window of
+  that pattern, and the pattern's own displacement over the horizon after the best matches
+  (the ``analogs`` best, from different breaths, weighted by 1/cost) is the prediction
+  (analog forecasting: no model fitting, robust to the cos^2n shape and to a baseline shift).
+  Without a pattern it falls back to constant velocity.
+* **Search window** centred on the prediction, its half-size grown with the predicted
+  step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
+* **Loss**: a peak correlation under the threshold, a match on the frame's edge (the target
+  leaving the image), a match further from the prediction than the motion model allows, a match off the breathing path (the pre-operative curve plus
+  a margin for drift), or an ambiguous peak (another peak nearly as high, or a ridge: a score
+  that hardly falls along one axis). A lost target has no position.
+* **Phase bank**: with a template bank (:func:`niuts_daemon.tracking.template.phase_bank`) every entry
+  is matched and the best one wins, so the template fits the current breathing phase.
+* **Re-acquisition**: for a short loss (up to ``forecast_s``) the breathing pattern is
+  forecast across the gap from the last trusted history and a wide window (``r_max_px``) around
+  that forecast is searched, and a match is a candidate only within ``max_jump_px`` plus
+  ``forecast_slack_px_s`` per second of loss of the forecast, so a look-alike elsewhere on the
+  path cannot capture the tracker;
+  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame. Either
+  way a match is trusted only after ``reacquire_frames`` consecutive consistent matches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Online tracking parameters (px, s)."""
+
+    min_correlation: float = 0.4  # tracking loss; the interlock's power gate is separate and stricter
+    r_min_px: int = 8
+    r_max_px: int = 40
+    k_step: float = 2.0
+    max_jump_px: float = 6.0
+    reacquire_frames: int = 3
+    history_s: float = 0.5
+    predict: bool = True
+    path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
+    min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
+    min_peak_drop: float = 0.05  # ... and drop by this much within +-4 px along x and along y
+    forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
+    forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
+
+
+@dataclass
+class TrackOutput:
+    """One frame's result: top-left position (px) or None when not trusted."""
+
+    state: str  # tracking | lost | reacquiring
+    pos: tuple[float, float] | None
+    score: float
+    predicted: tuple[float, float] | None = None
+
+
+class Predictor:
+    """Analog forecast of the next position from the breathing pattern (or constant velocity)."""
+
+    def __init__(self, pattern_xy: np.ndarray | None, pattern_fs: float | None, history_s: float, analogs: int = 3):
+        self.analogs = analogs
+        self.pattern = None if pattern_xy is None else np.asarray(pattern_xy, dtype=float)
+        self.fs = pattern_fs
+        self.k = max(3, int(round(history_s * pattern_fs))) if pattern_fs else 3
+
+    def predict(self, hist_t: np.ndarray, hist_xy: np.ndarray, horizon_s: float) -> np.ndarray:
+        """Position ``horizon_s`` after the newest of the (t, xy) history."""
+        last = hist_xy[-1]
+        if len(hist_t) < 2:
+            return last.copy()
+        if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < self.k + 2:
+            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
+            return last + v * horizon_s
+        # resample the recent history at the pattern's rate, as displacements from the newest point
+        ts = hist_t[-1] - np.arange(self.k)[::-1] / self.fs
+        if ts[0] < hist_t[0]:
+            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
+            return last + v * horizon_s
+        rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
+        pat = self.pattern
+        hf = max(horizon_s, 0.0) * self.fs
+        h0 = int(hf)
+        frac = hf - h0
+        n = len(pat) - self.k - h0 - 1
+        if n <= 0:
+            return last.copy()
+        # windows of the pattern as displacements from their newest point (vectorised)
+        idx = np.arange(n)[:, None] + np.arange(self.k)[None, :]
+        wins = pat[idx] - pat[idx[:, -1]][:, None, :]
+        cost = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
+        # the few best analogs from different breaths (at least a window apart), averaged with
+        # weights 1/cost: one best window alone jumps between breaths from cycle to cycle
+        picks: list[int] = []
+        for i in np.argsort(cost):
+            if all(abs(int(i) - q) >= self.k for q in picks):
+                picks.append(int(i))
+                if len(picks) == self.analogs:
+                    break
+        js = np.asarray(picks) + self.k - 1  # the analogs' newest samples
+        ahead = pat[js + h0] + frac * (pat[js + h0 + 1] - pat[js + h0])
+        w = 1.0 / (cost[picks] + 1e-6 * self.k)
+        step = ((ahead - pat[js]) * w[:, None]).sum(axis=0) / w.sum()
+        return last + step
+
+
+@dataclass
+class PlaneTracker:
+    """Tracks one (robust) template in one plane's frames."""
+
+    image: np.ndarray
+    mask: np.ndarray | None
+    params: TrackerParams = TrackerParams()
+    pattern_xy: np.ndarray | None = None
+    pattern_fs: float | None = None
+    entries: list | None = None  # [(image, mask)]: a phase bank; the best-matching entry wins
+    _prep: dict = field(default_factory=dict)
+    _coarse: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.h, self.w = self.image.shape
+        if not self.entries:
+            self.entries = [(self.image, self.mask)]
+        self.entry = 0  # the entry that matched last
+        self.last_margin = 1.0
+        self.last_drop = 1.0
+        self.at_border = False
+        self.box = None
+        if self.pattern_xy is not None and len(self.pattern_xy):
+            m = self.params.path_margin_px
+            self.box = (self.pattern_xy.min(axis=0) - m, self.pattern_xy.max(axis=0) + m)
+        self.predictor = Predictor(
+            self.pattern_xy if self.params.predict else None, self.pattern_fs, self.params.history_s
+        )
+        self.hist_t: list[float] = []
+        self.hist_xy: list[tuple[float, float]] = []
+        self.state = "lost"
+        self.consistent = 0
+        self.last: tuple[float, float] | None = None
+        self._candidates: list[tuple[float, tuple[float, float]]] = []
+
+    def _prepared(self, k: int, shape) -> PreparedTemplate:
+        p = self._prep.get((k, shape))
+        if p is None:
+            img, m = self.entries[k]
+            p = self._prep[(k, shape)] = PreparedTemplate(img, m, shape)
+        return p
+
+    def _best(self, region: np.ndarray, prepared) -> tuple[float, float, float, np.ndarray, int]:
+        best = None
+        for k in range(len(self.entries)):
+            sc = prepared(k, region.shape).scores(region)
+            px, py, s = peak(sc)
+            if best is None or s > best[2]:
+                best = (px, py, s, sc, k)
+        return best
+
+    def match_window(self, img: np.ndarray, cx: float, cy: float, r: int, rivals_px: float | None = None):
+        """Best match with its top-left within +-r px of (cx, cy); (x, y, score).
+
+        The peak margin (ambiguity) is taken against rival peaks within ``rivals_px`` of
+        (cx, cy) (all of the window when None): a rival further out than the motion model
+        allows could not be accepted anyway, so it is not a reason to doubt the best one."""
+        H, W = img.shape
+        x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
+        y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
+        x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
+        y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
+        region = img[y0 : y1 + self.h, x0 : x1 + self.w]
+        px, py, s, sc, k = self._best(region, self._prepared)
+        self.entry = k
+        if rivals_px is not None:
+            yy, xx = np.mgrid[y0 : y0 + sc.shape[0], x0 : x0 + sc.shape[1]]
+            sc = np.where((xx - cx) ** 2 + (yy - cy) ** 2 <= rivals_px**2, sc, -1.0)
+        self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
+        self.last_drop = _peak_drop(sc, px, py, s, 4)
+        x, y = x0 + px, y0 + py
+        # a peak on the frame's edge is where a window clipped by the edge ends: the target may
+        # be leaving the image, and the best match is then a look-alike, not a position
+        self.at_border = not (0.5 <= x <= W - self.w - 0.5 and 0.5 <= y <= H - self.h - 0.5)
+        return x, y, s
+
+    def _prepared_coarse(self, k: int, shape) -> PreparedTemplate:
+        p = self._coarse.get((k, shape))
+        if p is None:
+            img, m = self.entries[k]
+            small_m = None if m is None else (cv2.pyrDown(m.astype(np.float32)) > 0.5).astype(np.uint8)
+            p = self._coarse[(k, shape)] = PreparedTemplate(cv2.pyrDown(img), small_m, shape)
+        return p
+
+    def search_frame(self, img: np.ndarray):
+        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
+        small = cv2.pyrDown(img)
+        best = None
+        for k in range(len(self.entries)):
+            sc = self._prepared_coarse(k, small.shape).scores(small)
+            if self.box is not None:  # only where the target can be: on its pre-operative path
+                lo, hi = self.box
+                keep = np.zeros_like(sc, dtype=bool)
+                keep[
+                    max(0, int(lo[1] / 2)) : max(0, int(hi[1] / 2) + 1),
+                    max(0, int(lo[0] / 2)) : max(0, int(hi[0] / 2) + 1),
+                ] = True
+                sc = np.where(keep, sc, -1.0).astype(np.float32)
+            cx, cy, cs = peak(sc)
+            if best is None or cs > best[2]:
+                best = (cx, cy, cs, sc)
+        cx, cy, cs, sc = best
+        margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
+        x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
+        self.last_margin = margin
+        return x, y, s
+
+    def step(self, img: np.ndarray, t: float) -> TrackOutput:
+        """Track in the next frame captured at t (s)."""
+        p = self.params
+        if self.state == "tracking" and self.last is not None:
+            pred = (
+                self.predictor.predict(np.asarray(self.hist_t), np.asarray(self.hist_xy), t - self.hist_t[-1])
+                if self.hist_t
+                else np.asarray(self.last)
+            )
+            step_len = float(np.hypot(*(pred - np.asarray(self.last))))
+            r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
+            x, y, s = self.match_window(img, pred[0], pred[1], r, rivals_px=2 * p.max_jump_px)
+            H, W = img.shape
+            if not (0.5 <= pred[0] <= W - self.w - 0.5 and 0.5 <= pred[1] <= H - self.h - 0.5):
+                self.at_border = True  # the motion carries the target out of the image
+            if (
+                s < p.min_correlation
+                or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
+                or self.last_margin < p.min_peak_margin
+                or self.last_drop < p.min_peak_drop
+                or self.at_border
+                or not self._on_path(x, y)
+            ):
+                self.state, self.consistent = "lost", 0
+                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+            self._accept(x, y, t)
+            return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
+        pred = self._forecast(t)
+        if pred is not None:
+            x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
+        else:
+            x, y, s = self.search_frame(img)
+        if (
+            s < p.min_correlation
+            or self.last_margin < p.min_peak_margin
+            or self.last_drop < p.min_peak_drop
+            or self.at_border
+            or not self._on_path(x, y)
+        ):
+            self.state, self.consistent = "lost", 0
+            return TrackOutput("lost", None, s)
+        if pred is not None and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px + p.forecast_slack_px_s * (
+            t - self.hist_t[-1]
+        ):
+            self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
+            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+        near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
+            p.max_jump_px, p.r_max_px / 2
+        )
+        self.consistent = self.consistent + 1 if (self.state == "reacquiring" and near) else 1
+        self.last = (x, y)
+        self._candidates.append((t, (x, y)))
+        del self._candidates[: -p.reacquire_frames]
+        if self.consistent >= p.reacquire_frames:
+            self.state = "tracking"
+            # the consistent candidates join the history; after a long loss the old history
+            # is stale and they replace it
+            if pred is None:
+                self.hist_t.clear()
+                self.hist_xy.clear()
+            for tc, xy in self._candidates[:-1]:
+                self.hist_t.append(tc)
+                self.hist_xy.append(xy)
+            self._accept(x, y, t)
+            return TrackOutput("tracking", (x, y), s)
+        self.state = "reacquiring"
+        pr = None if pred is None else (float(pred[0]), float(pred[1]))
+        return TrackOutput("reacquiring", None, s, pr)
+
+    def _forecast(self, t: float) -> np.ndarray | None:
+        """Where the breathing pattern puts the target at t, forecast from the last trusted
+        history across a loss of up to ``forecast_s``; None without a pattern or history."""
+        p = self.params
+        if (
+            not p.predict
+            or self.predictor.pattern is None
+            or len(self.hist_t) < self.predictor.k
+            or t - self.hist_t[-1] > p.forecast_s
+        ):
+            return None
+        return self.predictor.predict(np.asarray(self.hist_t), np.asarray(self.hist_xy), t - self.hist_t[-1])
+
+    def _on_path(self, x: float, y: float) -> bool:
+        """Is (x, y) near the breathing path (the pre-operative ML trajectory, a curve, not
+        its bounding box), within ``path_margin_px`` for baseline drift?"""
+        if self.box is None:
+            return True
+        d2 = ((self.pattern_xy - (x, y)) ** 2).sum(axis=1).min()
+        return bool(d2 <= self.params.path_margin_px**2)
+
+    def start_at(self, x: float, y: float, t: float) -> None:
+        """Begin tracking at a known position (the template's own origin)."""
+        self.state = "tracking"
+        self.hist_t.clear()
+        self.hist_xy.clear()
+        self._candidates.clear()
+        self._accept(x, y, t)
+
+    def _accept(self, x: float, y: float, t: float) -> None:
+        self.last = (x, y)
+        self.hist_t.append(t)
+        self.hist_xy.append((x, y))
+        keep = max(64, self.predictor.k * 4)
+        if len(self.hist_t) > keep:
+            del self.hist_t[: len(self.hist_t) - keep]
+            del self.hist_xy[: len(self.hist_xy) - keep]
+
+
+def _peak_margin(scores: np.ndarray, px: float, py: float, best: float, exclude: int) -> float:
+    """Best score minus the best score outside a (2*exclude+1)^2 box around the peak."""
+    bx, by = int(round(px)), int(round(py))
+    sc = scores.copy()
+    sc[max(0, by - exclude) : by + exclude + 1, max(0, bx - exclude) : bx + exclude + 1] = -1.0
+    return float(best - sc.max()) if sc.size else 1.0
+
+
+def _peak_drop(scores: np.ndarray, px: float, py: float, best: float, d: int) -> float:
+    """How far the score falls d px from the peak, along the flatter of x and y (a ridge, as on a
+    laterally uniform texture, localises the target along one axis only)."""
+    bx, by = int(round(px)), int(round(py))
+    H, W = scores.shape
+    xs = [scores[by, x] for x in (bx - d, bx + d) if 0 <= x < W]
+    ys = [scores[y, bx] for y in (by - d, by + d) if 0 <= y < H]
+    if not xs or not ys:
+        return 1.0
+    return float(min(best - max(xs), best - max(ys)))

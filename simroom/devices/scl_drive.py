@@ -1,0 +1,198 @@
+"""A simulated Applied Motion SCL servo drive on a pseudo-terminal (the RS-232 axis, J1).
+
+Speaks the SCL subset the driver uses (:mod:`drivers.motion.scl`): ``RV`` (revision), ``EG``
+(steps per revolution), ``VE`` / ``AC`` / ``DE`` (speed rev/s, acceleration rev/s^2), ``ME`` /
+``MD`` (motor enable / disable), ``DI`` + ``FP`` (absolute move), ``SK`` (stop and kill the
+buffer), ``IE`` (immediate encoder position, signed decimal steps), ``SC`` (status code, 4 hex
+digits), ``AL`` (alarm code, 4 hex digits), ``AR`` (alarm reset). Replies end in CR: ``%``
+(done), ``*`` (buffered), ``?N`` (refused), ``XX=value`` for queries.
+
+Axis dynamics: trapezoidal moves at ``VE``/``AC`` within the drive's own limits. Fault knobs
+(:attr:`mode`): ``"ok"``, ``"silent"`` (no replies), ``"garbage"`` (random bytes),
+``"truncated"`` (half a reply, no CR), ``"slow"`` (each reply ``slow_s`` late); and
+:meth:`alarm` (a drive fault: disabled, status bit 0x0004, alarm code set).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import select
+import threading
+import time
+
+from drivers.motion.scl import (  # the status bits, as the driver reads them
+    SC_ALARM,
+    SC_ENABLED,
+    SC_FAULT,
+    SC_IN_POSITION,
+    SC_MOVING,
+)
+from simroom.devices.pty import close_fds, open_pty
+
+
+class SimSclDrive:
+    def __init__(self, position_steps: int = 0, max_rps: float = 3.4, max_accel_rps2: float = 50.0):
+        self._master, self._slave, self.path = open_pty()
+        self.mode = "ok"
+        self.slow_s = 0.3
+        self.enabled = False
+        self.alarm_code = 0
+        self.eg = 20000
+        self.ve, self.ac = 1.0, 10.0
+        self.max_rps, self.max_acc = max_rps, max_accel_rps2
+        self._di = 0
+        self._lock = threading.Lock()
+        self._from = float(position_steps)
+        self._to = float(position_steps)
+        self._t0 = time.monotonic()
+        self.commands: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="sim-scl", daemon=True)
+
+    def start(self) -> SimSclDrive:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        close_fds(self._master, self._slave)
+
+    def alarm(self, code: int = 0x0002) -> None:
+        """A drive fault (default 0x0002, position limit): the motor is disabled."""
+        with self._lock:
+            self._freeze()
+            self.alarm_code = code
+            self.enabled = False
+
+    # -- dynamics -----------------------------------------------------------------------
+    def _profile(self, now: float) -> tuple[float, bool]:
+        """Position (steps) along the current trapezoidal move, and whether it is moving."""
+        d = self._to - self._from
+        v = min(self.ve, self.max_rps) * self.eg
+        a = min(self.ac, self.max_acc) * self.eg
+        dist = abs(d)
+        if dist == 0:
+            return self._to, False
+        t = now - self._t0
+        t_acc = v / a
+        if dist < v * t_acc:  # triangular
+            t_acc = math.sqrt(dist / a)
+            v = a * t_acc
+        d_acc = 0.5 * a * t_acc**2
+        t_total = 2 * t_acc + (dist - 2 * d_acc) / v
+        if t >= t_total:
+            return self._to, False
+        if t < t_acc:
+            s = 0.5 * a * t * t
+        elif t < t_total - t_acc:
+            s = d_acc + v * (t - t_acc)
+        else:
+            s = dist - 0.5 * a * (t_total - t) ** 2
+        return self._from + math.copysign(s, d), True
+
+    def _freeze(self) -> None:
+        pos, _ = self._profile(time.monotonic())
+        self._from = self._to = pos
+        self._t0 = time.monotonic()
+
+    @property
+    def position(self) -> int:
+        with self._lock:
+            return int(round(self._profile(time.monotonic())[0]))
+
+    # -- the protocol -------------------------------------------------------------------
+    def _reply(self, line: str) -> str:
+        cmd, arg = line[:2].upper(), line[2:]
+        now = time.monotonic()
+        with self._lock:
+            pos, moving = self._profile(now)
+            if cmd == "RV":
+                return "RV=107"
+            if cmd == "IE":
+                return f"IE={int(round(pos))}"
+            if cmd == "SC":
+                code = (SC_ENABLED if self.enabled else 0) | (SC_MOVING if moving else SC_IN_POSITION)
+                if self.alarm_code:
+                    code |= SC_FAULT | SC_ALARM
+                return f"SC={code:04X}"
+            if cmd == "AL":
+                return f"AL={self.alarm_code:04X}"
+            try:
+                value = float(arg) if arg else None
+            except ValueError:
+                return "?4"  # a parameter that is not a number
+            if cmd in ("EG", "VE", "AC", "DE", "DI") and value is None:
+                return "?3"  # too few parameters
+            if cmd == "EG":
+                if not 200 <= value <= 51200 * 8:
+                    return "?5"
+                self.eg = int(value)
+                return "%"
+            if cmd == "VE":
+                if not 0 < value <= self.max_rps:
+                    return "?5"  # out of range
+                self.ve = value
+                return "%"
+            if cmd in ("AC", "DE"):
+                if not 0 < value <= self.max_acc:
+                    return "?5"
+                self.ac = value
+                return "%"
+            if cmd == "DI":
+                self._di = int(value)
+                return "%"
+            if cmd == "ME":
+                if self.alarm_code:
+                    return "?7"  # cannot process: alarm present
+                self.enabled = True
+                return "%"
+            if cmd == "MD":
+                self._freeze()
+                self.enabled = False
+                return "%"
+            if cmd == "FP":
+                if not self.enabled:
+                    return "?7"
+                self._from, self._to, self._t0 = pos, float(self._di), now
+                return "*"
+            if cmd == "SK":
+                self._freeze()
+                return "%"
+            if cmd == "AR":
+                self.alarm_code = 0
+                return "%"
+        return "?3" if len(cmd) == 2 and cmd.isalpha() else "?1"
+
+    def _serve(self) -> None:
+        buf = b""
+        while not self._stop.is_set():
+            r, _, _ = select.select([self._master], [], [], 0.05)
+            if not r:
+                continue
+            try:
+                buf += os.read(self._master, 1024)
+            except OSError:
+                return
+            while b"\r" in buf:
+                raw, buf = buf.split(b"\r", 1)
+                line = raw.decode("ascii", "replace").strip()
+                self.commands.append(line)
+                reply = self._reply(line)
+                mode = self.mode
+                if mode == "silent":
+                    continue
+                if mode == "slow":
+                    time.sleep(self.slow_s)
+                if mode == "garbage":
+                    out = bytes(random.randrange(256) for _ in range(6)) + b"\r"
+                elif mode == "truncated":
+                    out = reply[: max(1, len(reply) // 2)].encode()
+                else:
+                    out = (reply + "\r").encode()
+                try:
+                    os.write(self._master, out)
+                except OSError:
+                    return

@@ -1,0 +1,322 @@
+"""The simulated treatment room's process: patient, scanner planes, robot axes, HIFU output.
+
+Run by :class:`~drivers.roomlink.link.RoomLink` as ``python -m simroom.room --fd N``
+with the validated configuration as JSON on stdin. Every frame period it applies the
+commands received, moves the axes (each follows its setpoint within its speed limit: the
+simplest honest axis), renders every plane for the current robot pose and target
+displacement, and sends a status message and the frames. It exits when the daemon's end of
+the socket closes. Every change of HIFU output is logged on stderr with its CLOCK_MONOTONIC
+timestamp, so tests can measure how fast power went off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import select
+import socket
+import sys
+import time
+
+import numpy as np
+
+from drivers.roomlink.wire import Decoder, WireError, encode_frame, encode_json
+from niuts_daemon.config import Config
+from niuts_daemon.robot import kinematics
+from niuts_daemon.robot.chain import image_to_ee
+from simroom.patient import Breathing, BreathingParams
+from simroom.phantom import Phantom, PhantomParams
+from simroom.scanner import NoiseLevels, PlaneScanner
+
+
+def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels:
+    """The noise levels in force at room time t: the standing levels, overridden by events
+    (and by ``override``, the room's on-demand fault injection)."""
+    lv = cfg.sim.noise.model_dump()
+    for ev in cfg.sim.events:
+        if ev.start_s <= t < ev.start_s + ev.duration_s:
+            lv[ev.factor] = ev.level
+    lv.update(override or {})
+    return NoiseLevels(**lv)
+
+
+def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Material boxes that the planes can see: each image's extent at home, grown by the
+    breathing amplitude plus a margin for the robot's following, disjoint from each other."""
+    pp = np.asarray(cfg.sim.breathing_pp_mm)
+    boxes = []
+    for pose, p in zip(home_poses, cfg.imaging.planes):
+        w, h = p.width_px * p.spacing_mm[0], p.height_px * p.spacing_mm[1]
+        corners = np.array([pose @ [a, b, 0, 1] for a in (0, w) for b in (0, h)])[:, :3]
+        lo = corners.min(0) - (12.0 + pp)
+        hi = corners.max(0) + (12.0 + pp)
+        lo[2] = max(lo[2], 0.0)
+        boxes.append((lo, hi))
+    out = [boxes[0]]
+    if len(boxes) == 2:  # split the second box around the first so no region is sampled twice
+        (alo, ahi), (blo, bhi) = boxes
+        for axis in range(3):
+            if blo[axis] < alo[axis]:
+                lo, hi = blo.copy(), bhi.copy()
+                hi[axis] = alo[axis]
+                out.append((lo, hi))
+                blo = blo.copy()
+                blo[axis] = alo[axis]
+            if bhi[axis] > ahi[axis]:
+                lo, hi = blo.copy(), bhi.copy()
+                lo[axis] = ahi[axis]
+                out.append((lo, hi))
+                bhi = bhi.copy()
+                bhi[axis] = ahi[axis]
+    return [(lo, hi) for lo, hi in out if np.all(hi > lo)]
+
+
+class Room:
+    """The simulated world. Pure state and arithmetic; the I/O is in :func:`serve`."""
+
+    def __init__(self, cfg: Config, world: bool = True):
+        self.cfg = cfg
+        s = cfg.sim
+        self.breathing = Breathing(
+            BreathingParams(
+                tuple(s.breathing_pp_mm),
+                s.breathing_period_s,
+                s.breathing_shape_n,
+                s.period_jitter,
+                drift_mm=s.drift_mm,
+                drift_period_s=s.drift_period_s,
+                seed=s.seed,
+            )
+        )
+        self.kin = kinematics.build(cfg.robot)
+        self.joints = [j.name for j in cfg.robot.joints]
+        self.home = np.asarray(cfg.robot.home, dtype=float)
+        self.actual = self.home.copy()
+        self.setpoint = self.home.copy()
+        self.vmax = np.asarray([j.max_speed for j in cfg.robot.joints], dtype=float)
+        self.enabled = {j: False for j in self.joints}
+        self.power = (0.0, False)
+        self.focus_offset = (0.0, 0.0, 0.0)
+        self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
+        self.image_to_ee = [image_to_ee(cfg, i) for i in range(len(cfg.imaging.planes))]
+        home_pose = self.kin.forward(self.home)
+        poses = [home_pose @ m for m in self.image_to_ee]
+        self.target0 = (home_pose @ np.append(self.focus_in_ee, 1.0))[:3]  # tracked tissue starts at the focus
+        self.seq = 0
+        self.phantom = None
+        self.scanners = []
+        if not world:  # the room's device process: axes, power and focus only
+            return
+        params = PhantomParams(stone=s.stone, rib=s.rib, stone_center=tuple(self.target0), seed=s.seed)
+        self.phantom = Phantom(params, phantom_boxes(cfg, poses))
+        self.scanners = [
+            PlaneScanner(self.phantom, p.width_px, p.height_px, tuple(p.spacing_mm), pose, seed=s.seed * 100 + i)
+            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses))
+        ]
+
+    def apply(self, cmd: dict) -> dict | None:
+        """Apply one command; return the reply for those that want one."""
+        op = cmd.get("op")
+        if op == "axis":
+            j = cmd["joint"]
+            i = self.joints.index(j)
+            if "enable" in cmd:
+                self.enabled[j] = bool(cmd["enable"])
+                if not self.enabled[j]:
+                    self.setpoint[i] = self.actual[i]
+            if "setpoint" in cmd and self.enabled[j]:
+                self.setpoint[i] = float(cmd["setpoint"])
+        elif op == "power":
+            new = (float(cmd["level"]), bool(cmd["enable"]))
+            if new != self.power:
+                print(
+                    json.dumps({"event": "power", "t": time.monotonic(), "level": new[0], "enable": new[1]}),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            self.power = new
+        elif op == "focus":
+            self.focus_offset = tuple(float(x) for x in cmd["offset_mm"])
+        else:
+            return {"id": cmd.get("id"), "ok": False, "error": f"unknown op {op!r}"}
+        if "id" in cmd:
+            return {"id": cmd["id"], "ok": True, "power": list(self.power), "focus": list(self.focus_offset)}
+        return None
+
+    def step(self, dt: float) -> None:
+        """Move every enabled axis toward its setpoint within its speed limit."""
+        err = self.setpoint - self.actual
+        step = np.clip(err, -self.vmax * dt, self.vmax * dt)
+        for i, j in enumerate(self.joints):
+            if self.enabled[j]:
+                self.actual[i] += step[i]
+
+    def target_at(self, t: float) -> np.ndarray:
+        """Ground truth: the tracked target in the base frame at room time t (s)."""
+        return self.phantom.position(self.target0, self.breathing.displacement(t))[0]
+
+    def plane_poses(self) -> list[np.ndarray]:
+        """image -> base of every plane for the robot's actual pose."""
+        ee = self.kin.forward(self.actual)
+        return [ee @ m for m in self.image_to_ee]
+
+    def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+        """(target in base, one frame per plane) at room time t."""
+        d = self.breathing.displacement(t)
+        nl = noise_at(self.cfg, t, override)
+        ee = self.kin.forward(self.actual)
+        focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
+        frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses())]
+        return self.phantom.position(self.target0, d)[0], frames
+
+    def status(self, t_mono: float) -> dict:
+        return {
+            "t": t_mono,
+            "axes": {j: [float(self.actual[i]), self.enabled[j]] for i, j in enumerate(self.joints)},
+            "power": list(self.power),
+        }
+
+
+def render_worker(cfg_json: str, conn) -> None:
+    """The renderer's own process: frames for (room time, axis positions) requests.
+
+    Rendering is numpy work that holds the GIL for milliseconds at a time; in a process of
+    its own it can never delay the room's answers to the daemon (a power write's read-back).
+    """
+    room = Room(Config.model_validate_json(cfg_json))
+    conn.send(("ready",))
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            return
+        if req is None:
+            return
+        _, t_rel, t_cap, q, *extra = req
+        room.actual = np.asarray(q, dtype=float)
+        target, frames = room.render(t_rel, extra[0] if extra else None)
+        try:
+            conn.send(("frames", t_cap, tuple(float(x) for x in target), frames))
+        except (BrokenPipeError, OSError):  # the room is gone (shut down): so are we
+            return
+
+
+def serve(sock: socket.socket, cfg: Config) -> None:
+    """Run the room on a connected socket until the peer closes it.
+
+    This process applies the daemon's commands as soon as they arrive (select() wakes it),
+    moves the axes, and every frame period asks the render worker for the frames of the
+    current pose, forwarding them when they come. A tick is skipped, never queued, while
+    the worker is still busy: frames are lost, as on a real grabber, never sent in a burst.
+    """
+    room = Room(cfg, world=False)
+    dec = Decoder()
+    # Non-blocking, with an outgoing buffer: a message goes out whole or not at all. (A
+    # sendall() with a timeout, when the daemon stopped reading for a second, left half a
+    # message in the stream, and the daemon then read garbage lengths.)
+    sock.setblocking(False)
+    out = bytearray()
+    ctx = multiprocessing.get_context("spawn")
+    mine, theirs = ctx.Pipe()
+    worker = ctx.Process(target=render_worker, args=(cfg.model_dump_json(), theirs), name="room-render", daemon=True)
+    worker.start()
+    theirs.close()
+
+    def flush() -> bool:
+        try:
+            while out:
+                n = sock.send(out)
+                del out[:n]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            return False
+        return True
+
+    try:
+        if mine.recv()[0] != "ready":
+            return
+        period = cfg.service.frame_period_s
+        t_start = time.monotonic()
+        next_tick = t_start
+        last = t_start
+        busy = False
+        while True:
+            timeout = max(0.0, next_tick - time.monotonic()) if not busy else 0.005
+            readable, writable, _ = select.select([sock, mine], [sock] if out else [], [], timeout)
+            now = time.monotonic()
+            room.step(now - last)
+            last = now
+            if writable and not flush():
+                return
+            if sock in readable:
+                try:
+                    data = sock.recv(1 << 16)
+                except (BlockingIOError, InterruptedError):
+                    data = None
+                except OSError:
+                    return
+                if data is not None and not data:
+                    return
+                try:
+                    for kind, obj in dec.feed(data or b""):
+                        if kind == "C":
+                            reply = room.apply(obj)
+                            if reply is not None:
+                                out.extend(encode_json(b"R", reply))  # replies are never dropped
+                except (WireError, KeyError, ValueError, TypeError) as exc:
+                    print(json.dumps({"event": "bad_command", "error": str(exc)}), file=sys.stderr, flush=True)
+                    return
+                if not flush():
+                    return
+            if mine in readable:
+                try:
+                    _, t_cap, target, frames = mine.recv()
+                except (EOFError, OSError):
+                    return
+                busy = False
+                if len(out) > (1 << 20):
+                    pass  # the daemon is not reading: this tick's frames are lost, as on a real grabber
+                else:
+                    out.extend(
+                        encode_json(b"S", room.status(t_cap))
+                        + b"".join(encode_frame(i, room.seq, t_cap, im, target) for i, im in enumerate(frames))
+                    )
+                    room.seq += 1
+                if not flush():
+                    return
+            now = time.monotonic()
+            if now >= next_tick:
+                if not busy:
+                    mine.send(("render", now - t_start, now, room.actual.tolist()))
+                    busy = True
+                next_tick += period
+                if next_tick < now:  # fell behind: skip ticks, never burst
+                    next_tick = now + period
+    finally:
+        try:
+            mine.send(None)
+        except OSError:
+            pass
+        mine.close()
+        worker.join(timeout=2.0)
+        if worker.is_alive():
+            worker.kill()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m simroom.room")
+    ap.add_argument("--fd", type=int, required=True, help="connected stream socket to the daemon")
+    args = ap.parse_args(argv)
+    cfg = Config.model_validate_json(sys.stdin.read())
+    sock = socket.socket(fileno=args.fd)
+    try:
+        serve(sock, cfg)
+    finally:
+        sock.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""The real SCL (RS-232) axis driver against its simulated drive on a pseudo-terminal, with
+each fault knob: silence, garbage, truncated replies, slow replies, a drive alarm."""
+
+from __future__ import annotations
+
+import asyncio
+import tomllib
+
+import pytest
+
+from drivers.motion.scl import SclAxis
+from drivers.registry import DeviceContext
+from niuts_daemon.config import parse_config
+from niuts_daemon.errors import DeviceError
+from niuts_daemon.robot import five_dof
+from simroom.devices.scl_drive import SimSclDrive
+from tests.paths import DEFAULT_CONFIG
+
+
+@pytest.fixture
+def drive():
+    d = SimSclDrive(position_steps=0, max_rps=3.4).start()
+    yield d
+    d.close()
+
+
+def _axis(path: str) -> SclAxis:
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["robot"] = five_dof.robot().model_dump()
+    d["motion"]["axes"] = [
+        {
+            "joint": "J1",
+            "max_status_age_ms": 100.0,
+            "drive": {"backend": "scl", "port": path, "reply_timeout_ms": 100.0},
+        }
+    ] + [{"joint": j, "drive": {"backend": "sim"}} for j in ("J2", "J3", "J4", "J5")]
+    cfg = parse_config(d)
+    return SclAxis(ctx=DeviceContext(cfg), axis=cfg.motion.axes[0])
+
+
+async def test_connect_configures_enables_moves_and_reports_position(drive):
+    ax = _axis(drive.path)
+    await ax.connect()
+    try:
+        assert ax.state.value == "inactive" and ax.actual()[0] == 0.0
+        assert "EG36000" in drive.commands and any(c.startswith("VE") for c in drive.commands)
+        await ax.activate()
+        assert drive.enabled
+        ax.command(30.0)  # degrees
+        await asyncio.sleep(0.6)
+        pos, t = ax.actual()
+        assert pos == pytest.approx(30.0, abs=0.01)
+        assert drive.position == 3000
+        assert ax.healthy == (True, "")
+        await ax.deactivate()
+        assert not drive.enabled
+    finally:
+        await ax.close()
+
+
+@pytest.mark.parametrize(
+    "mode, reason",
+    [
+        ("silent", "no reply to"),
+        ("garbage", "not ASCII|is not"),
+        ("truncated", "without CR"),
+        ("slow", "no reply to"),
+    ],
+)
+async def test_each_fault_knob_faults_the_axis_with_the_reason(drive, mode, reason):
+    ax = _axis(drive.path)
+    await ax.connect()
+    try:
+        await ax.activate()
+        drive.mode = mode
+        await asyncio.sleep(0.5)
+        assert ax.state.value == "fault"
+        assert any(r in ax.fault_reason for r in reason.split("|")), ax.fault_reason
+        with pytest.raises(DeviceError):
+            ax.command(1.0)
+        assert not ax.healthy[0]
+    finally:
+        drive.mode = "ok"
+        await ax.close()
+
+
+async def test_a_drive_alarm_faults_the_axis_and_reset_brings_it_back_disabled(drive):
+    ax = _axis(drive.path)
+    await ax.connect()
+    try:
+        await ax.activate()
+        drive.alarm(0x0002)
+        await asyncio.sleep(0.2)
+        assert ax.state.value == "fault" and "alarm code 0x0002" in ax.fault_reason
+        await ax.reset_fault()
+        assert ax.state.value == "inactive" and not drive.enabled
+        await ax.activate()
+        assert ax.healthy[0]
+    finally:
+        await ax.close()
+
+
+async def test_no_drive_on_the_port_is_a_clear_error(drive):
+    drive.mode = "silent"
+    ax = _axis(drive.path)
+    with pytest.raises(DeviceError, match="no reply to 'RV'"):
+        await ax.connect()
+    await ax.close()
+    with pytest.raises(DeviceError, match="cannot open serial port"):
+        await _axis("/dev/does-not-exist").connect()
+
+
+async def test_refused_commands_are_reported_with_the_drive_code(drive):
+    drive.max_rps = 0.01  # the drive refuses the configured speed as out of range
+    ax = _axis(drive.path)
+    with pytest.raises(DeviceError, match=r"refused 'VE.*\(\?5\)"):
+        await ax.connect()
+    await ax.close()

@@ -1,0 +1,343 @@
+"""End to end: the simulated treatment room and the daemon as separate processes, every device
+on its real transport (CiA 402 over slcan on a pty, SCL on a pty, the focus UART on a pty,
+Modbus TCP, OpenIGTLink), a whole treatment driven through the control socket, and the
+checks made from the room's side: its output module's log and its ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from niuts_daemon.operator.client import Connection
+from tests.paths import REPO
+
+pytestmark = pytest.mark.timeout(600)
+
+LIMIT_MM = 1.5  # the default target is a stone
+SPOTS = [[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.0, 0.6, 0.0]]
+
+
+ROOM_CONFIG = REPO / "examples" / "sim-room.toml"  # 15 frames/s, 25 ms budget: the room and the daemon share 2 cores
+
+
+class Room:
+    def __init__(self, workdir: Path):
+        self.dir = workdir
+        workdir.mkdir(parents=True, exist_ok=True)
+        cfg = ROOM_CONFIG
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(workdir), "--config", str(cfg)],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.info = json.loads(self.proc.stdout.readline())
+
+    def inject(self, fault: str, arg=None) -> float:
+        self.proc.stdin.write(f"{fault} {arg if arg is not None else ''}\n")
+        self.proc.stdin.flush()
+        while True:
+            r = json.loads(self.proc.stdout.readline())
+            if r.get("injected") == fault:
+                return r["t"]
+            assert "error" not in r, r
+
+    def module_log(self) -> list[dict]:
+        return [json.loads(x) for x in Path(self.info["module_log"]).read_text().splitlines()]
+
+    def truth(self) -> list[dict]:
+        return [json.loads(x) for x in Path(self.info["truth"]).read_text().splitlines()]
+
+    def power_on_at(self, t: float) -> bool:
+        before = [e for e in self.module_log() if e["t"] <= t]
+        return bool(before) and before[-1]["enable"] and before[-1]["level"] > 0
+
+    def off_after(self, t: float, timeout: float = 3.0) -> float | None:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            for e in self.module_log():
+                if e["t"] >= t and not (e["enable"] and e["level"] > 0):
+                    return e["t"]
+            time.sleep(0.01)
+        return None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.flush()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+class Daemon:
+    def __init__(self, room: Room, log: Path):
+        self.log = open(log, "a")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", room.info["config"]],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=self.log,
+        )
+        self.sock = room.info["control_socket"]
+        t_end = time.monotonic() + 60
+        while True:
+            assert self.proc.poll() is None, f"daemon exited {self.proc.returncode}: {Path(log).read_text()[-3000:]}"
+            assert time.monotonic() < t_end, "daemon never opened its control socket"
+            try:
+                self.c = Connection(self.sock, timeout=60)
+                break
+            except Exception:
+                time.sleep(0.2)
+        self.wait_for(lambda s: s["cycle_ms"]["last"] is not None, 30, "no cycle")
+
+    def call(self, cmd: str, **args) -> dict:
+        return self.c.call(cmd, **args)
+
+    def ok(self, cmd: str, **args) -> dict:
+        r = self.call(cmd, **args)
+        assert r["ok"], (cmd, r)
+        return r["result"]
+
+    def status(self) -> dict:
+        return self.ok("status")
+
+    def wait_for(self, pred, timeout: float, what: str) -> dict:
+        t_end = time.monotonic() + timeout
+        while True:
+            s = self.status()
+            if pred(s):
+                return s
+            assert time.monotonic() < t_end, f"{what}: {json.dumps(s)[:1500]}"
+            time.sleep(0.1)
+
+    def recover(self) -> None:
+        """The operator acknowledges whatever latched (faulted drives are reset), again while
+        a drive still reports its cause (a drive's fault reset is refused while it lasts)."""
+        for _ in range(10):
+            r = self.ok("acknowledge")
+            if not r["devices_not_recovered"]:
+                return
+            time.sleep(0.5)
+        raise AssertionError(r)
+
+    def irradiate(self, timeout: float = 30.0) -> dict:
+        """Acknowledge, arm and fire as an operator would, again after any fault a loaded
+        machine latches on the way (a late frame), until the output is on."""
+        t_end = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < t_end:
+            s = self.status()
+            if s["power"]["enable"] and s["power"]["level"] > 0:
+                return s
+            if s["mode"] == "DISARMED":
+                if s["faults"]:
+                    self.call("acknowledge")
+                    if not s["following"]:
+                        self.call("follow", on=True)
+                last = self.call("arm")
+            if self.status()["mode"] == "ARMED":
+                last = self.call("fire")
+            time.sleep(0.3)
+        raise AssertionError(f"power never came on: {last} {json.dumps(self.status())[:1500]}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self.log.close()
+
+
+def _records(room: Room) -> list[list[dict]]:
+    out = []
+    for p in sorted((room.dir / "records").glob("treatment-*.jsonl")):
+        out.append([json.loads(x) for x in p.read_text().splitlines() if x.strip()])
+    return out
+
+
+def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
+    room = Room(tmp_path / "room")
+    log = tmp_path / "daemon.log"
+    d = None
+    try:
+        d = Daemon(room, log)
+        s = d.status()
+        assert s["mode"] == "DISARMED" and not s["power"]["enable"]
+        assert {x["name"].split("(")[0] for x in s["devices"]} >= {"power:modbus", "axis:X", "axis:Y", "axis:Z"}
+
+        # the pre-operative clip and the robust template (5 breaths: the build needs 3 whole ones)
+        rid = d.c.send("template", seconds=20)
+        progress, done = [], None
+        while done is None:
+            r = d.c.read()
+            if r.get("id") != rid:
+                continue
+            if "ok" in r:
+                assert r["ok"], r
+            progress += [r["progress"]] if "progress" in r else []
+            done = r.get("done")
+        assert progress and progress[-1]["phase"] == "building"
+        assert [p["plane"] for p in done["planes"]] == ["center", "lateral"]
+        assert all(p["method"] == "robust" for p in done["planes"])
+
+        d.ok("track", on=True)
+        d.recover()  # a 2-core machine running the room too may have latched a late frame by now
+        d.ok("follow", on=True)
+        d.wait_for(
+            lambda s: (
+                all(p["state"] == "tracking" for p in s["planes"])
+                and s["servo_error_mm"] is not None
+                and s["servo_error_mm"] < LIMIT_MM / 2
+            ),
+            20,
+            "tracking never settled",
+        )
+
+        # a plan of three spots around the target
+        plan = [{"offset_mm": o, "level": 0.5, "dwell_s": 1.0} for o in SPOTS]
+        d.ok("plan", name="e2e", spots=plan)
+        rec = d.ok("record", on=True)["recording"]["file"]
+        d.irradiate()
+        t_end = time.monotonic() + 60
+        while (s := d.status())["plan"]["done"] < 3:
+            assert time.monotonic() < t_end, f"plan not completed: {json.dumps(s)[:1500]}"
+            if s["mode"] == "DISARMED":  # a fault interrupted it: the operator acknowledges and fires again
+                d.irradiate()
+            time.sleep(0.1)
+        s = d.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
+        assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
+        recorded = d.ok("record", on=False)["recording"]
+        assert recorded["cycles"] > 30 and recorded["frames"] > 0 and recorded["error"] is None
+
+        # faults, each while irradiating; power must go off each time, seen from the room
+        d.ok("plan", name="faults", spots=[{"offset_mm": [0, 0, 0], "level": 0.4, "dwell_s": 600}])
+        offs = {}
+        for fault, arg in (("contact_loss", 1.5), ("drive_fault", "X"), ("cable_pull", 1.0)):
+            for _ in range(
+                6
+            ):  # until the fault lands on power that is on (a loaded machine's own fault may come first)
+                d.irradiate(timeout=45)
+                time.sleep(0.3)
+                t = room.inject(fault, arg)
+                measured = room.power_on_at(t)
+                if measured:
+                    t_off = room.off_after(t)
+                    assert t_off is not None, f"{fault}: power stayed on"
+                    offs[fault] = (t_off - t) * 1e3
+                    if (
+                        fault == "contact_loss"
+                    ):  # not a latched fault: power stays off while tracking is lost, and the verdict says so
+                        d.wait_for(
+                            lambda s: {"tracking_not_trusted", "correlation_low"} & set(s["verdict"]),
+                            5,
+                            f"{fault}: the verdict does not name the loss",
+                        )
+                    else:
+                        d.wait_for(lambda s: s["mode"] == "DISARMED" and s["faults"], 5, f"{fault}: no latched fault")
+                time.sleep(1.6)  # the fault's duration
+                if measured:
+                    break
+        assert set(offs) == {"contact_loss", "drive_fault", "cable_pull"}, offs
+        assert all(ms < 1200 for ms in offs.values()), offs  # cable pull: 2 frame periods; bench/safety.py measures it
+
+        # SIGKILL of the daemon while irradiating: the module's own host watchdog
+        for _ in range(10):
+            d.irradiate(timeout=45)
+            time.sleep(0.3)
+            t_kill = time.monotonic()
+            if room.power_on_at(t_kill - 0.01):
+                break  # on, as the room's module says: kill it now
+        assert room.power_on_at(t_kill - 0.01), "power never stayed on long enough to kill the daemon under it"
+        d.proc.kill()
+        d.proc.wait()
+        t_off = room.off_after(t_kill)
+        assert t_off is not None and (t_off - t_kill) < 0.5, "the host watchdog did not turn power off"
+        d.close()
+
+        # restart: DISARMED, power off, whatever the last session was doing
+        d = Daemon(room, log)
+        s = d.status()
+        assert s["mode"] == "DISARMED" and not s["power"]["enable"]
+        d.ok("shutdown")
+        d.proc.wait(timeout=30)
+        assert d.proc.returncode == 0
+    finally:
+        if d is not None:
+            d.close()
+        room.stop()
+
+    # nothing irradiated off target: whenever the room's output was on, the focus was within
+    # the limit of the target (or of a spot of the plan). The target is the tissue under the
+    # ROIs in the clip's first frame, which was then at the focus (the robot still at home);
+    # it moves with the phantom's breathing from there.
+    truth = [x for x in room.truth() if "target" in x and x["target"] is not None]
+    t1 = done["clip_start_t"]
+    at_t1 = min(truth, key=lambda x: abs(x["t"] - t1))
+    shift = [f - g for f, g in zip(at_t1["focus"], at_t1["target"])]  # tracked tissue minus the room's stone
+    on = [x for x in truth if x["enable"] and x["level"] > 0]
+    assert len(on) > 60, "too little irradiation to judge"
+    spots = SPOTS + [[0.0, 0.0, 0.0]]
+
+    def off_target(x) -> float:
+        tissue = [a + b for a, b in zip(x["target"], shift)]
+        return min(math.dist(x["focus"], [a + b for a, b in zip(tissue, o)]) for o in spots)
+
+    errs = sorted(off_target(x) for x in on)
+    worst = errs[-1]
+    assert worst <= LIMIT_MM, f"irradiated {worst:.2f} mm off target (median {errs[len(errs) // 2]:.2f} mm)"
+
+    # the session recording: opens as HDF5, replays as a frame source, plots as the report
+    from drivers.imaging.recording import open_recording
+    from niuts_daemon.records.session import read_session
+
+    sess = read_session(rec)
+    n = len(sess["cycles"]["t"])
+    assert n == recorded["cycles"] and sess["planes"] == ["center", "lateral"]
+    assert np.nanmax(sess["cycles"]["power_level"]) > 0 and set(sess["cycles"]) >= {
+        "servo_error_mm",
+        "score_center",
+        "q_0",
+    }
+    assert any(e["event"] == "mode" and e["new"] == "IRRADIATING" for e in sess["events"])
+    assert (
+        len(sess["frames_dropped"]) + recorded["frames"] == n
+    )  # every cycle's frames: written, or recorded as dropped
+    replay = open_recording(rec, plane="lateral")
+    frames = [img for _, _, img in replay.frames()]
+    assert len(frames) == recorded["frames"] and frames[0].shape == (300, 400)
+    png = tmp_path / "report.png"
+    p = subprocess.run(
+        [sys.executable, "-m", "niuts_daemon.cli", "report", rec, "--out", str(png)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["irradiation_s"] > 0 and png.stat().st_size > 20000
+
+    # the treatment records: complete, and the killed session's lines up to the kill
+    recs = _records(room)
+    assert len(recs) == 2
+    first, second = recs
+    events = [e["event"] for e in first]
+    assert events[0] == "session_start" and "session_end" not in events  # SIGKILL: no end, lines kept
+    assert events.count("spot_done") >= 3 and "plan_complete" in events
+    assert {e["kind"] for e in first if e["event"] == "fault"} >= {"drive_fault"}
+    assert any(e["event"] == "power" and e["enable"] for e in first)
+    assert [e["event"] for e in second][-1] == "session_end"
+    assert "shutdown by" in second[-1]["why"]

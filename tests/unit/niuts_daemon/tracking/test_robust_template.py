@@ -1,0 +1,256 @@
+"""Fast masked NCC, the robust template build, its file format, and the offline CLI contract."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from niuts_daemon.tracking import template as tm
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+from tests.paths import REPO
+
+
+def speckle(rng, h, w, blur=1.5):
+    img = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), blur)
+    return ((img - img.min()) / np.ptp(img) * 230 + 10).astype(np.uint8)
+
+
+def masked_ncc_direct(F, T, M, u, v):
+    """Eq. 1-3 over the mask's pixels, written out."""
+    h, w = T.shape
+    sel = M > 0
+    P = F[v : v + h, u : u + w].astype(float)[sel]
+    Tt = T.astype(float)[sel]
+    a, b = P - P.mean(), Tt - Tt.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    return (a * b).sum() / den
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), keep=st.floats(0.4, 1.0))
+def test_masked_scores_equal_eq_1_to_3_and_opencv(seed, keep):
+    rng = np.random.default_rng(seed)
+    img = speckle(rng, 70, 80)
+    tpl = img[20:44, 30:58].copy()
+    mask = (rng.random(tpl.shape) < keep).astype(np.uint8)
+    mask[0, 0] = 1
+    p = PreparedTemplate(tpl, mask, img.shape)
+    sc = p.scores(img)
+    for u, v in [(30, 20), (0, 0), (int(rng.integers(0, 52)), int(rng.integers(0, 46)))]:
+        assert sc[v, u] == pytest.approx(masked_ncc_direct(img, tpl, mask, u, v), abs=2e-4)
+    ref = cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED, mask=mask)
+    ref[~np.isfinite(ref)] = -1
+    assert np.unravel_index(np.argmax(sc), sc.shape) == np.unravel_index(np.argmax(ref), ref.shape)
+
+
+def test_unmasked_scores_equal_opencv():
+    rng = np.random.default_rng(1)
+    img = speckle(rng, 144, 144)
+    tpl = img[40:104, 40:104].copy()
+    sc = PreparedTemplate(tpl, None, img.shape).scores(img)
+    np.testing.assert_allclose(sc, cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED), atol=2e-5)
+
+
+def test_constant_regions_are_minus_one_never_nan():
+    rng = np.random.default_rng(2)
+    img = speckle(rng, 100, 100)
+    img[:, 50:] = 0  # shadow / lost contact
+    tpl = img[10:40, 10:40].copy()
+    mask = np.ones_like(tpl)
+    mask[:5] = 0
+    sc = PreparedTemplate(tpl, mask, img.shape).scores(img)
+    assert np.all(np.isfinite(sc)) and sc.max() <= 1.0
+    assert np.all(sc[:, 51:] == -1.0)
+    x, y, s = peak(sc)
+    assert (round(x), round(y)) == (10, 10) and s == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="constant"):
+        PreparedTemplate(np.full((16, 16), 5, np.uint8), None, (40, 40))
+
+
+def test_lowpass_keeps_breathing_and_removes_spikes():
+    fs = 20.0
+    t = np.arange(0, 30, 1 / fs)
+    clean = np.column_stack([10 * np.sin(2 * np.pi * 0.25 * t), 3 * np.cos(2 * np.pi * 0.25 * t)])
+    noisy = clean.copy()
+    noisy[::37] += 6.0  # spike-like mismatches
+    ml = tm.lowpass(noisy, 3.0, fs)
+    assert np.abs(ml - clean)[40:-40].max() < 2.0 < np.abs(noisy - clean).max()
+    f0, hi = tm.breathing_spectrum(clean, fs)
+    assert f0 == pytest.approx(0.25, abs=0.04) and hi < 0.01
+
+
+def _sequence(n=300, fs=20.0, period=4.0):
+    rng = np.random.default_rng(3)
+    big = speckle(rng, 260, 300, blur=2.0)
+    frames, ts = [], []
+    for k in range(n):
+        t = k / fs
+        dx = 12 * np.sin(np.pi * t / period) ** 4
+        m = np.float32([[1, 0, dx], [0, 1, 0.3 * dx]])
+        img = cv2.warpAffine(big, m, (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        img[:, 212:240] = (img[:, 212:240] * 0.1).astype(np.uint8)  # a fixed shadow the target moves into
+        frames.append(img)
+        ts.append(t)
+    return frames, np.array(ts)
+
+
+def test_robust_template_masks_the_shadow_and_saves_with_a_version(tmp_path):
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (170, 100, 40, 40))
+    assert t.method == "robust" and t.image.shape == t.mask.shape == (40, 40)
+    assert t.params["breathing_hz"] == pytest.approx(0.25, abs=0.06)
+    # the template's right columns move into the shadow (x >= 212) near end-inhale: masked out
+    assert t.params["shadow_pixels"] > 0
+    assert t.mask[:, 37:].mean() < 0.3 and t.mask[:, :20].mean() > 0.7
+    assert np.abs(t.ml_xy[:, 0] - 170).max() == pytest.approx(12, abs=1.5)
+    p = tmp_path / "t.npz"
+    tm.save(t, p)
+    back = tm.load(p)
+    np.testing.assert_array_equal(back.mask, t.mask)
+    assert back.roi == (170, 100, 40, 40) and back.params["v_th"] == t.params["v_th"]
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, format_version=99)
+    with pytest.raises(tm.TemplateError, match="format 99"):
+        tm.load(bad)
+
+
+def test_too_short_a_recording_is_refused():
+    frames, ts = _sequence()  # the motion repeats every 4 s; 8 s are 2 periods
+    with pytest.raises(tm.TemplateError, match="under 3 breathing periods"):
+        tm.build(frames[:160], ts[:160], (170, 100, 40, 40))
+
+
+def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
+    frames, ts = _sequence()
+    folder = tmp_path / "pre"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), f)
+    out = tmp_path / "t.npz"
+    cmd = [sys.executable, "-m", "niuts_daemon.cli"]
+    r = subprocess.run(
+        cmd + ["template", "build", "--video", str(folder), "--roi", "60,60,40,40", "--out", str(out), "--fps", "20"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert r.returncode == 0, r.stderr
+    traj = tmp_path / "traj.csv"
+    r = subprocess.run(
+        cmd + ["track", "--video", str(folder), "--template", str(out), "--out", str(traj), "--fps", "20"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.reader(traj.open()))
+    assert rows[0] == ["frame", "t_s", "x_px", "y_px", "score", "state"]
+    assert len(rows) == 1 + len(frames)
+    for row in rows[1:]:
+        assert row[5] in ("tracking", "lost", "reacquiring")
+        assert (row[2] == "") == (row[5] != "tracking") and (row[3] == "") == (row[5] != "tracking")
+    # the first frame is searched whole and trusted after 3 consistent frames, like any re-acquisition
+    assert [r[5] for r in rows[1:4]] == ["reacquiring", "reacquiring", "tracking"]
+    assert float(rows[3][2]) == pytest.approx(60 + 12 * np.sin(np.pi * 0.1 / 4.0) ** 4, abs=0.1)
+    xs = [float(r[2]) - 60 for r in rows[1:] if r[5] == "tracking"]
+    assert max(xs) == pytest.approx(12, abs=1.0)  # follows the known motion
+    r = subprocess.run(
+        cmd + ["template", "build", "--video", str(folder), "--roi", "290,10,40,40", "--out", str(out), "--fps", "20"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+    assert r.returncode == 1 and "ROI (290, 10, 40, 40)" in r.stderr
+
+
+def test_phase_bank_has_t_org_first_and_entries_at_other_phases(tmp_path):
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (60, 60, 40, 40))
+    entries = t.entries()
+    assert len(entries) >= 3 and t.params["bank_size"] == len(t.bank)
+    np.testing.assert_array_equal(entries[0][0], t.image)
+    np.testing.assert_array_equal(entries[0][1], t.mask)
+    assert all(img.shape == (40, 40) and m.shape == (40, 40) for img, m in entries)
+    p = tmp_path / "bank.npz"
+    tm.save(t, p)
+    np.testing.assert_array_equal(tm.load(p).bank, t.bank)
+    plain = tm.build(frames, ts, (60, 60, 40, 40), tm.BuildParams(method="plain"))
+    assert len(plain.entries()) == 1 and plain.entries()[0][1] is None
+
+
+def test_tracker_refuses_an_ambiguous_ridge():
+    """A laterally uniform texture (horizontal stripes) localises nothing along x: no position."""
+    from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+
+    rng = np.random.default_rng(4)
+    rows = cv2.GaussianBlur(rng.normal(size=(200, 1)).astype(np.float32), (0, 0), 2)
+    img = np.repeat(((rows - rows.min()) / np.ptp(rows) * 200 + 20).astype(np.uint8), 300, axis=1)
+    img = np.clip(img.astype(int) + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)
+    tr = PlaneTracker(img[80:112, 100:132].copy(), None, TrackerParams(predict=False))
+    tr.start_at(100, 80, 0.0)
+    out = tr.step(img, 0.05)
+    assert out.state == "lost" and out.pos is None
+
+
+def test_tracker_with_prediction_follows_known_motion_and_reacquires():
+    from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+
+    frames, ts = _sequence()
+    t = tm.build(frames, ts, (60, 60, 40, 40))
+    tr = PlaneTracker(t.image, t.mask, TrackerParams(), t.ml_xy, 20.0, entries=t.entries())
+    tr.start_at(60, 60, ts[0])
+    errs = []
+    for k in range(1, 200):
+        dx = 12 * np.sin(np.pi * ts[k] / 4.0) ** 4
+        out = tr.step(frames[k], ts[k])
+        assert out.state == "tracking", k
+        errs.append(np.hypot(out.pos[0] - 60 - dx, out.pos[1] - 60 - 0.3 * dx))
+    assert max(errs) < 0.3
+    noise = np.random.default_rng(0).integers(0, 255, frames[0].shape, dtype=np.uint8)
+    assert tr.step(noise, ts[200]).state == "lost"
+    states = [tr.step(frames[k], ts[k]).state for k in range(201, 205)]
+    assert states[:2] == ["reacquiring", "reacquiring"] and states[2] == "tracking"
+
+
+def test_an_roi_over_a_sliding_boundary_is_refused_one_on_one_tissue_is_not():
+    """Two layers slide over each other (the upper moves 12 px, the lower 4 px per breath): an
+    ROI across the boundary has no single motion; one inside a layer is accepted."""
+    rng = np.random.default_rng(5)
+    upper, lower = speckle(rng, 260, 300, blur=2.0), speckle(rng, 260, 300, blur=2.0)
+    frames, ts = [], []
+    for k in range(300):
+        t = k / 20.0
+        dx = 12 * np.sin(np.pi * t / 4.0) ** 4
+        a = cv2.warpAffine(
+            upper, np.float32([[1, 0, dx], [0, 1, 0]]), (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+        )
+        b = cv2.warpAffine(
+            lower,
+            np.float32([[1, 0, dx / 3], [0, 1, 0]]),
+            (300, 260),
+            flags=cv2.INTER_CUBIC,
+            borderMode=cv2.BORDER_REFLECT,
+        )
+        frames.append(np.vstack([a[:130], b[130:]]))
+        ts.append(t)
+    ts = np.array(ts)
+    with pytest.raises(tm.TemplateError, match="straddles tissues that move differently"):
+        tm.build(frames, ts, (120, 110, 40, 40))
+    ok = tm.build(frames, ts, (120, 40, 40, 40))
+    assert ok.params["internal_motion_px"] < 1.0
+
+
+def test_a_target_the_breathing_carries_out_of_the_image_is_refused():
+    frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
+    with pytest.raises(tm.TemplateError, match="out of the image"):
+        tm.build(frames, ts, (255, 100, 40, 40))
