@@ -175,7 +175,7 @@ class Cycle:
         configured files at start-up, or the ones the operator built from the pre-operative clip."""
         from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
 
-        trackers, plain = [], []
+        trackers, originals = [], []
         for t in tpls:
             params = TrackerParams(
                 min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
@@ -188,9 +188,9 @@ class Cycle:
             # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            plain.append(plain.Template(t.image, tuple(t.roi[:2])))
+            originals.append(plain.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
-        self._robust_templates = tuple(plain)
+        self._robust_templates = tuple(originals)
         self.tracks = ()
 
     def warm_up(self) -> None:
