@@ -1,0 +1,1 @@
+"""3-D ultrasound volumes: PLUS-compatible reconstruction from tracked frames, volume files."""
