@@ -4,6 +4,8 @@ niuts run [--config FILE] [--duration S]     run the controller in the foregroun
 niuts config check [FILE]                    validate a configuration file and exit
 niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
 niuts robot ik|fk|workspace ...              the kinematic models
+niuts volume build --sequence S --config X --out V   3-D reconstruction (PLUS device set)
+niuts segment / niuts plan make|evaluate     Livewire segmentation, spot plans, evaluation
 niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
 niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
 niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
@@ -224,6 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     from niuts_daemon.robot import cli as robot_cli
 
     robot_cli.add_parser(sub)
+
+    from niuts_daemon.volume import cli as volume_cli  # volume, segment, plan: handlers import lazily
+
+    volume_cli.add_parser(sub)
 
     sim = sub.add_parser("sim", help="the simulated patient and treatment room")
     ssub = sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")

@@ -105,12 +105,13 @@ def to_fixed(matrix: np.ndarray) -> np.ndarray:
     return np.rint(np.asarray(matrix, dtype=float) * ONE).astype(np.int64)
 
 
-def _positions(pix_to_vox: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fixed-point voxel positions (n, 3) of the kept pixels, in row-major pixel order, and their flat index."""
+def _positions(pix_to_vox: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
+    """Fixed-point voxel positions (x, y, z arrays) of the kept pixels, in row-major pixel order."""
     m = to_fixed(pix_to_vox)
-    rows, cols = np.nonzero(mask)  # row-major: PLUS's pixel order
-    pos = m[:3, 3][None, :] + rows[:, None] * m[:3, 1][None, :] + cols[:, None] * m[:3, 0][None, :]
-    return pos, rows * mask.shape[1] + cols
+    h, w = mask.shape
+    rows = np.arange(h, dtype=np.int32)[:, None]
+    cols = np.arange(w, dtype=np.int32)[None, :]
+    return [(np.int32(m[c, 3]) + rows * np.int32(m[c, 1]) + cols * np.int32(m[c, 0]))[mask] for c in range(3)]
 
 
 def _ranks(keys: np.ndarray) -> np.ndarray:
@@ -126,96 +127,86 @@ def _ranks(keys: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def _last_wins(flat: np.ndarray, vox: np.ndarray, val: np.ndarray) -> np.ndarray:
-    """Write val at vox so that, where a voxel repeats, the last event wins; return the winners' voxels."""
-    last = np.full(flat.size, -1, dtype=np.int64)
-    np.maximum.at(last, vox, np.arange(vox.size))
-    win = last[vox] == np.arange(vox.size)
-    flat[vox[win]] = val[win]
-    return vox[win]
-
-
 def paste_frame(grid: Grid, image: np.ndarray, pix_to_vox: np.ndarray, mask: np.ndarray, params: ReconParams) -> int:
     """Paste one frame (H, W uint8) through the 4x4 pixel-to-voxel-index matrix; return pixels used."""
     keep = mask
     if params.pixel_rejection_threshold is not None:
         keep = keep & (image >= params.pixel_rejection_threshold)
-    pos, pix = _positions(pix_to_vox, keep)
-    vals = image.reshape(-1)[pix].astype(np.int64)
+    px, py, pz = _positions(pix_to_vox, keep)
+    vals = image[keep]
     nx, ny, nz = grid.shape_xyz
-    lim = np.array([nx - 1, ny - 1, nz - 1])
     if params.interpolation == "NEAREST_NEIGHBOR":
-        idx = (pos + HALF) >> FRAC
-        ok = np.all((idx >= 0) & (idx <= lim), axis=1)
-        idx, vals = idx[ok], vals[ok]
-        vox = (idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0]
-        weights = np.full(vox.size, ONE, dtype=np.int64)
-    else:
-        base = pos >> FRAC
-        frac = pos - (base << FRAC)
-        upper = base + (frac != 0)
-        ok = np.all((base >= 0) & (upper <= lim), axis=1)
-        base, frac, vals = base[ok], frac[ok], vals[ok]
-        fx, fy, fz = frac[:, 0], frac[:, 1], frac[:, 2]
-        rx, ry, rz = ONE - fx, ONE - fy, ONE - fz
+        ix, iy, iz = (px + HALF) >> FRAC, (py + HALF) >> FRAC, (pz + HALF) >> FRAC
+        ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & (iz >= 0) & (iz < nz)
+        vox = (iz[ok].astype(np.int64) * ny + iy[ok]) * nx + ix[ok]
+        order = np.arange(vox.size, dtype=np.int64)  # PLUS's write order
+        _compound(grid, vox, vals[ok], np.full(vox.size, ONE, dtype=np.int32), order, params)
+        return int(vox.size)
+    bx, by, bz = px >> FRAC, py >> FRAC, pz >> FRAC
+    fx, fy, fz = px & (ONE - 1), py & (ONE - 1), pz & (ONE - 1)
+    ok = (bx >= 0) & (by >= 0) & (bz >= 0)
+    ok &= (bx + (fx != 0) < nx) & (by + (fy != 0) < ny) & (bz + (fz != 0) < nz)
+    bx, by, bz, fx, fy, fz, vals = bx[ok], by[ok], bz[ok], fx[ok], fy[ok], fz[ok], vals[ok]
+    rx, ry, rz = ONE - fx, ONE - fy, ONE - fz
 
-        def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            return (a * b + HALF) >> FRAC
+    def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return (a * b + HALF) >> FRAC  # fixed-point product, rounded (fits in int32: both <= 2^14)
 
-        ryrz, ryfz, fyrz, fyfz = mul(ry, rz), mul(ry, fz), mul(fy, rz), mul(fy, fz)
-        # PLUS's corner j: bit 2 = x upper, bit 1 = y upper, bit 0 = z upper; visited j = 7 .. 0
-        w = [mul(rx, ryrz), mul(rx, ryfz), mul(rx, fyrz), mul(rx, fyfz)]
-        w += [mul(fx, ryrz), mul(fx, ryfz), mul(fx, fyrz), mul(fx, fyfz)]
-        vox_c, w_c = [], []
-        for j in range(7, -1, -1):
-            cx, cy, cz = base[:, 0] + (j >> 2 & 1), base[:, 1] + (j >> 1 & 1), base[:, 2] + (j & 1)
-            vox_c.append((cz * ny + cy) * nx + cx)
-            w_c.append(w[j])
-        vox = np.stack(vox_c, axis=1).reshape(-1)  # pixel-major, corners 7..0 within a pixel
-        weights = np.stack(w_c, axis=1).reshape(-1)
-        vals = np.repeat(vals, 8)
-        live = weights != 0
-        vox, weights, vals = vox[live], weights[live], vals[live]
-    _compound(grid, vox, vals, weights, params)
-    return int(np.count_nonzero(ok))
+    yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
+    base = (bz.astype(np.int64) * ny + by) * nx + bx
+    pix = np.arange(bx.size, dtype=np.int64)
+    # only corners that can change the output: weight >= 1/8 for LATEST/MAXIMUM, any for MEAN
+    floor_w = 1 if params.compounding == "MEAN" else MIN_WEIGHT
+    vox_l, val_l, w_l, key_l = [], [], [], []
+    for j in range(8):  # PLUS's corner j: bit 2 x upper, bit 1 y upper, bit 0 z upper; visited 7 .. 0
+        ux, uy, uz = j >> 2 & 1, j >> 1 & 1, j & 1
+        w = mul(fx if ux else rx, yz[(uy, uz)])
+        sel = w >= floor_w
+        vox_l.append(base[sel] + (uz * ny + uy) * nx + ux)
+        val_l.append(vals[sel])
+        w_l.append(w[sel])
+        key_l.append(pix[sel] * 8 + (7 - j))
+    _compound(grid, np.concatenate(vox_l), np.concatenate(val_l), np.concatenate(w_l), np.concatenate(key_l), params)
+    return int(bx.size)
 
 
-def _compound(grid: Grid, vox: np.ndarray, vals: np.ndarray, w: np.ndarray, params: ReconParams) -> None:
+def _compound(
+    grid: Grid, vox: np.ndarray, vals: np.ndarray, w: np.ndarray, key: np.ndarray, params: ReconParams
+) -> None:
+    """Combine the writes (voxel, value, fixed-point weight, write order) into the grid."""
     flat = grid.data.reshape(-1)
     acc = grid.acc.reshape(-1)
     nearest = params.interpolation == "NEAREST_NEIGHBOR"
-    if params.compounding in ("LATEST", "MAXIMUM"):
-        sel = w >= MIN_WEIGHT
-        vox, vals, w = vox[sel], vals[sel], w[sel]
-        if params.compounding == "MAXIMUM":
-            # a voxel's accumulation comes from its last raising write; for the output only the maximum matters
-            np.maximum.at(flat, vox, vals.astype(flat.dtype))
-            acc[vox] = ACC_ONE if nearest else np.minimum(ACC_MAX, (w * ACC_ONE + HALF) >> FRAC)
-        else:
-            won = _last_wins(flat, vox, vals.astype(flat.dtype))
-            acc[won] = ACC_ONE if nearest else 0
-            if not nearest:
-                aw = np.zeros(flat.size, dtype=np.int64)
-                _last_wins(aw, vox, (w * ACC_ONE + HALF) >> FRAC)
-                acc[won] = aw[won]
+    if params.compounding == "MAXIMUM":
+        np.maximum.at(flat, vox, vals.astype(flat.dtype))
+        # the accumulation only marks written voxels (the hole filler reads it); its exact value is PLUS's last raise
+        acc[vox] = ACC_ONE if nearest else np.minimum(ACC_MAX, (w.astype(np.int64) * ACC_ONE + HALF) >> FRAC)
+        return
+    if params.compounding == "LATEST":
+        last = np.full(flat.size, -1, dtype=np.int64)
+        np.maximum.at(last, vox, key)
+        win = last[vox] == key
+        flat[vox[win]] = vals[win]
+        acc[vox[win]] = ACC_ONE if nearest else np.minimum(ACC_MAX, (w[win].astype(np.int64) * ACC_ONE + HALF) >> FRAC)
         return
     # MEAN: a running mean, so order matters: the k-th write to each voxel happens in round k
+    o = np.argsort(key, kind="stable")
+    vox, vals, w = vox[o], vals[o].astype(np.int64), w[o].astype(np.int64)
     ranks = _ranks(vox)
     for k in range(int(ranks.max(initial=-1)) + 1):
         s = ranks == k
         v, x, f = vox[s], vals[s], w[s]
-        a, o = acc[v].astype(np.int64), flat[v].astype(np.int64)
+        a, old = acc[v].astype(np.int64), flat[v].astype(np.int64)
         if nearest:
             room = a <= ACC_THRESHOLD
             newa = a + ACC_ONE
-            out = np.where(room, (x * ACC_ONE + o * a) // np.maximum(newa, 1), (0.99609375 * x + 0.00390625 * o))
+            out = np.where(room, (x * ACC_ONE + old * a) // newa, (0.99609375 * x + 0.00390625 * old).astype(np.int64))
             flat[v] = out.astype(flat.dtype)
             acc[v] = np.where(room, np.minimum(newa, ACC_MAX), a)
         else:
             r = np.rint(a / ACC_ONE * ONE).astype(np.int64)  # fixed(acc / 256.0)
             tot = f + r
-            num = f * x + r * o
-            q = np.rint(num / np.maximum(tot, 1) * ONE).astype(np.int64)  # fixed division
+            q = np.rint((f * x + r * old) / tot * ONE).astype(np.int64)  # fixed division, rounded to 2^-14
             flat[v] = np.clip((q + HALF) >> FRAC, 0, 255).astype(flat.dtype)
             newa = tot * ACC_ONE
             acc[v] = np.where(newa >= ACC_MAX * ONE, ACC_MAX, (newa + HALF) >> FRAC)

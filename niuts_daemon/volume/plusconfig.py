@@ -54,13 +54,13 @@ class ReconParams:
 
     def __post_init__(self) -> None:
         if self.interpolation not in INTERPOLATIONS:
-            raise ConfigError(f"Interpolation {self.interpolation!r}: expected one of {', '.join(INTERPOLATIONS)}")
+            raise ValueError(f"Interpolation {self.interpolation!r}: expected one of {', '.join(INTERPOLATIONS)}")
         if self.compounding not in COMPOUNDINGS:
-            raise ConfigError(f"CompoundingMode {self.compounding!r}: expected one of {', '.join(COMPOUNDINGS)}")
+            raise ValueError(f"CompoundingMode {self.compounding!r}: expected one of {', '.join(COMPOUNDINGS)}")
         if len(self.spacing) != 3 or min(self.spacing) <= 0:
-            raise ConfigError(f"OutputSpacing must be 3 positive numbers, got {self.spacing}")
+            raise ValueError(f"OutputSpacing must be 3 positive numbers, got {self.spacing}")
         if self.skip_interval < 1:
-            raise ConfigError(f"SkipInterval must be >= 1, got {self.skip_interval}")
+            raise ValueError(f"SkipInterval must be >= 1, got {self.skip_interval}")
 
     @property
     def fan_clipping(self) -> bool:
@@ -84,9 +84,9 @@ def _numbers(el: ET.Element, name: str, n: int, kind: type = float, path: Path |
     try:
         vals = tuple(kind(float(v)) if kind is int else kind(v) for v in raw.split())
     except ValueError:
-        raise ConfigError(f"{path}: VolumeReconstruction {name}={raw!r} is not {n} numbers") from None
+        raise ConfigError(str(path), [f"VolumeReconstruction {name}={raw!r} is not {n} numbers"]) from None
     if len(vals) != n:
-        raise ConfigError(f"{path}: VolumeReconstruction {name}={raw!r} has {len(vals)} numbers, expected {n}")
+        raise ConfigError(str(path), [f"VolumeReconstruction {name}={raw!r} has {len(vals)} numbers, expected {n}"])
     return vals
 
 
@@ -96,15 +96,15 @@ def read_device_set(path: str | Path) -> DeviceSet:
     try:
         root = ET.parse(path).getroot()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+        raise ConfigError(str(path), [f"cannot read: {exc.strerror}"]) from None
     except ET.ParseError as exc:
-        raise ConfigError(f"{path}: not valid XML: {exc}") from None
+        raise ConfigError(str(path), [f"not valid XML: {exc}"]) from None
     rec = root.find(".//VolumeReconstruction")
     if rec is None:
-        raise ConfigError(f"{path}: no VolumeReconstruction element")
+        raise ConfigError(str(path), ["no VolumeReconstruction element"])
     spacing = _numbers(rec, "OutputSpacing", 3, float, path)
     if spacing is None:
-        raise ConfigError(f"{path}: VolumeReconstruction lacks the required OutputSpacing")
+        raise ConfigError(str(path), ["VolumeReconstruction lacks the required OutputSpacing"])
     kw: dict = {"spacing": spacing}
     for attr, key, n, kind in (
         ("OutputOrigin", "origin", 3, float),
@@ -142,26 +142,26 @@ def read_device_set(path: str | Path) -> DeviceSet:
     if rec.get("FillHoles"):
         fh = rec.get("FillHoles", "").strip().upper()
         if fh not in ("ON", "OFF"):
-            raise ConfigError(f"{path}: VolumeReconstruction FillHoles={fh!r}: expected ON or OFF")
+            raise ConfigError(str(path), [f"VolumeReconstruction FillHoles={fh!r}: expected ON or OFF"])
         kw["fill_holes"] = fh == "ON"
     for attr, key in (("ImageCoordinateFrame", "image_frame"), ("ReferenceCoordinateFrame", "reference_frame")):
         if rec.get(attr):
             kw[key] = rec.get(attr)
     try:
         params = ReconParams(**kw)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+    except ValueError as exc:
+        raise ConfigError(str(path), [str(exc)]) from None
     transforms: dict[tuple[str, str], np.ndarray] = {}
     for t in root.iter("Transform"):
         src, dst, raw = t.get("From"), t.get("To"), t.get("Matrix")
         if not (src and dst and raw):
-            raise ConfigError(f"{path}: a CoordinateDefinitions Transform lacks From, To or Matrix")
+            raise ConfigError(str(path), ["a CoordinateDefinitions Transform lacks From, To or Matrix"])
         try:
             m = np.asarray([float(v) for v in raw.split()], dtype=float)
         except ValueError:
-            raise ConfigError(f"{path}: Transform {src}To{dst} Matrix is not numbers") from None
+            raise ConfigError(str(path), [f"Transform {src}To{dst} Matrix is not numbers"]) from None
         if m.size != 16:
-            raise ConfigError(f"{path}: Transform {src}To{dst} Matrix has {m.size} numbers, not 16")
+            raise ConfigError(str(path), [f"Transform {src}To{dst} Matrix has {m.size} numbers, not 16"])
         transforms[(src, dst)] = m.reshape(4, 4)
     return DeviceSet(path, params, transforms)
 

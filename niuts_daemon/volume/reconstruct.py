@@ -77,7 +77,7 @@ def fit_extent(
     """(origin mm, voxel counts x, y, z) covering every valid frame's clip rectangle, as PLUS fits it."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    for f, m in zip(frames, mats):
+    for f, m in zip(frames, mats, strict=True):
         if m is None:
             continue
         h, w = f.image.shape
