@@ -1,0 +1,106 @@
+"""Livewire segmentation on simulated lesions of known shape: Dice from 4 anchors, propagation, files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from niuts_daemon.planning.livewire import livewire, segment_slice
+from niuts_daemon.planning.phantom import Ellipsoid, breast_volume, dice
+from niuts_daemon.planning.segmentation import SegmentationError, anchors_to_slices, read_contours, segment
+from niuts_daemon.volume.io import read_volume, write_volume
+from tests.paths import REPO
+from tests.unit.niuts_daemon.planning.conftest import LESION, anchors_px
+
+
+def _slices_with_section(vol, lesion, min_semi_mm):
+    out = []
+    for k in range(vol.data.shape[0]):
+        sec = lesion.section(vol.origin[2] + k * vol.spacing[2])
+        if sec is not None and min(sec) >= min_semi_mm:
+            out.append(k)
+    return out
+
+
+def test_four_anchors_per_slice_give_dice_of_at_least_0_9(breast):
+    vol, truth = breast
+    ks = _slices_with_section(vol, LESION, 2.5)
+    assert len(ks) >= 10
+    scores = [
+        dice(segment_slice(vol.data[k], k, anchors_px(vol, LESION, k)).mask(truth.shape[1:]), truth[k]) for k in ks
+    ]
+    assert min(scores) >= 0.9, scores
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_other_lesions_and_speckle(seed):
+    les = Ellipsoid((-3.0, 2.0, 198.0), (7.0, 5.0, 4.0), yaw_deg=-40.0)
+    vol, truth = breast_volume(les, seed=seed)
+    ks = _slices_with_section(vol, les, 2.5)
+    lab = np.zeros_like(truth)
+    for k in ks:
+        lab[k] = segment_slice(vol.data[k], k, anchors_px(vol, les, k, phase_deg=seed)).mask(truth.shape[1:])
+    assert dice(lab[ks], truth[ks]) >= 0.9
+
+
+def test_one_anchored_slice_propagates_through_the_lesion(breast):
+    vol, truth = breast
+    k0 = int(round((LESION.center[2] - vol.origin[2]) / vol.spacing[2]))
+    seg = segment(vol, {k0: anchors_px(vol, LESION, k0)})
+    labels = seg.labels().astype(bool)
+    assert dice(labels, truth) >= 0.9
+    # it stops where the lesion ends: nothing far above or below
+    z_of = {k: vol.origin[2] + k * vol.spacing[2] for k in seg.contours}
+    assert all(abs(z - LESION.center[2]) < LESION.semi_axes[2] + 1.0 for z in z_of.values())
+    assert len(seg.contours) >= 15
+
+
+def test_contours_are_in_base_coordinates_on_the_true_boundary(breast, tmp_path):
+    vol, _ = breast
+    k0 = int(round((LESION.center[2] - vol.origin[2]) / vol.spacing[2]))
+    seg = segment(vol, {k0: anchors_px(vol, LESION, k0)}, propagate_slices=False)
+    pts = seg.contour_mm(k0)
+    d = pts - np.asarray(LESION.center)
+    c, s = np.cos(np.radians(LESION.yaw_deg)), np.sin(np.radians(LESION.yaw_deg))
+    u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    rho = np.sqrt((u / LESION.semi_axes[0]) ** 2 + (v / LESION.semi_axes[1]) ** 2)
+    assert np.allclose(pts[:, 2], LESION.center[2], atol=0.26)
+    assert abs(np.median(rho) - 1.0) < 0.1  # on the true ellipse, within a pixel or so
+    out = tmp_path / "seg.json"
+    out.write_text(json.dumps(seg.to_json("v.nrrd")))
+    back = read_contours(out)
+    assert np.allclose(back[k0], pts, atol=1e-3)
+
+
+def test_bad_anchors_are_refused_with_the_reason(breast):
+    vol, _ = breast
+    with pytest.raises(SegmentationError, match="not one slice"):
+        anchors_to_slices(vol, [[[0, 0, 199.0], [1, 0, 200.0], [0, 1, 201.0]]])
+    with pytest.raises(SegmentationError, match="at least 3"):
+        anchors_to_slices(vol, [[[0, 0, 200.0], [1, 0, 200.0]]])
+    with pytest.raises(SegmentationError, match="outside the volume"):
+        anchors_to_slices(vol, [[[0, 0, 500.0], [1, 0, 500.0], [0, 1, 500.0]]])
+    with pytest.raises(ValueError, match="at least 3 anchors"):
+        livewire(vol.data[20], [[1, 1], [5, 5]])
+
+
+def test_cli_segment_writes_contours_and_labels(breast, tmp_path):
+    vol, truth = breast
+    write_volume(tmp_path / "scan.nrrd", vol)
+    z = LESION.center[2]
+    anchors = {"slices": [{"anchors_mm": LESION.boundary_points(z, 4, 10.0).tolist()}]}
+    (tmp_path / "anchors.json").write_text(json.dumps(anchors))
+    cmd = [sys.executable, "-m", "niuts_daemon.cli", "segment", "--volume", str(tmp_path / "scan.nrrd")]
+    cmd += ["--anchors", str(tmp_path / "anchors.json"), "--out", str(tmp_path / "seg.json")]
+    r = subprocess.run([*cmd, "--labels", str(tmp_path / "labels.nrrd")], capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    lab = read_volume(tmp_path / "labels.nrrd")
+    assert np.allclose(lab.origin, vol.origin) and dice(lab.data > 0, truth) >= 0.9
+    assert json.loads((tmp_path / "seg.json").read_text())["format"] == "niuts-segmentation"
+    (tmp_path / "anchors.json").write_text("{}")
+    bad = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    assert bad.returncode == 2 and "slices" in bad.stderr
