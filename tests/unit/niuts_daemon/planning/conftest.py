@@ -7,12 +7,14 @@ import pytest
 
 from niuts_daemon.planning.phantom import Ellipsoid, breast_volume
 
-LESION = Ellipsoid((1.0, -2.0, 200.0), (9.0, 6.5, 5.0), yaw_deg=25.0)
+# where the 5-DOF robot reaches with the beam upright (theta = 90 deg needs the focus ~300 mm up)
+LESION = Ellipsoid((20.0, -2.0, 300.0), (9.0, 6.5, 5.0), yaw_deg=25.0)
+ORIGIN = (0.0, -20.0, 288.0)
 
 
 @pytest.fixture(scope="session")
 def breast():
-    vol, truth = breast_volume(LESION, seed=3)
+    vol, truth = breast_volume(LESION, origin_mm=ORIGIN, seed=3)
     return vol, truth
 
 
