@@ -89,3 +89,63 @@ def dice(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     s = a.sum() + b.sum()
     return 1.0 if s == 0 else float(2.0 * np.logical_and(a, b).sum() / s)
+
+
+@dataclass(frozen=True)
+class LinearScan:
+    """A simulated robot scan: B-mode frames (N, H, W uint8, MF) and each frame's ProbeToBase pose,
+    with the probe calibration ImageToProbe (pixels to mm)."""
+
+    frames: np.ndarray
+    probe_to_base: np.ndarray  # (N, 4, 4)
+    image_to_probe: np.ndarray  # (4, 4)
+    timestamps: np.ndarray
+
+
+def linear_scan(
+    lesion: Ellipsoid,
+    y_range_mm: tuple[float, float],
+    step_mm: float = 0.5,
+    x0_mm: float = 0.0,
+    face_z_mm: float = 280.0,
+    size_px: tuple[int, int] = (160, 120),
+    pixel_mm: float = 0.25,
+    speed_mm_s: float = 5.0,
+    tissue: float = 130.0,
+    lesion_grey: float = 45.0,
+    seed: int = 0,
+) -> LinearScan:
+    """Frames of a linear scan along base y, the imaging plane x-z looking up (+z) from face_z_mm,
+    as Tang's robot scans (section 3.4, Fig. 9): lateral pixels along +x from x0_mm, depth pixels
+    along +z."""
+    rng = np.random.default_rng(seed)
+    w, h = size_px
+    i2p = np.array(
+        [[pixel_mm, 0, 0, 0], [0, 0, -pixel_mm, 0], [0, pixel_mm, 0, 0], [0, 0, 0, 1]], dtype=float
+    )  # image u -> probe x, image v (depth) -> probe z, image normal -> probe -y (right-handed)
+    ys = np.arange(y_range_mm[0], y_range_mm[1] + 1e-9, step_mm)
+    u, v = np.meshgrid(np.arange(w), np.arange(h), indexing="xy")
+    frames = np.zeros((len(ys), h, w), np.uint8)
+    poses = np.zeros((len(ys), 4, 4))
+    for n, y in enumerate(ys):
+        p2b = np.eye(4)
+        p2b[:3, 3] = (x0_mm, y, face_z_mm)
+        poses[n] = p2b
+        pix = np.stack([u, v, np.zeros_like(u), np.ones_like(u)], axis=-1).astype(float)
+        pts = (pix @ (p2b @ i2p).T)[..., :3]
+        mean = np.where(lesion.inside(pts), lesion_grey, tissue)
+        speckle = rng.rayleigh(1.0, size=(h, w)) / math.sqrt(math.pi / 2)
+        speckle = cv2.GaussianBlur(speckle.astype(np.float32), (0, 0), 1.0)
+        frames[n] = np.clip(mean * speckle, 0, 255).astype(np.uint8)
+    return LinearScan(frames, poses, i2p, ys / speed_mm_s)
+
+
+def device_set_xml(scan: LinearScan, spacing_mm: float = 0.5, interpolation: str = "LINEAR") -> str:
+    """A PLUS device set reconstructing the scan in the base frame (Reference = robot base)."""
+    m = " ".join(f"{v:.9g}" for v in scan.image_to_probe.reshape(-1))
+    return (
+        '<PlusConfiguration version="2.1">\n  <CoordinateDefinitions>\n'
+        f'    <Transform From="Image" To="Probe" Matrix="{m}" />\n  </CoordinateDefinitions>\n'
+        f'  <VolumeReconstruction OutputSpacing="{spacing_mm} {spacing_mm} {spacing_mm}" '
+        f'Interpolation="{interpolation}" CompoundingMode="MEAN" FillHoles="ON" />\n</PlusConfiguration>\n'
+    )
