@@ -32,7 +32,7 @@ def _segment(args: argparse.Namespace) -> int:
         doc = json.loads(Path(args.anchors).read_text())
         if not isinstance(doc, dict) or not isinstance(doc.get("slices"), list):
             raise SegmentationError(f"{args.anchors}: expected {{'slices': [{{'anchors_mm': [[x, y, z], ...]}}]}}")
-        groups = [s.get("anchors_mm") for s in doc["slices"] if isinstance(s, dict)]
+        groups = [s.get("anchors_mm") or [] for s in doc["slices"] if isinstance(s, dict)]
         anchored = anchors_to_slices(vol, groups)
         p = LivewireParams(smooth_px=args.smooth_px)
         seg = segment(vol, anchored, p, propagate_slices=not args.no_propagate)

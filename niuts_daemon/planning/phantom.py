@@ -134,8 +134,8 @@ def linear_scan(
         pix = np.stack([u, v, np.zeros_like(u), np.ones_like(u)], axis=-1).astype(float)
         pts = (pix @ (p2b @ i2p).T)[..., :3]
         mean = np.where(lesion.inside(pts), lesion_grey, tissue)
-        speckle = rng.rayleigh(1.0, size=(h, w)) / math.sqrt(math.pi / 2)
-        speckle = cv2.GaussianBlur(speckle.astype(np.float32), (0, 0), 1.0)
+        raw = rng.rayleigh(1.0, size=(h, w)) / math.sqrt(math.pi / 2)
+        speckle = cv2.GaussianBlur(raw.astype(np.float32), (0, 0), 1.0)
         frames[n] = np.clip(mean * speckle, 0, 255).astype(np.uint8)
     return LinearScan(frames, poses, i2p, ys / speed_mm_s)
 
