@@ -65,6 +65,7 @@ def _plan_make(args: argparse.Namespace) -> int:
             level=args.level,
             duration_s=args.duration_s,
             cooling_s=args.cooling_s,
+            fill_gaps=not args.grid_only,
         )
         plan = make_plan(contours, params, name=args.name)
     except (SegmentationError, PlanError, Unreachable, ValueError) as exc:
@@ -122,6 +123,7 @@ def add_parsers(sub) -> None:
     mk.add_argument("--level", type=float, default=0.5, help="HIFU level, fraction of full scale")
     mk.add_argument("--duration-s", type=float, default=3.0, help="irradiation per spot")
     mk.add_argument("--cooling-s", type=float, default=6.0, help="cooling after each spot")
+    mk.add_argument("--grid-only", action="store_true", help="Tang's plain grid: no extra spots in uncovered gaps")
     mk.set_defaults(func=_plan_make)
     ev = psub.add_parser("evaluate", help="FNR (eq. 8), centroid deviation, overshoot, completion (Table 6)")
     ev.add_argument("--segmentation", required=True, metavar="SEG.json")

@@ -8,7 +8,9 @@ lesion on treatment planes, a beam pose per spot, checked reachable, ordered for
    region; it is filled by a square grid of spots ``spacing_mm`` apart (Tang: 5.0 mm ablation
    circles, 3.5 mm spacing, so neighbouring circles overlap and cover the square between them),
    centred on the region's centroid. A region too small for any grid point gets one spot at
-   its centroid.
+   its centroid. Where the grid's circles leave the rim of the region uncovered (between two
+   edge spots), extra spots go into the largest gaps until at most 1 % is uncovered
+   (``fill_gaps``; off gives Tang's plain grid).
 3. Every spot gets the pose (theta, x, y, z, phi) of the 5-DOF model: the focus at the spot,
    the beam at ``theta_deg`` in the mechanism plane turned by ``phi_deg`` (J1). The inverse
    kinematics with Table 2's joint ranges must accept it, or the plan is refused with
@@ -57,6 +59,7 @@ class PlanParams:
     level: float = 0.5
     duration_s: float = 3.0
     cooling_s: float = 6.0
+    fill_gaps: bool = True  # add spots where the grid leaves the region's rim uncovered
 
     def __post_init__(self) -> None:
         for name in ("ablation_diameter_mm", "spacing_mm", "plane_spacing_mm"):
@@ -149,6 +152,41 @@ def grid_spots(mask: np.ndarray, origin_xy: np.ndarray, spacing_mm: float) -> np
     return g[keep] if keep.any() else c[None, :]
 
 
+def fill_gaps(
+    mask: np.ndarray, origin_xy: np.ndarray, spots_xy: np.ndarray, diameter_mm: float, target: float = 0.01
+) -> np.ndarray:
+    """Add spots where the grid's circles leave the region uncovered (a thin rim between grid
+    points at the edge), largest gap first, until at most ``target`` of the region is uncovered."""
+    r_px = int(round(diameter_mm / 2 / RES_MM))
+    covered = np.zeros(mask.shape, np.uint8)
+
+    def draw(xy: np.ndarray) -> None:
+        for x, y in xy:
+            c = (int(round((x - origin_xy[0]) / RES_MM)), int(round((y - origin_xy[1]) / RES_MM)))
+            cv2.circle(covered, c, r_px, 1, -1)
+
+    draw(spots_xy)
+    out = [tuple(p) for p in spots_xy]
+    total = float(mask.sum())
+    min_px = max(1, int(0.02 * np.pi * r_px * r_px))  # gaps under 2 % of a spot's area are left
+    for _ in range(4 * len(out) + 4):
+        gap = (mask & (covered == 0)).astype(np.uint8)
+        if total == 0 or gap.sum() <= target * total:
+            break
+        n, lab, stats, cents = cv2.connectedComponentsWithStats(gap, connectivity=8)
+        if n <= 1:
+            break
+        big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        if stats[big, cv2.CC_STAT_AREA] < min_px:
+            break
+        ys, xs = np.nonzero(lab == big)
+        j = int(np.argmin((xs - cents[big][0]) ** 2 + (ys - cents[big][1]) ** 2))  # a gap pixel nearest its centroid
+        p = origin_xy + np.array([xs[j], ys[j]]) * RES_MM
+        out.append((float(p[0]), float(p[1])))
+        draw(p[None, :])
+    return np.array(out).reshape(-1, 2)
+
+
 def order_short(points: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
     """An order of the points for a short open path: nearest neighbour, then 2-opt."""
     n = len(points)
@@ -203,6 +241,8 @@ def make_plan(contours: dict[int, np.ndarray], params: PlanParams, kinematics=No
         z = float(planes[pi])
         mask, org = plane_region(nearest_contour(contours, z)[:, :2], params.margin_mm, params.spacing_mm)
         xy = grid_spots(mask, org, params.spacing_mm)
+        if params.fill_gaps:
+            xy = fill_gaps(mask, org, xy, params.ablation_diameter_mm)
         order = order_short(xy, last)
         for j in order:
             x, y = (float(v) for v in xy[j])

@@ -43,7 +43,7 @@ def contours(breast):
 
 
 def test_spots_fill_the_expanded_contour_on_a_grid_with_reachable_poses(contours):
-    plan = make_plan(contours, PlanParams())
+    plan = make_plan(contours, PlanParams(fill_gaps=False))
     assert plan.planes_z_mm == pytest.approx((300.0,), abs=0.3)  # one plane: the lesion is 10 mm high
     f = np.array([s.focus_mm for s in plan.spots])
     assert len(f) >= 10
@@ -61,6 +61,17 @@ def test_spots_fill_the_expanded_contour_on_a_grid_with_reachable_poses(contours
     assert mask[ij[:, 1], ij[:, 0]].all()
     # and a grid point just outside the grown region would not be: the grid is not padded
     assert not mask[0, 0]
+
+
+def test_gap_spots_cover_the_rim_that_the_grid_misses(contours):
+    grid = make_plan(contours, PlanParams(fill_gaps=False))
+    full = make_plan(contours, PlanParams())
+    e_grid, e_full = evaluate(grid, contours).totals, evaluate(full, contours).totals
+    assert len(full.spots) > len(grid.spots)
+    assert len(full.spots) <= 2 * len(grid.spots)
+    assert e_full["fnr_percent"] <= 1.0 < e_grid["fnr_percent"]
+    for s in full.spots:
+        KIN.check(np.asarray(s.joints))
 
 
 def test_order_is_short():
