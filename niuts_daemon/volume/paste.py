@@ -153,8 +153,10 @@ def paste_frame(grid: Grid, image: np.ndarray, pix_to_vox: np.ndarray, mask: np.
         return (a * b + HALF) >> FRAC  # fixed-point product, rounded (fits in int32: both <= 2^14)
 
     yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
-    base = (bz.astype(np.int64) * ny + by) * nx + bx
-    pix = np.arange(bx.size, dtype=np.int64)
+    idx_t = np.int32 if nx * ny * nz < 2**31 else np.int64  # half the memory traffic where it fits
+    base = (bz.astype(idx_t) * ny + by) * nx + bx
+    ordered = params.compounding != "MAXIMUM"  # only LATEST and MEAN depend on the write order
+    pix = np.arange(bx.size, dtype=np.int64) * 8 if ordered else None
     # only corners that can change the output: weight >= 1/8 for LATEST/MAXIMUM, any for MEAN
     floor_w = 1 if params.compounding == "MEAN" else MIN_WEIGHT
     vox_l, val_l, w_l, key_l = [], [], [], []
@@ -165,8 +167,10 @@ def paste_frame(grid: Grid, image: np.ndarray, pix_to_vox: np.ndarray, mask: np.
         vox_l.append(base[sel] + (uz * ny + uy) * nx + ux)
         val_l.append(vals[sel])
         w_l.append(w[sel])
-        key_l.append(pix[sel] * 8 + (7 - j))
-    _compound(grid, np.concatenate(vox_l), np.concatenate(val_l), np.concatenate(w_l), np.concatenate(key_l), params)
+        if pix is not None:
+            key_l.append(pix[sel] + (7 - j))
+    key = np.concatenate(key_l) if key_l else np.zeros(0, np.int64)
+    _compound(grid, np.concatenate(vox_l), np.concatenate(val_l), np.concatenate(w_l), key, params)
     return int(bx.size)
 
 
