@@ -19,21 +19,39 @@ def _fail(msg: str) -> int:
 
 
 def _volume_build(args: argparse.Namespace) -> int:
-    from drivers.imaging.plus import read_sequence
     from niuts_daemon.errors import ConfigError, FrameError
     from niuts_daemon.volume.io import Volume, write_volume
-    from niuts_daemon.volume.plusconfig import read_device_set
+    from niuts_daemon.volume.plusconfig import ReconParams, read_device_set
     from niuts_daemon.volume.reconstruct import frames_from_sequence, reconstruct
 
     if not args.out.lower().endswith((".mha", ".nrrd")):
         return _fail(f"--out {args.out}: must end in .mha or .nrrd")
+    if bool(args.sequence) == bool(args.session):
+        return _fail("give either --sequence SEQ.igs.mha --config DEVICESET.xml, or --session S.h5 --plane NAME")
     try:
-        ds = read_device_set(args.config)
-        seq = read_sequence(args.sequence)
+        if args.sequence:
+            from drivers.imaging.plus import read_sequence
+
+            if not args.config:
+                return _fail("--sequence needs --config PLUS_DEVICESET.xml (its VolumeReconstruction element)")
+            ds = read_device_set(args.config)
+            frames, params, fixed = frames_from_sequence(read_sequence(args.sequence)), ds.params, ds.transforms
+        else:
+            from niuts_daemon.volume.session import frames_from_session
+
+            if not args.plane:
+                return _fail("--session needs --plane NAME (which probe's frames to reconstruct)")
+            frames, fixed = frames_from_session(args.session, args.plane), {}
+            params = ReconParams(
+                spacing=(args.spacing_mm,) * 3,
+                interpolation=args.interpolation,
+                compounding=args.compounding,
+                fill_holes=args.fill_holes,
+            )
         t0 = time.perf_counter()
-        res = reconstruct(frames_from_sequence(seq), ds.params, ds.transforms)
+        res = reconstruct(frames, params, fixed)
         dt = time.perf_counter() - t0
-    except (ConfigError, FrameError) as exc:
+    except (ConfigError, FrameError, ValueError) as exc:
         return _fail(str(exc))
     g = res.grid
     write_volume(args.out, Volume(g.data, g.origin, g.spacing), compress=not args.no_compression)
@@ -88,8 +106,14 @@ def add_parser(sub) -> None:
     vol = sub.add_parser("volume", help="3-D ultrasound volumes (PLUS-compatible reconstruction)")
     vsub = vol.add_subparsers(dest="volume_command", required=True, metavar="ACTION")
     b = vsub.add_parser("build", help="reconstruct a volume from a tracked sequence with a PLUS device set")
-    b.add_argument("--sequence", required=True, metavar="SEQ.igs.mha", help="PLUS tracked sequence (.igs.mha/.nrrd)")
-    b.add_argument("--config", required=True, metavar="PLUS_DEVICESET.xml", help="device set with VolumeReconstruction")
+    b.add_argument("--sequence", metavar="SEQ.igs.mha", help="PLUS tracked sequence (.igs.mha/.nrrd)")
+    b.add_argument("--config", metavar="PLUS_DEVICESET.xml", help="device set with VolumeReconstruction")
+    b.add_argument("--session", metavar="S.h5", help="or: a session recording of a robot scan (niuts ctl record)")
+    b.add_argument("--plane", metavar="NAME", help="with --session: the plane whose frames to use")
+    b.add_argument("--spacing-mm", type=float, default=0.5, help="with --session: voxel size")
+    b.add_argument("--interpolation", choices=("NEAREST_NEIGHBOR", "LINEAR"), default="LINEAR", help="with --session")
+    b.add_argument("--compounding", choices=("LATEST", "MEAN", "MAXIMUM"), default="MEAN", help="with --session")
+    b.add_argument("--fill-holes", action="store_true", help="with --session: fill empty voxels between frames")
     b.add_argument("--out", required=True, metavar="VOL.mha|VOL.nrrd")
     b.add_argument("--no-compression", action="store_true", help="write raw voxels")
     b.set_defaults(func=_volume_build)
