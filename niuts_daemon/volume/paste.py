@@ -153,8 +153,8 @@ def paste_frame(grid: Grid, image: np.ndarray, pix_to_vox: np.ndarray, mask: np.
         return (a * b + HALF) >> FRAC  # fixed-point product, rounded (fits in int32: both <= 2^14)
 
     yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
-    idx_t = np.int32 if nx * ny * nz < 2**31 else np.int64  # half the memory traffic where it fits
-    base = (bz.astype(idx_t) * ny + by) * nx + bx
+    idx_t: type[np.signedinteger] = np.int32 if nx * ny * nz < 2**31 else np.int64  # half the memory traffic
+    base: np.ndarray = (bz.astype(idx_t) * ny + by) * nx + bx
     ordered = params.compounding != "MAXIMUM"  # only LATEST and MEAN depend on the write order
     pix = np.arange(bx.size, dtype=np.int64) * 8 if ordered else None
     # only corners that can change the output: weight >= 1/8 for LATEST/MAXIMUM, any for MEAN
