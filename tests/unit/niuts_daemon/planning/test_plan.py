@@ -173,3 +173,17 @@ def test_cli_plan_make_and_evaluate(contours, tmp_path):
         cwd=REPO,
     )
     assert bad.returncode == 2 and "unreachable" in bad.stderr and "spot 0" in bad.stderr
+
+
+def test_a_tall_lesion_gets_planes_deepest_first_and_phi_turns_the_mechanism():
+    # 24 mm high: three 10 mm layers (planes at the middle of each), far from the transducer first
+    contours = {k: _circle((20.0, 0.0), 3.0, 290.0 + k) for k in range(0, 25)}
+    plan = make_plan(contours, PlanParams(phi_deg=15.0))
+    assert plan.planes_z_mm == pytest.approx((294.0, 302.0, 310.0))
+    zs = [s.focus_mm[2] for s in plan.spots]
+    assert zs == sorted(zs, reverse=True)  # the beam points up (+z): the top plane is the deepest
+    for s in plan.spots:
+        m = KIN.forward(np.asarray(s.joints))  # base <- end effector: the focus, J1 turned by phi
+        assert np.allclose(m[:3, 3], s.focus_mm, atol=1e-6)
+        assert np.allclose(m[:3, 2], s.beam, atol=1e-9)
+        assert s.joints[0] == pytest.approx(15.0)
