@@ -4,7 +4,7 @@ Each slice (a plane of constant z in the volume, parallel to the treatment plane
 segmented with OpenCV's ``segmentation.IntelligentScissorsMB`` (Mortensen and Barrett's
 intelligent scissors, the Livewire of the paper): the optimal path between consecutive
 anchors over a cost built from edges (zero crossings of the Laplacian), gradient magnitude and
-direction, closed back to the first anchor. OpenCV's is maintained and fast (a few ms per
+direction, closed back to the first anchor. OpenCV's is maintained and fast (about 13 ms per
 80x80 slice); writing our own Dijkstra over the same costs would add nothing.
 
 Speckle makes the raw image's edges everywhere, so the slice is smoothed first (Gaussian,
