@@ -9,7 +9,9 @@ A PLUS device set (``PlusDeviceSet_*.xml``) holds fixed transforms in ``Coordina
 ``FillHoles`` (``ON`` | ``OFF``), ``ImageCoordinateFrame`` / ``ReferenceCoordinateFrame``
 (default ``Image`` / ``Reference``, as PLUS's VolumeReconstructor test runs it with
 ``--image-to-reference-transform=ImageToReference``), ``SkipInterval`` and
-``PixelRejectionThreshold``. The deprecated names (``FanAngles``, ``FanOrigin``, ``FanDepth``,
+``PixelRejectionThreshold``. ``Optimization`` and ``NumberOfThreads`` are not read: the paste
+always follows PLUS's FULL optimisation arithmetic (see :mod:`niuts_daemon.volume.paste`). The
+deprecated names (``FanAngles``, ``FanOrigin``, ``FanDepth``,
 ``Compounding``/``Calculation``) are read as PLUS reads them.
 
 :class:`TransformGraph` finds ``ImageToReference`` through any chain of fixed and per-frame
