@@ -2,6 +2,7 @@
 
 niuts segment --volume VOL.nrrd --anchors ANCHORS.json --out SEG.json [--labels LABELS.nrrd]
 niuts plan make --segmentation SEG.json --out PLAN.toml [--margin-mm M] [--spacing-mm S] ...
+niuts plan simulate --plan PLAN.toml --out TRUTH.json [--noise-mm 0.2] [--dropout START,LEN]
 niuts plan evaluate --segmentation SEG.json --plan PLAN.toml [--delivered D.json] [--figure F.png]
 
 Anchors: ``{"slices": [{"anchors_mm": [[x, y, z], ...]}, ...]}`` (base frame, mm; at least 3
@@ -96,6 +97,40 @@ def _plan_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dropout(text: str) -> tuple[float, float]:
+    try:
+        a, d = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected START_S,LENGTH_S") from None
+    return a, d
+
+
+def _plan_simulate(args: argparse.Namespace) -> int:
+    from niuts_daemon.planning.plan import PlanError, read_plan
+    from niuts_daemon.planning.simulate import simulate
+
+    try:
+        plan = read_plan(args.plan)
+    except PlanError as exc:
+        return _fail(str(exc))
+    res = simulate(plan, noise_mm=args.noise_mm, dropouts=tuple(args.dropout or ()), seed=args.seed)
+    Path(args.out).write_text(json.dumps(res.truth, indent=1))
+    if args.record:
+        res.executor.write_delivered(args.record)
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "phase": res.executor.phase.value,
+                "reason": res.executor.reason,
+                "duration_s": round(res.duration_s, 3),
+                "power_on_s": round(res.power_on_s, 3),
+            }
+        )
+    )
+    return 0 if res.executor.phase.value == "done" else 1
+
+
 def add_parsers(sub) -> None:
     """Register ``segment`` and ``plan`` on the ``niuts`` subcommands."""
     sg = sub.add_parser("segment", help="Livewire segmentation of a lesion from anchor points, propagated over slices")
@@ -125,6 +160,14 @@ def add_parsers(sub) -> None:
     mk.add_argument("--cooling-s", type=float, default=6.0, help="cooling after each spot")
     mk.add_argument("--grid-only", action="store_true", help="Tang's plain grid: no extra spots in uncovered gaps")
     mk.set_defaults(func=_plan_make)
+    sm = psub.add_parser("simulate", help="execute a plan on a simulated 5-DOF robot; write where power truly went")
+    sm.add_argument("--plan", required=True, metavar="PLAN.toml")
+    sm.add_argument("--out", required=True, metavar="TRUTH.json", help="delivered spots at their true positions")
+    sm.add_argument("--record", metavar="EXEC.json", help="also the executor's own record (measured positions)")
+    sm.add_argument("--noise-mm", type=float, default=0.2, help="measurement noise of the focus (SD, mm)")
+    sm.add_argument("--dropout", type=_dropout, action="append", metavar="START_S,LENGTH_S", help="monitoring lost")
+    sm.add_argument("--seed", type=int, default=0)
+    sm.set_defaults(func=_plan_simulate)
     ev = psub.add_parser("evaluate", help="FNR (eq. 8), centroid deviation, overshoot, completion (Table 6)")
     ev.add_argument("--segmentation", required=True, metavar="SEG.json")
     ev.add_argument("--plan", required=True, metavar="PLAN.toml")
