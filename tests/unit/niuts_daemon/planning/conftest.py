@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from niuts_daemon.planning.phantom import Ellipsoid, breast_volume
+from tests.unit.niuts_daemon.volume.conftest import niuts  # noqa: F401  (the in-process CLI fixture)
 
 # where the 5-DOF robot reaches with the beam upright (theta = 90 deg needs the focus ~300 mm up)
 LESION = Ellipsoid((20.0, -2.0, 300.0), (9.0, 6.5, 5.0), yaw_deg=25.0)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -23,7 +21,6 @@ from niuts_daemon.planning.plan import (
 )
 from niuts_daemon.planning.segmentation import segment
 from niuts_daemon.robot import five_dof
-from tests.paths import REPO
 from tests.unit.niuts_daemon.planning.conftest import LESION, anchors_px
 
 KIN = five_dof.FiveDofParallel(five_dof.robot())
@@ -137,40 +134,22 @@ def test_evaluation_of_the_simulated_lesion_meets_the_goals(contours, tmp_path):
     assert (tmp_path / "fig.png").stat().st_size > 10_000
 
 
-def test_cli_plan_make_and_evaluate(contours, tmp_path):
+def test_cli_plan_make_and_evaluate(contours, tmp_path, niuts):
     seg = {
         "format": "niuts-segmentation",
         "version": 1,
         "slices": [{"index": k, "contour_mm": c.tolist()} for k, c in contours.items()],
     }
     (tmp_path / "seg.json").write_text(json.dumps(seg))
-    base = [sys.executable, "-m", "niuts_daemon.cli", "plan"]
-    r = subprocess.run(
-        [*base, "make", "--segmentation", str(tmp_path / "seg.json"), "--out", str(tmp_path / "plan.toml")],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-    )
+    r = niuts("plan", "make", "--segmentation", tmp_path / "seg.json", "--out", tmp_path / "plan.toml")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["spots"] >= 10
-    cmd = [*base, "evaluate", "--segmentation", str(tmp_path / "seg.json"), "--plan", str(tmp_path / "plan.toml")]
-    r = subprocess.run([*cmd, "--figure", str(tmp_path / "f.png")], capture_output=True, text=True, cwd=REPO)
+    cmd = ["plan", "evaluate", "--segmentation", tmp_path / "seg.json", "--plan", tmp_path / "plan.toml"]
+    r = niuts(*cmd, "--figure", tmp_path / "f.png")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["total"]["fnr_percent"] <= 5.0 and (tmp_path / "f.png").exists()
-    bad = subprocess.run(
-        [
-            *base,
-            "make",
-            "--segmentation",
-            str(tmp_path / "seg.json"),
-            "--out",
-            str(tmp_path / "x.toml"),
-            "--plane-z",
-            "200",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
+    bad = niuts(
+        "plan", "make", "--segmentation", tmp_path / "seg.json", "--out", tmp_path / "x.toml", "--plane-z", "200"
     )
     assert bad.returncode == 2 and "unreachable" in bad.stderr and "spot 0" in bad.stderr
 

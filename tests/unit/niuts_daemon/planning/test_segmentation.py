@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,7 +11,6 @@ from niuts_daemon.planning.livewire import livewire, segment_slice
 from niuts_daemon.planning.phantom import Ellipsoid, breast_volume, dice
 from niuts_daemon.planning.segmentation import SegmentationError, anchors_to_slices, read_contours, segment
 from niuts_daemon.volume.io import read_volume, write_volume
-from tests.paths import REPO
 from tests.unit.niuts_daemon.planning.conftest import LESION, anchors_px
 
 
@@ -88,19 +85,19 @@ def test_bad_anchors_are_refused_with_the_reason(breast):
         livewire(vol.data[20], [[1, 1], [5, 5]])
 
 
-def test_cli_segment_writes_contours_and_labels(breast, tmp_path):
+def test_cli_segment_writes_contours_and_labels(breast, tmp_path, niuts):
     vol, truth = breast
     write_volume(tmp_path / "scan.nrrd", vol)
     z = LESION.center[2]
     anchors = {"slices": [{"anchors_mm": LESION.boundary_points(z, 4, 10.0).tolist()}]}
     (tmp_path / "anchors.json").write_text(json.dumps(anchors))
-    cmd = [sys.executable, "-m", "niuts_daemon.cli", "segment", "--volume", str(tmp_path / "scan.nrrd")]
+    cmd = ["segment", "--volume", str(tmp_path / "scan.nrrd")]
     cmd += ["--anchors", str(tmp_path / "anchors.json"), "--out", str(tmp_path / "seg.json")]
-    r = subprocess.run([*cmd, "--labels", str(tmp_path / "labels.nrrd")], capture_output=True, text=True, cwd=REPO)
+    r = niuts(*cmd, "--labels", tmp_path / "labels.nrrd")
     assert r.returncode == 0, r.stderr
     lab = read_volume(tmp_path / "labels.nrrd")
     assert np.allclose(lab.origin, vol.origin) and dice(lab.data > 0, truth) >= 0.9
     assert json.loads((tmp_path / "seg.json").read_text())["format"] == "niuts-segmentation"
     (tmp_path / "anchors.json").write_text("{}")
-    bad = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    bad = niuts(*cmd)
     assert bad.returncode == 2 and "slices" in bad.stderr

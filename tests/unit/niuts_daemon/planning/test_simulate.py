@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,7 +11,6 @@ from niuts_daemon.planning.evaluate import delivered_from_file, evaluate
 from niuts_daemon.planning.plan import PlanParams, make_plan, write_plan
 from niuts_daemon.planning.segmentation import segment
 from niuts_daemon.planning.simulate import simulate
-from tests.paths import REPO
 from tests.unit.niuts_daemon.planning.conftest import LESION, anchors_px
 
 
@@ -48,15 +45,13 @@ def test_noise_beyond_the_tolerance_delivers_nothing_rather_than_off_target(case
             assert np.linalg.norm(np.subtract(rec["focus_mm"], spot.focus_mm)) < 1.0
 
 
-def test_cli_plan_simulate(case, tmp_path):
+def test_cli_plan_simulate(case, tmp_path, niuts):
     _, plan = case
     write_plan(tmp_path / "p.toml", plan)
-    cmd = [sys.executable, "-m", "niuts_daemon.cli", "plan", "simulate", "--plan", str(tmp_path / "p.toml")]
-    r = subprocess.run(
-        [*cmd, "--out", str(tmp_path / "t.json"), "--dropout", "2,1"], capture_output=True, text=True, cwd=REPO
-    )
+    cmd = ["plan", "simulate", "--plan", tmp_path / "p.toml"]
+    r = niuts(*cmd, "--out", tmp_path / "t.json", "--dropout", "2,1")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["phase"] == "done"
     assert len(json.loads((tmp_path / "t.json").read_text())["spots"]) == len(plan.spots)
-    bad = subprocess.run([*cmd, "--out", "x.json", "--dropout", "2"], capture_output=True, text=True, cwd=REPO)
+    bad = niuts(*cmd, "--out", tmp_path / "x.json", "--dropout", "2")
     assert bad.returncode == 2 and "START_S,LENGTH_S" in bad.stderr

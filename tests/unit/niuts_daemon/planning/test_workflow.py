@@ -5,8 +5,6 @@ set) -> niuts volume build -> niuts segment (4 anchors from the known shape) -> 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -15,17 +13,15 @@ from drivers.imaging.plus import write_sequence
 from niuts_daemon.planning.phantom import device_set_xml, dice, linear_scan, voxel_centers
 from niuts_daemon.planning.plan import read_plan
 from niuts_daemon.volume.io import read_volume
-from tests.paths import REPO
 from tests.unit.niuts_daemon.planning.conftest import LESION
 
 
-def _niuts(*args: str) -> dict:
-    r = subprocess.run([sys.executable, "-m", "niuts_daemon.cli", *args], capture_output=True, text=True, cwd=REPO)
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout)
+def test_scan_volume_segment_plan_evaluate(tmp_path, niuts):
+    def _niuts(*args) -> dict:
+        r = niuts(*args)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
 
-
-def test_scan_volume_segment_plan_evaluate(tmp_path):
     scan = linear_scan(LESION, (-14.0, 10.0), seed=5)
     fields = [
         {

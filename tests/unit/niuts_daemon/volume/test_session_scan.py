@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -15,7 +13,6 @@ from niuts_daemon.errors import FrameError
 from niuts_daemon.planning.phantom import Ellipsoid, dice, voxel_centers
 from niuts_daemon.volume.io import read_volume
 from niuts_daemon.volume.session import frames_from_session
-from tests.paths import REPO
 
 LESION = Ellipsoid((3.0, 1.0, 40.0), (6.0, 4.0, 5.0), yaw_deg=30.0)
 SPEED = 5.0  # mm/s along base y
@@ -52,23 +49,21 @@ def _session(path, rng):
     return plane["name"]
 
 
-def test_session_scan_reconstructs_the_lesion_where_it_is(tmp_path):
+def test_session_scan_reconstructs_the_lesion_where_it_is(tmp_path, niuts):
     name = _session(tmp_path / "s.h5", np.random.default_rng(0))
     frames = frames_from_session(tmp_path / "s.h5", name)
     m = frames[10].transforms[("Image", "Reference")]
     # pixel (0, 0) of frame 10 is at (-20, y(t), 20) with y interpolated to the frame's time
     assert np.allclose(m @ [0, 0, 0, 1], [-20, -8 + SPEED * (10 / 30 + 0.013), 20, 1], atol=1e-9)
     out = tmp_path / "v.nrrd"
-    cmd = [sys.executable, "-m", "niuts_daemon.cli", "volume", "build", "--session", str(tmp_path / "s.h5")]
-    r = subprocess.run(
-        [*cmd, "--plane", name, "--out", str(out), "--fill-holes"], capture_output=True, text=True, cwd=REPO
-    )
+    cmd = ["volume", "build", "--session", tmp_path / "s.h5"]
+    r = niuts(*cmd, "--plane", name, "--out", out, "--fill-holes")
     assert r.returncode == 0, r.stderr
     vol = read_volume(out)
     truth = LESION.inside(voxel_centers(vol))
     dark = (vol.data > 0) & (vol.data < 90)  # scanned (not empty) and lesion-dark
     assert dice(dark, truth) >= 0.85
-    bad = subprocess.run([*cmd, "--plane", "nope", "--out", str(out)], capture_output=True, text=True, cwd=REPO)
+    bad = niuts(*cmd, "--plane", "nope", "--out", out)
     assert bad.returncode == 2 and "no plane 'nope'" in bad.stderr
 
 
