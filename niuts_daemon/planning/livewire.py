@@ -10,7 +10,8 @@ direction, closed back to the first anchor. OpenCV's is maintained and fast (abo
 Speckle makes the raw image's edges everywhere, so the slice is smoothed first (Gaussian,
 ``smooth_px``). Neighbouring slices are segmented by propagation: the last contour is
 resampled to ``n_anchors`` points, each point is moved along the contour's normal (within
-``snap_px``) to the strongest dark-inside edge of the new slice, and Livewire joins them.
+``snap_px``) to the strongest edge of the new slice with the seed's polarity (darker inside
+for a hypoechoic lesion, brighter for a hyperechoic one), and Livewire joins them.
 Propagation stops where the lesion ends: the contour shrinks below ``min_area_px`` or its
 edge strength falls below ``stop_ratio`` of the seed slice's.
 """
@@ -108,7 +109,7 @@ def _resample(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def _edge_strength(sm: np.ndarray, pts: np.ndarray, center: np.ndarray, r: float = 2.0) -> float:
-    """Mean outward grey step across the contour (outside minus inside), >0 for a dark lesion."""
+    """Mean outward grey step across the contour (outside minus inside): > 0 for a dark lesion."""
     d = pts - center
     n = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
     h, w = sm.shape
@@ -121,8 +122,9 @@ def _edge_strength(sm: np.ndarray, pts: np.ndarray, center: np.ndarray, r: float
     return float(np.mean(sample(pts + r * n) - sample(pts - r * n)))
 
 
-def _snap(sm: np.ndarray, pts: np.ndarray, center: np.ndarray, reach: int) -> np.ndarray:
-    """Move each point along its radial normal to the strongest dark-inside step within reach."""
+def _snap(sm: np.ndarray, pts: np.ndarray, center: np.ndarray, reach: int, polarity: float = 1.0) -> np.ndarray:
+    """Move each point along its radial normal to the strongest step of the seed's polarity
+    (+1: darker inside, -1: brighter inside) within reach."""
     out = pts.copy()
     h, w = sm.shape
     d = pts - center
@@ -139,7 +141,7 @@ def _snap(sm: np.ndarray, pts: np.ndarray, center: np.ndarray, reach: int) -> np
             np.clip(np.rint(inner[:, 0]).astype(int), 0, w - 1),
             np.clip(np.rint(inner[:, 1]).astype(int), 0, h - 1),
         )
-        score = sm[yo, xo].astype(float) - sm[yi, xi].astype(float) - 0.5 * np.abs(steps)
+        score = polarity * (sm[yo, xo].astype(float) - sm[yi, xi].astype(float)) - 0.5 * np.abs(steps)
         out[i] = cand[int(np.argmax(score))]
     return out
 
@@ -160,13 +162,16 @@ def propagate(
     seed_sm = _prepare(slices[seed.index], p)
     c0 = seed.points_px.mean(axis=0)
     seed_strength = _edge_strength(seed_sm, seed.points_px.astype(float), c0)
+    # a hypoechoic lesion (most carcinomas) is darker inside; follow whichever the seed shows
+    polarity = 1.0 if seed_strength >= 0 else -1.0
+    seed_strength *= polarity
     k = seed.index + step
     while 0 <= k < len(slices) and (limit is None or len(out) < limit):
         sm = _prepare(slices[k], p)
         center = prev.points_px.mean(axis=0)
-        anchors = _snap(sm, _resample(prev.points_px, p.n_anchors), center, p.snap_px)
+        anchors = _snap(sm, _resample(prev.points_px, p.n_anchors), center, p.snap_px, polarity)
         cur = SliceContour(k, livewire(slices[k], anchors, p), anchors, "propagated")
-        strength = _edge_strength(sm, cur.points_px.astype(float), cur.points_px.mean(axis=0))
+        strength = polarity * _edge_strength(sm, cur.points_px.astype(float), cur.points_px.mean(axis=0))
         if cur.area_px < p.min_area_px or strength < p.stop_ratio * seed_strength:
             break
         out.append(cur)

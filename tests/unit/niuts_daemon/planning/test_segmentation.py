@@ -56,6 +56,14 @@ def test_one_anchored_slice_propagates_through_the_lesion(breast):
     assert len(seg.contours) >= 15
 
 
+def test_a_bright_lesion_propagates_too():
+    les = Ellipsoid((0.0, 0.0, 200.0), (8.0, 6.0, 4.5), yaw_deg=15.0)
+    vol, truth = breast_volume(les, tissue=90.0, lesion_grey=200.0, seed=7)
+    k0 = int(round((les.center[2] - vol.origin[2]) / vol.spacing[2]))
+    seg = segment(vol, {k0: anchors_px(vol, les, k0)})
+    assert dice(seg.labels().astype(bool), truth) >= 0.9
+
+
 def test_contours_are_in_base_coordinates_on_the_true_boundary(breast, tmp_path):
     vol, _ = breast
     k0 = int(round((LESION.center[2] - vol.origin[2]) / vol.spacing[2]))
