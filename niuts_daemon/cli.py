@@ -7,6 +7,7 @@ niuts robot ik|fk|workspace ...              the kinematic models
 niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
 niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
 niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
+niuts calibrate probe|hand-eye|spacing|chain|verify          the calibration toolchain
 """
 
 from __future__ import annotations
@@ -179,6 +180,7 @@ def _track(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``niuts`` argument parser with every subcommand."""
     ap = argparse.ArgumentParser(prog="niuts", description="NIUTS HIFU tracking controller")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -225,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     robot_cli.add_parser(sub)
 
+    from niuts_daemon.calibration import cli as calibrate_cli
+
+    calibrate_cli.add_parser(sub)
+
     sim = sub.add_parser("sim", help="the simulated patient and treatment room")
     ssub = sim.add_subparsers(dest="sim_command", required=True, metavar="ACTION")
     rec = ssub.add_parser("record", help="render a sequence (lossless video per plane + ground truth)")
@@ -259,6 +265,7 @@ def _sim_room(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``niuts`` command; its exit status."""
     args = build_parser().parse_args(argv)
     return args.func(args)
 
