@@ -43,6 +43,117 @@ def _probe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hand_eye(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from niuts_daemon.calibration import handeye
+    from niuts_daemon.calibration.phantom import CalibrationError
+
+    truth = None
+    try:
+        if args.poses:
+            try:
+                data = json.loads(Path(args.poses).read_text())
+                b_e, t_p = np.asarray(data["ee_to_base"], float), np.asarray(data["marker_to_tracker"], float)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise CalibrationError(
+                    f"{args.poses}: expected JSON with ee_to_base and marker_to_tracker (lists of 4x4): {exc}"
+                ) from None
+        else:
+            rng = np.random.default_rng(args.seed)
+            truth = np.eye(4)
+            truth[:3, :3] = handeye.rotation([1.0, 2.0, 3.0], 0.5)
+            truth[:3, 3] = [20.0, -35.0, 80.0]
+            tracker = np.eye(4)
+            tracker[:3, :3] = handeye.rotation([0.0, 1.0, 0.2], 2.0)
+            tracker[:3, 3] = [500.0, 100.0, -200.0]
+            b_e, t_p = handeye.simulate(args.simulate, rng, truth, tracker, args.noise_mm, args.noise_deg)
+        results = handeye.solve_all(b_e, t_p) if args.method == "all" else {}
+        if args.method != "all":
+            r = handeye.solve(b_e, t_p, "daniilidis" if args.method == "refined" else args.method)
+            results[args.method] = handeye.refine(r, b_e, t_p) if args.method == "refined" else r
+    except CalibrationError as exc:
+        print(f"niuts: calibrate hand-eye: {exc}", file=sys.stderr)
+        return 1
+    report: dict = {"poses": len(b_e), "methods": {}}
+    # the joint least-squares solution when all were run: it minimises what the tracker measures
+    best = results.get("refined") or next(iter(results.values()))
+    for name, r in results.items():
+        s = r.summary()
+        if truth is not None:
+            s["error_deg"], s["error_mm"] = handeye.pose_error(r.marker_to_ee, truth)
+        report["methods"][name] = s
+        extra = f"  vs truth {s['error_deg']:.3f} deg {s['error_mm']:.3f} mm" if truth is not None else ""
+        print(
+            f"{name:>11}: residual {s['residual_mm']['mean']:.3f} mm {s['residual_deg']['mean']:.3f} deg (mean){extra}"
+        )
+    report["marker_to_ee"] = best.marker_to_ee.tolist()
+    report["method"] = best.method
+    print(f"marker_to_ee (probe to end-effector) from {best.method}")
+    _write_json(args.json, report)
+    return 0
+
+
+def _pair(text: str) -> tuple[float, float, float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--pair {text!r}: expected X1,Y1,X2,Y2,MM (numbers)") from None
+    if len(v) != 5:
+        raise argparse.ArgumentTypeError(f"--pair {text!r}: expected five numbers X1,Y1,X2,Y2,MM, got {len(v)}")
+    return v  # type: ignore[return-value]
+
+
+def _load_image(path: str, frame: int):
+    import cv2
+
+    from niuts_daemon.calibration.phantom import CalibrationError
+
+    if path.endswith((".mha", ".nrrd")):
+        from drivers.imaging.plus import read_sequence
+        from niuts_daemon.errors import FrameError
+
+        try:
+            seq = read_sequence(path)
+        except FrameError as exc:
+            raise CalibrationError(str(exc)) from None
+        if not 0 <= frame < len(seq):
+            raise CalibrationError(f"{path}: --frame {frame}: the sequence has frames 0..{len(seq) - 1}")
+        return seq.frames[frame]
+    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise CalibrationError(f"{path}: cannot read as an image")
+    return img
+
+
+def _spacing(args: argparse.Namespace) -> int:
+    from niuts_daemon.calibration import spacing
+    from niuts_daemon.calibration.phantom import CalibrationError
+
+    try:
+        pairs = list(args.pair)
+        if args.image:
+            img = _load_image(args.image, args.frame)
+            refined = []
+            for x1, y1, x2, y2, d in pairs:
+                a = spacing.refine_point(img, x1, y1, args.refine_px)
+                b = spacing.refine_point(img, x2, y2, args.refine_px)
+                refined.append((*a, *b, d))
+            pairs = refined
+        res = spacing.from_distances(pairs)
+    except CalibrationError as exc:
+        print(f"niuts: calibrate spacing: {exc}", file=sys.stderr)
+        return 1
+    rep = res.summary() | {"pairs": [list(p) for p in pairs]}
+    _write_json(args.json, rep)
+    kind = "per axis" if res.per_axis else "isotropic"
+    print(
+        f"spacing {res.x_mm:.5f} x {res.y_mm:.5f} mm/px ({kind}, {len(pairs)} measurement(s)); "
+        f"largest residual {rep['max_residual_mm']:.3f} mm"
+    )
+    return 0
+
+
 def add_parser(sub) -> None:
     """Register ``niuts calibrate ...`` on the top-level subparsers."""
     cp = sub.add_parser("calibrate", help="calibration: probe (N-wire), hand-eye, pixel spacing, the chain file")
@@ -53,3 +164,33 @@ def add_parser(sub) -> None:
     pr.add_argument("--phantom", required=True, metavar="DEVICESET.xml", help="PLUS device set with PhantomDefinition")
     pr.add_argument("--json", metavar="OUT.json", help="write the full report here")
     pr.set_defaults(func=_probe)
+
+    he = csub.add_parser("hand-eye", help="AX = XB: the probe's marker on the end-effector (OpenCV's five methods)")
+    src = he.add_mutually_exclusive_group(required=True)
+    src.add_argument("--poses", metavar="POSES.json", help="JSON: ee_to_base and marker_to_tracker, lists of 4x4")
+    src.add_argument("--simulate", type=int, metavar="N", help="simulated robot + tracker data with a known answer")
+    he.add_argument("--noise-mm", type=float, default=0.1, help="with --simulate: tracker noise per axis, mm (sd)")
+    he.add_argument("--noise-deg", type=float, default=0.1, help="with --simulate: tracker rotation noise, deg (sd)")
+    he.add_argument("--seed", type=int, default=0)
+    he.add_argument(
+        "--method", choices=("all", "refined", "tsai", "park", "horaud", "andreff", "daniilidis"), default="all"
+    )
+    he.add_argument("--json", metavar="OUT.json")
+    he.set_defaults(func=_hand_eye)
+
+    spc = csub.add_parser("spacing", help="pixel spacing (mm/px) from known distances between image points")
+    spc.add_argument(
+        "--pair",
+        action="append",
+        type=_pair,
+        required=True,
+        metavar="X1,Y1,X2,Y2,MM",
+        help="two image points (px) and their true distance (mm); repeat in two directions for a scale per axis",
+    )
+    spc.add_argument(
+        "--image", metavar="FILE", help="PNG/TIFF or PLUS sequence: refine each point to its echo's centroid"
+    )
+    spc.add_argument("--frame", type=int, default=0, help="frame of a sequence given as --image")
+    spc.add_argument("--refine-px", type=int, default=8, help="search radius for the refinement, px")
+    spc.add_argument("--json", metavar="OUT.json")
+    spc.set_defaults(func=_spacing)
