@@ -50,8 +50,15 @@ def _hand_eye(args: argparse.Namespace) -> int:
     from niuts_daemon.calibration.phantom import CalibrationError
 
     truth = None
+    inputs: dict = {}
     try:
         if args.poses:
+            from niuts_daemon.calibration.fcal import sha256
+
+            inputs["poses"] = {
+                "path": str(args.poses),
+                "sha256": sha256(args.poses) if Path(args.poses).exists() else "",
+            }
             try:
                 data = json.loads(Path(args.poses).read_text())
                 b_e, t_p = np.asarray(data["ee_to_base"], float), np.asarray(data["marker_to_tracker"], float)
@@ -68,6 +75,12 @@ def _hand_eye(args: argparse.Namespace) -> int:
             tracker[:3, :3] = handeye.rotation([0.0, 1.0, 0.2], 2.0)
             tracker[:3, 3] = [500.0, 100.0, -200.0]
             b_e, t_p = handeye.simulate(args.simulate, rng, truth, tracker, args.noise_mm, args.noise_deg)
+            inputs["simulated"] = {
+                "poses": args.simulate,
+                "seed": args.seed,
+                "noise_mm": args.noise_mm,
+                "noise_deg": args.noise_deg,
+            }
         results = handeye.solve_all(b_e, t_p) if args.method == "all" else {}
         if args.method != "all":
             r = handeye.solve(b_e, t_p, "daniilidis" if args.method == "refined" else args.method)
@@ -87,8 +100,13 @@ def _hand_eye(args: argparse.Namespace) -> int:
         print(
             f"{name:>11}: residual {s['residual_mm']['mean']:.3f} mm {s['residual_deg']['mean']:.3f} deg (mean){extra}"
         )
+    import datetime as dt
+
     report["marker_to_ee"] = best.marker_to_ee.tolist()
     report["method"] = best.method
+    report["residuals"] = {"tracker_mm": float(best.residual_mm.mean()), "tracker_deg": float(best.residual_deg.mean())}
+    report["date"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    report["inputs"] = inputs
     print(f"marker_to_ee (probe to end-effector) from {best.method}")
     _write_json(args.json, report)
     return 0
@@ -154,6 +172,70 @@ def _spacing(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plane_file(text: str) -> tuple[str, str]:
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"--probe {text!r}: expected PLANE=PROBE.json")
+    return name, path
+
+
+def _chain(args: argparse.Namespace) -> int:
+    from niuts_daemon.calibration import chain
+
+    try:
+        data = chain.build(dict(args.probe), args.hand_eye)
+        chain.validate(data, args.out)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"niuts: calibrate chain: cannot build from the reports: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    except chain.ChainError as exc:
+        print(f"niuts: calibrate chain: {exc}", file=sys.stderr)
+        return 1
+    Path(args.out).write_text(json.dumps(data, indent=1) + "\n")
+    print(
+        f"{args.out}: chain with planes {sorted(data['planes'])} and probe_to_ee; sha256 {chain.file_sha256(args.out)}"
+    )
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from niuts_daemon.calibration import chain
+
+    limits = chain.ChainLimits()
+    planes: list[str] = []
+    if args.config:
+        from niuts_daemon.config import load_config
+        from niuts_daemon.errors import ConfigError
+
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as exc:
+            print(f"niuts: {exc}", file=sys.stderr)
+            return 2
+        limits = limits_from_config(cfg)
+        planes = [p.name for p in cfg.imaging.planes]
+    guard = chain.ChainGuard(args.file, limits, planes)
+    reasons = guard.refusals()
+    if reasons:
+        print(f"{args.file}: arming would be refused:", file=sys.stderr)
+        for r in reasons:
+            print(f"  - {r}", file=sys.stderr)
+        return 1
+    res = ", ".join(f"{k} {v:.3g}" for k, v in guard.chain.residuals().items()) if guard.chain else ""
+    print(f"{args.file}: OK (sha256 {guard.sha256}); {res}")
+    return 0
+
+
+def limits_from_config(cfg):
+    """The chain limits of a configuration's ``[calibration]`` section (the defaults where it has none)."""
+    from niuts_daemon.calibration.chain import ChainLimits
+
+    c = getattr(cfg, "calibration", None)
+    if c is None:
+        return ChainLimits()
+    return ChainLimits(c.max_age_days, c.max_validation_3d_mm, c.max_hand_eye_residual_mm, c.max_hand_eye_residual_deg)
+
+
 def add_parser(sub) -> None:
     """Register ``niuts calibrate ...`` on the top-level subparsers."""
     cp = sub.add_parser("calibrate", help="calibration: probe (N-wire), hand-eye, pixel spacing, the chain file")
@@ -194,3 +276,21 @@ def add_parser(sub) -> None:
     spc.add_argument("--refine-px", type=int, default=8, help="search radius for the refinement, px")
     spc.add_argument("--json", metavar="OUT.json")
     spc.set_defaults(func=_spacing)
+
+    ch = csub.add_parser("chain", help="the chain file (eq. 5) from probe and hand-eye reports")
+    ch.add_argument(
+        "--probe",
+        action="append",
+        type=_plane_file,
+        required=True,
+        metavar="PLANE=PROBE.json",
+        help="a `niuts calibrate probe --json` report for each imaging plane",
+    )
+    ch.add_argument("--hand-eye", required=True, metavar="HE.json", help="a `niuts calibrate hand-eye --json` report")
+    ch.add_argument("--out", required=True, metavar="CHAIN.json")
+    ch.set_defaults(func=_chain)
+
+    vf = csub.add_parser("verify", help="would the daemon arm with this chain file? (every reason it would not)")
+    vf.add_argument("file", metavar="CHAIN.json")
+    vf.add_argument("--config", metavar="FILE", help="the daemon's configuration: its planes and [calibration] limits")
+    vf.set_defaults(func=_verify)

@@ -51,6 +51,7 @@ class ProbeCalibration:
     candidates: list[dict]
     inputs: dict[str, dict[str, str]]
     date: str
+    image_size: tuple[int, int]  # width, height (px)
 
     def report(self) -> dict:
         """The JSON report (the contract's keys first: image_to_probe, validation_3d_mm, calibration_3d_mm, frames_used)."""
@@ -76,6 +77,7 @@ class ProbeCalibration:
             "frames_with_pose": {"calibration": self.calibration.tried, "validation": self.validation.tried},
             "equations_kept": {"kept": int(self.kept.sum()), "of": int(self.kept.size)},
             "pixel_size_mm": [float(np.linalg.norm(m[:3, 0])), float(np.linalg.norm(m[:3, 1]))],
+            "image_size_px": list(self.image_size),
             "validation_wire_3d_mm": probe.stats(probe.wire_distances(self.validation, m, self.phantom)).as_dict(),
             "validation_2d_px": per_wire(e2v),
             "calibration_2d_px": per_wire(e2c),
@@ -149,4 +151,5 @@ def calibrate_probe(calibration: str | Path, validation: str | Path, phantom_fil
         candidates,
         inputs,
         dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        (int(cal.frames.shape[2]), int(cal.frames.shape[1])),
     )
