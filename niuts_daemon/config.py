@@ -587,6 +587,21 @@ class RecordingConfig(Model):
     )
 
 
+class CalibrationConfig(Model):
+    """The measured calibration chain (``niuts calibrate chain``) and what arming accepts of it."""
+
+    file: str | None = Field(
+        None,
+        description="chain file (JSON); when valid its transforms replace imaging.probe_to_ee and each plane's "
+        "image_to_probe and spacing_mm, and arming is refused while it is missing, changed, too old or over a limit",
+    )
+    required: bool = Field(False, description="refuse to arm without a calibration file (the treatment PC)")
+    max_age_days: float = Field(365.0, gt=0, description="refuse to arm with a chain older than this, days")
+    max_validation_3d_mm: float = Field(2.0, gt=0, le=10, description="limit on each probe's validation 3-D error, mm")
+    max_hand_eye_residual_mm: float = Field(1.0, gt=0, le=10, description="limit on the hand-eye residual, mm")
+    max_hand_eye_residual_deg: float = Field(0.5, gt=0, le=10, description="limit on the hand-eye residual, deg")
+
+
 class Config(Model):
     """The whole configuration file."""
 
@@ -603,6 +618,7 @@ class Config(Model):
     control: ControlConfig = ControlConfig()
     recording: RecordingConfig = RecordingConfig()
     sim: SimConfig = SimConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
 
     @model_validator(mode="after")
     def _robust_needs_templates(self) -> Config:

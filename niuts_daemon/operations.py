@@ -299,6 +299,8 @@ class Operations:
             raise Refused(
                 "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
             )
+        if svc.chain_guard is not None and (bad := svc.chain_guard.refusals()):
+            raise Refused("calibration: " + "; ".join(bad))
         ok, why = svc.supervisor.arm(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)

@@ -40,6 +40,9 @@ class Service:
     """One controller daemon over the devices its configuration names."""
 
     def __init__(self, cfg: Config, on_outcome: Callable[[CycleOutcome], None] | None = None, control: bool = False):
+        from niuts_daemon.calibration.chain import guard_for
+
+        cfg, self.chain_guard = guard_for(cfg)  # the measured chain, when configured, replaces the typed-in one
         self.cfg = cfg
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
         self.control = None
@@ -98,9 +101,11 @@ class Service:
             for dev in self.devices[1:]:
                 await dev.connect()
         if self.cfg.service.treatment_records:
+            from niuts_daemon.calibration.chain import record_fields
             from niuts_daemon.records.treatment import TreatmentRecord
 
             self.record = TreatmentRecord(self.cfg.service.treatment_records)
+            self.record.write("calibration", **record_fields(self.chain_guard))
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame

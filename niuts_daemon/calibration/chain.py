@@ -313,3 +313,46 @@ def apply_to_config(cfg, chain: Chain):
     ]
     imaging = cfg.imaging.model_copy(update={"planes": planes, "probe_to_ee": chain.probe_to_ee().tolist()})
     return cfg.model_copy(update={"imaging": imaging})
+
+
+def guard_for(cfg):
+    """(configuration to run with, guard or None) for a daemon configuration's ``[calibration]`` section.
+
+    With ``calibration.file`` set, the file is loaded and, when valid, its transforms replace the
+    typed-in ones; the guard then decides arming. Without a file the guard refuses arming only
+    when ``calibration.required`` is set (the treatment PC); the simulator runs on typed-in matrices.
+    """
+    c = cfg.calibration
+    planes = [p.name for p in cfg.imaging.planes]
+    if not c.file:
+        return cfg, (_Unconfigured() if c.required else None)
+    limits = ChainLimits(
+        c.max_age_days, c.max_validation_3d_mm, c.max_hand_eye_residual_mm, c.max_hand_eye_residual_deg
+    )
+    guard = ChainGuard(c.file, limits, planes)
+    if guard.chain is not None and not [p for p in planes if p not in guard.chain.data["planes"]]:
+        cfg = apply_to_config(cfg, guard.chain)
+    return cfg, guard
+
+
+class _Unconfigured:
+    """The guard when a chain is required but none is configured."""
+
+    chain = None
+    sha256 = None
+    path = None
+
+    def refusals(self, now: dt.datetime | None = None) -> list[str]:
+        return ["no calibration file configured (calibration.file) and calibration.required is set"]
+
+
+def record_fields(guard) -> dict:
+    """What the treatment record keeps about the chain in use."""
+    if guard is None:
+        return {"file": None, "sha256": None, "note": "typed-in matrices of the configuration"}
+    return {
+        "file": str(guard.path) if guard.path else None,
+        "sha256": guard.sha256,
+        "created": guard.chain.created.isoformat() if guard.chain else None,
+        "refusals": guard.refusals(),
+    }

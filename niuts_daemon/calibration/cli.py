@@ -227,12 +227,10 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def limits_from_config(cfg):
-    """The chain limits of a configuration's ``[calibration]`` section (the defaults where it has none)."""
+    """The chain limits of a configuration's ``[calibration]`` section."""
     from niuts_daemon.calibration.chain import ChainLimits
 
-    c = getattr(cfg, "calibration", None)
-    if c is None:
-        return ChainLimits()
+    c = cfg.calibration
     return ChainLimits(c.max_age_days, c.max_validation_3d_mm, c.max_hand_eye_residual_mm, c.max_hand_eye_residual_deg)
 
 
