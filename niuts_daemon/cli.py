@@ -7,7 +7,7 @@ niuts robot ik|fk|workspace ...              the kinematic models
 niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
 niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
 niuts track --video V --template T.npz --out TRAJ.csv       track a recording offline
-niuts calibrate probe|hand-eye|spacing|chain|verify          the calibration toolchain
+niuts calibrate probe|hand-eye|spacing|chain|verify|check    the calibration toolchain
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``niuts calibrate probe | hand-eye | spacing | chain | verify``: the calibration toolchain from the command line.
+"""``niuts calibrate probe | hand-eye | spacing | chain | verify | check``: the calibration toolchain from the command line.
 
 Each prints a short summary and, with ``--json FILE``, writes its full report. Exit status: 0
 done, 1 the calibration failed or the file was refused (the reason is printed), 2 bad usage.
@@ -234,6 +234,38 @@ def limits_from_config(cfg):
     return ChainLimits(c.max_age_days, c.max_validation_3d_mm, c.max_hand_eye_residual_mm, c.max_hand_eye_residual_deg)
 
 
+def _check(args: argparse.Namespace) -> int:
+    from niuts_daemon.calibration import chain, check
+    from niuts_daemon.calibration.phantom import CalibrationError
+
+    kin = None
+    if args.config:
+        from niuts_daemon.config import load_config
+        from niuts_daemon.errors import ConfigError
+        from niuts_daemon.robot import kinematics
+
+        try:
+            kin = kinematics.build(load_config(args.config).robot)
+        except ConfigError as exc:
+            print(f"niuts: {exc}", file=sys.stderr)
+            return 2
+    try:
+        c = chain.load(args.chain)
+        res = check.check_points(c, check.load_points(args.points, kin))
+    except (chain.ChainError, CalibrationError) as exc:
+        print(f"niuts: calibrate check: {exc}", file=sys.stderr)
+        return 1
+    rep = res.summary() | {"chain": {"path": str(args.chain), "sha256": c.sha256}}
+    _write_json(args.json, rep)
+    m, s = rep["mean_mm"], rep["std_mm"]
+    print(f"{rep['points']} points   dx      dy      dz      dd  (mm, mapped - true, base axes)")
+    print(f"mean        {m['dx']:7.3f} {m['dy']:7.3f} {m['dz']:7.3f} {m['dd']:7.3f}")
+    print(
+        f"std         {s['dx']:7.3f} {s['dy']:7.3f} {s['dz']:7.3f} {s['dd']:7.3f}   (largest dd {rep['max_dd_mm']:.3f})"
+    )
+    return 0
+
+
 def add_parser(sub) -> None:
     """Register ``niuts calibrate ...`` on the top-level subparsers."""
     cp = sub.add_parser("calibrate", help="calibration: probe (N-wire), hand-eye, pixel spacing, the chain file")
@@ -292,3 +324,15 @@ def add_parser(sub) -> None:
     vf.add_argument("file", metavar="CHAIN.json")
     vf.add_argument("--config", metavar="FILE", help="the daemon's configuration: its planes and [calibration] limits")
     vf.set_defaults(func=_verify)
+
+    ck = csub.add_parser("check", help="the whole chain against known points seen in the image (Tang Table 5)")
+    ck.add_argument("--chain", required=True, metavar="CHAIN.json")
+    ck.add_argument(
+        "--points",
+        required=True,
+        metavar="POINTS.json",
+        help="observations: plane, pixel [u, v], truth_mm [x, y, z] in the base, ee_to_base (4x4) or joints",
+    )
+    ck.add_argument("--config", metavar="FILE", help="the robot's kinematics, for observations given as joints")
+    ck.add_argument("--json", metavar="OUT.json")
+    ck.set_defaults(func=_check)
