@@ -75,7 +75,7 @@ def load_points(path: str | Path, kinematics=None) -> list[dict]:
     out = []
     for i, p in enumerate(raw):
         try:
-            item = {"plane": str(p["plane"]), "pixel": [float(v) for v in p["pixel"]][:2]}
+            item: dict = {"plane": str(p["plane"]), "pixel": [float(v) for v in p["pixel"]][:2]}
             item["truth_mm"] = [float(v) for v in p["truth_mm"]]
             if "ee_to_base" in p:
                 item["ee_to_base"] = np.asarray(p["ee_to_base"], float).reshape(4, 4)

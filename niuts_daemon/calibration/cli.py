@@ -1,4 +1,4 @@
-"""``niuts calibrate probe | hand-eye | spacing | chain | verify | check``: the calibration toolchain from the command line.
+"""``niuts calibrate probe | hand-eye | spacing | chain | verify | check | simulate``: the calibration toolchain from the command line.
 
 Each prints a short summary and, with ``--json FILE``, writes its full report. Exit status: 0
 done, 1 the calibration failed or the file was refused (the reason is printed), 2 bad usage.
@@ -266,6 +266,22 @@ def _check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _simulate(args: argparse.Namespace) -> int:
+    from niuts_daemon.calibration import synthetic
+    from niuts_daemon.calibration.phantom import CalibrationError, read_phantom
+
+    try:
+        phantom = read_phantom(args.phantom)
+    except CalibrationError as exc:
+        print(f"niuts: calibrate simulate: {exc}", file=sys.stderr)
+        return 1
+    paths = synthetic.write_scan(
+        args.out, phantom, synthetic.default_image_to_probe(), args.frames, args.validation_frames, args.seed
+    )
+    print(f"{args.out}: {paths['calibration']}, {paths['validation']}; the true ImageToProbe in {paths['truth']}")
+    return 0
+
+
 def add_parser(sub) -> None:
     """Register ``niuts calibrate ...`` on the top-level subparsers."""
     cp = sub.add_parser("calibrate", help="calibration: probe (N-wire), hand-eye, pixel spacing, the chain file")
@@ -336,3 +352,11 @@ def add_parser(sub) -> None:
     ck.add_argument("--config", metavar="FILE", help="the robot's kinematics, for observations given as joints")
     ck.add_argument("--json", metavar="OUT.json")
     ck.set_defaults(func=_check)
+
+    sm = csub.add_parser("simulate", help="a synthetic tracked N-wire scan (PLUS files) with a known ImageToProbe")
+    sm.add_argument("--phantom", required=True, metavar="DEVICESET.xml")
+    sm.add_argument("--out", required=True, metavar="DIR")
+    sm.add_argument("--frames", type=int, default=40, help="calibration frames")
+    sm.add_argument("--validation-frames", type=int, default=20)
+    sm.add_argument("--seed", type=int, default=0)
+    sm.set_defaults(func=_simulate)

@@ -115,7 +115,7 @@ def calibrate_probe(calibration: str | Path, validation: str | Path, phantom_fil
     candidates = []
     for top_first, segmented in seg_cal.items():
         for wire1_right in (True, False):
-            cand = {"first_nwire_on_top": top_first, "wire1_on_right": wire1_right, "frames": len(segmented)}
+            cand: dict = {"first_nwire_on_top": top_first, "wire1_on_right": wire1_right, "frames": len(segmented)}
             if len(segmented) >= probe.MIN_FRAMES:
                 try:
                     f = probe.fit(cal, phantom, segmented, top_first, wire1_right)

@@ -36,7 +36,7 @@ METHODS = {
 MIN_POSES = 3
 
 
-def rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+def rotation(axis: np.ndarray | list[float], angle_rad: float) -> np.ndarray:
     """Rotation matrix about ``axis`` (need not be unit) by ``angle_rad``."""
     v = np.asarray(axis, float)
     v = v / np.linalg.norm(v) * angle_rad

@@ -165,7 +165,7 @@ def read_phantom(path: str | Path) -> Phantom:
     for k, pat in enumerate(geometry.findall("Pattern")):
         if (pat.get("Type") or "").lower() != "nwire":
             continue
-        ws = []
+        ws: list[Wire] = []
         for w in pat.findall("Wire"):
             name = w.get("Name") or f"pattern{k + 1}-wire{len(ws) + 1}"
             ws.append(

@@ -8,6 +8,8 @@ reject), so the whole toolchain runs against ground truth.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from drivers.imaging.plus import Sequence
@@ -94,8 +96,6 @@ def tracked_sequence(
     reference_to_tracker: np.ndarray | None = None,
 ) -> Sequence:
     """A PLUS-like tracked sequence of rendered frames for the given poses (ProbeToTracker, ReferenceToTracker)."""
-    from pathlib import Path
-
     r2t = np.eye(4) if reference_to_tracker is None else reference_to_tracker
     pts = wire_crossings(phantom, image_to_probe, probe_to_phantom)
     frames = np.stack([render(p, rng) for p in pts])
@@ -111,3 +111,40 @@ def tracked_sequence(
             }
         )
     return Sequence(Path("<synthetic>"), frames, np.arange(len(frames)) * 0.1, (1.0, 1.0), "MF", {}, fields)
+
+
+def write_scan(
+    out_dir: str | Path,
+    phantom: Phantom,
+    image_to_probe: np.ndarray,
+    frames: int,
+    validation_frames: int,
+    seed: int = 0,
+) -> dict[str, str]:
+    """Write a synthetic calibration and validation scan as PLUS sequence files, with the truth as JSON."""
+    import json
+
+    from drivers.imaging.plus import write_sequence
+
+    rng = np.random.default_rng(seed)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    r2t = np.eye(4)
+    r2t[:3, :3] = _rodrigues(np.array([0.2, -0.4, 0.9]) / np.linalg.norm([0.2, -0.4, 0.9]), 0.8)
+    r2t[:3, 3] = [250.0, 80.0, -40.0]
+    paths = {}
+    for name, n in (("calibration", frames), ("validation", validation_frames)):
+        seq = tracked_sequence(phantom, image_to_probe, sweep_poses(phantom, image_to_probe, n, rng), rng, r2t)
+        paths[name] = str(out / f"{name}.igs.mha")
+        write_sequence(paths[name], seq.frames, seq.timestamps, (1.0, 1.0), seq.frame_fields)
+    paths["truth"] = str(out / "truth.json")
+    Path(paths["truth"]).write_text(json.dumps({"image_to_probe": image_to_probe.tolist(), "seed": seed}, indent=1))
+    return paths
+
+
+def default_image_to_probe() -> np.ndarray:
+    """A plausible ImageToProbe for simulated scans: a rotation, 0.078 x 0.074 mm/px, an offset."""
+    m = np.eye(4)
+    m[:3, :3] = _rodrigues(np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8]), 0.7) * [0.078, 0.074, 0.076]
+    m[:3, 3] = [10.0, 40.0, -5.0]
+    return m

@@ -142,3 +142,37 @@ def test_cli_names_a_missing_file(tmp_path, capsys):
     assert rc == 1
     err = capsys.readouterr().err
     assert "no.mha" in err or "cannot read" in err
+
+
+@needs_plus
+def test_simulated_scan_files_calibrate_to_the_known_answer(tmp_path):
+    """The whole command line on PLUS files written by `niuts calibrate simulate` (tracker, reference, phantom)."""
+    scan = tmp_path / "scan"
+    assert (
+        main(
+            [
+                "calibrate",
+                "simulate",
+                "--phantom",
+                str(DEVICESET),
+                "--out",
+                str(scan),
+                "--frames",
+                "24",
+                "--validation-frames",
+                "12",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "probe.json"
+    args = ["--calibration", str(scan / "calibration.igs.mha"), "--validation", str(scan / "validation.igs.mha")]
+    assert main(["calibrate", "probe", *args, "--phantom", str(DEVICESET), "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    truth = np.array(json.loads((scan / "truth.json").read_text())["image_to_probe"])
+    m = np.array(rep["image_to_probe"])
+    assert rep["frames_used"] == 24 and rep["validation_frames_used"] == 12
+    assert np.linalg.norm(m[:3, 3] - truth[:3, 3]) < 0.3
+    assert _angle_deg(m, truth) < 0.3
+    assert rep["pixel_size_mm"] == pytest.approx([0.078, 0.074], rel=0.01)
+    assert rep["validation_3d_mm"]["mean"] < 0.1
