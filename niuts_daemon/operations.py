@@ -291,6 +291,8 @@ class Operations:
 
     async def arm(self, who: str) -> dict:
         svc = self.svc
+        if svc.chain_guard is not None and (bad := svc.chain_guard.refusals()):  # first: before any device is touched
+            raise Refused("calibration: " + "; ".join(bad))
         if svc.power.state is DeviceState.INACTIVE:
             await svc.power.activate()  # refuses when the module's host watchdog is unconfirmed
         elif svc.power.state is not DeviceState.ACTIVE:
@@ -299,8 +301,6 @@ class Operations:
             raise Refused(
                 "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
             )
-        if svc.chain_guard is not None and (bad := svc.chain_guard.refusals()):
-            raise Refused("calibration: " + "; ".join(bad))
         ok, why = svc.supervisor.arm(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)

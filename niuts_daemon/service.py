@@ -218,6 +218,9 @@ class Service:
             path = Path(rc.directory) / f"session-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}.h5"
             self.recorder = await asyncio.to_thread(SessionRecorder, path, self.cfg, rc.queue_frames, rc.frames_every)
             self.supervisor.on_event = self.recorder.event
+            from niuts_daemon.calibration.chain import record_fields
+
+            self.recorder.event("calibration", **record_fields(self.chain_guard))  # the chain's hash in the recording
             log.warning("recording_started", file=str(path))
             return {"recording": self.recorder.status()}
         rec, self.recorder = self.recorder, None

@@ -1,8 +1,10 @@
-"""The daemon with a measured calibration chain: it runs on the file's transforms, records its hash, and
+"""The daemon with a measured calibration chain: it runs on the file's transforms, records its hash (treatment
+record and session recording), and
 refuses to arm, naming the reason, once the file changed under it."""
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
 
@@ -13,6 +15,7 @@ from niuts_daemon.calibration import chain
 from niuts_daemon.config import load_config
 from niuts_daemon.operations import Refused
 from niuts_daemon.records import treatment
+from niuts_daemon.records.session import read_session
 from niuts_daemon.service import Service
 from tests.helpers.run import run_service
 from tests.paths import DEFAULT_CONFIG
@@ -60,6 +63,7 @@ async def test_daemon_uses_records_and_guards_its_chain(tmp_path):
         update={
             "calibration": base.calibration.model_copy(update={"file": str(path)}),
             "service": base.service.model_copy(update={"treatment_records": str(tmp_path / "records")}),
+            "recording": base.recording.model_copy(update={"directory": str(tmp_path / "sessions")}),
         }
     )
     svc = Service(cfg)
@@ -70,6 +74,9 @@ async def test_daemon_uses_records_and_guards_its_chain(tmp_path):
     seen = {}
 
     async def during(s: Service):
+        await s.set_recording(True)
+        await asyncio.sleep(0.3)
+        await s.set_recording(False)
         try:
             await s.ops.arm("tester")
         except Refused as exc:  # the room may refuse for its own reasons; never for the calibration
@@ -81,10 +88,14 @@ async def test_daemon_uses_records_and_guards_its_chain(tmp_path):
         seen["why"] = str(exc.value)
 
     assert await run_service(svc, 1.5, during) == 0
+    await asyncio.get_running_loop().shutdown_default_executor()  # set_recording's worker thread
     assert seen["why"].startswith("calibration: calibration file") and "changed since start-up" in seen["why"]
     (rec,) = list((tmp_path / "records").glob("treatment-*.jsonl"))
     cal = [line for line in treatment.read(rec) if line["event"] == "calibration"]
     assert cal and cal[0]["sha256"] == original and cal[0]["file"] == str(path)
+    (session,) = list((tmp_path / "sessions").glob("session-*.h5"))
+    events = [e for e in read_session(session)["events"] if e["event"] == "calibration"]
+    assert events and events[0]["sha256"] == original
 
 
 def test_required_without_a_file_refuses():
