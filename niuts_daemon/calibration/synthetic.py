@@ -74,17 +74,26 @@ def sweep_poses(
     return np.array(poses)
 
 
-def render(points: np.ndarray, rng: np.random.Generator, image_size=(820, 616), sigma_px: float = 2.5) -> np.ndarray:
-    """An MF B-mode-like image (uint8): speckle, a long bright wall near the bottom, an echo at each point."""
+def render(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    image_size=(820, 616),
+    sigma_px: float = 2.5,
+    amplitudes: np.ndarray | None = None,
+) -> np.ndarray:
+    """An MF B-mode-like image (uint8): speckle, a long bright wall near the bottom, an echo at each point
+    (amplitude 220 grey levels unless ``amplitudes`` gives one per point)."""
     w, h = image_size
+    pts = points.reshape(-1, 2)
+    amp = np.full(len(pts), 220.0) if amplitudes is None else np.asarray(amplitudes, float)
     img = rng.gamma(2.0, 9.0, (h, w))
     yy, xx = np.mgrid[0:h, 0:w]
     img += 180.0 * np.exp(-0.5 * ((yy - (h - 90)) / 3.0) ** 2)  # the tank's floor: long, must be rejected
-    for x, y in points.reshape(-1, 2):
+    for (x, y), a in zip(pts, amp, strict=True):
         r = 4 * int(np.ceil(sigma_px))
         x0, y0 = int(x), int(y)
         sl = np.s_[max(0, y0 - r) : y0 + r + 1, max(0, x0 - r) : x0 + r + 1]
-        img[sl] += 220.0 * np.exp(-0.5 * (((xx[sl] - x) ** 2 + (yy[sl] - y) ** 2) / sigma_px**2))
+        img[sl] += a * np.exp(-0.5 * (((xx[sl] - x) ** 2 + (yy[sl] - y) ** 2) / sigma_px**2))
     return np.clip(img, 0, 255).astype(np.uint8)
 
 

@@ -138,3 +138,16 @@ def test_simulated_scan_files_calibrate_to_the_known_answer(tmp_path):
     assert _angle_deg(m, truth) < 0.3
     assert rep["pixel_size_mm"] == pytest.approx([0.078, 0.074], rel=0.01)
     assert rep["validation_3d_mm"]["mean"] < 0.1
+
+
+@needs_plus
+def test_a_sequence_without_poses_is_refused_by_name(tmp_path, capsys):
+    from drivers.imaging.plus import write_sequence
+
+    bare = tmp_path / "bare.igs.mha"
+    write_sequence(bare, np.zeros((3, 64, 64), np.uint8), [0.0, 0.1, 0.2])
+    rc = main(
+        ["calibrate", "probe", "--calibration", str(bare), "--validation", str(bare), "--phantom", str(DEVICESET)]
+    )
+    assert rc == 1
+    assert "no frame has both ProbeToTrackerTransform and ReferenceToTrackerTransform" in capsys.readouterr().err

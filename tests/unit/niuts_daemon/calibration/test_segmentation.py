@@ -52,3 +52,24 @@ def test_real_fcal_frames_match_plus_segmentation(phantom):
 def test_rejects_non_grey_images(phantom):
     with pytest.raises(ValueError, match="2-D uint8"):
         candidate_dots(np.zeros((10, 10, 3), np.uint8), phantom.segmentation)
+
+
+@needs_plus
+def test_clutter_and_a_missing_echo(phantom):
+    rng = np.random.default_rng(11)
+    m = known_image_to_probe()
+    poses = synthetic.sweep_poses(phantom, m, 6, rng)
+    truth = synthetic.wire_crossings(phantom, m, poses)
+    for t in truth:
+        # five stray echoes at 60 % of the wires' amplitude, away from them: the pattern is still the wires
+        # (as PLUS's, the choice among consistent sets is by intensity: strays as bright as the wires that
+        # happen to line up with two of them can win; the calibration's outlier rejection is the next guard)
+        stray = rng.uniform([60, 60], [760, 556], (40, 2))
+        stray = stray[np.min(np.linalg.norm(stray[:, None] - t.reshape(1, -1, 2), axis=2), axis=1) > 25][:5]
+        amps = np.r_[np.full(9, 220.0), np.full(len(stray), 130.0)]
+        got = segment_frame(synthetic.render(np.concatenate([t.reshape(-1, 2), stray]), rng, amplitudes=amps), phantom)[
+            True
+        ]
+        assert got is not None and got[:, ::-1] == pytest.approx(t, abs=0.5)
+        # one wire's echo gone (shadowed): no pattern rather than a wrong one
+        assert segment_frame(synthetic.render(t.reshape(-1, 2)[1:], rng), phantom)[True] is None
