@@ -21,7 +21,7 @@ Errors, on the calibration and on a separate validation sequence:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -219,7 +219,6 @@ class Fit:
     kept: np.ndarray
     top_first: bool
     wire1_right: bool
-    extra: dict = field(default_factory=dict)
 
 
 def fit(seq: Sequence, phantom: Phantom, segmented: dict[int, np.ndarray], top_first: bool, wire1_right: bool) -> Fit:
