@@ -291,6 +291,8 @@ class Operations:
 
     async def arm(self, who: str) -> dict:
         svc = self.svc
+        if svc.chain_guard is not None and (bad := svc.chain_guard.refusals()):  # first: before any device is touched
+            raise Refused("calibration: " + "; ".join(bad))
         if svc.power.state is DeviceState.INACTIVE:
             await svc.power.activate()  # refuses when the module's host watchdog is unconfirmed
         elif svc.power.state is not DeviceState.ACTIVE:
