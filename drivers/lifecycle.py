@@ -7,7 +7,7 @@ import asyncio
 import structlog
 
 from drivers.base import DeviceState
-from niuts_daemon.errors import DeviceError, DeviceNotConnected
+from drivers.errors import DeviceError, DeviceNotConnected
 
 log = structlog.get_logger("device")
 

@@ -22,11 +22,12 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState
+from niuts_daemon.errors import OperatorError
 
 log = structlog.get_logger("operations")
 
 
-class Refused(Exception):
+class Refused(OperatorError):
     """A command that cannot be carried out now; the message says why."""
 
 

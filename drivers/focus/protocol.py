@@ -17,6 +17,8 @@ from __future__ import annotations
 import binascii
 import struct
 
+from drivers.errors import DeviceProtocolError
+
 STX, ETX = 0x02, 0x03
 SET_FOCUS, GET_FOCUS, PING = 0x10, 0x11, 0x12
 FOCUS, PONG, NAK = 0x90, 0x92, 0x15
@@ -31,8 +33,11 @@ UNIT_MM = 0.01
 MAX_PAYLOAD = 32
 
 
-class ProtocolError(ValueError):
-    """Bytes that are not a valid frame."""
+class ProtocolError(DeviceProtocolError, ValueError):
+    """Bytes that are not a valid frame (also a ValueError: a codec's bad input)."""
+
+    def __init__(self, message: str):
+        super().__init__("", message)
 
 
 def crc16(data: bytes) -> int:

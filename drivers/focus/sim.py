@@ -6,7 +6,7 @@ import math
 
 from drivers.base import DeviceState
 from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError
 
 
 class SimFocusDriver(LifecycleMixin):

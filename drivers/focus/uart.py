@@ -13,7 +13,7 @@ import serial
 from drivers.base import DeviceState
 from drivers.focus import protocol as P
 from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError, DeviceTimeout
 
 
 class UartFocusDriver(LifecycleMixin):
@@ -54,13 +54,13 @@ class UartFocusDriver(LifecycleMixin):
                 self.ser.write(P.encode(cmd, payload))
                 async with asyncio.timeout(self.cfg.reply_timeout_ms / 1000.0):
                     rc, rp = await self._waiter
-            except TimeoutError:
+            except TimeoutError as exc:
                 skipped = f" ({self._dec.skipped} stray bytes)" if self._dec.skipped else ""
-                raise DeviceError(
+                raise DeviceTimeout(
                     self.name, f"no reply to command 0x{cmd:02X} within {self.cfg.reply_timeout_ms:g} ms{skipped}"
-                ) from None
+                ) from exc
             except (serial.SerialException, OSError) as exc:
-                raise DeviceError(self.name, f"serial write failed: {exc}") from None
+                raise DeviceError(self.name, f"serial write failed: {exc}") from exc
             finally:
                 self._waiter = None
         if rc == P.NAK:

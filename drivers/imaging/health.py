@@ -16,7 +16,7 @@ import numpy as np
 import structlog
 
 from drivers.base import Frame, FrameSource
-from niuts_daemon.errors import FrameError
+from drivers.errors import FrameError
 
 log = structlog.get_logger("frames")
 

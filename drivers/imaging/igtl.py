@@ -21,7 +21,7 @@ from drivers.base import DeviceState
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
 from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
+from drivers.errors import DeviceNotConnected, DeviceProtocolError
 
 log = structlog.get_logger("igtl")
 
@@ -50,7 +50,7 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
         try:
             fields = pyigtl.MessageBase.parse_header(header)
         except (UnicodeDecodeError, ValueError) as exc:
-            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from None
+            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from exc
         size = fields["body_size"]
         if size > MAX_BODY:
             raise DeviceProtocolError("igtl", f"message body of {size} bytes is beyond {MAX_BODY}")
@@ -61,7 +61,7 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
         try:
             msg.unpack(fields, body)
         except Exception as exc:  # pyigtl raises struct.error, ValueError, and its own error for sub-volume images
-            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from None
+            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from exc
         if with_time:
             return fields["device_name"], image_to_grey(msg.image), float(fields["timestamp"])
         return fields["device_name"], image_to_grey(msg.image)
@@ -85,7 +85,7 @@ class IgtlSource(FrameSourceBase):
         except (OSError, TimeoutError) as exc:
             raise DeviceNotConnected(
                 self.name, f"cannot connect to OpenIGTLink server {where}: {exc or 'timeout'}"
-            ) from None
+            ) from exc
 
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):

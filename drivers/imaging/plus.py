@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from niuts_daemon.errors import FrameError
+from drivers.errors import FrameError
 
 _SEQ = re.compile(r"^Seq_Frame(\d+)_(\w+)$")
 _TYPES = {"MET_UCHAR": np.uint8, "uint8": np.uint8, "unsigned char": np.uint8, "uchar": np.uint8}
@@ -124,9 +124,9 @@ def _geometry(hdr: dict[str, str], kind: str, path: Path):
             if int(hdr.get("ElementNumberOfChannels", "1")) != 1:
                 raise FrameError(str(path), "only single-channel (grey) images are supported")
     except KeyError as exc:
-        raise FrameError(str(path), f"header lacks {exc.args[0]!r} (or names an unsupported pixel type)") from None
+        raise FrameError(str(path), f"header lacks {exc.args[0]!r} (or names an unsupported pixel type)") from exc
     except ValueError as exc:
-        raise FrameError(str(path), f"bad header value: {exc}") from None
+        raise FrameError(str(path), f"bad header value: {exc}") from exc
     if len(sizes) == 2:
         sizes.append(1)
     if len(sizes) != 3 or min(sizes) < 1:
@@ -140,7 +140,7 @@ def read_sequence(path: str | Path) -> Sequence:
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise FrameError(str(path), f"cannot read: {exc.strerror}") from None
+        raise FrameError(str(path), f"cannot read: {exc.strerror}") from exc
     hdr, offset, kind = _split_header(data, path)
     (w, h, n), dtype, compressed, orient, spacing = _geometry(hdr, kind, path)
     frame_bytes = w * h * np.dtype(dtype).itemsize
@@ -151,7 +151,7 @@ def read_sequence(path: str | Path) -> Sequence:
             raw = d.decompress(body, frame_bytes * n + 1)
         except zlib.error as exc:
             got = 0
-            raise FrameError(str(path), f"corrupt compressed data: {exc}", got) from None
+            raise FrameError(str(path), f"corrupt compressed data: {exc}", got) from exc
     else:
         raw = body
     if len(raw) < frame_bytes * n:

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from drivers.imaging.plus import read_sequence
-from niuts_daemon.errors import FrameError
+from drivers.errors import FrameError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 PLUS_SUFFIXES = (".mha", ".nrrd")
@@ -79,7 +79,7 @@ def _session(path: Path, plane: str | None) -> Recording:
                 raise FrameError(str(path), f"no frames of plane {plane!r} in this session (it has {names})")
             ts = f["frames"][f"{plane}_t"][()]
     except OSError as exc:
-        raise FrameError(str(path), f"not a readable HDF5 session recording: {exc}") from None
+        raise FrameError(str(path), f"not a readable HDF5 session recording: {exc}") from exc
     fps = float(1.0 / np.median(np.diff(ts))) if len(ts) > 1 and np.median(np.diff(ts)) > 0 else None
 
     def it():

@@ -12,7 +12,7 @@ from drivers.imaging.recording import open_recording
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
 from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected, FrameError
+from drivers.errors import DeviceNotConnected, FrameError
 
 
 class ReplaySource(FrameSourceBase):

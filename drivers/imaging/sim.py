@@ -5,7 +5,7 @@ from __future__ import annotations
 from drivers.base import DeviceState, Frame
 from drivers.imaging.source import FrameSourceBase
 from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import FrameError
+from drivers.errors import FrameError
 
 
 class SimFrameSource(FrameSourceBase):

@@ -15,7 +15,7 @@ import numpy as np
 from drivers.base import DeviceState, Frame
 from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected
+from drivers.errors import DeviceNotConnected
 
 
 class FrameSourceBase(LifecycleMixin):

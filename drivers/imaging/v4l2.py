@@ -25,7 +25,7 @@ import structlog
 from drivers.base import DeviceState
 from drivers.imaging.source import FrameSourceBase
 from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected
+from drivers.errors import DeviceNotConnected
 
 log = structlog.get_logger("v4l2")
 

@@ -34,7 +34,7 @@ from drivers.lifecycle import LifecycleMixin, stop_task
 from drivers.motion import cia402
 from drivers.motion.cia402 import Command, State
 from niuts_daemon.config import AxisConfig
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError, DeviceTimeout
 
 log = structlog.get_logger("cia402")
 
@@ -170,10 +170,10 @@ class Cia402Axis(LifecycleMixin):
             try:
                 async with asyncio.timeout(max(1.0, 4 * self.cfg.sdo_timeout_s)):
                     await self._bootup.wait()
-            except TimeoutError:
-                raise DeviceError(
+            except TimeoutError as exc:
+                raise DeviceTimeout(
                     self.name, "no boot-up message after NMT reset communication: is the drive powered and on this bus?"
-                ) from None
+                ) from exc
             self._bootup = None
             await self.bus.run(self._configure_blocking)
             node.nmt.send_command(0x01)  # start: OPERATIONAL
@@ -182,8 +182,8 @@ class Cia402Axis(LifecycleMixin):
                     while self.t_tpdo is None:
                         self._status_changed.clear()
                         await self._status_changed.wait()
-            except TimeoutError:
-                raise DeviceError(self.name, "no TPDO after NMT start") from None
+            except TimeoutError as exc:
+                raise DeviceTimeout(self.name, "no TPDO after NMT start") from exc
             t_end = time.monotonic() + 3 * self.cfg.heartbeat_ms / 1000.0 + 0.2
             while self.nmt_reported != 0x05:  # its heartbeat must say it is operational
                 if time.monotonic() > t_end:
@@ -295,10 +295,10 @@ class Cia402Axis(LifecycleMixin):
                     if cmd is not None:
                         self._send(cmd.value, int(round(self.position * self.k)))
                     await self._status_changed.wait()
-        except TimeoutError:
-            raise DeviceError(
+        except TimeoutError as exc:
+            raise DeviceTimeout(
                 self.name, f"did not reach {goal.value} within {timeout:g} s (stuck in {self._drive_state().value})"
-            ) from None
+            ) from exc
 
     async def activate(self) -> None:
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
@@ -353,8 +353,8 @@ class Cia402Axis(LifecycleMixin):
                 while self._drive_state() in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                     self._status_changed.clear()
                     await self._status_changed.wait()
-        except TimeoutError:
-            raise DeviceError(self.name, "fault reset not accepted: the cause is still present") from None
+        except TimeoutError as exc:
+            raise DeviceTimeout(self.name, "fault reset not accepted: the cause is still present") from exc
         await self._walk(
             {s: Command.DISABLE_VOLTAGE for s in State if s is not State.SWITCH_ON_DISABLED},
             State.SWITCH_ON_DISABLED,

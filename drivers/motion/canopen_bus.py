@@ -19,7 +19,7 @@ import canopen
 import structlog
 
 from niuts_daemon.config import CanBusConfig
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError
 
 log = structlog.get_logger("canbus")
 

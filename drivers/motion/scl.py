@@ -34,7 +34,7 @@ import structlog
 from drivers.base import DeviceState
 from drivers.lifecycle import LifecycleMixin, stop_task
 from niuts_daemon.config import AxisConfig
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError, DeviceProtocolError, DeviceTimeout
 
 log = structlog.get_logger("scl")
 
@@ -44,8 +44,8 @@ _INT = re.compile(r"^-?\d{1,10}$")
 _HEX4 = re.compile(r"^[0-9A-F]{4}$")
 
 
-class SclError(DeviceError):
-    """The drive refused a command, answered wrongly, or not at all."""
+class SclError(DeviceProtocolError):
+    """The drive refused a command or answered wrongly (silence is a :class:`DeviceTimeout`)."""
 
 
 class SerialLine:
@@ -89,16 +89,18 @@ class SerialLine:
             try:
                 async with asyncio.timeout(self.timeout_s):
                     line = await self._waiter
-            except TimeoutError:
+            except TimeoutError as exc:
                 partial = bytes(self._buf)
                 what = f" (got {partial!r} without CR)" if partial else ""
-                raise SclError(self.name, f"no reply to {cmd!r} within {self.timeout_s * 1e3:.0f} ms{what}") from None
+                raise DeviceTimeout(
+                    self.name, f"no reply to {cmd!r} within {self.timeout_s * 1e3:.0f} ms{what}"
+                ) from exc
             finally:
                 self._waiter = None
         try:
             return line.decode("ascii")
-        except UnicodeDecodeError:
-            raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from None
+        except UnicodeDecodeError as exc:
+            raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from exc
 
     def close(self) -> None:
         try:

@@ -8,7 +8,7 @@ import time
 from drivers.base import DeviceState
 from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import AxisConfig
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError
 
 
 class SimAxis(LifecycleMixin):

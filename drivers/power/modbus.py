@@ -26,7 +26,7 @@ from pymodbus.exceptions import ModbusException
 from drivers.base import DeviceState
 from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import ModbusPowerBackend
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError, DeviceTimeout
 
 log = structlog.get_logger("power")
 
@@ -52,8 +52,10 @@ class ModbusPowerOutput(LifecycleMixin):
         try:
             async with asyncio.timeout(self.cfg.timeout_s * 2):
                 r = await request()
-        except (TimeoutError, ModbusException, OSError) as exc:
-            raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from None
+        except TimeoutError as exc:
+            raise DeviceTimeout(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from exc
+        except (ModbusException, OSError) as exc:
+            raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from exc
         if r.isError():
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
         return r

@@ -10,7 +10,7 @@ import structlog
 from drivers.base import DeviceState
 from drivers.lifecycle import LifecycleMixin
 from niuts_daemon.config import HifuConfig
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError
 
 log = structlog.get_logger("power")
 

@@ -40,7 +40,7 @@ from pymodbus.pdu.bit_message import ReadCoilsRequest, WriteSingleCoilRequest
 from pymodbus.pdu.register_message import ReadHoldingRegistersRequest, WriteSingleRegisterRequest
 
 from niuts_daemon.config import ModbusPowerBackend
-from niuts_daemon.errors import DeviceError
+from drivers.errors import DeviceError, DeviceNotConnected, DeviceProtocolError, DeviceTimeout
 
 log = structlog.get_logger("tripline")
 
@@ -118,7 +118,7 @@ class TripLine:
         try:
             s = socket.create_connection((c.host, c.port), timeout=c.timeout_s * 4)
         except OSError as exc:
-            raise DeviceError(self.name, f"cannot connect: {exc}") from None
+            raise DeviceNotConnected(self.name, f"cannot connect: {exc}") from exc
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         s.setblocking(False)
         with self._send_lock:
@@ -193,7 +193,9 @@ class TripLine:
                 raise DeviceError(self.name, "not connected")
             left = t_end - time.monotonic()
             if left <= 0:
-                raise DeviceError(self.name, f"{self._inflight[1]}: no reply within {self.cfg.timeout_s * 1e3:.0f} ms")
+                raise DeviceTimeout(
+                    self.name, f"{self._inflight[1]}: no reply within {self.cfg.timeout_s * 1e3:.0f} ms"
+                )
             r, _, _ = select.select([s], [], [], left)
             if not r:
                 continue
@@ -202,7 +204,7 @@ class TripLine:
             except BlockingIOError:
                 continue
             except OSError as exc:
-                raise DeviceError(self.name, f"link lost: {exc!r}") from None
+                raise DeviceNotConnected(self.name, f"link lost: {exc!r}") from exc
             if not chunk:
                 raise DeviceError(self.name, "the module closed the connection")
             self._buf += chunk
@@ -210,7 +212,7 @@ class TripLine:
                 try:
                     used, pdu = self._framer.handleFrame(self._buf, 0, 0)
                 except Exception as exc:  # pymodbus: a frame it cannot decode
-                    raise DeviceError(self.name, f"garbage from the module: {exc}") from None
+                    raise DeviceProtocolError(self.name, f"garbage from the module: {exc}") from exc
                 self._buf = self._buf[used:]
                 if pdu is not None:
                     self._check(pdu)

@@ -22,7 +22,7 @@ import structlog
 from drivers.lifecycle import stop_task
 from drivers.roomlink.wire import FrameMsg, WireError, encode_json, read_message
 from niuts_daemon.config import Config
-from niuts_daemon.errors import DeviceNotConnected, DeviceTimeout
+from drivers.errors import DeviceNotConnected, DeviceTimeout
 
 log = structlog.get_logger("simroom")
 
@@ -69,9 +69,9 @@ class RoomLink:
         self._task = asyncio.create_task(self._read_loop(first), name="simroom-reader")
         try:
             await asyncio.wait_for(first, timeout=self.cfg.service.startup_timeout_s)
-        except TimeoutError:
+        except TimeoutError as exc:
             await self.close()
-            raise DeviceTimeout("simroom", "the simulated room sent no status at start-up") from None
+            raise DeviceTimeout("simroom", "the simulated room sent no status at start-up") from exc
 
     def subscribe_frames(self, plane: int, cb: Callable[[FrameMsg, float], None]) -> None:
         self._frame_subs[plane] = cb
@@ -132,8 +132,8 @@ class RoomLink:
         try:
             self.send({**cmd, "id": rid})
             return await asyncio.wait_for(fut, timeout)
-        except TimeoutError:
-            raise DeviceTimeout("simroom", f"no reply to {cmd.get('op')} within {timeout * 1e3:.0f} ms") from None
+        except TimeoutError as exc:
+            raise DeviceTimeout("simroom", f"no reply to {cmd.get('op')} within {timeout * 1e3:.0f} ms") from exc
         finally:
             self._pending.pop(rid, None)
 

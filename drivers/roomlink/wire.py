@@ -16,14 +16,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.errors import DeviceProtocolError
+
 _LEN = struct.Struct(">I")
 _FRAME = struct.Struct("<BIdHH3d")
 MAX_MESSAGE = 16 * 1024 * 1024
 KINDS = frozenset(b"FSCR")
 
 
-class WireError(ValueError):
+class WireError(DeviceProtocolError, ValueError):
     """The byte stream does not follow the framing (garbage, oversized, bad JSON)."""
+
+    def __init__(self, message: str):
+        super().__init__("", message)
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,7 +69,7 @@ def _decode(kind: int, body: bytes) -> tuple[str, object]:
     try:
         obj = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise WireError(f"bad JSON in {chr(kind)} message: {exc}") from None
+        raise WireError(f"bad JSON in {chr(kind)} message: {exc}") from exc
     if not isinstance(obj, dict):
         raise WireError(f"{chr(kind)} message is not a JSON object")
     return chr(kind), obj

@@ -21,10 +21,14 @@ import time
 import tomllib
 from pathlib import Path
 
+from niuts_daemon.errors import OperatorError
+
 EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 1, 2, 3
 
 
-class CtlError(Exception):
+class CtlError(OperatorError):
+    """The command could not be done; ``code`` is the exit status (refused, usage, no daemon)."""
+
     def __init__(self, message: str, code: int):
         super().__init__(message)
         self.code = code

@@ -24,6 +24,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from niuts_daemon.errors import OperatorError
+
 Id = Annotated[str, Field(max_length=64)] | Annotated[int, Field(ge=-(2**53), le=2**53)] | None
 
 
@@ -145,7 +147,7 @@ Anyone who may connect may ask for status, watch, and STOP."""
 _adapter = TypeAdapter(Request)
 
 
-class RequestError(Exception):
+class RequestError(OperatorError):
     """A request that cannot be taken: ``code`` for scripts, ``message`` for people."""
 
     def __init__(self, code: str, message: str, id: object = None):
