@@ -15,6 +15,7 @@ Protocols, never a backend.
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -50,14 +51,64 @@ class Frame:
     truth_mm: tuple[float, float, float] | None = field(default=None, compare=False)
 
 
+#: called on the event loop with (device, reason) the moment a device faults
+FaultHandler = Callable[["Device", str], None]
+#: a thread-safe request to turn power off now, with the reason (the cycle watchdog's)
+OffRequest = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class AxisSpec:
+    """What a motor axis needs from the rest of the configuration: its joint and the cycle."""
+
+    joint: str
+    min: float  # the joint's range, mm or deg
+    max: float
+    max_speed: float  # mm/s or deg/s
+    period_s: float  # the control cycle's period (the frame period), s
+    max_status_age_s: float  # an actual position older than this is a fault, s
+
+
+@dataclass(frozen=True)
+class PlaneSpec:
+    """What a frame source needs of its imaging plane: name, place among the planes, geometry."""
+
+    name: str
+    index: int
+    width_px: int
+    height_px: int
+    spacing_mm: tuple[float, float]  # pixel size (u, v), mm/px
+    image_to_probe: tuple[tuple[float, ...], ...]  # 4x4 pose of the image frame in the probe frame
+
+
+@dataclass(frozen=True)
+class PowerSpec:
+    """What the power output needs beyond its own model."""
+
+    write_timeout_s: float  # a power write slower than this is a fault, s
+
+
+@dataclass(frozen=True)
+class FocusSpec:
+    """What the focus link needs beyond its own model (nothing yet: kept so every backend is built alike)."""
+
+
 @runtime_checkable
 class Device(Protocol):
-    """What every device has: a name, a lifecycle state, and idempotent close."""
+    """What every device has: a name, a lifecycle state, fault reporting, and idempotent close."""
 
     name: str
 
     @property
-    def state(self) -> DeviceState: ...
+    def state(self) -> DeviceState:
+        """Where the device is in its lifecycle."""
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the device is in FAULT (None when it is not)."""
+
+    def set_fault_handler(self, handler: FaultHandler | None) -> None:
+        """Have ``handler(device, reason)`` called (on the event loop) the moment the device faults."""
 
     async def connect(self) -> None:
         """Open the transport and verify the device; ends INACTIVE."""
@@ -67,6 +118,11 @@ class Device(Protocol):
 
     async def deactivate(self) -> None:
         """Stop motion / output and hold; ends INACTIVE."""
+
+    async def reset_fault(self) -> None:
+        """After an acknowledged fault: back to INACTIVE (never moving, never energised) where
+        the device has a way to recover; one that has none keeps its state. Raises DeviceError
+        when a reset fails."""
 
     async def close(self) -> None:
         """Release everything. Safe to call in any state, any number of times."""
@@ -102,6 +158,14 @@ class MotorAxis(Device, Protocol):
     def healthy(self) -> tuple[bool, str]:
         """(True, "") when the drive reports no fault, else (False, why)."""
 
+    def set_fast_off(self, off: OffRequest | None) -> None:
+        """Have ``off(reason)`` called from the driver's own listener thread the moment it hears
+        of a fault, before the event loop sees it (thread-safe: the watchdog's trip line)."""
+
+    def heartbeat_overdue(self, now: float) -> str | None:
+        """Thread-safe: why power must go off now because the drive's own heartbeat is overdue,
+        or None (always None for a drive without a heartbeat)."""
+
 
 @runtime_checkable
 class PowerOutput(Device, Protocol):
@@ -117,10 +181,19 @@ class PowerOutput(Device, Protocol):
     def output(self) -> tuple[float, bool]:
         """The last level and enable confirmed by the device."""
 
+    @property
+    def link_up(self) -> bool:
+        """The device holds a working connection (False once a failed safe off dropped it,
+        until :meth:`reset_fault` makes a new one). One attribute read: safe from any thread."""
+
+    @property
+    def connects(self) -> int:
+        """Verified connects so far: the cycle watchdog re-makes its own line only after a new one."""
+
 
 @runtime_checkable
 class FocusDriver(Device, Protocol):
     """The HIFU driver's electronic focus steering."""
 
     async def set_focus(self, offset_mm: tuple[float, float, float]) -> None:
-        """Steer the focus by an offset from the geometric focus, mm."""
+        """Steer the focus by an offset from the geometric focus, mm (read back; DeviceError on failure)."""

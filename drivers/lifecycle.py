@@ -6,7 +6,7 @@ import asyncio
 
 import structlog
 
-from drivers.base import DeviceState
+from drivers.base import DeviceState, FaultHandler
 from drivers.errors import DeviceError, DeviceNotConnected
 
 log = structlog.get_logger("device")
@@ -21,6 +21,7 @@ class LifecycleMixin:
 
     @property
     def state(self) -> DeviceState:
+        """Where the device is in its lifecycle."""
         return self._state
 
     def _set_state(self, new: DeviceState, **why) -> None:
@@ -30,19 +31,19 @@ class LifecycleMixin:
 
     #: called (on the event loop) with (device, reason) when the device faults: the service
     #: turns power off at once rather than at the next frame's cycle
-    on_fault = None
-    #: called from a driver's own listener thread (thread-safe) the moment it hears of a fault,
-    #: with the reason: the cycle watchdog's connection writes the safe state at once, without
-    #: waiting for the event loop (which may be in the middle of a cycle)
-    fast_off = None
+    _on_fault: FaultHandler | None = None
+
+    def set_fault_handler(self, handler: FaultHandler | None) -> None:
+        """Have ``handler(device, reason)`` called (on the event loop) the moment the device faults."""
+        self._on_fault = handler
 
     def _fault(self, reason: str) -> None:
         if self._state not in (DeviceState.FAULT, DeviceState.CLOSED):
             self.fault_reason = reason
             log.error("device_fault", device=self.name, reason=reason)
             self._state = DeviceState.FAULT
-            if self.on_fault is not None:
-                self.on_fault(self, reason)
+            if self._on_fault is not None:
+                self._on_fault(self, reason)
 
     def _require(self, *states: DeviceState) -> None:
         if self._state not in states:
@@ -57,10 +58,15 @@ class LifecycleMixin:
         self._set_state(DeviceState.ACTIVE)
 
     async def deactivate(self) -> None:
+        """Default: nothing moves or energises; just INACTIVE again."""
         if self._state is DeviceState.ACTIVE:
             self._set_state(DeviceState.INACTIVE)
 
+    async def reset_fault(self) -> None:
+        """Default: a device with no way to recover from a fault keeps its state (FAULT)."""
+
     async def close(self) -> None:
+        """Default: CLOSED (backends release their transport first)."""
         self._set_state(DeviceState.CLOSED)
 
 

@@ -69,7 +69,7 @@ def _safe_off(args: argparse.Namespace) -> int:
         from drivers.power.modbus import ModbusPowerOutput
         from niuts_daemon.errors import DeviceError
 
-        dev = ModbusPowerOutput(backend=out, name="power:safe-off")
+        dev = ModbusPowerOutput(out, name="power:safe-off")
         try:
             await dev.connect()  # connect writes level 0 / enable off and reads it back
         except DeviceError as exc:

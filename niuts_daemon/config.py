@@ -13,12 +13,26 @@ from __future__ import annotations
 
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, Field, ValidationError, ValidationInfo, model_validator
 
+from drivers import registry
+
+# the backends' models live beside the backends; re-exported here for those who compose a config
+from drivers.focus.config import SimFocusBackend, UartFocusBackend  # noqa: F401
+from drivers.imaging.config import (  # noqa: F401
+    IgtlFramesBackend,
+    ReplayFramesBackend,
+    SimFramesBackend,
+    V4l2FramesBackend,
+)
+from drivers.motion.config import CanBusConfig, Cia402AxisBackend, SclAxisBackend, SimAxisBackend  # noqa: F401
+from drivers.power.config import ModbusPowerBackend, SimPowerBackend  # noqa: F401
+from drivers.settings import Model
 from niuts_daemon.errors import ConfigError
 
 #: The servo-error limits of the NIUTS paper (eq. 4 and 5), in mm. A configured limit may
@@ -28,16 +42,9 @@ ERROR_LIMIT_MM = {"stone": 1.5, "tumour": 2.5}
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_config.toml")
 
 
-class Model(BaseModel):
-    """Base of all configuration models: frozen, strict about unknown keys."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
-
-
-Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
-
-
-def _check_rigid(m: list[list[float]], what: str) -> list[list[float]]:
+def _rigid(m: list[list[float]], info: ValidationInfo) -> list[list[float]]:
+    """A 4x4 rigid transform: finite, last row [0, 0, 0, 1], a proper rotation."""
+    what = info.field_name
     a = np.asarray(m, dtype=float)
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{what} has a non-finite entry")
@@ -47,6 +54,11 @@ def _check_rigid(m: list[list[float]], what: str) -> list[list[float]]:
     if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or not math.isclose(np.linalg.det(r), 1.0, abs_tol=1e-6):
         raise ValueError(f"{what}: the 3x3 rotation part is not a proper rotation")
     return m
+
+
+Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
+#: a pose: a 4x4 rigid transform (mm), checked as one
+RigidMatrix = Annotated[Matrix4, AfterValidator(_rigid)]
 
 
 class ServiceConfig(Model):
@@ -74,6 +86,7 @@ class ServiceConfig(Model):
 
     @property
     def frame_period_s(self) -> float:
+        """The frame period, s."""
         return 1.0 / self.frame_rate_hz
 
 
@@ -119,6 +132,7 @@ class TargetConfig(Model):
 
     @property
     def limit_mm(self) -> float:
+        """The servo-error limit in force, mm."""
         return self.error_limit_mm if self.error_limit_mm is not None else ERROR_LIMIT_MM[self.kind]
 
 
@@ -176,77 +190,17 @@ class RobotConfig(Model):
     def _home_inside(self) -> RobotConfig:
         if len(self.home) != len(self.joints):
             raise ValueError(f"home has {len(self.home)} values for {len(self.joints)} joints")
-        for j, h in zip(self.joints, self.home):
+        for j, h in zip(self.joints, self.home, strict=True):
             if not j.min <= h <= j.max:
                 raise ValueError(f"home value {h} of joint {j.name} is outside [{j.min}, {j.max}]")
         return self
 
 
-class SimFramesBackend(Model):
-    """Frames rendered by the simulated treatment room (a separate process)."""
-
-    backend: Literal["sim"] = "sim"
-
-
-class ReplayFramesBackend(Model):
-    """Frames from a recording: a video file, a folder of PNG/TIFF frames, or a PLUS sequence."""
-
-    backend: Literal["replay"] = "replay"
-    path: str = Field(min_length=1, description="video file, frame folder, or .igs.mha / .igs.nrrd file")
-    pace: Literal["timestamps", "fast"] = Field(
-        "timestamps", description="real time at the recording's timestamps, or as fast as read"
-    )
-    speed: float = Field(1.0, gt=0, le=100, description="playback speed factor for pace = timestamps")
-    loop: bool = Field(False, description="start again at the end")
-    fps: float = Field(30.0, gt=0, le=1000, description="frame rate of a PNG/TIFF folder (it has no timestamps), Hz")
-    plane: str | None = Field(
-        None, description="in a session recording (.h5): the plane to replay; default this plane's name"
-    )
-
-
-class V4l2FramesBackend(Model):
-    """A UVC / V4L2 frame grabber (e.g. Epiphan DVI2USB 3.0) capturing the scanner's screen."""
-
-    backend: Literal["v4l2"] = "v4l2"
-    device: str = Field("/dev/video0", description="device path; ignored when usb_vendor is set")
-    usb_vendor: str | None = Field(
-        None, pattern=r"^[0-9a-fA-F]{4}$", description="USB vendor id (hex), e.g. 2b77 for Epiphan"
-    )
-    usb_product: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}$", description="USB product id (hex)")
-    usb_serial: str | None = Field(None, description="USB serial number, to tell two grabbers apart")
-    width: int = Field(1920, ge=16, le=8192, description="capture width, px")
-    height: int = Field(1080, ge=16, le=8192, description="capture height, px")
-    fps: float = Field(30.0, gt=0, le=240, description="capture rate, Hz")
-    fourcc: str = Field("YUYV", min_length=4, max_length=4, description="pixel format: YUYV, MJPG, GREY, ...")
-    clip_px: list[Annotated[int, Field(ge=0)]] | None = Field(
-        None, min_length=4, max_length=4, description="x, y, w, h of the scanner's image area on its screen, px"
-    )
-    studio_swing: bool = Field(False, description="expand 16-235 levels to 0-255")
-    reconnect_s: float = Field(1.0, gt=0, le=60, description="retry period after the grabber is lost, s")
-
-
-class IgtlFramesBackend(Model):
-    """B-mode images as OpenIGTLink IMAGE messages (PlusServer, a scanner's research interface)."""
-
-    backend: Literal["igtl"] = "igtl"
-    host: str = Field("127.0.0.1", min_length=1)
-    port: int = Field(18944, ge=1, le=65535)
-    device_name: str | None = Field("Image", description="IMAGE device name to use; None takes any")
-    connect_timeout_s: float = Field(2.0, gt=0, le=60)
-    reconnect_s: float = Field(1.0, gt=0, le=60, description="retry period after the server is lost, s")
-    clock: Literal["arrival", "sender"] = Field(
-        "arrival",
-        description="capture time: the arrival time minus latency_ms, "
-        "or the message's timestamp when the sender stamps it with this host's CLOCK_MONOTONIC",
-    )
-    latency_ms: float = Field(
-        0.0, ge=0, le=1000, description="acquisition-to-arrival latency of the scanner and link, ms (measured)"
-    )
-
-
-FramesBackend = Annotated[
-    SimFramesBackend | ReplayFramesBackend | V4l2FramesBackend | IgtlFramesBackend, Field(discriminator="backend")
-]
+#: each device's backends, as the registry has them: one registration per backend (drivers.registry)
+FramesBackend = registry.config_union("frames")
+AxisBackend = registry.config_union("axis")
+PowerBackend = registry.config_union("power")
+FocusBackend = registry.config_union("focus")
 
 
 class PlaneConfig(Model):
@@ -259,7 +213,7 @@ class PlaneConfig(Model):
     spacing_mm: list[Annotated[float, Field(gt=0, le=5)]] = Field(
         min_length=2, max_length=2, description="pixel size (u, v), mm/px"
     )
-    image_to_probe: Matrix4 = Field(
+    image_to_probe: RigidMatrix = Field(
         description="pose of the image frame (mm, origin at the top-left pixel) in the probe frame"
     )
     roi_px: list[Annotated[int, Field(ge=0)]] = Field(
@@ -268,11 +222,6 @@ class PlaneConfig(Model):
     template_file: str | None = Field(
         None, description="robust template (.npz from `niuts template build`) for tracking.method = robust"
     )
-
-    @field_validator("image_to_probe")
-    @classmethod
-    def _rigid(cls, m: list[list[float]]) -> list[list[float]]:
-        return _check_rigid(m, "image_to_probe")
 
     @model_validator(mode="after")
     def _roi_inside(self) -> PlaneConfig:
@@ -288,12 +237,9 @@ class ImagingConfig(Model):
     """Imaging planes (one probe or two perpendicular probes) and calibration."""
 
     planes: list[PlaneConfig] = Field(min_length=1, max_length=2)
-    probe_to_ee: Matrix4 = Field(description="pose of the probe frame in the end-effector frame (calibration, eq. 7)")
-
-    @field_validator("probe_to_ee")
-    @classmethod
-    def _rigid(cls, m: list[list[float]]) -> list[list[float]]:
-        return _check_rigid(m, "probe_to_ee")
+    probe_to_ee: RigidMatrix = Field(
+        description="pose of the probe frame in the end-effector frame (calibration, eq. 7)"
+    )
 
     @model_validator(mode="after")
     def _unique(self) -> ImagingConfig:
@@ -336,80 +282,6 @@ class ServoConfig(Model):
     )
 
 
-class SimAxisBackend(Model):
-    """An axis of the simulated room: follows its setpoint at once, within its speed limit."""
-
-    backend: Literal["sim"] = "sim"
-
-
-class CanBusConfig(Model):
-    """A CAN bus through python-can: any interface it has (socketcan, pcan, kvaser, slcan, virtual, ...)."""
-
-    interface: str = Field(
-        min_length=1, description="python-can interface name, e.g. socketcan, pcan, kvaser, slcan, virtual"
-    )
-    channel: str = Field(
-        min_length=1, description="interface channel: can0, PCAN_USBBUS1, /dev/ttyACM0 (slcan), or a virtual bus name"
-    )
-    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
-    master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
-    master_heartbeat_consumer_ms: int = Field(
-        100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms"
-    )
-    options: dict[str, str | int | float | bool] = Field(
-        default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan"
-    )
-
-
-class Cia402AxisBackend(Model):
-    """A CiA 402 servo drive over CANopen (cyclic synchronous position by PDO)."""
-
-    backend: Literal["cia402"] = "cia402"
-    bus: CanBusConfig
-    node_id: int = Field(ge=1, le=127)
-    counts_per_unit: float = Field(
-        gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg"
-    )
-    heartbeat_ms: int = Field(20, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
-    max_heartbeat_age_ms: float = Field(100.0, gt=0, description="a drive heartbeat older than this is a fault, ms")
-    tpdo_period_ms: int = Field(10, ge=1, le=1000, description="TPDO1 (statusword, actual position) event timer, ms")
-    following_error_window: float = Field(2.0, gt=0, description="following error window (0x6065), mm or deg")
-    following_error_time_ms: int = Field(50, ge=0, le=65535, description="following error time out (0x6066), ms")
-    max_speed: float | None = Field(
-        None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed"
-    )
-    max_accel: float = Field(500.0, gt=0, description="drive's acceleration limit (0x6083), units/s^2")
-    comm_loss_option: int = Field(
-        1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop"
-    )
-    quick_stop_option: int = Field(
-        2, ge=1, le=3, description="0x605A: stop on the quick stop ramp, then switch on disabled"
-    )
-    fault_reaction_option: int = Field(
-        2, ge=0, le=2, description="0x605E: 0 coast, 1 slow-down ramp, 2 quick stop ramp"
-    )
-    sdo_timeout_s: float = Field(0.5, gt=0, le=10)
-    enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
-
-
-class SclAxisBackend(Model):
-    """A servo drive speaking Applied Motion's SCL over RS-232 (the beam-rotation axis J1)."""
-
-    backend: Literal["scl"] = "scl"
-    port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyS0 or /dev/serial/by-id/...")
-    baudrate: int = Field(9600, description="SCL drives: 9600 by default, up to 115200")
-    steps_per_rev: int = Field(
-        36000, ge=200, le=409600, description="electronic gearing (EG); Table 2: 36000 pulses/rev for J1"
-    )
-    steps_per_unit: float = Field(100.0, gt=0, description="steps per degree (rotary) or mm (linear)")
-    max_accel: float = Field(3600.0, gt=0, description="acceleration and deceleration, units/s^2")
-    reply_timeout_ms: float = Field(100.0, gt=0, le=5000, description="every reply must come within this, ms")
-    poll_ms: float = Field(20.0, gt=0, le=1000, description="position/status poll period, ms")
-
-
-AxisBackend = Annotated[SimAxisBackend | Cia402AxisBackend | SclAxisBackend, Field(discriminator="backend")]
-
-
 class AxisConfig(Model):
     """A motor axis driving one joint of the robot model."""
 
@@ -424,77 +296,18 @@ class MotionConfig(Model):
     axes: list[AxisConfig] = Field(min_length=1)
 
 
-class SimPowerBackend(Model):
-    """The simulated HIFU output unit in the simulated room."""
-
-    backend: Literal["sim"] = "sim"
-
-
-class ModbusPowerBackend(Model):
-    """An analog-output module over Modbus TCP or RTU (the amplifier's drive level) with a
-    digital output (its enable) and a host watchdog (communication timeout -> safe outputs)."""
-
-    backend: Literal["modbus"] = "modbus"
-    transport: Literal["tcp", "rtu"] = Field(
-        "tcp", description="Modbus TCP (host, port) or RTU on a serial line (serial_port, baudrate)"
-    )
-    host: str = Field("127.0.0.1", min_length=1, description="TCP: the module's address, e.g. 192.168.1.20")
-    port: int = Field(502, ge=1, le=65535, description="TCP port")
-    serial_port: str | None = Field(None, min_length=1, description="RTU: the serial device, e.g. /dev/ttyUSB1")
-    baudrate: int = Field(115200, ge=1200, le=921600, description="RTU line speed, bit/s (8N1)")
-    device_id: int = Field(1, ge=0, le=247, description="Modbus unit id")
-    level_register: int = Field(0, ge=0, le=65535, description="holding register of the analog output")
-    level_full_scale: int = Field(
-        32767, ge=1, le=65535, description="raw value at the calibrated full scale (level 1.0)"
-    )
-    enable_coil: int = Field(0, ge=0, le=65535, description="coil of the amplifier enable")
-    watchdog_register: int = Field(100, ge=0, le=65535, description="holding register of the host watchdog timeout")
-    watchdog_unit_ms: float = Field(
-        1.0, gt=0, description="unit of that register, ms (e.g. 100 for modules that count in 0.1 s)"
-    )
-    watchdog_timeout_ms: float = Field(
-        100.0, gt=0, le=10000, description="outputs go safe when the module hears nothing for this long, ms"
-    )
-    watchdog_tripped_input: int = Field(
-        0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe"
-    )
-    timeout_s: float = Field(0.05, gt=0, le=5, description="one request's timeout, s")
-
-    @model_validator(mode="after")
-    def _rtu_needs_a_port(self) -> ModbusPowerBackend:
-        if self.transport == "rtu" and not self.serial_port:
-            raise ValueError("transport = rtu needs serial_port")
-        return self
-
-
 class HifuConfig(Model):
     """HIFU output: the amplifier drive level (fraction of the calibrated full scale)."""
 
-    output: Annotated[SimPowerBackend | ModbusPowerBackend, Field(discriminator="backend")]
+    output: PowerBackend
     planned_level: float = Field(0.5, ge=0, le=1, description="planned drive level, fraction of full scale")
     write_timeout_ms: float = Field(20.0, gt=0, le=1000, description="a power write slower than this is a fault, ms")
-
-
-class SimFocusBackend(Model):
-    """The simulated HIFU focus driver (electronic steering)."""
-
-    backend: Literal["sim"] = "sim"
-
-
-class UartFocusBackend(Model):
-    """The HIFU driver's focus input on a USB-UART (framed binary protocol with CRC-16)."""
-
-    backend: Literal["uart"] = "uart"
-    port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyUSB0")
-    baudrate: int = Field(115200)
-    range_mm: float = Field(5.0, gt=0, le=20, description="electronic steering range, +- mm")
-    reply_timeout_ms: float = Field(50.0, gt=0, le=5000)
 
 
 class FocusConfig(Model):
     """Focus data to the HIFU driver."""
 
-    driver: Annotated[SimFocusBackend | UartFocusBackend, Field(discriminator="backend")]
+    driver: FocusBackend
 
 
 class NoiseConfig(Model):
@@ -631,18 +444,44 @@ class Config(Model):
         return self
 
 
-BACKEND_TAGS = frozenset({"sim", "replay", "v4l2", "igtl"})
+def _backend_tags(model: type[BaseModel]) -> dict[str, frozenset[str]]:
+    """The keys that hold a device's backend (``source``, ``drive``, ...) and their backends' names.
+
+    Pydantic puts the chosen backend's name in an error's path right after such a key
+    (``motion.axes[0].drive.cia402.bogus``); it is not a key of the file, so it is left out of
+    the path a person reads. Derived from the models, which the registry composes.
+    """
+    out: dict[str, frozenset[str]] = {}
+    for key, f in model.model_fields.items():
+        members = [a for a in _models_in(f.annotation)]
+        if f.discriminator == "backend":
+            out[key] = frozenset(m.model_fields["backend"].default for m in members)
+            continue
+        for m in members:
+            for k, tags in _backend_tags(m).items():
+                out[k] = out.get(k, frozenset()) | tags
+    return out
+
+
+def _models_in(annotation: object) -> list[type[BaseModel]]:
+    """The models an annotation holds (through lists, unions and optionals)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for a in typing.get_args(annotation) for m in _models_in(a)]
 
 
 def _format_loc(loc: tuple) -> str:
+    """A pydantic error location as the key path of the file: ``imaging.planes[1].spacing_mm``."""
     out = ""
+    prev: object = None
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in BACKEND_TAGS:  # discriminator tags are not keys of the file
-            continue
+        elif isinstance(prev, str) and part in BACKEND_TAGS.get(prev, ()):
+            pass  # the discriminator's tag, not a key of the file
         else:
             out += ("." if out else "") + str(part)
+        prev = part
     return out or "(top level)"
 
 
@@ -661,12 +500,15 @@ def _describe(err: dict) -> str:
     )
 
 
+BACKEND_TAGS = _backend_tags(Config)
+
+
 def parse_config(data: dict, path: str = "<config>") -> Config:
     """Validate already-parsed TOML data; raise ConfigError naming every bad key."""
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(path, [_describe(e) for e in exc.errors()]) from None
+        raise ConfigError(path, [_describe(e) for e in exc.errors()]) from exc
 
 
 def load_config(path: str | Path | None = None) -> Config:
@@ -675,11 +517,11 @@ def load_config(path: str | Path | None = None) -> Config:
     try:
         raw = p.read_bytes()
     except OSError as exc:
-        raise ConfigError(str(p), [f"cannot read file: {exc.strerror}"]) from None
+        raise ConfigError(str(p), [f"cannot read file: {exc.strerror}"]) from exc
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
-        raise ConfigError(str(p), [f"not UTF-8 text: {exc}"]) from None
+        raise ConfigError(str(p), [f"not UTF-8 text: {exc}"]) from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(p), [f"not valid TOML: {exc}"]) from None
+        raise ConfigError(str(p), [f"not valid TOML: {exc}"]) from exc
     return parse_config(data, str(p))

@@ -260,7 +260,7 @@ class Operations:
             },
             "counters": dict(vars(svc.cycle.counters)),
             "devices": [
-                {"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
+                {"name": dev.name, "state": dev.state.value, "reason": dev.fault_reason}
                 for dev in svc.devices
             ],
             "template": self.template_job.status()
@@ -334,8 +334,8 @@ class Operations:
         cleared = svc.supervisor.acknowledge(who=who)
         problems = []
         for dev in svc.devices:
-            faulted = dev.state is DeviceState.FAULT or (dev is svc.power and getattr(dev, "client", True) is None)
-            if not faulted or not hasattr(dev, "reset_fault"):
+            faulted = dev.state is DeviceState.FAULT or (dev is svc.power and not svc.power.link_up)
+            if not faulted:
                 continue
             try:
                 await dev.reset_fault()

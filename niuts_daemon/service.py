@@ -20,10 +20,8 @@ from pathlib import Path
 import numpy as np
 import structlog
 
-from drivers import registry
-from drivers.base import DeviceState
-from drivers.imaging.health import MonitoredSource
-from niuts_daemon import sdnotify
+from drivers.base import Device, DeviceState, FocusDriver, FrameSource, MotorAxis, PowerOutput
+from niuts_daemon import devices, sdnotify
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
@@ -44,22 +42,17 @@ class Service:
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
         self.control = None
         self.recorder = None
-        self.ctx = registry.DeviceContext(cfg)
+        self.ctx = devices.device_context(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor()
         self.controls = Controls()
         self._on_outcome = on_outcome
         self._window: list[CycleOutcome] = []
-        self.sources = [
-            MonitoredSource(registry.create("frames", p.source.backend, self.ctx, plane=p, index=i))
-            for i, p in enumerate(cfg.imaging.planes)
-        ]
-        by_joint = {a.joint: a for a in cfg.motion.axes}
-        self.axes = [
-            registry.create("axis", by_joint[j].drive.backend, self.ctx, axis=by_joint[j]) for j in self.kin.joint_names
-        ]
-        self.power = registry.create("power", cfg.hifu.output.backend, self.ctx, hifu=cfg.hifu)
-        self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
+        built = devices.build(cfg, self.ctx, self.kin.joint_names)
+        self.sources: list[FrameSource] = built.sources
+        self.axes: list[MotorAxis] = built.axes
+        self.power: PowerOutput = built.power
+        self.focus: FocusDriver = built.focus
         self.cycle = Cycle(
             cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome
         )
@@ -74,7 +67,8 @@ class Service:
         self.ops = Operations(self)
 
     @property
-    def devices(self) -> list:
+    def devices(self) -> list[Device]:
+        """Every device, the power output first (it is connected first and turned off first)."""
         return [self.power, *self.axes, self.focus, *self.sources]
 
     def _outcome(self, out: CycleOutcome) -> None:
@@ -104,7 +98,7 @@ class Service:
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
-            dev.on_fault = self._device_fault
+            dev.set_fault_handler(self._device_fault)
         self.cycle.warm_up()
         for s in self.sources:
             await s.activate()
@@ -133,7 +127,7 @@ class Service:
             following=self.controls.following,
         )
 
-    def _device_fault(self, dev, reason: str) -> None:
+    def _device_fault(self, dev: Device, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
         self.supervisor.fault("focus_fault" if dev is self.focus else "drive_fault", f"{dev.name}: {reason}")
         if self.watchdog is not None:
@@ -150,10 +144,13 @@ class Service:
         out = self.cfg.hifu.output
         make = None
         if out.backend == "modbus" and out.transport == "tcp":
-            from drivers.power.tripline import TripLine
+            from drivers.power.tripline import TripLine, TripLineSettings
 
             make = functools.partial(
-                TripLine, out, name="power:watchdog", settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01
+                TripLine,
+                TripLineSettings.of(out),
+                name="power:watchdog",
+                settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
             )
         # Modbus RTU: one serial line has one master, so the watchdog thread cannot hold a
         # connection of its own; it asks the main loop (as for the simulated room's output),
@@ -171,11 +168,8 @@ class Service:
             return self.cycle.alive_t
 
         def main_output_epoch() -> int | None:  # read from the watchdog's thread: one attribute each
-            healthy = (
-                self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE)
-                and getattr(self.power, "client", True) is not None
-            )
-            return getattr(self.power, "connects", 0) if healthy else None
+            healthy = self.power.state in (DeviceState.INACTIVE, DeviceState.ACTIVE) and self.power.link_up
+            return self.power.connects if healthy else None
 
         def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
             def latch():
@@ -198,9 +192,8 @@ class Service:
         self.cycle.watchdog = self.watchdog
         self.cycle.focus = self.focus
         for dev in self.axes:  # a driver that hears of a fault in its own thread turns power off through the watchdog
-            dev.fast_off = self.watchdog.request_off
-            if hasattr(dev, "heartbeat_overdue"):
-                self.watchdog.checks.append(dev.heartbeat_overdue)
+            dev.set_fast_off(self.watchdog.request_off)
+            self.watchdog.checks.append(dev.heartbeat_overdue)
 
     async def set_recording(self, on: bool) -> dict:
         """Start or stop the session recording (HDF5, written off the cycle)."""

@@ -10,15 +10,18 @@ import math
 
 import serial
 
-from drivers.base import DeviceState
-from drivers.focus import protocol as P
-from drivers.lifecycle import LifecycleMixin
+from drivers.base import DeviceState, FocusSpec
 from drivers.errors import DeviceError, DeviceTimeout
+from drivers.focus import protocol as P
+from drivers.focus.config import UartFocusBackend
+from drivers.lifecycle import LifecycleMixin
 
 
 class UartFocusDriver(LifecycleMixin):
-    def __init__(self, *, ctx, backend=None):
-        self.cfg = backend if backend is not None else ctx.cfg.focus.driver
+    """The :class:`~drivers.base.FocusDriver` on the HIFU driver's focus UART."""
+
+    def __init__(self, cfg: UartFocusBackend, spec: FocusSpec | None = None, ctx: object = None):
+        self.cfg = cfg
         self.name = f"focus:uart({self.cfg.port})"
         self.ser = None
         self._dec = P.Decoder()
@@ -71,6 +74,7 @@ class UartFocusDriver(LifecycleMixin):
         return rc, rp
 
     async def connect(self) -> None:
+        """Open the port, PING the driver, steer to the geometric focus (read back); ends INACTIVE."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         try:
@@ -82,15 +86,18 @@ class UartFocusDriver(LifecycleMixin):
             rc, rp = await self._request(P.PING)
             if rc != P.PONG or len(rp) != 1:
                 raise DeviceError(self.name, f"reply 0x{rc:02X} {rp.hex()} to PING is not PONG")
-            await self.set_focus((0.0, 0.0, 0.0), _connecting=True)
+            await self._steer((0.0, 0.0, 0.0))
         except BaseException:
             self._close_port()
             raise
         self._set_state(DeviceState.INACTIVE)
 
-    async def set_focus(self, offset_mm, _connecting: bool = False) -> None:
-        if not _connecting:
-            self._require(DeviceState.ACTIVE)
+    async def set_focus(self, offset_mm: tuple[float, float, float]) -> None:
+        """Steer the focus by ``offset_mm`` (ACTIVE only); the reply is the read-back, checked."""
+        self._require(DeviceState.ACTIVE)
+        await self._steer(offset_mm)
+
+    async def _steer(self, offset_mm: tuple[float, float, float]) -> None:
         off = tuple(float(v) for v in offset_mm)
         if len(off) != 3 or not all(math.isfinite(v) for v in off):
             raise DeviceError(self.name, f"bad focus offset {offset_mm!r}")
@@ -118,5 +125,6 @@ class UartFocusDriver(LifecycleMixin):
             self.ser = None
 
     async def close(self) -> None:
+        """Close the port: CLOSED."""
         self._close_port()
         self._set_state(DeviceState.CLOSED)

@@ -17,11 +17,11 @@ import numpy as np
 import pyigtl
 import structlog
 
-from drivers.base import DeviceState
+from drivers.base import DeviceState, PlaneSpec
+from drivers.errors import DeviceNotConnected, DeviceProtocolError
+from drivers.imaging.config import IgtlFramesBackend
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
-from niuts_daemon.config import PlaneConfig
-from drivers.errors import DeviceNotConnected, DeviceProtocolError
 
 log = structlog.get_logger("igtl")
 
@@ -70,9 +70,9 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
 class IgtlSource(FrameSourceBase):
     """IMAGE messages from one OpenIGTLink server = one imaging plane."""
 
-    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        super().__init__(plane)
-        self._o = plane.source
+    def __init__(self, cfg: IgtlFramesBackend, spec: PlaneSpec, ctx: object = None):
+        super().__init__(spec)
+        self._o = cfg
         self._task: asyncio.Task | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._clock_warned = False
@@ -88,6 +88,7 @@ class IgtlSource(FrameSourceBase):
             ) from exc
 
     async def connect(self) -> None:
+        """Connect to the server (DeviceNotConnected when it is not there) and start reading."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         reader, self._writer = await self._open()
@@ -141,6 +142,7 @@ class IgtlSource(FrameSourceBase):
             self._writer = None
 
     async def close(self) -> None:
+        """Stop reading and close the connection: CLOSED."""
         await stop_task(self._task)
         self._task = None
         self._close_writer()

@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.imaging.plus import read_sequence
 from drivers.errors import FrameError
+from drivers.imaging.plus import read_sequence
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 PLUS_SUFFIXES = (".mha", ".nrrd")
@@ -83,9 +83,10 @@ def _session(path: Path, plane: str | None) -> Recording:
     fps = float(1.0 / np.median(np.diff(ts))) if len(ts) > 1 and np.median(np.diff(ts)) > 0 else None
 
     def it():
-        from niuts_daemon.records.session import frames_of
-
-        yield from frames_of(path, plane)
+        with h5py.File(path, "r") as f:
+            d, dt = f["frames"][plane], f["frames"][f"{plane}_t"][()]
+            for i in range(d.shape[0]):
+                yield i, float(dt[i] - dt[0]), np.asarray(d[i])
 
     return Recording(path, "session", len(ts), fps, None, it)
 

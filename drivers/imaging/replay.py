@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 
-from drivers.base import DeviceState, Frame
+from drivers.base import DeviceState, Frame, PlaneSpec
+from drivers.errors import DeviceNotConnected, FrameError
+from drivers.imaging.config import ReplayFramesBackend
 from drivers.imaging.recording import open_recording
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
-from niuts_daemon.config import PlaneConfig
-from drivers.errors import DeviceNotConnected, FrameError
 
 
 class ReplaySource(FrameSourceBase):
@@ -21,15 +21,16 @@ class ReplaySource(FrameSourceBase):
     or, without ``loop``, stops sending (the cycle then sees stale frames, as for a dead
     grabber)."""
 
-    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        super().__init__(plane)
-        self._opts = plane.source
+    def __init__(self, cfg: ReplayFramesBackend, spec: PlaneSpec, ctx: object = None):
+        super().__init__(spec)
+        self._opts = cfg
         self._rec = None
         self._it = None
         self._task: asyncio.Task | None = None
         self._error: Exception | None = None
 
     async def connect(self) -> None:
+        """Open the recording."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         self._rec = open_recording(self._opts.path, fps=self._opts.fps, plane=self._opts.plane or self._plane.name)
@@ -77,11 +78,13 @@ class ReplaySource(FrameSourceBase):
             self._push(self._frame(img, time.monotonic()))
 
     async def activate(self) -> None:
+        """Start pacing (``pace = "timestamps"``)."""
         await super().activate()
         if self._opts.pace == "timestamps" and self._task is None:
             self._task = asyncio.create_task(self._pace(), name=f"replay-{self._plane.name}")
 
     async def next_frame(self) -> Frame:
+        """The next frame: the newest paced one, or (``pace = "fast"``) the next one read."""
         if self._state is not DeviceState.ACTIVE:
             raise DeviceNotConnected(self.name, f"is {self._state.value}")
         if self._opts.pace == "fast":
@@ -99,6 +102,7 @@ class ReplaySource(FrameSourceBase):
             await self._event.wait()
 
     async def deactivate(self) -> None:
+        """Stop pacing."""
         await self._stop_task()
         await super().deactivate()
 
@@ -107,5 +111,6 @@ class ReplaySource(FrameSourceBase):
         self._task = None
 
     async def close(self) -> None:
+        """Stop pacing: CLOSED."""
         await self._stop_task()
         await super().close()

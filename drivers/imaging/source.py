@@ -12,16 +12,15 @@ import time
 
 import numpy as np
 
-from drivers.base import DeviceState, Frame
-from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.config import PlaneConfig
+from drivers.base import DeviceState, Frame, PlaneSpec
 from drivers.errors import DeviceNotConnected
+from drivers.lifecycle import LifecycleMixin
 
 
 class FrameSourceBase(LifecycleMixin):
     """Base of the frame sources of one imaging plane."""
 
-    def __init__(self, plane: PlaneConfig):
+    def __init__(self, plane: PlaneSpec):
         self.name = f"frames:{plane.name}"
         self._plane = plane
         self._spacing = (float(plane.spacing_mm[0]), float(plane.spacing_mm[1]))
@@ -35,6 +34,7 @@ class FrameSourceBase(LifecycleMixin):
 
     @property
     def dropped(self) -> int:
+        """Frames dropped because a newer one came before they were read."""
         return self._dropped
 
     def _frame(self, img: np.ndarray, t_capture: float, seq: int | None = None, truth=None) -> Frame:
@@ -59,6 +59,7 @@ class FrameSourceBase(LifecycleMixin):
         self._event.set()
 
     async def next_frame(self) -> Frame:
+        """The newest unread frame, waiting for one; DeviceNotConnected once the stream is lost."""
         while True:
             if self._lost is not None or self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
                 raise DeviceNotConnected(self.name, self._lost or f"is {self._state.value}")
@@ -70,6 +71,7 @@ class FrameSourceBase(LifecycleMixin):
             await self._event.wait()
 
     async def close(self) -> None:
+        """Drop the unread frame and wake any waiter: CLOSED."""
         self._latest = None
         await super().close()
         self._event.set()

@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 import structlog
 
-from drivers.base import DeviceState
-from drivers.imaging.source import FrameSourceBase
-from niuts_daemon.config import PlaneConfig
+from drivers.base import DeviceState, PlaneSpec
 from drivers.errors import DeviceNotConnected
+from drivers.imaging.config import V4l2FramesBackend
+from drivers.imaging.source import FrameSourceBase
 
 log = structlog.get_logger("v4l2")
 
@@ -84,9 +84,9 @@ def process(img: np.ndarray, clip: tuple[int, int, int, int] | None, lut: np.nda
 class V4l2Source(FrameSourceBase):
     """One grabber = one imaging plane."""
 
-    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        super().__init__(plane)
-        self._o = plane.source
+    def __init__(self, cfg: V4l2FramesBackend, spec: PlaneSpec, ctx: object = None):
+        super().__init__(spec)
+        self._o = cfg
         self._lut = studio_swing_lut() if self._o.studio_swing else None
         self._clip = tuple(self._o.clip_px) if self._o.clip_px else None
         self._stop = threading.Event()

@@ -29,12 +29,14 @@ import time
 import canopen
 import structlog
 
-from drivers.base import DeviceState
-from drivers.lifecycle import LifecycleMixin, stop_task
-from drivers.motion import cia402
-from drivers.motion.cia402 import Command, State
-from niuts_daemon.config import AxisConfig
+from drivers.base import AxisSpec, DeviceState
 from drivers.errors import DeviceError, DeviceTimeout
+from drivers.lifecycle import stop_task
+from drivers.motion import cia402
+from drivers.motion.axis import AxisBase
+from drivers.motion.cia402 import Command, State
+from drivers.motion.config import Cia402AxisBackend
+from drivers.registry import DeviceContext
 
 log = structlog.get_logger("cia402")
 
@@ -42,21 +44,19 @@ EDS = cia402.EDS_PATH
 PROFILE_402 = 402
 
 
-class Cia402Axis(LifecycleMixin):
+class Cia402Axis(AxisBase):
     """One CiA 402 drive (node ``node_id`` on its bus) driving one joint."""
 
-    def __init__(self, *, ctx, axis: AxisConfig):
-        self.cfg = axis.drive
-        self.joint = axis.joint
-        self.name = f"axis:{axis.joint}(cia402 node {self.cfg.node_id})"
+    def __init__(self, cfg: Cia402AxisBackend, spec: AxisSpec, ctx: DeviceContext):
+        self.cfg = cfg
+        self.spec = spec
+        self.joint = spec.joint
+        self.name = f"axis:{spec.joint}(cia402 node {cfg.node_id})"
         self._ctx = ctx
-        robot = {j.name: j for j in ctx.cfg.robot.joints}
-        if axis.joint not in robot:
-            raise DeviceError(self.name, f"joint {axis.joint!r} is not in the robot model")
-        self.limit = robot[axis.joint]
-        self.k = self.cfg.counts_per_unit
-        self.max_tpdo_age = axis.max_status_age_ms / 1000.0
-        self.period_s = ctx.cfg.service.frame_period_s
+        self.k = cfg.counts_per_unit
+        self.max_tpdo_age = spec.max_status_age_s
+        self.period_s = spec.period_s
+        self._t_hb_heard: float | None = None  # written by the CAN notifier's thread only
         self.bus = None
         self.node: canopen.RemoteNode | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -76,10 +76,11 @@ class Cia402Axis(LifecycleMixin):
         sw = int(m["Statusword"].raw)
         pos = int(m["Position actual value"].raw) / self.k
         now = time.monotonic()
-        if self.fast_off is not None and self._state is DeviceState.ACTIVE and sw != self.statusword:
+        off = self._fast_off
+        if off is not None and self._state is DeviceState.ACTIVE and sw != self.statusword:
             why = self._status_problem(sw)
             if why:
-                self.fast_off(f"{self.name}: {why}")
+                off(f"{self.name}: {why}")
         self._loop.call_soon_threadsafe(self._tpdo_in_loop, sw, pos, now)
 
     def _tpdo_in_loop(self, sw: int, pos: float, now: float) -> None:
@@ -108,7 +109,7 @@ class Cia402Axis(LifecycleMixin):
     def heartbeat_overdue(self, now: float) -> str | None:
         """Thread-safe, for the cycle watchdog's thread: the reason when this enabled drive's
         heartbeat, as the CAN listener heard it, is older than its limit."""
-        t = getattr(self, "_t_hb_heard", None)
+        t = self._t_hb_heard
         if self._state is not DeviceState.ACTIVE or t is None:
             return None
         age = now - t
@@ -119,12 +120,9 @@ class Cia402Axis(LifecycleMixin):
         )
 
     def _on_emcy(self, err) -> None:
-        if (
-            self.fast_off is not None
-            and int(err.code) != 0
-            and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE)
-        ):
-            self.fast_off(f"{self.name}: EMCY 0x{int(err.code):04X}")
+        off = self._fast_off
+        if off is not None and int(err.code) != 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            off(f"{self.name}: EMCY 0x{int(err.code):04X}")
         self._loop.call_soon_threadsafe(self._emcy_in_loop, int(err.code), err.get_desc() or "", int(err.register))
 
     def _emcy_in_loop(self, code: int, desc: str, register: int) -> None:
@@ -148,6 +146,7 @@ class Cia402Axis(LifecycleMixin):
 
     # -- start-up -------------------------------------------------------------------------
     async def connect(self) -> None:
+        """Boot, check, configure (read back) and start the drive; ends INACTIVE, disabled."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         self._loop = asyncio.get_running_loop()
@@ -217,14 +216,14 @@ class Cia402Axis(LifecycleMixin):
             raise DeviceError(self.name, f"SDO read of device type 0x1000 failed: {exc}") from exc
         if devtype & 0xFFFF != PROFILE_402:
             raise DeviceError(self.name, f"device type 0x{devtype:08X} is not a CiA 402 drive")
-        vmax = c.max_speed if c.max_speed is not None else self.limit.max_speed
+        vmax = c.max_speed if c.max_speed is not None else self.spec.max_speed
         per_ms = self.period_s * 1000.0
         settings = [
             ((0x6060, None), cia402.MODE_CSP, "modes of operation"),
             ((0x60C2, 1), int(round(min(per_ms, 255))), "interpolation time period value"),
             ((0x60C2, 2), -3, "interpolation time index"),
-            ((0x607D, 1), int(math.floor(self.limit.min * k)), "software position limit min"),
-            ((0x607D, 2), int(math.ceil(self.limit.max * k)), "software position limit max"),
+            ((0x607D, 1), int(math.floor(self.spec.min * k)), "software position limit min"),
+            ((0x607D, 2), int(math.ceil(self.spec.max * k)), "software position limit max"),
             ((0x607F, None), int(round(vmax * k)), "max profile velocity"),
             ((0x6083, None), int(round(c.max_accel * k)), "profile acceleration"),
             ((0x6065, None), int(round(c.following_error_window * k)), "following error window"),
@@ -301,6 +300,7 @@ class Cia402Axis(LifecycleMixin):
             ) from exc
 
     async def activate(self) -> None:
+        """Walk the power state machine to Operation Enabled."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
         if self._state is DeviceState.ACTIVE:
             return
@@ -308,21 +308,19 @@ class Cia402Axis(LifecycleMixin):
         self._set_state(DeviceState.ACTIVE)
 
     def command(self, setpoint: float) -> None:
+        """The setpoint by RPDO; the drive takes it at the cycle's SYNC."""
         self._require(DeviceState.ACTIVE)
-        if not math.isfinite(setpoint):
-            raise DeviceError(self.name, f"refusing non-finite setpoint {setpoint!r}")
-        if not self.limit.min <= setpoint <= self.limit.max:
-            raise DeviceError(
-                self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]"
-            )
+        self._guard(setpoint)
         self._send(Command.ENABLE_OPERATION.value, int(round(setpoint * self.k)))
 
     def actual(self) -> tuple[float, float]:
+        """The last TPDO's position and its arrival time."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE, DeviceState.FAULT)
         return self.position, self.t_tpdo
 
     @property
     def healthy(self) -> tuple[bool, str]:
+        """The drive's heartbeat, NMT state, TPDO age and (enabled) statusword all in order."""
         if self._state is DeviceState.FAULT:
             return False, self.fault_reason or "fault"
         now = time.monotonic()
@@ -365,6 +363,7 @@ class Cia402Axis(LifecycleMixin):
         self._set_state(DeviceState.INACTIVE)
 
     async def deactivate(self) -> None:
+        """Walk the power state machine back to Switched On (disabled, holding)."""
         if self._state is not DeviceState.ACTIVE:
             return
         self._set_state(DeviceState.INACTIVE)
@@ -405,6 +404,7 @@ class Cia402Axis(LifecycleMixin):
             await bus.release()
 
     async def close(self) -> None:
+        """Disable if enabled, unsubscribe, back to pre-operational, release the bus."""
         if self._state is DeviceState.ACTIVE:
             try:
                 await self.deactivate()

@@ -18,8 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 import canopen
 import structlog
 
-from niuts_daemon.config import CanBusConfig
 from drivers.errors import DeviceError
+from drivers.motion.config import CanBusConfig
 
 log = structlog.get_logger("canbus")
 
@@ -85,6 +85,7 @@ class CanBus:
         self.network.send_message(0x700 + self.cfg.master_node_id, bytes([NMT_OPERATIONAL]))
 
     async def release(self) -> None:
+        """One user is done; the last one closes the bus."""
         async with self._lock:
             self._users -= 1
             if self._users > 0 or not self.connected:

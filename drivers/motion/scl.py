@@ -24,17 +24,17 @@ faults, with the reason.
 from __future__ import annotations
 
 import asyncio
-import math
 import re
 import time
 
 import serial
 import structlog
 
-from drivers.base import DeviceState
-from drivers.lifecycle import LifecycleMixin, stop_task
-from niuts_daemon.config import AxisConfig
+from drivers.base import AxisSpec, DeviceState
 from drivers.errors import DeviceError, DeviceProtocolError, DeviceTimeout
+from drivers.lifecycle import stop_task
+from drivers.motion.axis import AxisBase
+from drivers.motion.config import SclAxisBackend
 
 log = structlog.get_logger("scl")
 
@@ -79,6 +79,7 @@ class SerialLine:
             # a reply nobody waits for (after a timeout) is dropped
 
     async def request(self, cmd: str) -> str:
+        """Send one command and return its reply line (DeviceTimeout when none comes in time)."""
         async with self._lock:
             self._buf.clear()
             self._waiter = self._loop.create_future()
@@ -103,6 +104,7 @@ class SerialLine:
             raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from exc
 
     def close(self) -> None:
+        """Stop reading and close the port."""
         try:
             self._loop.remove_reader(self.ser.fileno())
         except (ValueError, OSError):
@@ -110,19 +112,16 @@ class SerialLine:
         self.ser.close()
 
 
-class SclAxis(LifecycleMixin):
+class SclAxis(AxisBase):
     """One joint on an SCL drive over RS-232."""
 
-    def __init__(self, *, ctx, axis: AxisConfig):
-        self.cfg = axis.drive
-        self.joint = axis.joint
-        self.name = f"axis:{axis.joint}(scl {self.cfg.port})"
-        robot = {j.name: j for j in ctx.cfg.robot.joints}
-        if axis.joint not in robot:
-            raise DeviceError(self.name, f"joint {axis.joint!r} is not in the robot model")
-        self.limit = robot[axis.joint]
-        self.k = self.cfg.steps_per_unit
-        self.max_age = axis.max_status_age_ms / 1000.0
+    def __init__(self, cfg: SclAxisBackend, spec: AxisSpec, ctx: object = None):
+        self.cfg = cfg
+        self.spec = spec
+        self.joint = spec.joint
+        self.name = f"axis:{spec.joint}(scl {cfg.port})"
+        self.k = cfg.steps_per_unit
+        self.max_age = spec.max_status_age_s
         self.line: SerialLine | None = None
         self.position: float | None = None
         self.status: int | None = None
@@ -161,6 +160,7 @@ class SclAxis(LifecycleMixin):
             raise SclError(self.name, f"drive disabled itself (status 0x{sc:04X})")
 
     async def connect(self) -> None:
+        """Open the port, check an SCL drive answers, set its gearing, speed and ramps (disabled)."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         c = self.cfg
@@ -169,7 +169,7 @@ class SclAxis(LifecycleMixin):
             await self._query("RV", _INT)
             await self._expect("MD")
             await self._expect(f"EG{c.steps_per_rev}")
-            await self._expect(f"VE{self.limit.max_speed * self.k / c.steps_per_rev:.4f}")
+            await self._expect(f"VE{self.spec.max_speed * self.k / c.steps_per_rev:.4f}")
             acc = c.max_accel * self.k / c.steps_per_rev
             await self._expect(f"AC{acc:.3f}")
             await self._expect(f"DE{acc:.3f}")
@@ -200,6 +200,7 @@ class SclAxis(LifecycleMixin):
                 pass
 
     async def activate(self) -> None:
+        """Enable the motor holding its present position."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
         if self._state is DeviceState.ACTIVE:
             return
@@ -209,21 +210,19 @@ class SclAxis(LifecycleMixin):
         self._set_state(DeviceState.ACTIVE)
 
     def command(self, setpoint: float) -> None:
+        """The newest setpoint; the poll task sends it as a move when it changed."""
         self._require(DeviceState.ACTIVE)
-        if not math.isfinite(setpoint):
-            raise DeviceError(self.name, f"refusing non-finite setpoint {setpoint!r}")
-        if not self.limit.min <= setpoint <= self.limit.max:
-            raise DeviceError(
-                self.name, f"refusing setpoint {setpoint:.4f} outside [{self.limit.min:g}, {self.limit.max:g}]"
-            )
+        self._guard(setpoint)
         self._setpoint = int(round(setpoint * self.k))
 
     def actual(self) -> tuple[float, float]:
+        """The last polled position and its time."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE, DeviceState.FAULT)
         return self.position, self.t_status
 
     @property
     def healthy(self) -> tuple[bool, str]:
+        """Faulted, or no position reply within ``max_status_age``: not healthy."""
         if self._state is DeviceState.FAULT:
             return False, self.fault_reason or "fault"
         if self.t_status is None or time.monotonic() - self.t_status > self.max_age:
@@ -243,6 +242,7 @@ class SclAxis(LifecycleMixin):
         self._poll = asyncio.create_task(self._poll_loop(), name=f"poll {self.name}")
 
     async def deactivate(self) -> None:
+        """Stop (kill the buffer) and disable the motor."""
         if self._state is not DeviceState.ACTIVE:
             return
         self._set_state(DeviceState.INACTIVE)
@@ -250,6 +250,7 @@ class SclAxis(LifecycleMixin):
         await self._expect("MD")
 
     async def close(self) -> None:
+        """Stop polling, disable the motor if enabled, close the port."""
         await stop_task(self._poll)
         self._poll = None
         if self.line is not None:

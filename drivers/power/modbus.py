@@ -23,28 +23,47 @@ from pymodbus import FramerType
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from drivers.base import DeviceState
-from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.config import ModbusPowerBackend
+from drivers.base import DeviceState, PowerSpec
 from drivers.errors import DeviceError, DeviceTimeout
+from drivers.lifecycle import LifecycleMixin
+from drivers.power.config import ModbusPowerBackend
 
 log = structlog.get_logger("power")
 
 
 class ModbusPowerOutput(LifecycleMixin):
-    def __init__(self, *, ctx=None, hifu=None, backend: ModbusPowerBackend | None = None, name: str = "power:modbus"):
-        self.cfg: ModbusPowerBackend = backend if backend is not None else hifu.output
+    """The HIFU output unit on Modbus: the amplifier's drive level and enable, each write read back.
+
+    ``spec`` and ``ctx`` are what every backend is built with; this one needs neither (its
+    request timeout is its own), so ``niuts safe-off`` builds it from the model alone.
+    """
+
+    def __init__(
+        self, cfg: ModbusPowerBackend, spec: PowerSpec | None = None, ctx: object = None, *, name: str = "power:modbus"
+    ):
+        self.cfg = cfg
         where = self.cfg.serial_port if self.cfg.transport == "rtu" else f"{self.cfg.host}:{self.cfg.port}"
         self.name = f"{name}({where})"
         self.client: AsyncModbusTcpClient | AsyncModbusSerialClient | None = None
         self._output = (0.0, False)
         self.watchdog_confirmed = False
-        self.connects = 0
+        self._connects = 0
         self._lock = asyncio.Lock()
 
     @property
     def output(self) -> tuple[float, bool]:
+        """The last level and enable the module read back."""
         return self._output
+
+    @property
+    def link_up(self) -> bool:
+        """A client is held (a failed safe off drops it; :meth:`reset_fault` makes a new one)."""
+        return self.client is not None
+
+    @property
+    def connects(self) -> int:
+        """Verified connects so far (the cycle watchdog re-makes its own line only after a new one)."""
+        return self._connects
 
     async def _call(self, what: str, request):
         """``request()`` makes the pymodbus call; it is made inside the guard, since pymodbus
@@ -104,12 +123,13 @@ class ModbusPowerOutput(LifecycleMixin):
             self.client.close()
             self.client = None
             raise
-        self.connects += 1  # the cycle watchdog re-makes its own line only after a verified connect
+        self._connects += 1  # the cycle watchdog re-makes its own line only after a verified connect
         self._set_state(
             DeviceState.INACTIVE, host_watchdog_ms=c.watchdog_timeout_ms if self.watchdog_confirmed else None
         )
 
     async def activate(self) -> None:
+        """Allowed to put out power only once the module's host watchdog is confirmed."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
         if not self.watchdog_confirmed:
             raise DeviceError(self.name, "the module's host watchdog could not be confirmed: refusing to arm")
@@ -149,6 +169,7 @@ class ModbusPowerOutput(LifecycleMixin):
         self._output = (level, enable)
 
     async def set_output(self, level: float, enable: bool) -> None:
+        """Write level and enable, read both back; a failure faults the output."""
         if not (isinstance(level, (int, float)) and math.isfinite(level) and 0.0 <= level <= 1.0):
             raise DeviceError(self.name, f"level {level!r} outside the calibrated range [0, 1]")
         if level > 0 or enable:
@@ -190,11 +211,13 @@ class ModbusPowerOutput(LifecycleMixin):
         await self.connect()
 
     async def deactivate(self) -> None:
+        """Safe off, then INACTIVE."""
         await self.safe_off()
         if self._state is DeviceState.ACTIVE:
             self._set_state(DeviceState.INACTIVE)
 
     async def close(self) -> None:
+        """Safe off, then drop the client: CLOSED."""
         await self.safe_off()
         if self.client is not None:
             self.client.close()

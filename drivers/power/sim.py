@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import math
+from typing import Any
 
 import structlog
 
-from drivers.base import DeviceState
-from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.config import HifuConfig
+from drivers.base import DeviceState, PowerSpec
 from drivers.errors import DeviceError
+from drivers.lifecycle import LifecycleMixin
+from drivers.power.config import SimPowerBackend
+from drivers.registry import DeviceContext
 
 log = structlog.get_logger("power")
 
@@ -18,23 +20,38 @@ log = structlog.get_logger("power")
 class SimPowerOutput(LifecycleMixin):
     """Every write is a request the room answers with its new output (the read-back)."""
 
-    def __init__(self, *, ctx, hifu: HifuConfig):
+    def __init__(self, cfg: SimPowerBackend, spec: PowerSpec, ctx: DeviceContext):
+        self.cfg = cfg
         self.name = "power:sim"
         self._ctx = ctx
-        self._timeout = hifu.write_timeout_ms / 1000.0
-        self._room = None
+        self._timeout = spec.write_timeout_s
+        self._room: Any = None
         self._output = (0.0, False)
+        self._connects = 0
 
     @property
     def output(self) -> tuple[float, bool]:
+        """The last level and enable the room confirmed."""
         return self._output
 
+    @property
+    def link_up(self) -> bool:
+        """The room's link: one link for every simulated device (its loss faults this output)."""
+        return self._room is None or self._room.connected
+
+    @property
+    def connects(self) -> int:
+        """Verified connects so far."""
+        return self._connects
+
     async def connect(self) -> None:
+        """Join the simulated room and write the safe state (read back)."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         self._room = await self._ctx.room()
         self._room.on_lost(self._fault)
         await self._write(0.0, False)
+        self._connects += 1
         self._set_state(DeviceState.INACTIVE)
 
     async def _write(self, level: float, enable: bool) -> None:
@@ -51,6 +68,7 @@ class SimPowerOutput(LifecycleMixin):
         self._output = (level, enable)
 
     async def set_output(self, level: float, enable: bool) -> None:
+        """Write level and enable; the room's reply is the read-back."""
         if level > 0 or enable:
             self._require(DeviceState.ACTIVE)
         if not (math.isfinite(level) and 0.0 <= level <= 1.0):
@@ -58,6 +76,7 @@ class SimPowerOutput(LifecycleMixin):
         await self._write(level, enable)
 
     async def safe_off(self) -> None:
+        """Level 0, enable off, while the room is there. Never raises."""
         try:
             if self._room is not None and self._room.connected:
                 await asyncio.shield(self._write(0.0, False))
@@ -65,10 +84,12 @@ class SimPowerOutput(LifecycleMixin):
             log.error("safe_off_failed", device=self.name, error=str(exc))
 
     async def deactivate(self) -> None:
+        """Safe off, then INACTIVE."""
         await self.safe_off()
         if self._state is DeviceState.ACTIVE:
             self._set_state(DeviceState.INACTIVE)
 
     async def close(self) -> None:
+        """Safe off, then CLOSED."""
         await self.safe_off()
         self._set_state(DeviceState.CLOSED)

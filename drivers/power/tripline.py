@@ -32,6 +32,7 @@ import socket
 import struct
 import threading
 import time
+from dataclasses import dataclass
 
 import structlog
 from pymodbus.framer import FramerSocket
@@ -39,8 +40,8 @@ from pymodbus.pdu import DecodePDU
 from pymodbus.pdu.bit_message import ReadCoilsRequest, WriteSingleCoilRequest
 from pymodbus.pdu.register_message import ReadHoldingRegistersRequest, WriteSingleRegisterRequest
 
-from niuts_daemon.config import ModbusPowerBackend
 from drivers.errors import DeviceError, DeviceNotConnected, DeviceProtocolError, DeviceTimeout
+from drivers.power.config import ModbusPowerBackend
 
 log = structlog.get_logger("tripline")
 
@@ -49,10 +50,34 @@ class ReadBackMismatch(DeviceError):
     """The module read back something other than the safe state."""
 
 
-class TripLine:
-    def __init__(self, cfg: ModbusPowerBackend, name: str = "power:tripline", settle_s: float = 0.03):
-        if cfg.transport != "tcp":
+@dataclass(frozen=True)
+class TripLineSettings:
+    """Where the trip line connects and what it writes: the output module's address and map."""
+
+    host: str
+    port: int
+    device_id: int  # Modbus unit id
+    enable_coil: int
+    level_register: int
+    timeout_s: float  # one request's timeout, s
+
+    @classmethod
+    def of(cls, out: ModbusPowerBackend) -> TripLineSettings:
+        """The trip line to the same module as the main output (Modbus TCP only)."""
+        if out.transport != "tcp":
             raise ValueError("a trip line needs Modbus TCP (an RTU line has one master)")
+        return cls(out.host, out.port, out.device_id, out.enable_coil, out.level_register, out.timeout_s)
+
+
+class TripLine:
+    """The watchdog's own Modbus TCP connection to the output module, that only writes the safe state.
+
+    Satisfies the ``OffLine`` Protocol the cycle watchdog is typed against: :meth:`trip`
+    (any thread), :meth:`connect`, :meth:`safe_off`, :attr:`connected` and :meth:`close`
+    (the owner's thread).
+    """
+
+    def __init__(self, cfg: TripLineSettings, name: str = "power:tripline", settle_s: float = 0.03):
         self.cfg = cfg
         self.settle_s = (
             settle_s  # how long another master's write in flight may take to land (the cycle's write timeout)
@@ -71,6 +96,7 @@ class TripLine:
 
     @property
     def connected(self) -> bool:
+        """The line is up (a failed request drops it)."""
         return self._sock is not None
 
     # -- any thread ---------------------------------------------------------------------
@@ -236,6 +262,7 @@ class TripLine:
             )
 
     def drop(self, why: str) -> None:
+        """Close the line, logging why; the next :meth:`connect` makes it again."""
         with self._send_lock:
             self._drop_locked(why)
 

@@ -19,19 +19,24 @@ from collections.abc import Callable
 
 import structlog
 
+from drivers.errors import DeviceNotConnected, DeviceTimeout
 from drivers.lifecycle import stop_task
 from drivers.roomlink.wire import FrameMsg, WireError, encode_json, read_message
-from niuts_daemon.config import Config
-from drivers.errors import DeviceNotConnected, DeviceTimeout
 
 log = structlog.get_logger("simroom")
 
 
 class RoomLink:
-    """Connection to one simulated room process."""
+    """Connection to one simulated room process.
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
+    ``config_json`` is what the room is started with (the daemon's configuration as JSON; the
+    room validates it with its own models); ``startup_timeout_s`` bounds the wait for its first
+    status message.
+    """
+
+    def __init__(self, config_json: str, startup_timeout_s: float = 20.0):
+        self.config_json = config_json
+        self.startup_timeout_s = startup_timeout_s
         self._proc: subprocess.Popen | None = None
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
@@ -46,6 +51,7 @@ class RoomLink:
 
     @property
     def connected(self) -> bool:
+        """The room is up and its socket open."""
         return self._writer is not None and self.lost_reason is None
 
     async def start(self) -> None:
@@ -62,21 +68,23 @@ class RoomLink:
         )
         theirs.close()
         assert self._proc.stdin is not None
-        self._proc.stdin.write(self.cfg.model_dump_json().encode())
+        self._proc.stdin.write(self.config_json.encode())
         self._proc.stdin.close()
         self._reader, self._writer = await asyncio.open_unix_connection(sock=ours, limit=4 * 1024 * 1024)
         first = self._first = asyncio.get_running_loop().create_future()
         self._task = asyncio.create_task(self._read_loop(first), name="simroom-reader")
         try:
-            await asyncio.wait_for(first, timeout=self.cfg.service.startup_timeout_s)
+            await asyncio.wait_for(first, timeout=self.startup_timeout_s)
         except TimeoutError as exc:
             await self.close()
             raise DeviceTimeout("simroom", "the simulated room sent no status at start-up") from exc
 
     def subscribe_frames(self, plane: int, cb: Callable[[FrameMsg, float], None]) -> None:
+        """Have ``cb(frame, t_received)`` called with every frame of plane number ``plane``."""
         self._frame_subs[plane] = cb
 
     def on_lost(self, cb: Callable[[str], None]) -> None:
+        """Have ``cb(reason)`` called when the room process dies or its socket breaks."""
         self._lost_subs.append(cb)
 
     async def _read_loop(self, first: asyncio.Future) -> None:

@@ -14,7 +14,7 @@ from niuts_daemon.config import ModbusPowerBackend
 
 async def main(port: int) -> None:
     logs.configure("json", "error")
-    out = ModbusPowerOutput(backend=ModbusPowerBackend(host="127.0.0.1", port=port))
+    out = ModbusPowerOutput(ModbusPowerBackend(host="127.0.0.1", port=port))
     await out.connect()
     await out.activate()
     await out.set_output(0.5, True)

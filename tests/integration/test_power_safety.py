@@ -15,7 +15,7 @@ import pytest
 
 from drivers.imaging.fault_injection import Injector
 from drivers.power.modbus import ModbusPowerOutput
-from drivers.power.tripline import TripLine
+from drivers.power.tripline import TripLine, TripLineSettings
 from niuts_daemon.config import ModbusPowerBackend, parse_config
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.service import Service
@@ -35,10 +35,14 @@ def _backend(port: int, **kw) -> ModbusPowerBackend:
     return ModbusPowerBackend(host="127.0.0.1", port=port, **kw)
 
 
+def _line(port: int, **kw) -> TripLineSettings:
+    return TripLineSettings.of(_backend(port, **kw))
+
+
 async def _module_and_active_output() -> tuple[SimModbusModule, ModbusPowerOutput]:
     """A simulated module, and the main output connected to it and activated (allowed to energise)."""
     sim = await SimModbusModule(OutputModule()).start()
-    main = ModbusPowerOutput(backend=_backend(sim.port))
+    main = ModbusPowerOutput(_backend(sim.port))
     await main.connect()
     await main.activate()
     return sim, main
@@ -46,7 +50,7 @@ async def _module_and_active_output() -> tuple[SimModbusModule, ModbusPowerOutpu
 
 async def test_connect_sets_the_host_watchdog_and_every_write_is_read_back(module):
     m = module.module
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     try:
         assert out.watchdog_confirmed and m.watchdog == 100
@@ -66,7 +70,7 @@ async def test_connect_sets_the_host_watchdog_and_every_write_is_read_back(modul
 
 
 async def test_an_unconfirmed_host_watchdog_refuses_to_arm(module):
-    out = ModbusPowerOutput(backend=_backend(module.port, watchdog_register=200))  # not in the module's map
+    out = ModbusPowerOutput(_backend(module.port, watchdog_register=200))  # not in the module's map
     await out.connect()
     try:
         assert not out.watchdog_confirmed
@@ -78,7 +82,7 @@ async def test_an_unconfirmed_host_watchdog_refuses_to_arm(module):
 
 async def test_a_read_back_mismatch_faults_and_the_enable_still_goes_off(module):
     m = module.module
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     await out.activate()
     await out.set_output(0.5, True)
@@ -93,7 +97,7 @@ async def test_a_read_back_mismatch_faults_and_the_enable_still_goes_off(module)
 
 async def test_a_failing_write_faults(module):
     m = module.module
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     await out.activate()
     m.fail_writes = True
@@ -107,7 +111,7 @@ async def test_a_failing_write_faults(module):
 async def test_a_lost_link_is_a_device_error_not_a_crash(module):
     """pymodbus raises ConnectionException at the call itself once the link is gone; that
     escaped the guard once and crashed the cycle task (found by bench/safety.py)."""
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     await out.activate()
     out.client.close()  # the cable is pulled: the client is not connected any more
@@ -123,7 +127,7 @@ async def test_two_safe_offs_that_fail_together_do_not_raise(module):
     """Found by bench/safety.py under load: the cycle's and a device fault's safe offs failed
     at once; the second found the link already dropped and crashed the cycle."""
     m = module.module
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     await out.activate()
     await out.set_output(0.5, True)
@@ -144,7 +148,7 @@ def test_the_watchdog_holds_power_off_without_its_link_and_never_feeds_a_module_
         main = {"epoch": 0}  # the main output: not healthy (None), or its count of verified connects
         wd = CycleWatchdog(
             lambda: alive["t"],
-            lambda: TripLine(_backend(sim.port), name="wd"),
+            lambda: TripLine(_line(sim.port), name="wd"),
             0.04,
             lambda detail: None,
             settle_s=0.02,
@@ -184,7 +188,7 @@ async def test_modbus_rtu_on_a_pty_read_back_and_host_watchdog():
     serial client, CRC-framed requests, the read-back, and the host watchdog."""
     sim = await SimModbusModule(OutputModule(), rtu=True).start()
     m = sim.module
-    out = ModbusPowerOutput(backend=ModbusPowerBackend(transport="rtu", serial_port=sim.rtu_path, timeout_s=0.2))
+    out = ModbusPowerOutput(ModbusPowerBackend(transport="rtu", serial_port=sim.rtu_path, timeout_s=0.2))
     try:
         await out.connect()
         assert out.watchdog_confirmed and m.watchdog == 100 and "/dev/pts/" in out.name
@@ -217,7 +221,7 @@ def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
         latched = []
         wd = CycleWatchdog(
             lambda: time.monotonic(),
-            lambda: TripLine(_backend(sim.port), name="wd"),
+            lambda: TripLine(_line(sim.port), name="wd"),
             0.04,
             lambda detail: None,
             on_fast_off=latched.append,
@@ -251,7 +255,7 @@ def test_a_drivers_fast_off_goes_through_the_watchdogs_own_connection():
 
 async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module):
     m = module.module
-    out = ModbusPowerOutput(backend=_backend(module.port))
+    out = ModbusPowerOutput(_backend(module.port))
     await out.connect()
     await out.activate()
     await out.set_output(0.5, True)
@@ -410,7 +414,7 @@ def test_the_trip_line_turns_power_off_from_any_thread_with_one_request():
     async def scenario():
         sim, main = await _module_and_active_output()
         m = sim.module
-        line = TripLine(_backend(sim.port))
+        line = TripLine(_line(sim.port))
         await asyncio.to_thread(line.connect)
         try:
             await main.set_output(0.5, True)
@@ -467,7 +471,7 @@ def test_a_trip_line_whose_module_answers_wrong_is_dropped_with_the_reason(answe
         from structlog.testing import capture_logs
 
         server = await asyncio.start_server(handle, "127.0.0.1", 0)
-        line = TripLine(_backend(server.sockets[0].getsockname()[1]))
+        line = TripLine(_line(server.sockets[0].getsockname()[1]))
         try:
             with capture_logs() as logs, pytest.raises(DeviceError, match="safe state could not be written"):
                 await asyncio.to_thread(line.connect)
@@ -536,7 +540,7 @@ def test_a_trip_lines_read_back_that_is_not_safe_is_rewritten_for_settle_s_then_
         from structlog.testing import capture_logs
 
         sim = await SimModbusModule(Lying()).start()
-        line = TripLine(_backend(sim.port), settle_s=0.03)
+        line = TripLine(_line(sim.port), settle_s=0.03)
         try:
             with capture_logs() as logs:
                 try:

@@ -15,10 +15,17 @@ from drivers.motion import cia402
 from drivers.motion.canopen_axis import Cia402Axis
 from drivers.registry import DeviceContext
 from niuts_daemon.config import parse_config
+from niuts_daemon.devices import axis_spec
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.robot import five_dof
 from simroom.devices.cia402_drive import SimCia402Drive
 from tests.paths import DEFAULT_CONFIG
+
+
+def _build(cls, cfg, axis, ctx):
+    """The axis backend ``cls`` for ``axis``, built as the service builds it: its own model and a spec."""
+    return cls(axis.drive, axis_spec(cfg, axis), ctx)
+
 
 K = 1500.83  # counts/mm (Table 2: 666.3 nm per pulse)
 _chan = itertools.count()
@@ -69,8 +76,8 @@ def room():
 async def _axis(room, joint="J2", node_id=3, **drive_kw):
     cfg = _config(room.channel)
     room.add(node_id, **drive_kw)
-    ctx = DeviceContext(cfg)
-    ax = Cia402Axis(ctx=ctx, axis=next(a for a in cfg.motion.axes if a.joint == joint))
+    ctx = DeviceContext()
+    ax = _build(Cia402Axis, cfg, next(a for a in cfg.motion.axes if a.joint == joint), ctx)
     await ax.connect()
     return ctx, ax
 
@@ -207,8 +214,8 @@ async def test_a_drive_that_does_not_keep_its_configuration_is_refused(room):
     cfg = _config(room.channel)
     sim = room.add(3)
     sim.misreport[(0x6007, 0)] = 0  # reads back "no reaction to a lost heartbeat"
-    ctx = DeviceContext(cfg)
-    ax = Cia402Axis(ctx=ctx, axis=cfg.motion.axes[1])
+    ctx = DeviceContext()
+    ax = _build(Cia402Axis, cfg, cfg.motion.axes[1], ctx)
     with pytest.raises(DeviceError, match=r"0x6007 abort connection option code reads back 0, wrote 1"):
         await ax.connect()
     await ax.close()
@@ -216,8 +223,8 @@ async def test_a_drive_that_does_not_keep_its_configuration_is_refused(room):
 
 async def test_no_drive_on_the_bus_is_a_clear_error(room):
     cfg = _config(room.channel)
-    ctx = DeviceContext(cfg)
-    ax = Cia402Axis(ctx=ctx, axis=cfg.motion.axes[1])
+    ctx = DeviceContext()
+    ax = _build(Cia402Axis, cfg, cfg.motion.axes[1], ctx)
     with pytest.raises(DeviceError, match="no boot-up message"):
         await ax.connect()
     await ax.close()
@@ -265,8 +272,8 @@ async def test_across_processes_through_an_slcan_adapter_on_a_pty():
             for i, j in enumerate(["J1", "J2", "J3", "J4", "J5"])
         ]
         cfg = parse_config(d)
-        ctx = DeviceContext(cfg)
-        ax = Cia402Axis(ctx=ctx, axis=cfg.motion.axes[1])
+        ctx = DeviceContext()
+        ax = _build(Cia402Axis, cfg, cfg.motion.axes[1], ctx)
         await ax.connect()
         try:
             await _cycles(ctx, 0.1)

@@ -21,7 +21,7 @@ def sim():
 
 
 def _driver(path: str) -> UartFocusDriver:
-    return UartFocusDriver(ctx=None, backend=UartFocusBackend(port=path, reply_timeout_ms=50.0))
+    return UartFocusDriver(UartFocusBackend(port=path, reply_timeout_ms=50.0))
 
 
 def test_frames_round_trip_and_a_corrupt_one_is_refused():

@@ -23,6 +23,7 @@ from drivers.imaging.plus import read_sequence, write_sequence
 from drivers.imaging.recording import open_recording
 from drivers.imaging.replay import ReplaySource
 from niuts_daemon.config import PlaneConfig
+from niuts_daemon.devices import plane_spec
 from niuts_daemon.errors import DeviceNotConnected, FrameError
 from tests.paths import REPO
 
@@ -31,6 +32,11 @@ SEQUENCES = sorted(PLUS.glob("*.igs.*")) if PLUS.exists() else []
 needs_plus = pytest.mark.skipif(not SEQUENCES, reason="shared PLUS data not present")
 
 I2P = [[1, 0, 0, -60], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]]
+
+
+def _open(cls, p: PlaneConfig):
+    """A frame source of class ``cls`` for plane ``p``, built as the service builds it."""
+    return cls(p.source, plane_spec(p, 0))
 
 
 def plane(source: dict, w=400, h=300) -> PlaneConfig:
@@ -164,7 +170,7 @@ async def test_replay_paces_at_the_recordings_timestamps(tmp_path):
     frames = rng.integers(0, 255, (10, 300, 400), dtype=np.uint8)
     p = tmp_path / "r.igs.mha"
     write_sequence(p, frames, np.arange(10) * 0.05)
-    src = ReplaySource(ctx=None, plane=plane({"backend": "replay", "path": str(p)}), index=0)
+    src = _open(ReplaySource, plane({"backend": "replay", "path": str(p)}))
     await src.connect()
     await src.activate()
     try:
@@ -182,7 +188,7 @@ async def test_replay_paces_at_the_recordings_timestamps(tmp_path):
 async def test_replay_of_a_wrong_size_is_a_clear_error(tmp_path):
     p = tmp_path / "small.igs.mha"
     write_sequence(p, np.full((2, 30, 40), 100, np.uint8), [0, 0.1])
-    src = ReplaySource(ctx=None, plane=plane({"backend": "replay", "path": str(p), "pace": "fast"}), index=0)
+    src = _open(ReplaySource, plane({"backend": "replay", "path": str(p), "pace": "fast"}))
     await src.connect()
     await src.activate()
     with pytest.raises(FrameError, match="frame size 40x30 != configured 400x300"):
@@ -223,7 +229,7 @@ def test_timestamps_going_backwards_is_a_fault():
 
 
 async def test_v4l2_missing_device_is_a_clear_error_and_retry_is_clean():
-    src = v4l2.V4l2Source(ctx=None, plane=plane({"backend": "v4l2", "device": "/dev/video97"}), index=0)
+    src = _open(v4l2.V4l2Source, plane({"backend": "v4l2", "device": "/dev/video97"}))
     for _ in range(2):
         with pytest.raises(DeviceNotConnected, match="/dev/video97 does not exist"):
             await src.connect()
@@ -281,7 +287,7 @@ async def test_igtl_client_receives_images_from_a_pyigtl_server_and_reconnects()
     port = _free_port()
     cmd = [sys.executable, "-m", "tests.helpers.igtl_server", str(port), "50"]
     server = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
-    src = IgtlSource(ctx=None, plane=plane({"backend": "igtl", "port": port, "reconnect_s": 0.1}), index=0)
+    src = _open(IgtlSource, plane({"backend": "igtl", "port": port, "reconnect_s": 0.1}))
     try:
         assert server.stdout.readline().strip() == "ready"
         await src.connect()
@@ -304,7 +310,7 @@ async def test_igtl_client_receives_images_from_a_pyigtl_server_and_reconnects()
 
 async def test_igtl_no_server_is_a_clear_error():
     port = _free_port()
-    src = IgtlSource(ctx=None, plane=plane({"backend": "igtl", "port": port}), index=0)
+    src = _open(IgtlSource, plane({"backend": "igtl", "port": port}))
     with pytest.raises(DeviceNotConnected, match=f"cannot connect to OpenIGTLink server 127.0.0.1:{port}"):
         await src.connect()
     await src.close()

@@ -11,10 +11,16 @@ import pytest
 from drivers.motion.scl import SclAxis
 from drivers.registry import DeviceContext
 from niuts_daemon.config import parse_config
+from niuts_daemon.devices import axis_spec
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.robot import five_dof
 from simroom.devices.scl_drive import SimSclDrive
 from tests.paths import DEFAULT_CONFIG
+
+
+def _build(cls, cfg, axis, ctx):
+    """The axis backend ``cls`` for ``axis``, built as the service builds it: its own model and a spec."""
+    return cls(axis.drive, axis_spec(cfg, axis), ctx)
 
 
 @pytest.fixture
@@ -35,7 +41,7 @@ def _axis(path: str) -> SclAxis:
         }
     ] + [{"joint": j, "drive": {"backend": "sim"}} for j in ("J2", "J3", "J4", "J5")]
     cfg = parse_config(d)
-    return SclAxis(ctx=DeviceContext(cfg), axis=cfg.motion.axes[0])
+    return _build(SclAxis, cfg, cfg.motion.axes[0], DeviceContext())
 
 
 async def test_connect_configures_enables_moves_and_reports_position(drive):

@@ -122,3 +122,58 @@ def test_unknown_backend_is_rejected():
     d["hifu"]["output"]["backend"] = "contec"
     with pytest.raises(ConfigError, match="hifu.output"):
         parse_config(d)
+
+
+def _problems(d: dict) -> list[str]:
+    with pytest.raises(ConfigError) as ei:
+        parse_config(d)
+    return ei.value.problems
+
+
+def test_a_misspelt_key_under_any_backend_is_named_by_its_key_path():
+    d = _default()
+    d["motion"]["axes"][0]["drive"] = {"backend": "cia402", "bus": {"interface": "virtual", "channel": "c"}}
+    d["motion"]["axes"][0]["drive"].update(node_id=2, counts_per_unit=100.0, bogus=1)
+    d["hifu"]["output"] = {"backend": "modbus", "hostt": "127.0.0.1"}
+    d["focus"]["driver"] = {"backend": "uart", "port": "/dev/ttyUSB0", "baud": 9600}
+    d["imaging"]["planes"][1]["source"] = {"backend": "replay", "path": "x.mha", "pase": "fast"}
+    assert sorted(_problems(d)) == [
+        "focus.driver.baud: unknown key (misspelled?)",
+        "hifu.output.hostt: unknown key (misspelled?)",
+        "imaging.planes[1].source.pase: unknown key (misspelled?)",
+        "motion.axes[0].drive.bogus: unknown key (misspelled?)",
+    ]
+
+
+def test_a_section_named_like_a_backend_keeps_its_name_in_the_path():
+    d = _default()
+    d["sim"]["seedd"] = 3  # [sim] is a section; "sim" is also every device's simulated backend
+    d["motion"]["axes"][0]["drive"]["speed"] = 1.0  # under the sim backend of an axis
+    assert sorted(_problems(d)) == [
+        "motion.axes[0].drive.speed: unknown key (misspelled?)",
+        "sim.seedd: unknown key (misspelled?)",
+    ]
+
+
+def test_the_unions_and_the_registry_are_one_table():
+    from drivers import registry
+    from niuts_daemon.config import BACKEND_TAGS
+
+    for key, kind in (("source", "frames"), ("drive", "axis"), ("output", "power"), ("driver", "focus")):
+        names = {r.name for r in registry.registrations(kind)}
+        assert BACKEND_TAGS[key] == names
+        for name in names:
+            cls = registry.backend_class(kind, name)  # every registration names a class that exists
+            assert cls.__name__ in [r.target.rpartition(":")[2] for r in registry.registrations(kind)]
+    with pytest.raises(LookupError, match="no axis backend named 'ethercat' \\(known: cia402, scl, sim\\)"):
+        registry.backend_class("axis", "ethercat")
+
+
+def test_composing_the_config_loads_no_vendor_library():
+    code = (
+        "import sys; import niuts_daemon.config as c; c.load_config(None); "
+        "bad = [m for m in ('can', 'canopen', 'serial', 'pymodbus', 'pyigtl', 'cv2') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -1,0 +1,80 @@
+"""Configuration models of the motor axes' drives (``[motion.axes.drive]``), one per backend."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from drivers.settings import Model
+
+
+class SimAxisBackend(Model):
+    """An axis of the simulated room: follows its setpoint at once, within its speed limit."""
+
+    backend: Literal["sim"] = "sim"
+
+
+class CanBusConfig(Model):
+    """A CAN bus through python-can: any interface it has (socketcan, pcan, kvaser, slcan, virtual, ...)."""
+
+    interface: str = Field(
+        min_length=1, description="python-can interface name, e.g. socketcan, pcan, kvaser, slcan, virtual"
+    )
+    channel: str = Field(
+        min_length=1, description="interface channel: can0, PCAN_USBBUS1, /dev/ttyACM0 (slcan), or a virtual bus name"
+    )
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
+    master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
+    master_heartbeat_consumer_ms: int = Field(
+        100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms"
+    )
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan"
+    )
+
+
+class Cia402AxisBackend(Model):
+    """A CiA 402 servo drive over CANopen (cyclic synchronous position by PDO)."""
+
+    backend: Literal["cia402"] = "cia402"
+    bus: CanBusConfig
+    node_id: int = Field(ge=1, le=127)
+    counts_per_unit: float = Field(
+        gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg"
+    )
+    heartbeat_ms: int = Field(20, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
+    max_heartbeat_age_ms: float = Field(100.0, gt=0, description="a drive heartbeat older than this is a fault, ms")
+    tpdo_period_ms: int = Field(10, ge=1, le=1000, description="TPDO1 (statusword, actual position) event timer, ms")
+    following_error_window: float = Field(2.0, gt=0, description="following error window (0x6065), mm or deg")
+    following_error_time_ms: int = Field(50, ge=0, le=65535, description="following error time out (0x6066), ms")
+    max_speed: float | None = Field(
+        None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed"
+    )
+    max_accel: float = Field(500.0, gt=0, description="drive's acceleration limit (0x6083), units/s^2")
+    comm_loss_option: int = Field(
+        1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop"
+    )
+    quick_stop_option: int = Field(
+        2, ge=1, le=3, description="0x605A: stop on the quick stop ramp, then switch on disabled"
+    )
+    fault_reaction_option: int = Field(
+        2, ge=0, le=2, description="0x605E: 0 coast, 1 slow-down ramp, 2 quick stop ramp"
+    )
+    sdo_timeout_s: float = Field(0.5, gt=0, le=10)
+    enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
+
+
+class SclAxisBackend(Model):
+    """A servo drive speaking Applied Motion's SCL over RS-232 (the beam-rotation axis J1)."""
+
+    backend: Literal["scl"] = "scl"
+    port: str = Field(min_length=1, description="serial device, e.g. /dev/ttyS0 or /dev/serial/by-id/...")
+    baudrate: int = Field(9600, description="SCL drives: 9600 by default, up to 115200")
+    steps_per_rev: int = Field(
+        36000, ge=200, le=409600, description="electronic gearing (EG); Table 2: 36000 pulses/rev for J1"
+    )
+    steps_per_unit: float = Field(100.0, gt=0, description="steps per degree (rotary) or mm (linear)")
+    max_accel: float = Field(3600.0, gt=0, description="acceleration and deceleration, units/s^2")
+    reply_timeout_ms: float = Field(100.0, gt=0, le=5000, description="every reply must come within this, ms")
+    poll_ms: float = Field(20.0, gt=0, le=1000, description="position/status poll period, ms")
