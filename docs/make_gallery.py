@@ -12,9 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from niuts_daemon.config import parse_config
+from niuts_daemon.config import NoiseConfig, parse_config
 from simroom.room import Room
-from simroom.scanner import NoiseLevels
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "gallery"
@@ -46,7 +45,7 @@ def main() -> None:
     for name, title, lv in CASES:
         room = shadows if name == "nf2" else plain
         t = 1.4 if name == "nf3" else 0.0
-        levels = NoiseLevels(**{"nf2": 0.0, **lv}) if name != "nf2" else NoiseLevels(**lv)
+        levels = NoiseConfig(**{"nf2": 0.0, **lv}) if name != "nf2" else NoiseConfig(**lv)
         disp = room.breathing.displacement(0.0)
         tiles = []
         for i, (sc, pose) in enumerate(zip(room.scanners, room.plane_poses())):

@@ -257,8 +257,7 @@ class HardwareRoom:
                 )
                 self.last_messages = messages
             self.images.send(messages)
-            ee = self.room.kin.forward(q)
-            focus = (ee @ np.append(self.room.focus_in_ee, 1.0))[:3]
+            focus = self.room.robot.focus(q)
             m = self.module
             self.truth.write(
                 json.dumps(

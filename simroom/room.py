@@ -22,15 +22,14 @@ import time
 import numpy as np
 
 from drivers.roomlink.wire import Decoder, WireError, encode_frame, encode_json
-from niuts_daemon.config import Config
-from niuts_daemon.robot import kinematics
-from niuts_daemon.robot.chain import image_to_ee
+from niuts_daemon.config import Config, NoiseConfig
 from simroom.patient import Breathing, BreathingParams
 from simroom.phantom import Phantom, PhantomParams
-from simroom.scanner import NoiseLevels, PlaneScanner
+from simroom.scanner import PlaneScanner
+from simroom.truth import TruthRobot, image_to_ee
 
 
-def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels:
+def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseConfig:
     """The noise levels in force at room time t: the standing levels, overridden by events
     (and by ``override``, the room's on-demand fault injection)."""
     lv = cfg.sim.noise.model_dump()
@@ -38,7 +37,7 @@ def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels
         if ev.start_s <= t < ev.start_s + ev.duration_s:
             lv[ev.factor] = ev.level
     lv.update(override or {})
-    return NoiseLevels(**lv)
+    return NoiseConfig(**lv)
 
 
 def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -89,7 +88,7 @@ class Room:
                 seed=s.seed,
             )
         )
-        self.kin = kinematics.build(cfg.robot)
+        self.robot = TruthRobot(cfg.robot)  # the room's own forward model, not the daemon's
         self.joints = [j.name for j in cfg.robot.joints]
         self.home = np.asarray(cfg.robot.home, dtype=float)
         self.actual = self.home.copy()
@@ -100,7 +99,7 @@ class Room:
         self.focus_offset = (0.0, 0.0, 0.0)
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.image_to_ee = [image_to_ee(cfg, i) for i in range(len(cfg.imaging.planes))]
-        home_pose = self.kin.forward(self.home)
+        home_pose = self.robot.ee_pose(self.home)
         poses = [home_pose @ m for m in self.image_to_ee]
         self.target0 = (home_pose @ np.append(self.focus_in_ee, 1.0))[:3]  # tracked tissue starts at the focus
         self.seq = 0
@@ -158,14 +157,14 @@ class Room:
 
     def plane_poses(self) -> list[np.ndarray]:
         """image -> base of every plane for the robot's actual pose."""
-        ee = self.kin.forward(self.actual)
+        ee = self.robot.ee_pose(self.actual)
         return [ee @ m for m in self.image_to_ee]
 
     def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(target in base, one frame per plane) at room time t."""
         d = self.breathing.displacement(t)
         nl = noise_at(self.cfg, t, override)
-        ee = self.kin.forward(self.actual)
+        ee = self.robot.ee_pose(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
         frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses())]
         return self.phantom.position(self.target0, d)[0], frames

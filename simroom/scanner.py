@@ -6,7 +6,7 @@ respiratory displacement, projected into the image, weighted by the elevation be
 (narrowest at the 60 mm elevation focus), given their two-way phase, splatted bilinearly as
 complex amplitudes, convolved with the baseband point-spread function, envelope-detected,
 attenuated with depth (partly restored by TGC), made brighter in the centre, and
-log-compressed to 8 bits. Noise factors (levels 0..1, see :class:`NoiseLevels`):
+log-compressed to 8 bits. Noise factors (levels 0..1, see :class:`~niuts_daemon.config.NoiseConfig`):
 
 * NF1 thermal / electronic noise (complex Gaussian before the envelope; speckle is always there)
 * NF2 acoustic shadows behind the stone and the rib (when the phantom has them)
@@ -18,29 +18,16 @@ log-compressed to 8 bits. Noise factors (levels 0..1, see :class:`NoiseLevels`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
+from niuts_daemon.config import NoiseConfig
 from simroom.phantom import Phantom
 
 SOUND_MM_PER_US = 1.54
 F_MHZ = 3.5
 WAVELENGTH_MM = SOUND_MM_PER_US / F_MHZ
 N_BINS = 16
-
-
-@dataclass(frozen=True)
-class NoiseLevels:
-    """Level of each noise factor, 0 (off) .. 1 (strong)."""
-
-    nf1: float = 0.1
-    nf2: float = 1.0
-    nf3: float = 0.0
-    nf4: float = 0.0
-    nf5: float = 0.0
-    nf6: float = 0.0
 
 
 class PlaneScanner:
@@ -112,7 +99,7 @@ class PlaneScanner:
         return np.concatenate([arr[a:b] for a, b in ranges]) if ranges else arr[:0]
 
     def render(
-        self, image_to_base: np.ndarray, d: np.ndarray, t: float, nl: NoiseLevels, focus_base: np.ndarray | None = None
+        self, image_to_base: np.ndarray, d: np.ndarray, t: float, nl: NoiseConfig, focus_base: np.ndarray | None = None
     ) -> np.ndarray:
         """The 8-bit frame for the plane at pose ``image_to_base`` and displacement d (mm)."""
         o = image_to_base[:3, 3].astype(np.float32)
@@ -196,7 +183,7 @@ class PlaneScanner:
         v_px = int(np.clip((c[1] + 0.9 * radius) / self.sv, 0, self.H))  # from its far side down
         trans[v_px:, :] *= (1 - strength * col)[None, :].astype(np.float32)
 
-    def _transmission(self, image_to_base, d, nl: NoiseLevels):
+    def _transmission(self, image_to_base, d, nl: NoiseConfig):
         p = self.ph.p
         trans = None
         if nl.nf2 > 0 and (p.stone or p.rib):

@@ -12,10 +12,9 @@ import pytest
 
 from drivers.imaging.health import FrameHealth
 from drivers.imaging.recording import open_recording
-from niuts_daemon.config import load_config, parse_config
+from niuts_daemon.config import NoiseConfig, load_config, parse_config
 from niuts_daemon.tracking import plain
 from simroom.room import Room, noise_at
-from simroom.scanner import NoiseLevels
 from tests.paths import DEFAULT_CONFIG, REPO
 
 
@@ -33,7 +32,7 @@ def room():
 def render(room, plane, t, **levels):
     d = room.breathing.displacement(t)
     focus = room.target0
-    return room.scanners[plane].render(room.plane_poses()[plane], d, t, NoiseLevels(**levels), focus)
+    return room.scanners[plane].render(room.plane_poses()[plane], d, t, NoiseConfig(**levels), focus)
 
 
 def test_frames_are_8_bit_of_the_configured_size_and_show_tissue(room):
@@ -103,16 +102,16 @@ def test_nf3_changes_the_texture_over_time(room):
     # freeze the breathing so only NF3 acts
     d0 = room.breathing.displacement(0.0)
     sc, pose = room.scanners[0], room.plane_poses()[0]
-    a = sc.render(pose, d0, 0.0, NoiseLevels(nf1=0.0, nf3=1.0))
-    b = sc.render(pose, d0, 0.7, NoiseLevels(nf1=0.0, nf3=1.0))
+    a = sc.render(pose, d0, 0.0, NoiseConfig(nf1=0.0, nf3=1.0))
+    b = sc.render(pose, d0, 0.7, NoiseConfig(nf1=0.0, nf3=1.0))
     assert corr(a, b) < 0.8
-    assert corr(still[0], sc.render(pose, d0, 0.7, NoiseLevels(nf1=0.0))) > 0.99
+    assert corr(still[0], sc.render(pose, d0, 0.7, NoiseConfig(nf1=0.0))) > 0.99
 
 
 def test_nf2_stone_casts_an_acoustic_shadow():
     room = Room(cfg_with(stone=True))
-    img = room.scanners[0].render(room.plane_poses()[0], np.zeros(3), 0.0, NoiseLevels(nf1=0.0), room.target0)
-    no = room.scanners[0].render(room.plane_poses()[0], np.zeros(3), 0.0, NoiseLevels(nf1=0.0, nf2=0.0), room.target0)
+    img = room.scanners[0].render(room.plane_poses()[0], np.zeros(3), 0.0, NoiseConfig(nf1=0.0), room.target0)
+    no = room.scanners[0].render(room.plane_poses()[0], np.zeros(3), 0.0, NoiseConfig(nf1=0.0, nf2=0.0), room.target0)
     # the stone at the focus pixel (200, 200): bright; the column below it: dark
     assert img[192:202, 195:205].mean() > 1.4 * img[192:202, 120:130].mean()
     below = (slice(230, 300), slice(195, 205))
