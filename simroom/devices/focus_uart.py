@@ -5,33 +5,26 @@
 from __future__ import annotations
 
 import os
-import select
-import threading
 import time
+from collections.abc import Callable
 
 from drivers.focus import protocol as P
-from simroom.devices.pty import close_fds, open_pty
+from simroom.devices.pty import PtyDevice
 
 
-class SimFocusUart:
+class SimFocusUart(PtyDevice):
+    """The HIFU driver's focus input: answers the focus protocol on :attr:`path`."""
+
     def __init__(self, range_mm: float = 5.0):
-        self._master, self._slave, self.path = open_pty()
+        super().__init__()
         self.range_mm = range_mm
         self.offset = (0.0, 0.0, 0.0)
         self.mode = "ok"
         self.slow_s = 0.3
         self.received: list[tuple[int, bytes]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="sim-focus-uart", daemon=True)
 
-    def start(self) -> SimFocusUart:
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        close_fds(self._master, self._slave)
+    def _workers(self) -> list[tuple[str, Callable[[], None]]]:
+        return [("sim-focus-uart", self._serve)]
 
     def _reply(self, cmd: int, payload: bytes) -> bytes:
         if cmd == P.SET_FOCUS:
@@ -50,14 +43,7 @@ class SimFocusUart:
 
     def _serve(self) -> None:
         dec = P.Decoder()
-        while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                data = os.read(self._master, 1024)
-            except OSError:
-                return
+        for _, data in self._chunks():
             try:
                 frames = dec.feed(data)
             except P.ProtocolError:

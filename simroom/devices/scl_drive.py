@@ -18,9 +18,9 @@ from __future__ import annotations
 import math
 import os
 import random
-import select
 import threading
 import time
+from collections.abc import Callable
 
 from drivers.motion.scl import (  # the status bits, as the driver reads them
     SC_ALARM,
@@ -29,12 +29,14 @@ from drivers.motion.scl import (  # the status bits, as the driver reads them
     SC_IN_POSITION,
     SC_MOVING,
 )
-from simroom.devices.pty import close_fds, open_pty
+from simroom.devices.pty import PtyDevice
 
 
-class SimSclDrive:
+class SimSclDrive(PtyDevice):
+    """An SCL servo drive on :attr:`path`: the command subset the driver uses, trapezoidal moves, fault knobs."""
+
     def __init__(self, position_steps: int = 0, max_rps: float = 3.4, max_accel_rps2: float = 50.0):
-        self._master, self._slave, self.path = open_pty()
+        super().__init__()
         self.mode = "ok"
         self.slow_s = 0.3
         self.enabled = False
@@ -48,17 +50,9 @@ class SimSclDrive:
         self._to = float(position_steps)
         self._t0 = time.monotonic()
         self.commands: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="sim-scl", daemon=True)
 
-    def start(self) -> SimSclDrive:
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        close_fds(self._master, self._slave)
+    def _workers(self) -> list[tuple[str, Callable[[], None]]]:
+        return [("sim-scl", self._serve)]
 
     def alarm(self, code: int = 0x0002) -> None:
         """A drive fault (default 0x0002, position limit): the motor is disabled."""
@@ -100,6 +94,7 @@ class SimSclDrive:
 
     @property
     def position(self) -> int:
+        """The motor's position now, steps."""
         with self._lock:
             return int(round(self._profile(time.monotonic())[0]))
 
@@ -168,14 +163,8 @@ class SimSclDrive:
 
     def _serve(self) -> None:
         buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                buf += os.read(self._master, 1024)
-            except OSError:
-                return
+        for _, data in self._chunks():
+            buf += data
             while b"\r" in buf:
                 raw, buf = buf.split(b"\r", 1)
                 line = raw.decode("ascii", "replace").strip()

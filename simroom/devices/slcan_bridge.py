@@ -12,12 +12,12 @@ on the bus reach the pty as ``t``/``T``/``r``/``R`` lines while the channel is o
 from __future__ import annotations
 
 import os
-import select
 import threading
+from collections.abc import Callable
 
 import can
 
-from simroom.devices.pty import close_fds, open_pty
+from simroom.devices.pty import PtyDevice
 
 BITRATES = {
     "S0": 10_000,
@@ -60,33 +60,20 @@ def decode(line: str) -> can.Message:
     return can.Message(arbitration_id=ident, is_extended_id=ext, is_remote_frame=remote, dlc=dlc, data=data)
 
 
-class SlcanBridge:
+class SlcanBridge(PtyDevice):
     """Serve ``bus`` as an slcan adapter on a new pty; :attr:`path` is the device to open."""
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
-        self._master, self._slave, self.path = open_pty()
         self.is_open = False
         self.listen_only = False
         self.bitrate: int | None = None
         self.errors = 0
-        self._stop = threading.Event()
         self._wlock = threading.Lock()
-        self._threads = [
-            threading.Thread(target=self._serve_pty, name="slcan-pty", daemon=True),
-            threading.Thread(target=self._serve_bus, name="slcan-bus", daemon=True),
-        ]
+        super().__init__()
 
-    def start(self) -> SlcanBridge:
-        for t in self._threads:
-            t.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2)
-        close_fds(self._master, self._slave)
+    def _workers(self) -> list[tuple[str, Callable[[], None]]]:
+        return [("slcan-pty", self._serve_pty), ("slcan-bus", self._serve_bus)]
 
     def _write(self, data: bytes) -> None:
         with self._wlock:
@@ -103,14 +90,7 @@ class SlcanBridge:
 
     def _serve_pty(self) -> None:
         buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                chunk = os.read(self._master, 4096)
-            except OSError:
-                return
+        for _, chunk in self._chunks():
             buf += chunk
             while b"\r" in buf:
                 line, buf = buf.split(b"\r", 1)
