@@ -15,18 +15,17 @@ import argparse
 import asyncio
 import sys
 
-from niuts_daemon.config import DEFAULT_CONFIG_PATH, load_config
+from niuts_daemon.config import DEFAULT_CONFIG_PATH, load_config, load_or_report
 from niuts_daemon.errors import ConfigError
 
 
 def _run(args: argparse.Namespace) -> int:
+    """``niuts run``: the controller in the foreground until a signal or ``--duration``."""
     from niuts_daemon import logs
     from niuts_daemon.service import Service
 
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     logs.configure(cfg.log.format, cfg.log.level)
     if args.duration is not None and args.duration <= 0:
@@ -55,10 +54,8 @@ def _safe_off(args: argparse.Namespace) -> int:
     """Write the safe state (level 0, enable off) to the HIFU output unit straight from the
     configuration, without the daemon: the service unit's ExecStopPost, so that power is off
     however the daemon ended (crash, SIGKILL, OOM)."""
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     out = cfg.hifu.output
     if out.backend != "modbus":
@@ -106,10 +103,8 @@ def _sim_record(args: argparse.Namespace) -> int:
 
     from simroom.clips import record
 
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     if args.seconds <= 0:
         print("niuts: --seconds must be positive", file=sys.stderr)
@@ -179,6 +174,7 @@ def _track(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``niuts`` argument parser with every subcommand."""
     ap = argparse.ArgumentParser(prog="niuts", description="NIUTS HIFU tracking controller")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -259,6 +255,7 @@ def _sim_room(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``niuts`` command line; returns the exit status."""
     args = build_parser().parse_args(argv)
     return args.func(args)
 

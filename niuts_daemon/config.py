@@ -12,6 +12,7 @@ problem found, each naming the key path (``imaging.planes[1].spacing_mm``).
 from __future__ import annotations
 
 import math
+import sys
 import tomllib
 import typing
 from pathlib import Path
@@ -525,3 +526,13 @@ def load_config(path: str | Path | None = None) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(p), [f"not valid TOML: {exc}"]) from exc
     return parse_config(data, str(p))
+
+
+def load_or_report(path: str | Path | None, prog: str = "niuts") -> Config | None:
+    """For a command line: the validated configuration, or None after every problem was printed
+    on stderr under ``prog``'s name (the command then exits 2, a bad configuration)."""
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from niuts_daemon.config import Config, load_config
+from niuts_daemon.config import Config, load_or_report
 
 COUNTS_PER_MM = 1500.83  # Table 2's linear axes
 SCL_STEPS_PER_MM = 1000.0
@@ -395,12 +395,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_args(args) -> int:
-    from niuts_daemon.config import ConfigError
-
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts sim room: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config, "niuts sim room")
+    if cfg is None:
         return 2
     faults = []
     if args.faults:
