@@ -46,6 +46,7 @@ import numpy as np
 
 from niuts_daemon.config import FiveDofDesign, JointLimit, RobotConfig
 from niuts_daemon.errors import Unreachable
+from niuts_daemon.robot.limits import JointLimits
 
 POSE = ("theta", "x", "y", "z", "phi")
 
@@ -54,8 +55,6 @@ class FiveDofParallel:
     """The :class:`niuts_daemon.robot.kinematics.Kinematics` of the 5-DOF parallel-link robot."""
 
     def __init__(self, robot: RobotConfig):
-        from niuts_daemon.robot.kinematics import JointLimits
-
         self.limits = JointLimits(robot)
         self.joint_names = self.limits.names
         if len(self.joint_names) != 5:

@@ -10,13 +10,13 @@ robot is one new class registered in :data:`MODELS`. Lengths are mm, angles degr
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import numpy as np
 
 from niuts_daemon.config import JointLimit, RobotConfig
-from niuts_daemon.errors import Unreachable
+from niuts_daemon.robot import five_dof
+from niuts_daemon.robot.limits import JointLimits
 
 
 class Kinematics(Protocol):
@@ -33,26 +33,6 @@ class Kinematics(Protocol):
 
     def check(self, q: np.ndarray) -> None:
         """Raise Unreachable when any joint value is non-finite or outside its range."""
-
-
-class JointLimits:
-    """Range and speed of every joint, in model order."""
-
-    def __init__(self, robot: RobotConfig):
-        self.names = tuple(j.name for j in robot.joints)
-        self.lo = np.array([j.min for j in robot.joints], dtype=float)
-        self.hi = np.array([j.max for j in robot.joints], dtype=float)
-        self.vmax = np.array([j.max_speed for j in robot.joints], dtype=float)
-
-    def check(self, q: np.ndarray) -> None:
-        q = np.asarray(q, dtype=float)
-        if q.shape != self.lo.shape:
-            raise Unreachable(f"expected {len(self.lo)} joint values, got {q.shape}")
-        for name, v, lo, hi in zip(self.names, q, self.lo, self.hi):
-            if not math.isfinite(v):
-                raise Unreachable(f"joint {name} would be {v!r}")
-            if not lo <= v <= hi:
-                raise Unreachable(f"joint {name} = {v:.3f} outside its range [{lo:g}, {hi:g}]")
 
 
 class XyzStage:
@@ -85,20 +65,8 @@ def xyz_robot() -> RobotConfig:
     return RobotConfig(model="xyz_stage", joints=joints, home=[0.0, 0.0, 0.0], focus_in_ee_mm=[0.0, 0.0, 0.0])
 
 
-def _five_dof(robot: RobotConfig):
-    from niuts_daemon.robot.five_dof import FiveDofParallel
-
-    return FiveDofParallel(robot)
-
-
-def _five_dof_robot() -> RobotConfig:
-    from niuts_daemon.robot import five_dof
-
-    return five_dof.robot()
-
-
-MODELS = {"xyz_stage": XyzStage, "five_dof_parallel": _five_dof}
-DEFAULT_ROBOTS = {"five_dof_parallel": _five_dof_robot, "xyz_stage": xyz_robot}  # built-in robots, for the CLI
+MODELS = {"xyz_stage": XyzStage, "five_dof_parallel": five_dof.FiveDofParallel}
+DEFAULT_ROBOTS = {"five_dof_parallel": five_dof.robot, "xyz_stage": xyz_robot}  # built-in robots, for the CLI
 
 
 def build(robot: RobotConfig) -> Kinematics:
