@@ -20,10 +20,11 @@ class JointLimits:
         self.vmax = np.array([j.max_speed for j in robot.joints], dtype=float)
 
     def check(self, q: np.ndarray) -> None:
+        """Raise Unreachable when any joint value is non-finite or outside its range."""
         q = np.asarray(q, dtype=float)
         if q.shape != self.lo.shape:
             raise Unreachable(f"expected {len(self.lo)} joint values, got {q.shape}")
-        for name, v, lo, hi in zip(self.names, q, self.lo, self.hi):
+        for name, v, lo, hi in zip(self.names, q, self.lo, self.hi, strict=True):
             if not math.isfinite(v):
                 raise Unreachable(f"joint {name} would be {v!r}")
             if not lo <= v <= hi:
