@@ -45,6 +45,8 @@ class SimAxis(AxisBase):
         """Faulted when the room link is lost, or the room reports the enabled axis disabled."""
         if self._state is DeviceState.FAULT:
             return False, self.fault_reason or "fault"
+        if self._room is None:
+            return False, "not connected"
         # a report snapshotted before the enable was sent says nothing about the enabled drive
         fresh = self._room.status.get("t", 0.0) > self._active_since
         if self._state is DeviceState.ACTIVE and fresh and not self._room.status["axes"][self.joint][1]:
