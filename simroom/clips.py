@@ -66,7 +66,7 @@ def record(
             t0 = time.perf_counter()
             target, frames = room.render(t)
             render_ms.append((time.perf_counter() - t0) * 1e3 / len(frames))
-            for i, (w, img) in enumerate(zip(writers, frames)):
+            for i, (w, img) in enumerate(zip(writers, frames, strict=True)):
                 w.write(img)
                 u, v, e = target_in_plane(room, i, target)
                 rows.append(

@@ -98,6 +98,8 @@ class ImageServer:
 
 
 class HardwareRoom:
+    """The treatment room's devices on their real transports, the renderer, the truth log and the faults."""
+
     def __init__(self, cfg: Config, workdir: Path, faults: list[dict] | None = None):
         self.cfg = cfg
         self.dir = workdir
@@ -112,6 +114,7 @@ class HardwareRoom:
 
     # -- start the devices ----------------------------------------------------------------
     async def start(self) -> dict:
+        """Start every device and the renderer; write daemon.toml and room.json; return the device info."""
         import can
         import canopen
 
@@ -211,6 +214,7 @@ class HardwareRoom:
         return _drop_none(d)
 
     def write_daemon_config(self) -> None:
+        """Write DIR/daemon.toml for a daemon on exactly these devices."""
         import tomli_w
 
         text = tomli_w.dumps(self.daemon_config())
@@ -220,6 +224,7 @@ class HardwareRoom:
 
     # -- the room's clock -------------------------------------------------------------------
     def joints_now(self) -> np.ndarray:
+        """The joints' actual values, from the simulated drives."""
         q = []
         for j in self.joints:
             if j in self.cia:
@@ -229,6 +234,7 @@ class HardwareRoom:
         return np.asarray(q, dtype=float)
 
     async def run(self, stop: asyncio.Event) -> None:
+        """Every frame period: render for the drives' pose, serve the images, log the truth, until ``stop``."""
         import pyigtl
 
         loop = asyncio.get_running_loop()
@@ -253,7 +259,7 @@ class HardwareRoom:
                 _, t_cap, target, frames = await loop.run_in_executor(None, self.pipe.recv)
                 messages = b"".join(
                     pyigtl.ImageMessage(img[None], device_name=name, timestamp=t_cap).pack()
-                    for name, img in zip(planes, frames)
+                    for name, img in zip(planes, frames, strict=True)
                 )
                 self.last_messages = messages
             self.images.send(messages)
@@ -284,6 +290,7 @@ class HardwareRoom:
 
     # -- faults -----------------------------------------------------------------------------
     def inject(self, fault: str, arg=None) -> dict:
+        """Inject a named fault now (see the module docstring); ValueError for an unknown one."""
         now = time.monotonic()
         t = {"t": now, "fault": fault, "arg": arg}
         if fault == "contact_loss":
@@ -320,6 +327,7 @@ class HardwareRoom:
         return t
 
     async def close(self) -> None:
+        """Stop the renderer and every device."""
         try:
             self.pipe.send(None)
         except OSError:
@@ -384,6 +392,7 @@ async def serve(cfg: Config, workdir: Path, faults: list[dict]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``niuts sim room`` as a module (``python -m simroom.hwroom``)."""
     ap = argparse.ArgumentParser(
         prog="niuts sim room", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

@@ -45,7 +45,7 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
     breathing amplitude plus a margin for the robot's following, disjoint from each other."""
     pp = np.asarray(cfg.sim.breathing_pp_mm)
     boxes = []
-    for pose, p in zip(home_poses, cfg.imaging.planes):
+    for pose, p in zip(home_poses, cfg.imaging.planes, strict=True):
         w, h = p.width_px * p.spacing_mm[0], p.height_px * p.spacing_mm[1]
         corners = np.array([pose @ [a, b, 0, 1] for a in (0, w) for b in (0, h)])[:, :3]
         lo = corners.min(0) - (12.0 + pp)
@@ -111,7 +111,7 @@ class Room:
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
         self.scanners = [
             PlaneScanner(self.phantom, p.width_px, p.height_px, tuple(p.spacing_mm), pose, seed=s.seed * 100 + i)
-            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses))
+            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses, strict=True))
         ]
 
     def apply(self, cmd: dict) -> dict | None:
@@ -166,10 +166,11 @@ class Room:
         nl = noise_at(self.cfg, t, override)
         ee = self.robot.ee_pose(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
-        frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses())]
+        frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses(), strict=True)]
         return self.phantom.position(self.target0, d)[0], frames
 
     def status(self, t_mono: float) -> dict:
+        """The status message: the time, every axis's position and enable, the output."""
         return {
             "t": t_mono,
             "axes": {j: [float(self.actual[i]), self.enabled[j]] for i, j in enumerate(self.joints)},
@@ -305,6 +306,7 @@ def serve(sock: socket.socket, cfg: Config) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The room process (``python -m simroom.room --fd N``, the configuration as JSON on stdin)."""
     ap = argparse.ArgumentParser(prog="python -m simroom.room")
     ap.add_argument("--fd", type=int, required=True, help="connected stream socket to the daemon")
     args = ap.parse_args(argv)

@@ -88,7 +88,7 @@ class PlaneScanner:
         """Index ranges of the scatterers within the slab around the plane for this displacement."""
         out = []
         w = self.SLAB_MM + self.bin_half * abs(d_normal)
-        for (a, b), f in zip(self.bins, self.bin_f):
+        for (a, b), f in zip(self.bins, self.bin_f, strict=True):
             c = plane_offset - f * d_normal
             lo, hi = np.searchsorted(self.n_sorted[a:b], [c - w, c + w])
             if hi > lo:

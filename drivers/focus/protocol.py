@@ -41,10 +41,12 @@ class ProtocolError(DeviceProtocolError, ValueError):
 
 
 def crc16(data: bytes) -> int:
+    """The frame's CRC-16/CCITT-FALSE."""
     return binascii.crc_hqx(data, 0xFFFF)
 
 
 def encode(cmd: int, payload: bytes = b"") -> bytes:
+    """One frame: STX, length, command, payload, CRC, ETX."""
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"payload of {len(payload)} bytes > {MAX_PAYLOAD}")
     body = bytes([len(payload), cmd]) + payload
@@ -52,6 +54,7 @@ def encode(cmd: int, payload: bytes = b"") -> bytes:
 
 
 def offsets_payload(offset_mm) -> bytes:
+    """A SET_FOCUS / FOCUS payload: x, y, z as int16 in 0.01 mm."""
     raw = [int(round(v / UNIT_MM)) for v in offset_mm]
     if any(not -32768 <= r <= 32767 for r in raw):
         raise ValueError(f"offset {offset_mm!r} does not fit the protocol's int16 x 0.01 mm")
@@ -59,6 +62,7 @@ def offsets_payload(offset_mm) -> bytes:
 
 
 def offsets(payload: bytes) -> tuple[float, float, float]:
+    """The offset (mm) in a FOCUS payload; ProtocolError unless it is 6 bytes."""
     if len(payload) != 6:
         raise ProtocolError(f"focus payload of {len(payload)} bytes, expected 6")
     return tuple(v * UNIT_MM for v in struct.unpack(">hhh", payload))
@@ -73,6 +77,7 @@ class Decoder:
         self.skipped = 0
 
     def feed(self, data: bytes) -> list[tuple[int, bytes]]:
+        """Every whole frame in the bytes so far, as (command, payload)."""
         self.buf += data
         out = []
         while True:

@@ -108,7 +108,7 @@ class UartFocusDriver(LifecycleMixin):
             if rc != P.FOCUS:
                 raise DeviceError(self.name, f"reply 0x{rc:02X} to SET_FOCUS is not FOCUS")
             back = P.offsets(rp)
-            if any(abs(a - b) > P.UNIT_MM / 2 for a, b in zip(back, off)):
+            if any(abs(a - b) > P.UNIT_MM / 2 for a, b in zip(back, off, strict=True)):
                 raise DeviceError(self.name, f"focus read-back {back} != {off}")
         except DeviceError as exc:
             self._fault(str(exc))

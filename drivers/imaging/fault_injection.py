@@ -37,6 +37,7 @@ class Injector:
         return getattr(self.inner, item)
 
     def set(self, mode: str | None) -> None:
+        """Set the fault injected from now on (None: none)."""
         self.mode, self.t_first = mode, None
         if mode is None:
             self._resume.set()
@@ -44,6 +45,7 @@ class Injector:
             self._resume.clear()
 
     async def next_frame(self):
+        """The wrapped source's next frame, with the fault in force applied."""
         f = await self.inner.next_frame()
         mode = self.mode
         if mode == "withhold":

@@ -55,6 +55,7 @@ class FrameHealth:
 
     @property
     def detail(self) -> str:
+        """Why the last frame failed its check (empty when it passed)."""
         return getattr(self, "_last_why", "")
 
     def _classify(self, f: Frame) -> tuple[str | None, str]:
@@ -95,13 +96,16 @@ class MonitoredSource:
 
     @property
     def state(self):
+        """The wrapped source's lifecycle state."""
         return self.inner.state
 
     @property
     def dropped(self) -> int:
+        """Frames the wrapped source dropped."""
         return self.inner.dropped
 
     async def next_frame(self) -> Frame:
+        """The wrapped source's next frame, checked (FrameError naming the failed check)."""
         f = await self.inner.next_frame()
         kind = self.health.check(f)
         if kind is not None:
@@ -109,13 +113,17 @@ class MonitoredSource:
         return f
 
     async def connect(self) -> None:
+        """Connect the wrapped source."""
         await self.inner.connect()
 
     async def activate(self) -> None:
+        """Activate the wrapped source."""
         await self.inner.activate()
 
     async def deactivate(self) -> None:
+        """Deactivate the wrapped source."""
         await self.inner.deactivate()
 
     async def close(self) -> None:
+        """Close the wrapped source."""
         await self.inner.close()

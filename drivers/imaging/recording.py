@@ -48,6 +48,7 @@ class Recording:
     _reader: object = None
 
     def frames(self) -> Iterator[tuple[int, float, np.ndarray]]:
+        """(index, t_s, grey image) of every frame, from the start."""
         return self._reader()
 
 

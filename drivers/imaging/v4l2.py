@@ -110,6 +110,7 @@ class V4l2Source(FrameSourceBase):
         return cap
 
     async def connect(self) -> None:
+        """Open the grabber (DeviceNotConnected with the reason) and start its capture thread."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         cap = self._open()  # raises DeviceNotConnected with the reason; nothing is left open
@@ -151,6 +152,7 @@ class V4l2Source(FrameSourceBase):
             cap.release()
 
     async def close(self) -> None:
+        """Stop the capture thread and release the grabber: CLOSED."""
         self._stop.set()
         if self._thread is not None:
             t, self._thread = self._thread, None

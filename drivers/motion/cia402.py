@@ -17,6 +17,8 @@ EDS_PATH = Path(__file__).with_name("niuts_cia402.eds")
 
 
 class State(enum.Enum):
+    """The CiA 402 power states, as the statusword tells them."""
+
     NOT_READY_TO_SWITCH_ON = "not ready to switch on"
     SWITCH_ON_DISABLED = "switch on disabled"
     READY_TO_SWITCH_ON = "ready to switch on"
@@ -60,6 +62,8 @@ SW_FOLLOWING_ERROR = 1 << 13  # csp: "following error"
 
 
 class Command(enum.Enum):
+    """The controlword commands of the CiA 402 power state machine."""
+
     SHUTDOWN = 0x0006
     SWITCH_ON = 0x0007  # also "disable operation" (from Operation Enabled)
     ENABLE_OPERATION = 0x000F

@@ -82,6 +82,7 @@ class Decoder:
         self._buf = bytearray()
 
     def feed(self, data: bytes) -> list[tuple[str, object]]:
+        """Every whole message in the bytes so far, as (kind, object); WireError on garbage."""
         self._buf += data
         out = []
         while len(self._buf) >= _LEN.size:

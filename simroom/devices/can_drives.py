@@ -25,6 +25,7 @@ from simroom.devices.slcan_bridge import SlcanBridge
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the simulated drives until a signal (``python -m simroom.devices.can_drives``)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--nodes", default="2,3,4,5", help="node ids, comma separated")
     ap.add_argument("--counts-per-unit", type=float, default=1500.83)

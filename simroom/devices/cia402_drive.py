@@ -125,6 +125,7 @@ class SimCia402Drive:
                     self._comm_lost_reaction()
 
     def stop(self) -> None:
+        """Stop the drive's thread."""
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2)
@@ -143,6 +144,7 @@ class SimCia402Drive:
             self._enter_fault(code)
 
     def mute_heartbeat(self, muted: bool = True) -> None:
+        """Stop (or resume) the drive's heartbeat, as a broken cable would."""
         if muted:
             self.node.nmt.stop_heartbeat()
         else:
@@ -155,6 +157,7 @@ class SimCia402Drive:
 
     @property
     def position(self) -> int:
+        """The actual position, counts."""
         return int(round(self.pos))
 
     # -- object dictionary hooks (called from the bus's notifier thread) -----------------

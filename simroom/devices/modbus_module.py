@@ -91,15 +91,18 @@ class OutputModule:
 
     @property
     def powered(self) -> bool:
+        """Level above zero with the enable on."""
         return self.enable and self.level > 0
 
     def check_watchdog(self, now: float) -> None:
+        """Trip the host watchdog when no request came within its timeout."""
         if self.watchdog and not self.tripped and now - self.last_request > self.watchdog * self.unit_ms / 1000.0:
             self.tripped = True
             self._set_outputs(0, False, why="host_watchdog")
 
     # -- the Modbus data model -----------------------------------------------------------
     def get(self, fc: int, address: int, count: int):
+        """Read ``count`` values of the data block function ``fc`` addresses."""
         fc = {
             FC_WRITE_COIL: FC_READ_COILS,
             FC_WRITE_COILS: FC_READ_COILS,
@@ -121,9 +124,10 @@ class OutputModule:
         return out
 
     def set(self, fc: int, address: int, values):
+        """Write ``values`` (or refuse, with a Modbus exception code)."""
         if self.fail_writes:
             return ExcCodes.DEVICE_FAILURE
-        for a, v in zip(range(address, address + len(values)), values):
+        for a, v in zip(range(address, address + len(values)), values, strict=True):
             if fc in (FC_WRITE_HR, FC_WRITE_HRS) and a == self.level_register:
                 if not 0 <= int(v) <= self.full_scale:
                     return ExcCodes.ILLEGAL_VALUE
@@ -177,6 +181,7 @@ class SimModbusModule:
         self._tick: asyncio.Task | None = None
 
     async def start(self) -> SimModbusModule:
+        """Serve the module (TCP on loopback, or RTU on a null-modem pty)."""
         placeholder = SimDevice(0, simdata=[SimData(0, values=0)])
         if self.rtu:
             from simroom.devices.pty import NullModem
@@ -206,6 +211,7 @@ class SimModbusModule:
             await asyncio.sleep(self.tick_s)
 
     async def stop(self) -> None:
+        """Stop serving."""
         if self._tick is not None:
             self._tick.cancel()
             try:
@@ -258,6 +264,7 @@ async def _main(args, sched: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the module until a signal (``python -m simroom.devices.modbus_module``)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument(
