@@ -18,18 +18,17 @@ import argparse
 import asyncio
 import sys
 
-from niuts_daemon.config import DEFAULT_CONFIG_PATH, load_config
+from niuts_daemon.config import DEFAULT_CONFIG_PATH, load_config, load_or_report
 from niuts_daemon.errors import ConfigError
 
 
 def _run(args: argparse.Namespace) -> int:
+    """``niuts run``: the controller in the foreground until a signal or ``--duration``."""
     from niuts_daemon import logs
     from niuts_daemon.service import Service
 
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     logs.configure(cfg.log.format, cfg.log.level)
     if args.duration is not None and args.duration <= 0:
@@ -58,10 +57,8 @@ def _safe_off(args: argparse.Namespace) -> int:
     """Write the safe state (level 0, enable off) to the HIFU output unit straight from the
     configuration, without the daemon: the service unit's ExecStopPost, so that power is off
     however the daemon ended (crash, SIGKILL, OOM)."""
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     out = cfg.hifu.output
     if out.backend != "modbus":
@@ -72,7 +69,7 @@ def _safe_off(args: argparse.Namespace) -> int:
         from drivers.power.modbus import ModbusPowerOutput
         from niuts_daemon.errors import DeviceError
 
-        dev = ModbusPowerOutput(backend=out, name="power:safe-off")
+        dev = ModbusPowerOutput(out, name="power:safe-off")
         try:
             await dev.connect()  # connect writes level 0 / enable off and reads it back
         except DeviceError as exc:
@@ -109,10 +106,8 @@ def _sim_record(args: argparse.Namespace) -> int:
 
     from simroom.clips import record
 
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"niuts: {exc}", file=sys.stderr)
+    cfg = load_or_report(args.config)
+    if cfg is None:
         return 2
     if args.seconds <= 0:
         print("niuts: --seconds must be positive", file=sys.stderr)
@@ -270,7 +265,7 @@ def _sim_room(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one ``niuts`` command; its exit status."""
+    """Run the ``niuts`` command line; returns the exit status."""
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -22,15 +22,14 @@ import time
 import numpy as np
 
 from drivers.roomlink.wire import Decoder, WireError, encode_frame, encode_json
-from niuts_daemon.config import Config
-from niuts_daemon.robot import kinematics
-from niuts_daemon.robot.chain import image_to_ee
+from niuts_daemon.config import Config, NoiseConfig
 from simroom.patient import Breathing, BreathingParams
 from simroom.phantom import Phantom, PhantomParams
-from simroom.scanner import NoiseLevels, PlaneScanner
+from simroom.scanner import PlaneScanner
+from simroom.truth import TruthRobot, image_to_ee
 
 
-def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels:
+def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseConfig:
     """The noise levels in force at room time t: the standing levels, overridden by events
     (and by ``override``, the room's on-demand fault injection)."""
     lv = cfg.sim.noise.model_dump()
@@ -38,7 +37,7 @@ def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseLevels
         if ev.start_s <= t < ev.start_s + ev.duration_s:
             lv[ev.factor] = ev.level
     lv.update(override or {})
-    return NoiseLevels(**lv)
+    return NoiseConfig(**lv)
 
 
 def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -46,7 +45,7 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
     breathing amplitude plus a margin for the robot's following, disjoint from each other."""
     pp = np.asarray(cfg.sim.breathing_pp_mm)
     boxes = []
-    for pose, p in zip(home_poses, cfg.imaging.planes):
+    for pose, p in zip(home_poses, cfg.imaging.planes, strict=True):
         w, h = p.width_px * p.spacing_mm[0], p.height_px * p.spacing_mm[1]
         corners = np.array([pose @ [a, b, 0, 1] for a in (0, w) for b in (0, h)])[:, :3]
         lo = corners.min(0) - (12.0 + pp)
@@ -89,7 +88,7 @@ class Room:
                 seed=s.seed,
             )
         )
-        self.kin = kinematics.build(cfg.robot)
+        self.robot = TruthRobot(cfg.robot)  # the room's own forward model, not the daemon's
         self.joints = [j.name for j in cfg.robot.joints]
         self.home = np.asarray(cfg.robot.home, dtype=float)
         self.actual = self.home.copy()
@@ -100,7 +99,7 @@ class Room:
         self.focus_offset = (0.0, 0.0, 0.0)
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.image_to_ee = [image_to_ee(cfg, i) for i in range(len(cfg.imaging.planes))]
-        home_pose = self.kin.forward(self.home)
+        home_pose = self.robot.ee_pose(self.home)
         poses = [home_pose @ m for m in self.image_to_ee]
         self.target0 = (home_pose @ np.append(self.focus_in_ee, 1.0))[:3]  # tracked tissue starts at the focus
         self.seq = 0
@@ -112,7 +111,7 @@ class Room:
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
         self.scanners = [
             PlaneScanner(self.phantom, p.width_px, p.height_px, tuple(p.spacing_mm), pose, seed=s.seed * 100 + i)
-            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses))
+            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses, strict=True))
         ]
 
     def apply(self, cmd: dict) -> dict | None:
@@ -158,19 +157,20 @@ class Room:
 
     def plane_poses(self) -> list[np.ndarray]:
         """image -> base of every plane for the robot's actual pose."""
-        ee = self.kin.forward(self.actual)
+        ee = self.robot.ee_pose(self.actual)
         return [ee @ m for m in self.image_to_ee]
 
     def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(target in base, one frame per plane) at room time t."""
         d = self.breathing.displacement(t)
         nl = noise_at(self.cfg, t, override)
-        ee = self.kin.forward(self.actual)
+        ee = self.robot.ee_pose(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
-        frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses())]
+        frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses(), strict=True)]
         return self.phantom.position(self.target0, d)[0], frames
 
     def status(self, t_mono: float) -> dict:
+        """The status message: the time, every axis's position and enable, the output."""
         return {
             "t": t_mono,
             "axes": {j: [float(self.actual[i]), self.enabled[j]] for i, j in enumerate(self.joints)},
@@ -306,6 +306,7 @@ def serve(sock: socket.socket, cfg: Config) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The room process (``python -m simroom.room --fd N``, the configuration as JSON on stdin)."""
     ap = argparse.ArgumentParser(prog="python -m simroom.room")
     ap.add_argument("--fd", type=int, required=True, help="connected stream socket to the daemon")
     args = ap.parse_args(argv)

@@ -10,15 +10,18 @@ import math
 
 import serial
 
-from drivers.base import DeviceState
+from drivers.base import DeviceState, FocusSpec
+from drivers.errors import DeviceError, DeviceTimeout
 from drivers.focus import protocol as P
+from drivers.focus.config import UartFocusBackend
 from drivers.lifecycle import LifecycleMixin
-from niuts_daemon.errors import DeviceError
 
 
 class UartFocusDriver(LifecycleMixin):
-    def __init__(self, *, ctx, backend=None):
-        self.cfg = backend if backend is not None else ctx.cfg.focus.driver
+    """The :class:`~drivers.base.FocusDriver` on the HIFU driver's focus UART."""
+
+    def __init__(self, cfg: UartFocusBackend, spec: FocusSpec | None = None, ctx: object = None):
+        self.cfg = cfg
         self.name = f"focus:uart({self.cfg.port})"
         self.ser = None
         self._dec = P.Decoder()
@@ -54,13 +57,13 @@ class UartFocusDriver(LifecycleMixin):
                 self.ser.write(P.encode(cmd, payload))
                 async with asyncio.timeout(self.cfg.reply_timeout_ms / 1000.0):
                     rc, rp = await self._waiter
-            except TimeoutError:
+            except TimeoutError as exc:
                 skipped = f" ({self._dec.skipped} stray bytes)" if self._dec.skipped else ""
-                raise DeviceError(
+                raise DeviceTimeout(
                     self.name, f"no reply to command 0x{cmd:02X} within {self.cfg.reply_timeout_ms:g} ms{skipped}"
-                ) from None
+                ) from exc
             except (serial.SerialException, OSError) as exc:
-                raise DeviceError(self.name, f"serial write failed: {exc}") from None
+                raise DeviceError(self.name, f"serial write failed: {exc}") from exc
             finally:
                 self._waiter = None
         if rc == P.NAK:
@@ -71,6 +74,7 @@ class UartFocusDriver(LifecycleMixin):
         return rc, rp
 
     async def connect(self) -> None:
+        """Open the port, PING the driver, steer to the geometric focus (read back); ends INACTIVE."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         try:
@@ -82,15 +86,18 @@ class UartFocusDriver(LifecycleMixin):
             rc, rp = await self._request(P.PING)
             if rc != P.PONG or len(rp) != 1:
                 raise DeviceError(self.name, f"reply 0x{rc:02X} {rp.hex()} to PING is not PONG")
-            await self.set_focus((0.0, 0.0, 0.0), _connecting=True)
+            await self._steer((0.0, 0.0, 0.0))
         except BaseException:
             self._close_port()
             raise
         self._set_state(DeviceState.INACTIVE)
 
-    async def set_focus(self, offset_mm, _connecting: bool = False) -> None:
-        if not _connecting:
-            self._require(DeviceState.ACTIVE)
+    async def set_focus(self, offset_mm: tuple[float, float, float]) -> None:
+        """Steer the focus by ``offset_mm`` (ACTIVE only); the reply is the read-back, checked."""
+        self._require(DeviceState.ACTIVE)
+        await self._steer(offset_mm)
+
+    async def _steer(self, offset_mm: tuple[float, float, float]) -> None:
         off = tuple(float(v) for v in offset_mm)
         if len(off) != 3 or not all(math.isfinite(v) for v in off):
             raise DeviceError(self.name, f"bad focus offset {offset_mm!r}")
@@ -101,7 +108,7 @@ class UartFocusDriver(LifecycleMixin):
             if rc != P.FOCUS:
                 raise DeviceError(self.name, f"reply 0x{rc:02X} to SET_FOCUS is not FOCUS")
             back = P.offsets(rp)
-            if any(abs(a - b) > P.UNIT_MM / 2 for a, b in zip(back, off)):
+            if any(abs(a - b) > P.UNIT_MM / 2 for a, b in zip(back, off, strict=True)):
                 raise DeviceError(self.name, f"focus read-back {back} != {off}")
         except DeviceError as exc:
             self._fault(str(exc))
@@ -118,5 +125,6 @@ class UartFocusDriver(LifecycleMixin):
             self.ser = None
 
     async def close(self) -> None:
+        """Close the port: CLOSED."""
         self._close_port()
         self._set_state(DeviceState.CLOSED)

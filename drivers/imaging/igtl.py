@@ -17,11 +17,11 @@ import numpy as np
 import pyigtl
 import structlog
 
-from drivers.base import DeviceState
+from drivers.base import DeviceState, PlaneSpec
+from drivers.errors import DeviceNotConnected, DeviceProtocolError
+from drivers.imaging.config import IgtlFramesBackend
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
-from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected, DeviceProtocolError
 
 log = structlog.get_logger("igtl")
 
@@ -50,7 +50,7 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
         try:
             fields = pyigtl.MessageBase.parse_header(header)
         except (UnicodeDecodeError, ValueError) as exc:
-            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from None
+            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from exc
         size = fields["body_size"]
         if size > MAX_BODY:
             raise DeviceProtocolError("igtl", f"message body of {size} bytes is beyond {MAX_BODY}")
@@ -61,7 +61,7 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
         try:
             msg.unpack(fields, body)
         except Exception as exc:  # pyigtl raises struct.error, ValueError, and its own error for sub-volume images
-            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from None
+            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from exc
         if with_time:
             return fields["device_name"], image_to_grey(msg.image), float(fields["timestamp"])
         return fields["device_name"], image_to_grey(msg.image)
@@ -70,9 +70,9 @@ async def read_image(reader: asyncio.StreamReader, device: str | None, with_time
 class IgtlSource(FrameSourceBase):
     """IMAGE messages from one OpenIGTLink server = one imaging plane."""
 
-    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        super().__init__(plane)
-        self._o = plane.source
+    def __init__(self, cfg: IgtlFramesBackend, spec: PlaneSpec, ctx: object = None):
+        super().__init__(spec)
+        self._o = cfg
         self._task: asyncio.Task | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._clock_warned = False
@@ -85,9 +85,10 @@ class IgtlSource(FrameSourceBase):
         except (OSError, TimeoutError) as exc:
             raise DeviceNotConnected(
                 self.name, f"cannot connect to OpenIGTLink server {where}: {exc or 'timeout'}"
-            ) from None
+            ) from exc
 
     async def connect(self) -> None:
+        """Connect to the server (DeviceNotConnected when it is not there) and start reading."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         reader, self._writer = await self._open()
@@ -141,6 +142,7 @@ class IgtlSource(FrameSourceBase):
             self._writer = None
 
     async def close(self) -> None:
+        """Stop reading and close the connection: CLOSED."""
         await stop_task(self._task)
         self._task = None
         self._close_writer()

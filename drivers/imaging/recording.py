@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.errors import FrameError
 from drivers.imaging.plus import read_sequence
-from niuts_daemon.errors import FrameError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 PLUS_SUFFIXES = (".mha", ".nrrd")
@@ -48,6 +48,7 @@ class Recording:
     _reader: object = None
 
     def frames(self) -> Iterator[tuple[int, float, np.ndarray]]:
+        """(index, t_s, grey image) of every frame, from the start."""
         return self._reader()
 
 
@@ -79,13 +80,14 @@ def _session(path: Path, plane: str | None) -> Recording:
                 raise FrameError(str(path), f"no frames of plane {plane!r} in this session (it has {names})")
             ts = f["frames"][f"{plane}_t"][()]
     except OSError as exc:
-        raise FrameError(str(path), f"not a readable HDF5 session recording: {exc}") from None
+        raise FrameError(str(path), f"not a readable HDF5 session recording: {exc}") from exc
     fps = float(1.0 / np.median(np.diff(ts))) if len(ts) > 1 and np.median(np.diff(ts)) > 0 else None
 
     def it():
-        from niuts_daemon.records.session import frames_of
-
-        yield from frames_of(path, plane)
+        with h5py.File(path, "r") as f:
+            d, dt = f["frames"][plane], f["frames"][f"{plane}_t"][()]
+            for i in range(d.shape[0]):
+                yield i, float(dt[i] - dt[0]), np.asarray(d[i])
 
     return Recording(path, "session", len(ts), fps, None, it)
 

@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 import structlog
 
-from drivers.base import DeviceState
+from drivers.base import DeviceState, PlaneSpec
+from drivers.errors import DeviceNotConnected
+from drivers.imaging.config import V4l2FramesBackend
 from drivers.imaging.source import FrameSourceBase
-from niuts_daemon.config import PlaneConfig
-from niuts_daemon.errors import DeviceNotConnected
 
 log = structlog.get_logger("v4l2")
 
@@ -84,9 +84,9 @@ def process(img: np.ndarray, clip: tuple[int, int, int, int] | None, lut: np.nda
 class V4l2Source(FrameSourceBase):
     """One grabber = one imaging plane."""
 
-    def __init__(self, *, ctx, plane: PlaneConfig, index: int):
-        super().__init__(plane)
-        self._o = plane.source
+    def __init__(self, cfg: V4l2FramesBackend, spec: PlaneSpec, ctx: object = None):
+        super().__init__(spec)
+        self._o = cfg
         self._lut = studio_swing_lut() if self._o.studio_swing else None
         self._clip = tuple(self._o.clip_px) if self._o.clip_px else None
         self._stop = threading.Event()
@@ -110,6 +110,7 @@ class V4l2Source(FrameSourceBase):
         return cap
 
     async def connect(self) -> None:
+        """Open the grabber (DeviceNotConnected with the reason) and start its capture thread."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         cap = self._open()  # raises DeviceNotConnected with the reason; nothing is left open
@@ -151,6 +152,7 @@ class V4l2Source(FrameSourceBase):
             cap.release()
 
     async def close(self) -> None:
+        """Stop the capture thread and release the grabber: CLOSED."""
         self._stop.set()
         if self._thread is not None:
             t, self._thread = self._thread, None
