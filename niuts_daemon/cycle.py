@@ -6,8 +6,14 @@ One cycle per frame (per frame pair with two probes). The cycle never waits for 
 longer than ``stale_frame_periods`` frame periods: a slow or missing frame is a fault, and
 power goes off. Frames that queued up while a cycle ran are dropped by the sources (only the
 newest is processed), so a late cycle never causes a burst of catch-up cycles. Every stage is
-timed; a cycle longer than its budget is a deadline miss, counted and latched as a fault.
-Each outcome is published (``latest``) for the watchdog and the status readers.
+timed (:class:`~niuts_daemon.timing.StageClock`); a cycle longer than its budget is a deadline
+miss, counted and latched as a fault. Each outcome is published (``latest``) for the watchdog
+and the status readers.
+
+**Early tracking.** With two planes, each plane's frame is tracked the moment it comes, while
+the other plane's may still be in transit (:class:`EarlyTracks`), and, while power may be on,
+screened alone; see :meth:`Cycle._take` for the guard that keeps a frame wait from writing
+into a cycle that is not its own.
 """
 
 from __future__ import annotations
@@ -17,15 +23,17 @@ import collections
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import structlog
 
-from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
+from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
+from niuts_daemon.joints import JointReading, JointReports
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.stages import (
@@ -39,14 +47,21 @@ from niuts_daemon.stages import (
     power_request,
     servo,
 )
+from niuts_daemon.timing import STAGES, StageClock
 from niuts_daemon.tracking import plain
 from niuts_daemon.tracking.forecast import BreathingPredictor
 from safety.interlocks import InterlockInputs, Verdict, evaluate, screen_plane
 from safety.supervisor import Supervisor
+from safety.watchdog import CycleWatchdog
 
 log = structlog.get_logger("cycle")
 
-STAGES = ("acquire", "track", "locate", "servo", "safety", "write")
+__all__ = ["STAGES", "Controls", "Cycle", "CycleCounters", "CycleOutcome", "EarlyTracks"]
+
+T = TypeVar("T")
+
+#: called after every power write with (level, enable, reasons): the treatment record's audit
+PowerAudit = Callable[[float, bool, tuple[str, ...]], None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,8 +105,45 @@ class Controls:
     aim_offset_mm: tuple[float, float, float] | None = None  # the current treatment spot, from the target
 
 
+class EarlyTracks:
+    """One cycle's tracks, made plane by plane as each frame arrives (before the cycle starts).
+
+    A slot holds (frame, its track, seconds spent). The cycle uses a slot only for the very
+    frame it ends up with (:meth:`get`): after a pairing repair a plane's slot holds the newer
+    frame's track. The seconds are credited to the cycle's track stage, so early work counts
+    against the budget.
+    """
+
+    __slots__ = ("_slots",)
+
+    def __init__(self, planes: int):
+        self._slots: list[tuple[Frame, plain.PlaneTrack, float] | None] = [None] * planes
+
+    def put(self, i: int, frame: Frame, track: plain.PlaneTrack, seconds: float) -> None:
+        """Plane ``i``'s frame and its track, made in ``seconds``."""
+        self._slots[i] = (frame, track, seconds)
+
+    def track_before(self, i: int) -> plain.PlaneTrack | None:
+        """The track this cycle already made for plane ``i`` (the state to track on from), or None."""
+        s = self._slots[i]
+        return None if s is None else s[1]
+
+    def get(self, i: int, frame: Frame) -> tuple[plain.PlaneTrack, float] | None:
+        """(track, seconds) when plane ``i`` was tracked early for exactly ``frame``, else None."""
+        s = self._slots[i]
+        return (s[1], s[2]) if s is not None and s[0] is frame else None
+
+
 class Cycle:
-    """Runs the cycle over the given devices. Construct, then ``await run(stop)``."""
+    """Runs the cycle over the given devices. Construct (complete), then ``await run(stop)``.
+
+    ``watchdog`` is the cycle watchdog (power may be on only while it is ready; its trip line
+    is the fast off path); ``focus`` the HIFU driver's focus link (power may be on only while
+    it is active); ``on_power`` hears every power write; ``cycle_hooks`` run at the end of
+    every cycle (the CAN master's SYNC), ``alive_hooks`` every 10 ms while the cycle waits for
+    frames (its heartbeat). Hook sequences are kept by reference: a backend may add to them
+    when it connects.
+    """
 
     def __init__(
         self,
@@ -103,6 +155,12 @@ class Cycle:
         supervisor: Supervisor,
         controls: Controls,
         on_outcome: Callable[[CycleOutcome], None] | None = None,
+        *,
+        watchdog: CycleWatchdog | None = None,
+        focus: Device | None = None,
+        on_power: PowerAudit | None = None,
+        cycle_hooks: Sequence[Callable[[], None]] = (),
+        alive_hooks: Sequence[Callable[[], None]] = (),
     ):
         self.cfg = cfg
         self.sources = list(sources)
@@ -112,13 +170,12 @@ class Cycle:
         self.supervisor = supervisor
         self.controls = controls
         self.on_outcome = on_outcome
-        self.cycle_hooks: list[Callable[[], None]] = []
-        self.alive_hooks: list[Callable[[], None]] = []  # while waiting for frames (the CAN master's heartbeat)
-        self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
-        self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
-        self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
+        self.watchdog = watchdog
+        self.focus = focus
+        self.on_power = on_power
+        self.cycle_hooks = cycle_hooks
+        self.alive_hooks = alive_hooks
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
-        self.record = None  # the session's TreatmentRecord, when the service keeps one
         self._last_power = (0.0, False)
         s = cfg.service
         self.period = s.frame_period_s
@@ -133,31 +190,33 @@ class Cycle:
         self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
         acc = [j.max_accel for j in cfg.robot.joints]
         self.amax = None if any(a is None for a in acc) else np.array(acc, dtype=float)
-        self._axis_hist = [collections.deque(maxlen=16) for _ in self.axes]  # (t_report, position)
+        self.joints = JointReports(self.axes, [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes], cfg.robot.home)
         self.predictor = BreathingPredictor(1.0 / s.frame_period_s) if cfg.servo.prediction == "pattern" else None
-        self.max_age = [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes]
         t = cfg.tracking
         self.track_params = plain.TrackParams(
             t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames
         )
         self.templates: tuple[plain.Template, ...] | None = None
         self.tracks: tuple[plain.PlaneTrack, ...] = ()
-        self.robust = None  # one PlaneTracker per plane when plain.method = robust
+        self.robust: list[Any] | None = None  # one PlaneTracker per plane when tracking.method = robust
+        self._robust_templates: tuple[plain.Template, ...] = ()
         if t.method == "robust":
             self._load_robust()
         self.servo_state = ServoState()
-        self._recent_err = collections.deque(
+        # the previous cycles' servo errors (power needs the error within the limit in each)
+        self._recent_err: collections.deque[float | None] = collections.deque(
             maxlen=max(0, cfg.target.settle_cycles - 1)
-        )  # the previous cycles' servo errors
+        )
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
         self._seq = 0
         self._last_capture: float | None = None
         self._stale_since: float | None = None
-        self._early: list | None = None  # per plane: (frame, its track, seconds spent), tracked as it came
+        self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
+    # -- templates ----------------------------------------------------------------------
     def _load_robust(self) -> None:
         """Load each plane's robust template file (clear errors name the file)."""
         from niuts_daemon.tracking import template as tm
@@ -170,12 +229,12 @@ class Cycle:
             tpls.append(t)
         self.use_templates(tpls)
 
-    def use_templates(self, tpls) -> None:
+    def use_templates(self, tpls: Sequence[Any]) -> None:
         """Track with these robust templates (one per plane) from the next cycle on: the
         configured files at start-up, or the ones the operator built from the pre-operative clip."""
         from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
 
-        trackers, plain = [], []
+        trackers, flat = [], []
         for t in tpls:
             params = TrackerParams(
                 min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
@@ -188,10 +247,20 @@ class Cycle:
             # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            plain.append(plain.Template(t.image, tuple(t.roi[:2])))
+            flat.append(plain.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
-        self._robust_templates = tuple(plain)
+        self._robust_templates = tuple(flat)
         self.tracks = ()
+
+    @property
+    def template_kind(self) -> str:
+        """What the planes are tracked with: ``robust`` templates or the ``first frame``'s ROI."""
+        return "robust" if self.robust is not None else "first frame"
+
+    def restart_servo(self) -> None:
+        """Forget the servo's motion state: it restarts from the measured position (after a
+        fault is acknowledged, or when following starts)."""
+        self.servo_state = ServoState()
 
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does
@@ -211,7 +280,7 @@ class Cycle:
         q = np.asarray(self.cfg.robot.home, dtype=float)
         locate(tuple(plain.start(t) for t in tpls), tpls, self.geoms, self.kin.forward(q), self.focus_in_ee, 1e9)
 
-    # -- faults -----------------------------------------------------------------------
+    # -- faults and the fast off path ---------------------------------------------------
     async def _trip(self, kind: str, detail: str) -> None:
         """Latch a fault and turn power off now (shielded from cancellation)."""
         self.counters.faults += 1
@@ -220,23 +289,39 @@ class Cycle:
         self.servo_state = ServoState()  # restart from the measured position
         await asyncio.shield(self.power.safe_off())
 
-    # -- acquire ----------------------------------------------------------------------
+    def _power_may_be_on(self) -> bool:
+        return self._last_power[1] or self._last_power[0] > 0
+
+    def _off_now(self, why: str) -> None:
+        """While power may be on: the safe state out at once through the watchdog's trip line
+        (one send from this thread), ahead of the cycle's own verified write."""
+        if self.watchdog is not None and self._power_may_be_on():
+            self.watchdog.off_now(why)
+
+    def _check_budget(self, clock: StageClock) -> None:
+        """At a stage's end: a cycle already past its budget will miss its deadline (the
+        verdict and the latch follow at its end); while power may be on, off now."""
+        if clock.over(self.budget) and self._power_may_be_on():
+            self._off_now("deadline_missed")
+
+    # -- acquire ------------------------------------------------------------------------
     async def _acquire(self) -> list[Frame] | None:
+        """Every plane's next frame, paired by capture time; None (and a fault) when none came."""
         try:
             deadline = time.monotonic() + self.stale_after
-            self._early = [None] * len(self.sources) if self._can_track() else None
+            self._early = EarlyTracks(len(self.sources)) if self._can_track() else None
             frames = list(
                 await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline)
             )
             # pair the planes: a frame older than its partner by more than the tolerance (one
             # source dropped a frame, the loop was late) is dropped and that source's next
-            # frame awaited, once; only a skew that persists is a fault (in once())
+            # frame awaited, once; only a skew that persists is a fault (_check_frames)
             caps = [f.t_capture for f in frames]
             late = [i for i, c in enumerate(caps) if max(caps) - c > self.pair_tol]
             if late:
                 self.counters.repaired += 1
                 newer = await self._alive_wait(asyncio.gather(*(self._take(i) for i in late)), deadline)
-                for i, f in zip(late, newer):
+                for i, f in zip(late, newer, strict=True):
                     frames[i] = f
             if self._stale_since is not None:
                 log.warning("frames_resumed", after_ms=round((time.monotonic() - self._stale_since) * 1e3))
@@ -262,39 +347,50 @@ class Cycle:
             self.robust is not None or (self.templates is not None and len(self.tracks) == len(self.sources))
         )
 
-    def _track_one(self, i: int, f: Frame, early: list | None = None) -> plain.PlaneTrack:
+    def _track_one(self, i: int, f: Frame, early: EarlyTracks | None = None) -> plain.PlaneTrack:
         if self.robust is not None:
             tr = self.robust[i]
             o = tr.step(f.image, f.t_capture)
             return plain.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
-        prev = early[i][1] if early is not None and early[i] is not None else self.tracks[i]
-        return plain.step(prev, f.image, self.templates[i], self.track_params)
+        assert self.templates is not None  # _can_track() holds
+        prev = early.track_before(i) if early is not None else None
+        return plain.step(prev if prev is not None else self.tracks[i], f.image, self.templates[i], self.track_params)
 
     async def _take(self, i: int) -> Frame:
         """Plane i's next frame, tracked the moment it comes (the other plane's frame may
         still be on its way) and, while power may be on, screened alone: a plane that already
         forbids power (lost, correlation low, its own view of the error past the limit) turns
-        it off at once through the trip line, before the rest of the cycle runs."""
-        early = self._early
+        it off at once through the trip line, before the rest of the cycle runs.
+
+        The concurrency guard: this wait belongs to the :class:`EarlyTracks` that was current
+        when it began (``mine``). It tracks only if that is still the cycle's current one when
+        the frame comes, and tracking is still on. A wait that outlived its cycle (its partner
+        timed out, the cycle moved on and made a new EarlyTracks, or none) must not advance a
+        tracker into the next cycle's state, nor screen with stale geometry."""
+        mine = self._early
         f = await self.sources[i].next_frame()
-        # not for a wait that outlived its cycle (its partner failed): that cycle has moved on
-        if early is not None and early is self._early and self._can_track():
-            p = time.perf_counter()
-            tr = self._track_one(i, f, early)
-            early[i] = (f, tr, time.perf_counter() - p)
-            if self._power_may_be_on():
-                tpl = (self._robust_templates if self.robust is not None else self.templates)[i]
-                tc = self.cfg.target
-                why = screen_plane(
-                    tr.trusted,
-                    tr.score,
-                    tc.min_correlation,
-                    plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
-                    tc.limit_mm - tc.estimate_margin_mm,
-                )
-                if why is not None:
-                    self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
+        if mine is None or mine is not self._early or not self._can_track():
+            return f
+        p = time.perf_counter()
+        tr = self._track_one(i, f, mine)
+        mine.put(i, f, tr, time.perf_counter() - p)
+        if self._power_may_be_on():
+            why = self._screen(i, tr)
+            if why is not None:
+                self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
         return f
+
+    def _screen(self, i: int, tr: plain.PlaneTrack) -> str | None:
+        """Plane i's track judged alone: the reason it already forbids power, or None."""
+        tpl = (self._robust_templates if self.robust is not None else self.templates)[i]  # type: ignore[index]
+        tc = self.cfg.target
+        return screen_plane(
+            tr.trusted,
+            tr.score,
+            tc.min_correlation,
+            plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
+            tc.limit_mm - tc.estimate_margin_mm,
+        )
 
     def _offset_in_ee(self) -> np.ndarray | None:
         """The treatment spot's offset from the target, in the end-effector frame (this
@@ -302,22 +398,7 @@ class Cycle:
         off = self.controls.aim_offset_mm
         return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
-    def _check_budget(self, p_start: float) -> None:
-        """At each stage's end: a cycle already past its budget will miss its deadline (the
-        verdict and the latch follow at its end); while power may be on, off now."""
-        if time.perf_counter() - p_start > self.budget and self._power_may_be_on():
-            self._off_now("deadline_missed")
-
-    def _power_may_be_on(self) -> bool:
-        return self._last_power[1] or self._last_power[0] > 0
-
-    def _off_now(self, why: str) -> None:
-        """While power may be on: the safe state out at once through the watchdog's trip line
-        (one send from this thread), ahead of the cycle's own verified write."""
-        if self.watchdog is not None and self._power_may_be_on():
-            self.watchdog.off_now(why)
-
-    async def _alive_wait(self, aw, deadline: float):
+    async def _alive_wait(self, aw: Awaitable[T], deadline: float) -> T:
         """Await ``aw`` until ``deadline`` (TimeoutError after), publishing :attr:`alive_t`
         every 10 ms meanwhile: waiting for a frame is not a hang, and the cycle watchdog, which
         reads alive_t, can then use a deadline much shorter than the stale-frame limit."""
@@ -344,18 +425,38 @@ class Cycle:
                 except (asyncio.CancelledError, Exception):
                     pass
 
-    # -- one cycle --------------------------------------------------------------------
+    # -- one cycle ----------------------------------------------------------------------
     async def once(self) -> CycleOutcome | None:
         """Wait for the next frame(s) and run one cycle. None when no frames came."""
         frames = await self._acquire()
         if frames is None:
             return None
-        t0 = time.monotonic()
-        p0 = time.perf_counter()
+        clock = StageClock()
         self._seq += 1
-        stage_ms: dict[str, float] = {}
+        t_cap = min(f.t_capture for f in frames)
+        clock.ms["acquire"] = (clock.t0 - t_cap) * 1e3
+        fresh, dt = await self._check_frames(frames, clock.t0)
+        with clock.stage("track"):
+            early_s = await self._track(frames)
+        clock.credit("track", early_s)
+        self._check_budget(clock)
+        with clock.stage("locate"):
+            joints, est = self._locate(t_cap, clock.t0)
+        self._check_budget(clock)
+        with clock.stage("servo"):
+            est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
+            level = await self._power_level(est)
+        self._check_budget(clock)
+        with clock.stage("safety"):
+            verdict = await self._judge(clock, level, est, joints, fresh)
+        with clock.stage("write"):
+            await self._write(cmd, verdict)
+        return await self._finish(clock, frames, est, cmd, verdict, joints)
+
+    async def _check_frames(self, frames: list[Frame], t0: float) -> tuple[bool, float]:
+        """The frames' own health: paired, fresh, in time order (each failure latches a fault).
+        Returns (fresh, seconds since the last cycle's capture, for the servo)."""
         caps = [f.t_capture for f in frames]
-        stage_ms["acquire"] = (t0 - min(caps)) * 1e3
         fresh = True
         if max(caps) - min(caps) > self.pair_tol:
             await self._trip("planes_out_of_sync", f"capture skew {(max(caps) - min(caps)) * 1e3:.1f} ms")
@@ -372,40 +473,42 @@ class Cycle:
             else min(max(min(caps) - self._last_capture, 0.0), 2 * self.period)
         )
         self._last_capture = min(caps)
+        return fresh, dt
 
-        # track
-        p1 = time.perf_counter()
-        early_s = 0.0  # tracking done as the frames came, before this cycle's start
+    async def _track(self, frames: list[Frame]) -> float:
+        """Track every plane (using the early tracks made for these very frames), or take the
+        first-frame templates. Returns the seconds of early tracking used."""
+        early_s = 0.0
         if self._can_track():
             if self.robust is not None:
                 self.templates = self._robust_templates
             tracks = []
             for i, f in enumerate(frames):
-                e = self._early[i] if self._early is not None else None
-                if e is not None and e[0] is f:
-                    tracks.append(e[1])
-                    early_s += e[2]
+                e = self._early.get(i, f) if self._early is not None else None
+                if e is not None:
+                    tracks.append(e[0])
+                    early_s += e[1]
                 else:
                     tracks.append(self._track_one(i, f))
             self.tracks = tuple(tracks)
             self._early = None
-        elif self.controls.tracking:
-            if self.templates is None:
-                try:
-                    self.templates = tuple(plain.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois))
-                except ValueError as exc:
-                    await self._trip("template", str(exc))
-                    self.controls.tracking = False
-                else:
-                    self.tracks = tuple(plain.start(t) for t in self.templates)
-                    log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
-        p2 = time.perf_counter()
-        stage_ms["track"] = (p2 - p1 + early_s) * 1e3
-        self._check_budget(p0 - early_s)
+        elif self.controls.tracking and self.templates is None:
+            try:
+                self.templates = tuple(
+                    plain.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois, strict=True)
+                )
+            except ValueError as exc:
+                await self._trip("template", str(exc))
+                self.controls.tracking = False
+            else:
+                self.tracks = tuple(plain.start(t) for t in self.templates)
+                log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
+        return early_s
 
-        # locate: robot pose from the drives' own reports
-        q, drives_ok, why = self._read_axes(t0)
-        base_from_ee = self.kin.forward(self._q_at(min(caps), q))
+    def _locate(self, t_cap: float, t0: float) -> tuple[JointReading, TargetEstimate]:
+        """The robot pose at the frames' capture (from the drives' own reports) and the target."""
+        joints = self.joints.read(t0)
+        base_from_ee = self.kin.forward(self.joints.at(t_cap, joints.q))
         self._base_rot = base_from_ee[:3, :3]
         if self.templates is not None and self.tracks:
             est = locate(
@@ -419,19 +522,21 @@ class Cycle:
         else:
             focus = (base_from_ee @ np.append(self.focus_in_ee, 1.0))[:3]
             est = TargetEstimate(False, None, None, focus, math.nan, math.nan, "not tracking")
-        p3 = time.perf_counter()
-        self._check_budget(p0 - early_s)
-        stage_ms["locate"] = (p3 - p2) * 1e3
+        return joints, est
 
-        # servo
-        following = self.controls.following and drives_ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
+    async def _servo(
+        self, est: TargetEstimate, joints: JointReading, t_cap: float, age_s: float, dt: float
+    ) -> tuple[TargetEstimate, MotionCommand]:
+        """Aim at the treatment spot, predict across the latency, and step the servo. Returns the
+        aimed estimate (with each plane's own view of the error) and the motion command."""
+        following = self.controls.following and joints.ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
         try:
             sv = self.cfg.servo
-            horizon = (t0 - min(caps)) + sv.lead_s if sv.prediction != "none" else 0.0  # frame age + command-to-motion
+            horizon = age_s + sv.lead_s if sv.prediction != "none" else 0.0  # frame age + command-to-motion
             predicted = None
             if self.predictor is not None:
                 if est.trusted:
-                    self.predictor.add(min(caps), est.target_mm)
+                    self.predictor.add(t_cap, est.target_mm)
                 if est.trusted and self.predictor.ready:
                     predicted = self.predictor.predict(horizon)
             off = self.controls.aim_offset_mm
@@ -442,7 +547,7 @@ class Cycle:
                     est,
                     plane_errors_mm=tuple(
                         plane_error(tr, tpl, g, self.focus_in_ee, off_ee)
-                        for tr, tpl, g in zip(self.tracks, self.templates, self.geoms)
+                        for tr, tpl, g in zip(self.tracks, self.templates or (), self.geoms, strict=False)
                     ),
                 )
             if predicted is not None and off is not None:
@@ -450,13 +555,13 @@ class Cycle:
             self.servo_state, cmd = servo(
                 self.servo_state,
                 est,
-                q,
+                joints.q,
                 self.kin,
                 self.vmax,
                 sv.gain,
                 dt,
                 following,
-                t=min(caps),
+                t=t_cap,
                 lead_s=horizon,
                 smoothing=sv.velocity_smoothing,
                 amax=self.amax,
@@ -465,6 +570,10 @@ class Cycle:
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
+        return est, cmd
+
+    async def _power_level(self, est: TargetEstimate) -> float:
+        """The power law's level for this cycle (0 for a bad plan, which latches)."""
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             level = power_request(
@@ -474,15 +583,16 @@ class Cycle:
             await self._trip("bad_plan", str(exc))
             level = 0.0
         self._recent_err.append(est.worst_error_mm)
-        p4 = time.perf_counter()
-        self._check_budget(p0 - early_s)
-        stage_ms["servo"] = (p4 - p3) * 1e3
+        return level
 
-        # safety verdict: the last stage before any write
-        self.supervisor.tick(t0)
-        if not drives_ok:
-            await self._trip("drive_fault", why)
-        within_budget = (time.perf_counter() - p0 + early_s) <= self.budget
+    async def _judge(
+        self, clock: StageClock, level: float, est: TargetEstimate, joints: JointReading, fresh: bool
+    ) -> Verdict:
+        """The safety verdict, the last stage before any write; off now when it forbids power."""
+        self.supervisor.tick(clock.t0)
+        if not joints.ok:
+            await self._trip("drive_fault", joints.why)
+        within_budget = not clock.over(self.budget)
         verdict = evaluate(
             InterlockInputs(
                 irradiating=self.supervisor.irradiating,
@@ -494,7 +604,7 @@ class Cycle:
                 error_limit_mm=self.cfg.target.limit_mm,
                 frames_fresh=fresh,
                 last_deadline_met=self.last_deadline_met and within_budget,
-                drives_ok=drives_ok
+                drives_ok=joints.ok
                 and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
                 off_path_ready=self.watchdog is not None and self.watchdog.ready,
@@ -503,13 +613,13 @@ class Cycle:
         )
         if not verdict.enable and self._power_may_be_on():
             self._off_now(",".join(verdict.reasons))  # before the motion commands and the verified write
-        p5 = time.perf_counter()
-        stage_ms["safety"] = (p5 - p4) * 1e3
+        return verdict
 
-        # write
+    async def _write(self, cmd: MotionCommand, verdict: Verdict) -> None:
+        """The motion setpoints, the verified power write, then the end-of-cycle hooks."""
         if cmd.setpoint is not None:
             try:
-                for axis, value in zip(self.axes, cmd.setpoint):
+                for axis, value in zip(self.axes, cmd.setpoint, strict=True):
                     axis.command(float(value))
             except DeviceError as exc:
                 await self._trip("drive_fault", str(exc))
@@ -519,10 +629,18 @@ class Cycle:
                 hook()
             except Exception as exc:
                 await self._trip("drive_fault", f"end of cycle: {exc}")
-        p6 = time.perf_counter()
-        stage_ms["write"] = (p6 - p5) * 1e3
 
-        cycle_s = p6 - p0 + early_s
+    async def _finish(
+        self,
+        clock: StageClock,
+        frames: list[Frame],
+        est: TargetEstimate,
+        cmd: MotionCommand,
+        verdict: Verdict,
+        joints: JointReading,
+    ) -> CycleOutcome:
+        """Judge the deadline (a miss latches), then publish the outcome."""
+        cycle_s = clock.elapsed_s()
         met = cycle_s <= self.budget
         self.counters.cycles += 1
         if not met:
@@ -533,9 +651,9 @@ class Cycle:
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
         out = CycleOutcome(
             self._seq,
-            t0,
+            clock.t0,
             time.monotonic(),
-            stage_ms,
+            clock.ms,
             cycle_s * 1e3,
             met,
             self.tracks,
@@ -545,7 +663,7 @@ class Cycle:
             true_err,
             cmd.speed_limited,
             tuple(frames),
-            tuple(float(x) for x in q),
+            tuple(float(x) for x in joints.q),
         )
         self.latest = out
         self.alive_t = out.t_end
@@ -553,50 +671,13 @@ class Cycle:
             self.on_outcome(out)
         return out
 
-    def _read_axes(self, now: float) -> tuple[np.ndarray, bool, str]:
-        q = np.empty(len(self.axes))
-        ok, why = True, ""
-        for i, (axis, max_age) in enumerate(zip(self.axes, self.max_age)):
-            try:
-                q[i], t = axis.actual()
-            except DeviceError as exc:
-                q[i], ok, why = math.nan, False, str(exc)
-                continue
-            h = self._axis_hist[i]
-            if math.isfinite(q[i]) and (not h or t > h[-1][0]):
-                h.append((t, float(q[i])))
-            healthy, reason = axis.healthy
-            if not healthy:
-                ok, why = False, f"{axis.name}: {reason}"
-            elif now - t > max_age:
-                ok, why = False, f"{axis.name}: position report {(now - t) * 1e3:.0f} ms old"
-        if not np.all(np.isfinite(q)):
-            q = np.where(np.isfinite(q), q, np.asarray(self.cfg.robot.home, dtype=float))
-        return q, ok, why
-
-    def _q_at(self, t: float, q_now: np.ndarray) -> np.ndarray:
-        """The joints at time t (a frame's capture), interpolated between the axes' reports:
-        the probes move with the robot, so an image must be placed where the probe was when it
-        was captured, not where it is when the cycle runs (at 45 mm/s, 30 ms is 1.4 mm)."""
-        q = q_now.copy()
-        for i, h in enumerate(self._axis_hist):
-            if len(h) >= 2:
-                ts = np.fromiter((s[0] for s in h), float, len(h))
-                vs = np.fromiter((s[1] for s in h), float, len(h))
-                q[i] = float(np.interp(t, ts, vs))
-        return q
-
     async def _write_power(self, verdict: Verdict) -> None:
-        if (
-            self.watchdog_tripped is not None
-            and self.watchdog_tripped.is_set()
-            and (verdict.level > 0 or verdict.enable)
-        ):
+        wd = self.watchdog
+        if wd is not None and wd.tripped.is_set() and (verdict.level > 0 or verdict.enable):
             verdict = Verdict(0.0, False, ("cycle_watchdog",))  # the watchdog turned power off: it stays off
-        if self.watchdog is not None and self.watchdog.off_pending and (verdict.level > 0 or verdict.enable):
-            verdict = Verdict(
-                0.0, False, ("fast_off_pending",)
-            )  # a driver asked for off; its fault is on its way to the loop
+        if wd is not None and wd.off_pending and (verdict.level > 0 or verdict.enable):
+            # a driver asked for off; its fault is on its way to the loop
+            verdict = Verdict(0.0, False, ("fast_off_pending",))
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))
@@ -605,8 +686,8 @@ class Cycle:
                 await self.power.set_output(verdict.level, verdict.enable)
         except (TimeoutError, DeviceError) as exc:
             await self._trip("power_output", str(exc) or "write timed out")
-        if self.record is not None:
-            self.record.power(verdict.level, verdict.enable, verdict.reasons)
+        if self.on_power is not None:
+            self.on_power(verdict.level, verdict.enable, verdict.reasons)
 
     async def run(self, stop: asyncio.Event) -> None:
         """Cycle until ``stop`` is set or the task is cancelled."""

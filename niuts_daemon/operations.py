@@ -4,6 +4,10 @@ place, independent of the transport (``control.py`` is the socket).
 Every command returns a result dict or raises :class:`Refused` with a reason a person can act
 on. None of them can turn power on by itself: arming and firing only change the supervisor's
 mode, and the cycle's interlocks decide, every frame, whether power may be on.
+
+:class:`Operations` acts on the supervisor and the operator's :class:`~niuts_daemon.cycle.Controls`,
+and asks the rest of the running service only through :class:`RunningService`, a narrow
+declared interface (the :class:`~niuts_daemon.service.Service` implements it; tests use fakes).
 """
 
 from __future__ import annotations
@@ -15,13 +19,18 @@ import math
 import os
 import queue
 import time
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import structlog
 
 from drivers.base import DeviceState
+from niuts_daemon.config import Config
+from niuts_daemon.cycle import Controls, CycleOutcome
+from safety.supervisor import Supervisor
 
 log = structlog.get_logger("operations")
 
@@ -45,10 +54,12 @@ class PlanRun:
 
     @property
     def current(self) -> dict | None:
+        """The spot being irradiated, None once the plan is done."""
         return self.spots[self.index] if self.index < len(self.spots) else None
 
     @property
     def finished(self) -> bool:
+        """Every spot has had its dwell time."""
         return self.index >= len(self.spots)
 
 
@@ -62,11 +73,10 @@ class TemplateJob:
     event loop (58 MB of frames pickled to the builder stalled the cycle past its watchdog),
     and the clip stays on disk with the treatment's other files."""
 
-    def __init__(self, service, seconds: float, rois: list[tuple[int, int, int, int]], directory: Path):
-        self.svc = service
+    def __init__(self, planes: Sequence[str], seconds: float, rois: list[tuple[int, int, int, int]], directory: Path):
         self.seconds = seconds
         self.rois = rois
-        self.planes = [p.name for p in service.cfg.imaging.planes]
+        self.planes = list(planes)
         self.dir = directory
         self.times: list[float] = []
         self.phase = "recording"
@@ -100,13 +110,14 @@ class TemplateJob:
                 item = self._q.get()
                 if item is None:
                     return
-                for f, img in zip(files, item):
+                for f, img in zip(files, item, strict=True):
                     f.write(memoryview(np.ascontiguousarray(img)))  # the write releases the GIL
         finally:
             for f in files:
                 f.close()
 
     def status(self) -> dict:
+        """Phase, progress, frames so far, and where the clip goes."""
         return {
             "phase": self.phase,
             "progress": round(self.progress, 3),
@@ -116,6 +127,7 @@ class TemplateJob:
         }
 
     async def run(self) -> list:
+        """Record the clip (the cycle's tap feeds it), then build each plane's template."""
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
@@ -172,17 +184,75 @@ def _build(path: str, shape, t, roi):
     return template.build(list(frames), t, tuple(roi))
 
 
+class RunningService(Protocol):
+    """What the operator's commands need of the running service, and nothing more."""
+
+    def latest_outcome(self) -> CycleOutcome | None:
+        """The last cycle's outcome (None before the first)."""
+
+    def cycle_counters(self) -> dict[str, int]:
+        """The cycle's running counts (cycles, deadline misses, stale waits, ...)."""
+
+    def power_output(self) -> tuple[float, bool]:
+        """The level and enable the HIFU output last confirmed."""
+
+    def device_report(self) -> list[dict[str, Any]]:
+        """Every device: its name, lifecycle state and fault reason."""
+
+    def off_path_ready(self) -> bool:
+        """The cycle watchdog runs and holds its own way to turn the output off."""
+
+    def recording_status(self) -> dict[str, Any] | None:
+        """The session recording's status, None when not recording."""
+
+    def audit(self, event: str, **values: Any) -> None:
+        """Write an event into the treatment record, when one is kept."""
+
+    def power_off_soon(self, why: str) -> None:
+        """Schedule the safe state on the output now, ahead of anything queued (does not wait)."""
+
+    async def activate_power_output(self) -> DeviceState | None:
+        """Bring the HIFU output from INACTIVE to ACTIVE; the state it is stuck in when it is
+        neither (a fault), else None."""
+
+    async def activate_axes(self) -> tuple[str, DeviceState] | None:
+        """Enable every INACTIVE drive; (name, state) of the first that is neither INACTIVE nor
+        ACTIVE (left as it is), else None."""
+
+    async def reset_faulted_devices(self) -> list[str]:
+        """Reset every faulted device that can be (re-enabling drives while following); what
+        could not be, as "name: why" lines."""
+
+    def restart_servo(self) -> None:
+        """The servo restarts from the measured position at the next cycle."""
+
+    @property
+    def template_kind(self) -> str:
+        """What the planes are tracked with ("robust" or "first frame")."""
+
+    def use_templates(self, tpls: Sequence[Any]) -> None:
+        """Track with these robust templates from the next cycle on."""
+
+
 class Operations:
-    def __init__(self, service):
+    """The operator's commands over a running service: arm, fire, stop, acknowledge, plans,
+    tracking and following, the pre-operative template, and the status they all read."""
+
+    def __init__(self, cfg: Config, supervisor: Supervisor, controls: Controls, service: RunningService):
+        self.cfg = cfg
+        self.supervisor = supervisor
+        self.controls = controls
         self.svc = service
         self.plan: PlanRun | None = None
         self.template_job: TemplateJob | None = None
         self.template_info: list[dict] | None = None
-        self._recent = collections.deque(maxlen=300)  # cycle times, ms
+        self._recent: collections.deque[float] = collections.deque(maxlen=300)  # cycle times, ms
         self._last_t_end: float | None = None
 
     # -- called by the service with every cycle outcome ---------------------------------
-    def on_outcome(self, out) -> None:
+    def on_outcome(self, out: CycleOutcome) -> None:
+        """Book a cycle: its time, the template clip's frames, and the plan's dwell (counted
+        only while power was on), moving to the next spot when one is done."""
         self._recent.append(out.cycle_ms)
         if self.template_job is not None and out.frames:
             self.template_job.tap(out.frames)
@@ -191,7 +261,7 @@ class Operations:
         p = self.plan
         if p is None or not p.running:
             return
-        sup = self.svc.supervisor
+        sup = self.supervisor
         if not sup.irradiating:
             return
         if out.verdict.enable and out.verdict.level > 0:
@@ -202,8 +272,7 @@ class Operations:
             done = {"index": p.index, **spot, "energy_level_s": round(p.energy_level_s, 4)}
             p.done.append(done)
             log.warning("spot_done", plan=p.name, **done)
-            if self.svc.record is not None:
-                self.svc.record.write("spot_done", plan=p.name, **done)
+            self.svc.audit("spot_done", plan=p.name, **done)
             p.index += 1
             p.dwell_done_s = p.energy_level_s = 0.0
             self._aim()
@@ -211,26 +280,26 @@ class Operations:
                 p.running = False
                 sup.stop(who="plan", reason="plan complete")
                 log.warning("plan_complete", plan=p.name, spots=len(p.done))
-                if self.svc.record is not None:
-                    self.svc.record.write("plan_complete", plan=p.name, spots=len(p.done))
+                self.svc.audit("plan_complete", plan=p.name, spots=len(p.done))
 
     def _aim(self) -> None:
-        c = self.svc.controls
+        c = self.controls
         spot = self.plan.current if self.plan is not None and self.plan.running else None
         if spot is None:
             c.aim_offset_mm = None
-            c.planned_level = 0.0 if self.plan is not None else self.svc.cfg.hifu.planned_level
+            c.planned_level = 0.0 if self.plan is not None else self.cfg.hifu.planned_level
         else:
             c.aim_offset_mm = tuple(float(x) for x in spot["offset_mm"])
             c.planned_level = float(spot["level"])
 
     # -- commands ------------------------------------------------------------------------
     def status(self) -> dict:
+        """Mode, faults, tracking per plane, servo error, power, verdict, timing, devices."""
         svc = self.svc
-        last = svc.cycle.latest
-        sup = svc.supervisor
+        last = svc.latest_outcome()
+        sup = self.supervisor
         planes = []
-        for i, p in enumerate(svc.cfg.imaging.planes):
+        for i, p in enumerate(self.cfg.imaging.planes):
             tr = last.planes[i] if last is not None and i < len(last.planes) else None
             planes.append(
                 {
@@ -241,33 +310,31 @@ class Operations:
             )
         est = last.estimate if last is not None else None
         recent = sorted(self._recent)
+        level, enable = svc.power_output()
         d = {
             "mode": sup.mode.value,
             "faults": dict(sup.faults),
-            "tracking": svc.controls.tracking,
-            "following": svc.controls.following,
+            "tracking": self.controls.tracking,
+            "following": self.controls.following,
             "planes": planes,
             "servo_error_mm": _num(est.error_norm) if est is not None else None,
-            "limit_mm": svc.cfg.target.limit_mm,
-            "power": {"level": svc.power.output[0], "enable": svc.power.output[1]},
+            "limit_mm": self.cfg.target.limit_mm,
+            "power": {"level": level, "enable": enable},
             "verdict": list(last.verdict.reasons) if last is not None else ["no cycle yet"],
             "cycle_ms": {
                 "last": _num(last.cycle_ms) if last else None,
                 "median": _num(recent[len(recent) // 2]) if recent else None,
                 "p99": _num(recent[min(len(recent) - 1, int(0.99 * len(recent)))]) if recent else None,
-                "budget": svc.cfg.service.cycle_budget_ms,
+                "budget": self.cfg.service.cycle_budget_ms,
             },
-            "counters": dict(vars(svc.cycle.counters)),
-            "devices": [
-                {"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
-                for dev in svc.devices
-            ],
+            "counters": svc.cycle_counters(),
+            "devices": svc.device_report(),
             "template": self.template_job.status()
             if self.template_job is not None
             else ({"phase": "ready", "planes": self.template_info} if self.template_info else None),
             "plan": self._plan_status(),
-            "recording": svc.recorder.status() if svc.recorder is not None else None,
-            "watchdog_ready": svc.watchdog.ready if svc.watchdog is not None else False,
+            "recording": svc.recording_status(),
+            "watchdog_ready": svc.off_path_ready(),
             "t": time.monotonic(),
         }
         if last is not None and last.true_error_mm is not None:
@@ -290,102 +357,89 @@ class Operations:
         }
 
     async def arm(self, who: str) -> dict:
-        svc = self.svc
-        if svc.power.state is DeviceState.INACTIVE:
-            await svc.power.activate()  # refuses when the module's host watchdog is unconfirmed
-        elif svc.power.state is not DeviceState.ACTIVE:
-            raise Refused(f"the HIFU output is {svc.power.state.value}: acknowledge to reconnect it")
-        if svc.watchdog is None or not svc.watchdog.ready:
+        """DISARMED -> ARMED, with the output active and the watchdog's off path there."""
+        stuck = await self.svc.activate_power_output()  # refuses when the module's host watchdog is unconfirmed
+        if stuck is not None:
+            raise Refused(f"the HIFU output is {stuck.value}: acknowledge to reconnect it")
+        if not self.svc.off_path_ready():
             raise Refused(
                 "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
             )
-        ok, why = svc.supervisor.arm(time.monotonic(), who=who)
+        ok, why = self.supervisor.arm(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)
-        return {"mode": svc.supervisor.mode.value, "expires_s": svc.supervisor.arm_timeout_s}
+        return {"mode": self.supervisor.mode.value, "expires_s": self.supervisor.arm_timeout_s}
 
     async def fire(self, who: str) -> dict:
-        svc = self.svc
+        """ARMED -> IRRADIATING, and the plan (if any) runs from its current spot."""
         if self.plan is not None and self.plan.finished:
             raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
-        ok, why = svc.supervisor.fire(time.monotonic(), who=who)
+        ok, why = self.supervisor.fire(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)
         if self.plan is not None:
             self.plan.running = True
         self._aim()
-        return {"mode": svc.supervisor.mode.value, "plan": self._plan_status()}
+        return {"mode": self.supervisor.mode.value, "plan": self._plan_status()}
 
     def stop(self, who: str) -> dict:
         """Power off and disarm now (synchronously: nothing queued runs before it)."""
-        svc = self.svc
-        svc.supervisor.stop(who=who, reason="operator stop")
-        svc.controls.planned_level = 0.0
+        self.supervisor.stop(who=who, reason="operator stop")
+        self.controls.planned_level = 0.0
         if self.plan is not None:
             self.plan.running = False
-        svc.controls.aim_offset_mm = None
-        asyncio.get_running_loop().create_task(svc.power.safe_off(), name="power off (stop)")
-        return {"mode": svc.supervisor.mode.value}
+        self.controls.aim_offset_mm = None
+        self.svc.power_off_soon("stop")
+        return {"mode": self.supervisor.mode.value}
 
     async def acknowledge(self, who: str) -> dict:
         """Clear latched faults (never re-energises) and bring faulted devices back."""
-        svc = self.svc
-        cleared = svc.supervisor.acknowledge(who=who)
-        problems = []
-        for dev in svc.devices:
-            faulted = dev.state is DeviceState.FAULT or (dev is svc.power and getattr(dev, "client", True) is None)
-            if not faulted or not hasattr(dev, "reset_fault"):
-                continue
-            try:
-                await dev.reset_fault()
-                if dev in svc.axes and svc.controls.following and dev.state is DeviceState.INACTIVE:
-                    await dev.activate()
-            except Exception as exc:
-                problems.append(f"{dev.name}: {exc}")
-        svc.cycle.servo_state = type(svc.cycle.servo_state)()  # the servo restarts from the measured position
+        cleared = self.supervisor.acknowledge(who=who)
+        problems = await self.svc.reset_faulted_devices()
+        self.svc.restart_servo()
         return {"cleared": cleared, "devices_not_recovered": problems}
 
     async def follow(self, on: bool) -> dict:
-        svc = self.svc
+        """Start (every drive enabled first) or stop following the target."""
         if on:
-            for a in svc.axes:
-                if a.state is DeviceState.INACTIVE:
-                    await a.activate()
-                elif a.state is not DeviceState.ACTIVE:
-                    raise Refused(f"{a.name} is {a.state.value}: acknowledge first")
-            svc.cycle.servo_state = type(svc.cycle.servo_state)()
-        svc.controls.following = on
+            stuck = await self.svc.activate_axes()
+            if stuck is not None:
+                raise Refused(f"{stuck[0]} is {stuck[1].value}: acknowledge first")
+            self.svc.restart_servo()
+        self.controls.following = on
         return {"following": on}
 
     def track(self, on: bool) -> dict:
-        c = self.svc.controls
+        """Start or stop tracking; stopping it stops irradiation too."""
         if not on:
             self.stop("tracking stop")  # no irradiation without tracking
-        c.tracking = on
-        return {"tracking": on, "template": "robust" if self.svc.cycle.robust is not None else "first frame"}
+        self.controls.tracking = on
+        return {"tracking": on, "template": self.svc.template_kind}
 
     def load_plan(self, name: str, spots: list[dict]) -> dict:
-        if self.plan is not None and self.plan.running and self.svc.supervisor.irradiating:
+        """Load a treatment plan (refused while one is irradiating)."""
+        if self.plan is not None and self.plan.running and self.supervisor.irradiating:
             raise Refused(f"plan {self.plan.name!r} is running: stop first")
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
-        if self.svc.record is not None:
-            self.svc.record.write("plan_loaded", plan=name, spots=spots)
+        self.svc.audit("plan_loaded", plan=name, spots=spots)
         log.warning("plan_loaded", plan=name, spots=len(spots))
         return {"plan": self._plan_status()}
 
-    async def template(self, seconds: float, rois, progress) -> dict:
-        svc = self.svc
+    async def template(
+        self, seconds: float, rois: Sequence[Sequence[int]] | None, progress: Callable[[dict], Awaitable[None]]
+    ) -> dict:
+        """Record the pre-operative clip and build each plane's robust template (DISARMED only)."""
         if self.template_job is not None:
             raise Refused("a template acquisition is already running")
-        if svc.supervisor.mode.value != "DISARMED":
+        if self.supervisor.mode.value != "DISARMED":
             raise Refused("stop irradiation before recording the pre-operative clip")
-        planes = svc.cfg.imaging.planes
+        planes = self.cfg.imaging.planes
         rois = [tuple(r) for r in rois] if rois is not None else [tuple(p.roi_px) for p in planes]
         if len(rois) != len(planes):
             raise Refused(f"{len(rois)} ROIs for {len(planes)} planes")
-        clip = Path(svc.cfg.recording.directory) / f"preop-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
-        job = self.template_job = TemplateJob(svc, seconds, rois, clip)
+        clip = Path(self.cfg.recording.directory) / f"preop-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        job = self.template_job = TemplateJob([p.name for p in planes], seconds, rois, clip)
         task = asyncio.create_task(job.run(), name="template acquisition")
         try:
             while not task.done():
@@ -402,9 +456,10 @@ class Operations:
             self.template_job = None
             if not task.done():
                 task.cancel()
-        svc.cycle.use_templates(tpls)
+        self.svc.use_templates(tpls)
         self.template_info = [
-            {"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)} for p, t in zip(planes, tpls)
+            {"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)}
+            for p, t in zip(planes, tpls, strict=True)
         ]
         log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir))
         # the tracked target is the tissue under each ROI in the clip's first frame, captured at t0

@@ -16,6 +16,7 @@ import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import structlog
@@ -30,6 +31,11 @@ from niuts_daemon.errors import NiutsError
 from niuts_daemon.robot import kinematics
 from niuts_daemon.stats import summarize
 from safety.supervisor import Supervisor
+from safety.watchdog import CycleWatchdog
+
+if TYPE_CHECKING:  # imported where used: h5py and the record's files only when asked for
+    from niuts_daemon.records.session import SessionRecorder
+    from niuts_daemon.records.treatment import TreatmentRecord
 
 log = structlog.get_logger("service")
 
@@ -43,7 +49,6 @@ class Service:
         self.cfg = cfg
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
         self.control = None
-        self.recorder = None
         self.ctx = registry.DeviceContext(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor()
@@ -60,38 +65,52 @@ class Service:
         ]
         self.power = registry.create("power", cfg.hifu.output.backend, self.ctx, hifu=cfg.hifu)
         self.focus = registry.create("focus", cfg.focus.driver.backend, self.ctx)
+        self._loop: asyncio.AbstractEventLoop | None = None  # the service's loop, once started
+        self.watchdog = self._make_watchdog()  # its thread starts with the service
         self.cycle = Cycle(
-            cfg, self.sources, self.axes, self.power, self.kin, self.supervisor, self.controls, self._outcome
+            cfg,
+            self.sources,
+            self.axes,
+            self.power,
+            self.kin,
+            self.supervisor,
+            self.controls,
+            self._outcome,
+            watchdog=self.watchdog,
+            focus=self.focus,
+            on_power=self._power_written,
+            cycle_hooks=self.ctx.cycle_hooks,
+            alive_hooks=self.ctx.alive_hooks,
         )
-        self.cycle.cycle_hooks = self.ctx.cycle_hooks
-        self.cycle.alive_hooks = self.ctx.alive_hooks
         self.stop_event = asyncio.Event()
-        self.watchdog = None
-        self.record = None
+        self.treatment_record: TreatmentRecord | None = None  # the treatment's audit record (JSON lines)
+        self.session_recorder: SessionRecorder | None = None  # the session recording (HDF5), while on
         self.stop_reason = "shutdown"
         from niuts_daemon.operations import Operations
 
-        self.ops = Operations(self)
+        self.ops = Operations(cfg, self.supervisor, self.controls, self)
 
     @property
     def devices(self) -> list:
+        """Every device: the power output first (it is connected first and closed last)."""
         return [self.power, *self.axes, self.focus, *self.sources]
 
     def _outcome(self, out: CycleOutcome) -> None:
         self._window.append(out)
         self.ops.on_outcome(out)
-        if self.recorder is not None:
+        if self.session_recorder is not None:
             try:
-                self.recorder.add(out, self.supervisor.mode.value, self.power.output)
+                self.session_recorder.add(out, self.supervisor.mode.value, self.power.output)
             except Exception as exc:  # the recording stops; the treatment does not
                 log.error("recording_failed", error=repr(exc))
-                self.recorder.error = repr(exc)
-                self.recorder = None
+                self.session_recorder.error = repr(exc)
+                self.session_recorder = None
         if self._on_outcome is not None:
             self._on_outcome(out)
 
     async def start(self) -> None:
         """Connect and verify every device; come up DISARMED with power off."""
+        self._loop = asyncio.get_running_loop()
         async with asyncio.timeout(self.cfg.service.startup_timeout_s):
             await self.power.connect()  # first: so that power is known off before anything else
             await self.power.safe_off()
@@ -100,8 +119,8 @@ class Service:
         if self.cfg.service.treatment_records:
             from niuts_daemon.records.treatment import TreatmentRecord
 
-            self.record = TreatmentRecord(self.cfg.service.treatment_records)
-            self.supervisor.record = self.cycle.record = self.record
+            self.treatment_record = TreatmentRecord(self.cfg.service.treatment_records)
+            self.supervisor.record = self.treatment_record
         self._start_watchdog()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.on_fault = self._device_fault
@@ -136,17 +155,13 @@ class Service:
     def _device_fault(self, dev, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
         self.supervisor.fault("focus_fault" if dev is self.focus else "drive_fault", f"{dev.name}: {reason}")
-        if self.watchdog is not None:
-            self.watchdog.off_now(f"{dev.name}: {reason}")  # the trip line, now; the verified write follows
+        self.watchdog.off_now(f"{dev.name}: {reason}")  # the trip line, now; the verified write follows
         asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (device fault)")
 
-    def _start_watchdog(self) -> None:
-        """The cycle watchdog, in its own thread with its own connection to the power output
-        (the trip line, for a Modbus TCP unit; the simulated room's output has one link, so
-        there it asks the main loop to write the safe state)."""
-        from safety.watchdog import CycleWatchdog
-
-        loop = asyncio.get_running_loop()
+    def _make_watchdog(self) -> CycleWatchdog:
+        """The cycle watchdog, to run in its own thread with its own connection to the power
+        output (the trip line, for a Modbus TCP unit; the simulated room's output has one link,
+        so there it asks the main loop to write the safe state). Started by :meth:`start`."""
         out = self.cfg.hifu.output
         make = None
         if out.backend == "modbus" and out.transport == "tcp":
@@ -159,13 +174,17 @@ class Service:
         # connection of its own; it asks the main loop (as for the simulated room's output),
         # and a hung loop is left to the module's host watchdog.
 
+        def in_loop(fn: Callable[[], None]) -> None:  # from the watchdog's thread
+            assert self._loop is not None, "the watchdog runs only once the service has started"
+            self._loop.call_soon_threadsafe(fn)
+
         def trip(detail: str) -> None:
-            def in_loop():
+            def latch() -> None:
                 self.supervisor.fault("cycle_silent", detail)
                 if make is None:
                     asyncio.ensure_future(self.power.safe_off())
 
-            loop.call_soon_threadsafe(in_loop)
+            in_loop(latch)
 
         def last() -> float | None:
             return self.cycle.alive_t
@@ -178,13 +197,13 @@ class Service:
             return getattr(self.power, "connects", 0) if healthy else None
 
         def fast_off(reason: str) -> None:  # from the watchdog's thread: latch it in the loop as well
-            def latch():
+            def latch() -> None:
                 self.supervisor.fault("drive_fault", reason)
-                self.watchdog.offs_latched += 1  # the cycle's power writes may go on again (the fault holds power off)
+                wd.offs_latched += 1  # the cycle's power writes may go on again (the fault holds power off)
 
-            loop.call_soon_threadsafe(latch)
+            in_loop(latch)
 
-        self.watchdog = CycleWatchdog(
+        wd = CycleWatchdog(
             last,
             make,
             self.cfg.service.watchdog_ms / 1000.0,
@@ -193,29 +212,37 @@ class Service:
             output_epoch=main_output_epoch,
             on_fast_off=fast_off,
         )
+        return wd
+
+    def _start_watchdog(self) -> None:
+        """Start the cycle watchdog's thread and give it the drivers' own fast off paths."""
         self.watchdog.start()
-        self.cycle.watchdog_tripped = self.watchdog.tripped
-        self.cycle.watchdog = self.watchdog
-        self.cycle.focus = self.focus
         for dev in self.axes:  # a driver that hears of a fault in its own thread turns power off through the watchdog
             dev.fast_off = self.watchdog.request_off
             if hasattr(dev, "heartbeat_overdue"):
                 self.watchdog.checks.append(dev.heartbeat_overdue)
 
+    def _power_written(self, level: float, enable: bool, reasons: tuple[str, ...]) -> None:
+        """Every power write, into the treatment record (when one is kept)."""
+        if self.treatment_record is not None:
+            self.treatment_record.power(level, enable, reasons)
+
     async def set_recording(self, on: bool) -> dict:
         """Start or stop the session recording (HDF5, written off the cycle)."""
         if on:
-            if self.recorder is not None:
-                return {"recording": self.recorder.status()}
+            if self.session_recorder is not None:
+                return {"recording": self.session_recorder.status()}
             from niuts_daemon.records.session import SessionRecorder
 
             rc = self.cfg.recording
             path = Path(rc.directory) / f"session-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}.h5"
-            self.recorder = await asyncio.to_thread(SessionRecorder, path, self.cfg, rc.queue_frames, rc.frames_every)
-            self.supervisor.on_event = self.recorder.event
+            self.session_recorder = await asyncio.to_thread(
+                SessionRecorder, path, self.cfg, rc.queue_frames, rc.frames_every
+            )
+            self.supervisor.on_event = self.session_recorder.event
             log.warning("recording_started", file=str(path))
-            return {"recording": self.recorder.status()}
-        rec, self.recorder = self.recorder, None
+            return {"recording": self.session_recorder.status()}
+        rec, self.session_recorder = self.session_recorder, None
         if rec is None:
             return {"recording": None}
         self.supervisor.on_event = None
@@ -229,10 +256,9 @@ class Service:
         if self.control is not None:
             await _bounded(self.control.close(), "close control socket")
             self.control = None
-        if self.recorder is not None:
+        if self.session_recorder is not None:
             await _bounded(self.set_recording(False), "close recording", timeout=30.0)
-        if self.watchdog is not None:
-            self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
+        self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
         sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
         self.controls.following = False
@@ -240,9 +266,9 @@ class Service:
             await _bounded(a.deactivate(), f"stop {a.name}")
         for dev in self.devices:
             await _bounded(dev.close(), f"close {dev.name}")
-        if self.record is not None:
-            self.record.close(self.stop_reason)
-            self.record = None
+        if self.treatment_record is not None:
+            self.treatment_record.close(self.stop_reason)
+            self.treatment_record = None
         await _bounded(self.ctx.close(), "close simulated room", timeout=4.0)
 
     async def _summary_loop(self) -> None:
@@ -281,7 +307,7 @@ class Service:
             "power": self.power.output[0],
         }
         if last is not None:
-            for p, tr in zip(self.cfg.imaging.planes, last.planes):
+            for p, tr in zip(self.cfg.imaging.planes, last.planes, strict=False):
                 d[f"{p.name}_state"] = tr.state
                 d[f"{p.name}_corr"] = round(tr.score, 3) if np.isfinite(tr.score) else None
             e = last.estimate.error_norm if last.estimate else None
@@ -349,6 +375,89 @@ class Service:
                 faults=c.faults,
             )
         return rc
+
+    # -- what the operator's commands ask of the service (operations.RunningService) --------
+    def latest_outcome(self) -> CycleOutcome | None:
+        """The last cycle's outcome (None before the first)."""
+        return self.cycle.latest
+
+    def cycle_counters(self) -> dict[str, int]:
+        """The cycle's running counts."""
+        return dict(vars(self.cycle.counters))
+
+    def power_output(self) -> tuple[float, bool]:
+        """The level and enable the HIFU output last confirmed."""
+        return self.power.output
+
+    def device_report(self) -> list[dict]:
+        """Every device: its name, lifecycle state and fault reason."""
+        return [
+            {"name": dev.name, "state": dev.state.value, "reason": getattr(dev, "fault_reason", None)}
+            for dev in self.devices
+        ]
+
+    def off_path_ready(self) -> bool:
+        """The cycle watchdog runs and holds its own way to turn the output off."""
+        return self.watchdog.ready
+
+    def recording_status(self) -> dict | None:
+        """The session recording's status, None when not recording."""
+        return self.session_recorder.status() if self.session_recorder is not None else None
+
+    def audit(self, event: str, **values) -> None:
+        """An event into the treatment record, when one is kept."""
+        if self.treatment_record is not None:
+            self.treatment_record.write(event, **values)
+
+    def power_off_soon(self, why: str) -> None:
+        """The safe state on the output, scheduled now (ahead of anything queued)."""
+        asyncio.get_running_loop().create_task(self.power.safe_off(), name=f"power off ({why})")
+
+    async def activate_power_output(self) -> DeviceState | None:
+        """INACTIVE -> ACTIVE for the HIFU output; the state it is stuck in otherwise, else None."""
+        if self.power.state is DeviceState.INACTIVE:
+            await self.power.activate()  # refuses when the module's host watchdog is unconfirmed
+        elif self.power.state is not DeviceState.ACTIVE:
+            return self.power.state
+        return None
+
+    async def activate_axes(self) -> tuple[str, DeviceState] | None:
+        """Enable every INACTIVE drive; (name, state) of the first that cannot be, else None."""
+        for a in self.axes:
+            if a.state is DeviceState.INACTIVE:
+                await a.activate()
+            elif a.state is not DeviceState.ACTIVE:
+                return a.name, a.state
+        return None
+
+    async def reset_faulted_devices(self) -> list[str]:
+        """Reset each faulted device (drives are enabled again while following); "name: why"
+        for each that could not be."""
+        problems = []
+        for dev in self.devices:
+            faulted = dev.state is DeviceState.FAULT or (dev is self.power and getattr(dev, "client", True) is None)
+            if not faulted or not hasattr(dev, "reset_fault"):
+                continue
+            try:
+                await dev.reset_fault()
+                if dev in self.axes and self.controls.following and dev.state is DeviceState.INACTIVE:
+                    await dev.activate()
+            except Exception as exc:
+                problems.append(f"{dev.name}: {exc}")
+        return problems
+
+    def restart_servo(self) -> None:
+        """The servo restarts from the measured position at the next cycle."""
+        self.cycle.restart_servo()
+
+    @property
+    def template_kind(self) -> str:
+        """What the planes are tracked with ("robust" or "first frame")."""
+        return self.cycle.template_kind
+
+    def use_templates(self, tpls) -> None:
+        """Track with these robust templates from the next cycle on."""
+        self.cycle.use_templates(tpls)
 
     def _signal(self, sig: signal.Signals) -> None:
         """Orderly stop: disarm and write the safe state now, then let the cycle end."""

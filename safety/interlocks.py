@@ -38,6 +38,7 @@ class Verdict:
 
     @property
     def allowed(self) -> bool:
+        """No condition failed: power may be on at this level."""
         return not self.reasons
 
 

@@ -20,6 +20,8 @@ log = structlog.get_logger("safety")
 
 
 class Mode(enum.Enum):
+    """The operator's mode: power may be on only while IRRADIATING."""
+
     DISARMED = "DISARMED"
     ARMED = "ARMED"
     IRRADIATING = "IRRADIATING"
@@ -57,6 +59,7 @@ class Supervisor:
             log.error("observer_failed", event=event, error=repr(exc))
 
     def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """DISARMED -> ARMED, refused while a fault is latched; (ok, why not)."""
         if self.faults:
             return False, f"faults latched: {sorted(self.faults)}; acknowledge first"
         if self.mode is not Mode.DISARMED:
@@ -66,6 +69,7 @@ class Supervisor:
         return True, ""
 
     def fire(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """ARMED (and unexpired) -> IRRADIATING; (ok, why not)."""
         self.tick(now)
         if self.mode is not Mode.ARMED:
             return False, f"cannot fire from {self.mode.value}: arm first"
@@ -73,6 +77,7 @@ class Supervisor:
         return True, ""
 
     def stop(self, who: str = "operator", reason: str = "stop") -> None:
+        """Any mode -> DISARMED; always accepted."""
         self._to(Mode.DISARMED, by=who, reason=reason)
 
     def fault(self, kind: str, detail: str = "") -> None:
@@ -86,6 +91,7 @@ class Supervisor:
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:
+        """Clear the latched faults (the mode stays DISARMED); the kinds cleared."""
         cleared = sorted(self.faults)
         if cleared:
             log.warning("faults_acknowledged", faults=cleared, by=who)
@@ -101,4 +107,5 @@ class Supervisor:
 
     @property
     def irradiating(self) -> bool:
+        """IRRADIATING with no fault latched."""
         return self.mode is Mode.IRRADIATING and not self.faults

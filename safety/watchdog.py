@@ -1,7 +1,7 @@
 """The cycle watchdog: beside the cycle, not inside it.
 
 It runs in a thread of its own (no event loop) with **its own connection** to the power
-output, a :class:`~drivers.power.tripline.TripLine`, and reads only what the cycle publishes: its
+output, an :class:`~safety.off_line.OffLine` (the Modbus trip line), and reads only what the cycle publishes: its
 last sign of life. That is the end of a cycle, and every 10 ms while it waits for frames,
 since a wait is not a hang (stale frames are the cycle's own fault, at 2 frame periods).
 When the cycle has shown none for ``deadline_s`` (a blocked event loop, a stage that never
@@ -39,17 +39,41 @@ import collections
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import structlog
+
+from safety.off_line import OffLine
 
 log = structlog.get_logger("watchdog")
 
 
+@dataclass
+class _LoopState:
+    """What the watchdog's thread remembers from one poll to the next."""
+
+    seen: float | None = None  # the cycle's last sign of life when it tripped (re-arm once it is newer)
+    t_settle: float | None = None  # when to write the safe state once more, over a cycle write in flight
+    drop_seen: bool = False  # this thread has seen its line down (since it was last up)
+    epoch_seen: int | None = None  # the main output's epoch then, or at the last attempt to remake the line
+    t_retry: float = 0.0  # the next attempt to remake the line while the main output is healthy
+
+
 class CycleWatchdog:
+    """The cycle watchdog thread over its own off line (see the module docstring).
+
+    ``last_published`` returns the cycle's last sign of life (CLOCK_MONOTONIC, None before the
+    first); ``make_line`` makes the watchdog's own :class:`OffLine` in its thread (None: there
+    is none, and ``on_trip`` must turn power off through the main loop); ``on_trip`` hears
+    every trip (from this thread); ``output_epoch`` is the main output's count of verified
+    connects (None while it is not healthy); ``on_fast_off`` latches a driver's fault after its
+    off (:meth:`request_off`).
+    """
+
     def __init__(
         self,
         last_published: Callable[[], float | None],
-        make_line: Callable[[], object] | None,
+        make_line: Callable[[], OffLine] | None,
         deadline_s: float,
         on_trip: Callable[[str], None],
         poll_s: float = 0.002,
@@ -63,7 +87,7 @@ class CycleWatchdog:
         self.on_fast_off = on_fast_off  # latches a driver's fault (through the main loop) after its off
         self.output_epoch = output_epoch
         self.retry_s = retry_s
-        self._line = None
+        self._line: OffLine | None = None
         self.make_line = make_line  # None: no line of its own (the simulated room's output, Modbus RTU)
         self.deadline_s = deadline_s
         self.on_trip = on_trip
@@ -84,10 +108,11 @@ class CycleWatchdog:
         #: thread-safe checks run at every poll: each returns the reason to turn power off now
         #: (e.g. a drive's heartbeat overdue, as its CAN listener heard it), or None
         self.checks: list[Callable[[float], str | None]] = []
-        self._fired: set = set()
+        self._fired: set[object] = set()
         self._thread = threading.Thread(target=self._run, name="cycle-watchdog", daemon=True)
 
     def start(self, timeout: float = 5.0) -> None:
+        """Start the thread and wait until its line is made (RuntimeError when it cannot be)."""
         self._thread.start()
         if not self._ready.wait(timeout):
             raise RuntimeError("the cycle watchdog did not start")
@@ -130,10 +155,13 @@ class CycleWatchdog:
         return self.make_line is None or (self._line is not None and self._line.connected)
 
     def stop(self) -> None:
+        """Stop the thread (its line writes the safe state as it closes); safe if never started."""
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=5)
+        if self._thread.ident is not None:
+            self._thread.join(timeout=5)
 
+    # -- the watchdog's thread ----------------------------------------------------------
     def _run(self) -> None:
         line = None
         if self.make_line is not None:
@@ -152,87 +180,102 @@ class CycleWatchdog:
             if line is not None:
                 line.close()
 
-    def _loop(self, line) -> None:
-        seen = None
-        t_retry = 0.0
-        drop_seen = False  # this thread has seen its line down (since it was last up)
-        epoch_seen = None  # the main output's epoch then, or at the last attempt
-        t_settle = None
+    def _loop(self, line: OffLine | None) -> None:
+        st = _LoopState()
         while not self._stop.is_set():
             self._wake.wait(self.poll_s)
             self._wake.clear()
             now = time.monotonic()
-            for check in self.checks:
-                try:
-                    why = check(now)
-                except Exception:
-                    why = None
-                key = getattr(check, "__self__", check)
-                if why and key not in self._fired:
-                    self._fired.add(key)
-                    self.request_off(why)
-                elif not why:
-                    self._fired.discard(key)
-            if self._offs:
-                reasons = []
-                while self._offs:
-                    reason, latch = self._offs.popleft()
-                    reasons.append(reason)
-                    if latch and self.on_fast_off is not None:
-                        try:
-                            self.on_fast_off(reason)
-                        except (
-                            Exception
-                        ) as exc:  # the main loop is gone (shutting down): the off write below still goes
-                            log.warning("watchdog_callback_failed", error=repr(exc))
-                if (
-                    line is not None and line.connected and line.safe_off()
-                ):  # confirms the trip, writes again, reads back
-                    t = time.monotonic()
-                    self.fast_offs.extend((t, r) for r in reasons)
-                    t_settle = t + self.settle_s  # over a cycle write in flight
-            if t_settle is not None and now >= t_settle:
-                t_settle = None
-                if line is not None and line.connected:
-                    line.safe_off()  # over any cycle write that was in flight at the trip
+            self._run_checks(now)
+            self._confirm_offs(line, st)
+            self._settle(line, st, now)
             t = self.last_published()
             if t is None:
                 continue
             if self.tripped.is_set():
-                if seen is not None and t > seen:  # publishing again: re-arm (the fault stays latched)
+                if st.seen is not None and t > st.seen:  # publishing again: re-arm (the fault stays latched)
                     self.tripped.clear()
                 continue
             if line is not None and not line.connected:
-                # its line was dropped (a failed safe off): power is held off (not ready) until
-                # it is back; make it again only once the main output is healthy again, so that
-                # it never feeds a module that refuses writes
-                epoch = self.output_epoch()
-                if not drop_seen:  # not at once: the main output may not have seen the failure yet
-                    drop_seen, epoch_seen, t_retry = True, epoch, now + self.retry_s
-                if epoch is not None and (epoch != epoch_seen or now >= t_retry):
-                    t_retry, epoch_seen = now + self.retry_s, epoch
-                    try:
-                        line.connect()  # writes the safe state: power is off here anyway
-                    except Exception as exc:
-                        log.warning("tripline_reconnect_failed", error=str(exc), retry_s=self.retry_s)
+                self._remake(line, st, now)
                 continue
-            drop_seen = False
+            st.drop_seen = False
             if now - t > self.deadline_s:
-                self.tripped.set()
-                seen = t
-                if line is not None:
-                    if not line.connected:
-                        try:
-                            line.connect()  # connect writes the safe state
-                        except Exception:
-                            pass
-                    else:
-                        line.safe_off()
-                    t_settle = time.monotonic() + self.settle_s
-                self.trips.append((now, time.monotonic()))
-                detail = f"no cycle for {(now - t) * 1e3:.0f} ms (limit {self.deadline_s * 1e3:.0f} ms)"
-                log.error("cycle_watchdog_trip", detail=detail, independent=line is not None)
+                self._trip(line, st, now, t)
+
+    def _run_checks(self, now: float) -> None:
+        """Each check that newly gives a reason turns power off (once, until it clears)."""
+        for check in self.checks:
+            try:
+                why = check(now)
+            except Exception:
+                why = None
+            key = getattr(check, "__self__", check)  # a bound method: one entry per device
+            if why and key not in self._fired:
+                self._fired.add(key)
+                self.request_off(why)
+            elif not why:
+                self._fired.discard(key)
+
+    def _confirm_offs(self, line: OffLine | None, st: _LoopState) -> None:
+        """Book the offs sent from other threads: latch the drivers' faults, then confirm the
+        safe state through the line (and write it again after ``settle_s``)."""
+        if not self._offs:
+            return
+        reasons = []
+        while self._offs:
+            reason, latch = self._offs.popleft()
+            reasons.append(reason)
+            if latch and self.on_fast_off is not None:
                 try:
-                    self.on_trip(detail)
-                except Exception as exc:  # the main loop is gone: power is off already
+                    self.on_fast_off(reason)
+                except Exception as exc:  # the main loop is gone (shutting down): the off write below still goes
                     log.warning("watchdog_callback_failed", error=repr(exc))
+        if line is not None and line.connected and line.safe_off():  # confirms the trip, writes again, reads back
+            t = time.monotonic()
+            self.fast_offs.extend((t, r) for r in reasons)
+            st.t_settle = t + self.settle_s  # over a cycle write in flight
+
+    def _settle(self, line: OffLine | None, st: _LoopState, now: float) -> None:
+        """Once ``settle_s`` after an off: the safe state again, over any cycle write that was in flight."""
+        if st.t_settle is not None and now >= st.t_settle:
+            st.t_settle = None
+            if line is not None and line.connected:
+                line.safe_off()
+
+    def _remake(self, line: OffLine, st: _LoopState, now: float) -> None:
+        """The line was dropped (a failed safe off): power is held off (not ready) until it is
+        back. Make it again only once the main output is healthy, at once when it has been
+        reconnected and verified since, else every ``retry_s``: never feed a module that
+        refuses writes."""
+        epoch = self.output_epoch()
+        if not st.drop_seen:  # not at once: the main output may not have seen the failure yet
+            st.drop_seen, st.epoch_seen, st.t_retry = True, epoch, now + self.retry_s
+        if epoch is not None and (epoch != st.epoch_seen or now >= st.t_retry):
+            st.t_retry, st.epoch_seen = now + self.retry_s, epoch
+            try:
+                line.connect()  # writes the safe state: power is off here anyway
+            except Exception as exc:
+                log.warning("tripline_reconnect_failed", error=str(exc), retry_s=self.retry_s)
+
+    def _trip(self, line: OffLine | None, st: _LoopState, now: float, t: float) -> None:
+        """The cycle has been silent past the deadline: the safe state through the line, the
+        trip booked and reported."""
+        self.tripped.set()
+        st.seen = t
+        if line is not None:
+            if not line.connected:
+                try:
+                    line.connect()  # connect writes the safe state
+                except Exception:
+                    pass
+            else:
+                line.safe_off()
+            st.t_settle = time.monotonic() + self.settle_s
+        self.trips.append((now, time.monotonic()))
+        detail = f"no cycle for {(now - t) * 1e3:.0f} ms (limit {self.deadline_s * 1e3:.0f} ms)"
+        log.error("cycle_watchdog_trip", detail=detail, independent=line is not None)
+        try:
+            self.on_trip(detail)
+        except Exception as exc:  # the main loop is gone: power is off already
+            log.warning("watchdog_callback_failed", error=repr(exc))
