@@ -1,0 +1,116 @@
+"""A cycle over in-memory fakes (drivers.fakes), for the cycle's and the operations' unit tests.
+
+Every plane sees the same speckle image every frame, so a first-frame template matches at
+its own place with correlation 1 and the target sits on the focus (the default ROI is centred
+on the focus's pixel): with the operator's consent and every device healthy, power may be on.
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from typing import Any
+
+import numpy as np
+
+from drivers.fakes import FakeAxis, FakeFocus, FakeFrameSource, FakeOffLine, FakePowerOutput
+from niuts_daemon.config import Config, parse_config
+from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
+from niuts_daemon.robot import kinematics
+from safety.supervisor import Supervisor
+from safety.watchdog import CycleWatchdog
+from tests.paths import DEFAULT_CONFIG
+
+
+def config(**service: Any) -> Config:
+    """The default configuration with these [service] keys replaced (a roomy budget by
+    default: these tests are about decisions, and this machine is shared)."""
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["service"].update({"cycle_budget_ms": 100.0, "watchdog_ms": 1000.0, **service})
+    return parse_config(d)
+
+
+def speckle(cfg: Config, seed: int) -> np.ndarray:
+    """A random speckle image of the first plane's size."""
+    p = cfg.imaging.planes[0]
+    return np.random.default_rng(seed).integers(0, 256, size=(p.height_px, p.width_px), dtype=np.uint8)
+
+
+class Rig:
+    """A Cycle, its fakes, the supervisor, the controls and (started by ``async with``) a real
+    cycle watchdog over a fake off line that shares the fake output."""
+
+    def __init__(self, cfg: Config | None = None, watchdog: bool = True):
+        self.cfg = cfg = cfg or config()
+        self.kin = kinematics.build(cfg.robot)
+        self.sources = [FakeFrameSource(p.name, tuple(p.spacing_mm)) for p in cfg.imaging.planes]
+        self.axes = [FakeAxis(f"axis:{j}", h) for j, h in zip(self.kin.joint_names, cfg.robot.home, strict=True)]
+        self.power = FakePowerOutput()
+        self.focus = FakeFocus()
+        self.line = FakeOffLine(self.power)
+        self.supervisor = Supervisor()
+        self.controls = Controls()
+        self.outcomes: list[CycleOutcome] = []
+        self.watchdog = (
+            CycleWatchdog(
+                lambda: self.cycle.alive_t, lambda: self.line, cfg.service.watchdog_ms / 1000.0, lambda _: None
+            )
+            if watchdog
+            else None
+        )
+        self.cycle = Cycle(
+            cfg,
+            self.sources,
+            self.axes,
+            self.power,
+            self.kin,
+            self.supervisor,
+            self.controls,
+            self.outcomes.append,
+            watchdog=self.watchdog,
+            focus=self.focus,
+        )
+        self.image = speckle(cfg, 0)
+
+    async def __aenter__(self) -> Rig:
+        for dev in (self.power, self.focus, *self.axes, *self.sources):
+            await dev.connect()
+        for dev in (self.power, self.focus, *self.axes):
+            await dev.activate()
+        if self.watchdog is not None:
+            self.watchdog.start()
+        self.cycle.warm_up()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self.watchdog is not None:
+            self.watchdog.stop()
+
+    async def step(self, n: int = 1, images: list[np.ndarray] | None = None, age_s: float = 0.0) -> CycleOutcome:
+        """``n`` cycles, each on a fresh frame pair captured ``age_s`` ago; the last outcome."""
+        out = None
+        for _ in range(n):
+            t = time.monotonic() - age_s
+            for i, s in enumerate(self.sources):
+                s.push(images[i] if images is not None else self.image, t)
+            out = await self.cycle.once()
+            assert out is not None, f"no outcome: {self.supervisor.faults}"
+        assert out is not None
+        return out
+
+    def consent(self) -> None:
+        """The operator tracks at the planned level, arms and fires."""
+        self.controls.tracking = True
+        self.controls.planned_level = self.cfg.hifu.planned_level
+        now = time.monotonic()
+        ok, why = self.supervisor.arm(now)
+        assert ok, why
+        ok, why = self.supervisor.fire(now)
+        assert ok, why
+
+    async def powered(self) -> CycleOutcome:
+        """Consent, then cycles until the power law lets power on (settle_cycles); the outcome."""
+        self.consent()
+        out = await self.step(self.cfg.target.settle_cycles + 1)
+        assert out.verdict.enable and self.power.powered, out.verdict.reasons
+        return out
