@@ -17,7 +17,11 @@ from niuts_daemon.config import ControlConfig, parse_config
 from niuts_daemon.operator import requests as P
 from niuts_daemon.operator.server import Peer, is_operator
 from niuts_daemon.service import Service
-from tests.paths import DEFAULT_CONFIG
+from tests.paths import DEFAULT_CONFIG, REPO
+
+#: the room configuration for a small machine (15 frames/s, 25 ms budget): on a loaded 2-core
+#: machine the built-in room at 30 frames/s latches late frames faster than an operator can arm
+SIM_ROOM_CONFIG = REPO / "examples" / "sim-room.toml"
 
 # -- the parser ---------------------------------------------------------------------------
 
@@ -124,8 +128,8 @@ def test_who_is_an_operator():
 # -- a running service ----------------------------------------------------------------------
 
 
-def _cfg(sock, **control):
-    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+def _cfg(sock, base=DEFAULT_CONFIG, **control):
+    d = tomllib.loads(base.read_text())
     d["control"] = {"socket": str(sock), **control}
     return parse_config(d)
 
@@ -284,16 +288,20 @@ async def test_ctl_drives_the_daemon(tmp_path):
         assert rc == 0 and json.loads(out)["mode"] == "DISARMED"
         rc, _, err = await ctl("fire")
         assert rc == 1 and "arm first" in err
-        for _ in range(20):  # as an operator would, again after a late frame this machine latched
+        # as an operator would: acknowledge and arm again after a late frame this machine latched,
+        # until the daemon is armed (each `niuts ctl` is a new Python process: seconds under load)
+        t_end = asyncio.get_running_loop().time() + 60
+        while True:
             await ctl("ack")
             rc, out, err = await ctl("arm")
-            if rc == 0:
+            if rc == 0 and svc.supervisor.mode.value == "ARMED":
                 break
+            assert asyncio.get_running_loop().time() < t_end, f"never armed: {err or svc.supervisor.faults}"
         assert rc == 0, err
         assert svc.supervisor.mode.value == "ARMED"
         rc, _, _ = await ctl("stop")
         assert rc == 0 and svc.supervisor.mode.value == "DISARMED"
 
-    await _with_service(_cfg(sock), body)
+    await _with_service(_cfg(sock, SIM_ROOM_CONFIG), body)
     rc, _, err = await ctl("status")
     assert rc == 3 and "no daemon" in err
