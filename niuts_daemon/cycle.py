@@ -34,6 +34,7 @@ from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, Pow
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
+from niuts_daemon.plane_tracking import PlaneTracking
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.stages import (
@@ -185,23 +186,13 @@ class Cycle:
         self.geoms = tuple(
             PlaneGeom(image_to_ee(cfg, i), tuple(p.spacing_mm)) for i, p in enumerate(cfg.imaging.planes)
         )
-        self.rois = [tuple(p.roi_px) for p in cfg.imaging.planes]
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
         acc = [j.max_accel for j in cfg.robot.joints]
         self.amax = None if any(a is None for a in acc) else np.array(acc, dtype=float)
         self.joints = JointReports(self.axes, [a.max_status_age_ms / 1000.0 for a in cfg.motion.axes], cfg.robot.home)
         self.predictor = BreathingPredictor(1.0 / s.frame_period_s) if cfg.servo.prediction == "pattern" else None
-        t = cfg.tracking
-        self.track_params = plain.TrackParams(
-            t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames
-        )
-        self.templates: tuple[plain.Template, ...] | None = None
-        self.tracks: tuple[plain.PlaneTrack, ...] = ()
-        self.robust: list[Any] | None = None  # one PlaneTracker per plane when tracking.method = robust
-        self._robust_templates: tuple[plain.Template, ...] = ()
-        if t.method == "robust":
-            self._load_robust()
+        self.tracking = PlaneTracking(cfg)
         self.servo_state = ServoState()
         # the previous cycles' servo errors (power needs the error within the limit in each)
         self._recent_err: collections.deque[float | None] = collections.deque(
@@ -216,46 +207,15 @@ class Cycle:
         self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
-    # -- templates ----------------------------------------------------------------------
-    def _load_robust(self) -> None:
-        """Load each plane's robust template file (clear errors name the file)."""
-        from niuts_daemon.tracking import template as tm
-
-        tpls = []
-        for p in self.cfg.imaging.planes:
-            t = tm.load(p.template_file)
-            if t.image.shape[0] > p.height_px or t.image.shape[1] > p.width_px:
-                raise tm.TemplateError(f"{p.template_file}: template {t.size} larger than plane {p.name}'s frames")
-            tpls.append(t)
-        self.use_templates(tpls)
-
+    # -- templates and the servo --------------------------------------------------------
     def use_templates(self, tpls: Sequence[Any]) -> None:
-        """Track with these robust templates (one per plane) from the next cycle on: the
-        configured files at start-up, or the ones the operator built from the pre-operative clip."""
-        from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
-
-        trackers, flat = [], []
-        for t in tpls:
-            params = TrackerParams(
-                min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
-                r_max_px=self.cfg.tracking.search_radius_px,
-                max_jump_px=self.cfg.tracking.max_jump_px,
-                reacquire_frames=self.cfg.tracking.reacquire_frames,
-            )
-            # In the closed loop the robot moves with the target, so image positions do not follow
-            # the static pre-operative path: no path prior and constant-velocity prediction here
-            # (breathing-pattern prediction is done in base coordinates, by the servo).
-            params = dataclasses.replace(params, predict=False)
-            trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            flat.append(plain.Template(t.image, tuple(t.roi[:2])))
-        self.robust = trackers
-        self._robust_templates = tuple(flat)
-        self.tracks = ()
+        """Track with these robust templates (one per plane) from the next cycle on."""
+        self.tracking.use_templates(tpls)
 
     @property
     def template_kind(self) -> str:
         """What the planes are tracked with: ``robust`` templates or the ``first frame``'s ROI."""
-        return "robust" if self.robust is not None else "first frame"
+        return self.tracking.kind
 
     def restart_servo(self) -> None:
         """Forget the servo's motion state: it restarts from the measured position (after a
@@ -269,7 +229,7 @@ class Cycle:
         for p in self.cfg.imaging.planes:
             img = rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8)
             tpl = plain.Template.from_roi(img, tuple(p.roi_px))
-            plain.step(plain.start(tpl), img, tpl, self.track_params)
+            plain.step(plain.start(tpl), img, tpl, self.tracking.params)
             plain.search_frame(img, tpl)
         tpls = tuple(
             plain.Template.from_roi(
@@ -343,18 +303,7 @@ class Cycle:
 
     def _can_track(self) -> bool:
         """Tracking with a template in every plane (not still waiting to take the first one)."""
-        return self.controls.tracking and (
-            self.robust is not None or (self.templates is not None and len(self.tracks) == len(self.sources))
-        )
-
-    def _track_one(self, i: int, f: Frame, early: EarlyTracks | None = None) -> plain.PlaneTrack:
-        if self.robust is not None:
-            tr = self.robust[i]
-            o = tr.step(f.image, f.t_capture)
-            return plain.PlaneTrack(o.state, o.pos, o.score, tr.last if tr.last is not None else (0.0, 0.0))
-        assert self.templates is not None  # _can_track() holds
-        prev = early.track_before(i) if early is not None else None
-        return plain.step(prev if prev is not None else self.tracks[i], f.image, self.templates[i], self.track_params)
+        return self.controls.tracking and self.tracking.ready
 
     async def _take(self, i: int) -> Frame:
         """Plane i's next frame, tracked the moment it comes (the other plane's frame may
@@ -372,7 +321,7 @@ class Cycle:
         if mine is None or mine is not self._early or not self._can_track():
             return f
         p = time.perf_counter()
-        tr = self._track_one(i, f, mine)
+        tr = self.tracking.track(i, f, mine.track_before(i))
         mine.put(i, f, tr, time.perf_counter() - p)
         if self._power_may_be_on():
             why = self._screen(i, tr)
@@ -382,7 +331,7 @@ class Cycle:
 
     def _screen(self, i: int, tr: plain.PlaneTrack) -> str | None:
         """Plane i's track judged alone: the reason it already forbids power, or None."""
-        tpl = (self._robust_templates if self.robust is not None else self.templates)[i]  # type: ignore[index]
+        tpl = self.tracking.template(i)
         tc = self.cfg.target
         return screen_plane(
             tr.trusted,
@@ -476,12 +425,10 @@ class Cycle:
         return fresh, dt
 
     async def _track(self, frames: list[Frame]) -> float:
-        """Track every plane (using the early tracks made for these very frames), or take the
+        """Track every plane (using the early tracks made for these very frames), or cut the
         first-frame templates. Returns the seconds of early tracking used."""
         early_s = 0.0
         if self._can_track():
-            if self.robust is not None:
-                self.templates = self._robust_templates
             tracks = []
             for i, f in enumerate(frames):
                 e = self._early.get(i, f) if self._early is not None else None
@@ -489,20 +436,17 @@ class Cycle:
                     tracks.append(e[0])
                     early_s += e[1]
                 else:
-                    tracks.append(self._track_one(i, f))
-            self.tracks = tuple(tracks)
+                    tracks.append(self.tracking.track(i, f))
+            self.tracking.commit(tracks)
             self._early = None
-        elif self.controls.tracking and self.templates is None:
+        elif self.controls.tracking and self.tracking.templates is None:
             try:
-                self.templates = tuple(
-                    plain.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois, strict=True)
-                )
+                self.tracking.cut(frames)
             except ValueError as exc:
                 await self._trip("template", str(exc))
                 self.controls.tracking = False
             else:
-                self.tracks = tuple(plain.start(t) for t in self.templates)
-                log.info("template_acquired", planes=[f.source for f in frames], rois=self.rois)
+                log.info("template_acquired", planes=[f.source for f in frames], rois=self.tracking.rois)
         return early_s
 
     def _locate(self, t_cap: float, t0: float) -> tuple[JointReading, TargetEstimate]:
@@ -510,10 +454,11 @@ class Cycle:
         joints = self.joints.read(t0)
         base_from_ee = self.kin.forward(self.joints.at(t_cap, joints.q))
         self._base_rot = base_from_ee[:3, :3]
-        if self.templates is not None and self.tracks:
+        trk = self.tracking
+        if trk.templates is not None and trk.tracks:
             est = locate(
-                self.tracks,
-                self.templates,
+                trk.tracks,
+                trk.templates,
                 self.geoms,
                 base_from_ee,
                 self.focus_in_ee,
@@ -547,7 +492,9 @@ class Cycle:
                     est,
                     plane_errors_mm=tuple(
                         plane_error(tr, tpl, g, self.focus_in_ee, off_ee)
-                        for tr, tpl, g in zip(self.tracks, self.templates or (), self.geoms, strict=False)
+                        for tr, tpl, g in zip(
+                            self.tracking.tracks, self.tracking.templates or (), self.geoms, strict=False
+                        )
                     ),
                 )
             if predicted is not None and off is not None:
@@ -597,7 +544,7 @@ class Cycle:
             InterlockInputs(
                 irradiating=self.supervisor.irradiating,
                 requested_level=level,
-                planes_trusted=tuple(t.trusted for t in self.tracks) if self.tracks else (),
+                planes_trusted=tuple(t.trusted for t in self.tracking.tracks) if self.tracking.tracks else (),
                 min_correlation=est.min_score,
                 correlation_threshold=self.cfg.target.min_correlation,
                 servo_error_mm=est.worst_error_mm,
@@ -656,7 +603,7 @@ class Cycle:
             clock.ms,
             cycle_s * 1e3,
             met,
-            self.tracks,
+            self.tracking.tracks,
             est,
             cmd,
             verdict,

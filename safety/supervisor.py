@@ -12,7 +12,9 @@ The service always starts DISARMED. Pure state and arithmetic; the clock is pass
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import structlog
 
@@ -27,6 +29,19 @@ class Mode(enum.Enum):
     IRRADIATING = "IRRADIATING"
 
 
+class AuditTrail(Protocol):
+    """Where the supervisor writes its changes (the treatment record)."""
+
+    def mode(self, old: str, new: str, **why: Any) -> None:
+        """A mode change, with why."""
+
+    def fault(self, kind: str, detail: str) -> None:
+        """A fault latched."""
+
+    def acknowledged(self, faults: list[str], who: str) -> None:
+        """Faults acknowledged, by whom."""
+
+
 @dataclass
 class Supervisor:
     """Holds the mode and the latched faults. Every change is logged (the audit trail)."""
@@ -35,8 +50,8 @@ class Supervisor:
     mode: Mode = Mode.DISARMED
     faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
     armed_at: float | None = None
-    record: object | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
-    on_event: object | None = None  # a callable(kind, **data), e.g. the session recorder's events
+    record: AuditTrail | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
+    on_event: Callable[..., None] | None = None  # a callable(kind, **data), e.g. the session recorder's events
 
     def _to(self, mode: Mode, **why) -> None:
         if mode is not self.mode:

@@ -23,10 +23,11 @@ from tests.paths import DEFAULT_CONFIG
 
 
 def config(**service: Any) -> Config:
-    """The default configuration with these [service] keys replaced (a roomy budget by
-    default: these tests are about decisions, and this machine is shared)."""
+    """The default configuration with these [service] keys replaced: by default 5 frames/s
+    (stale after 400 ms) and a 100 ms budget, since these tests are about decisions and a
+    shared machine may deschedule the test process for tens of milliseconds."""
     d = tomllib.loads(DEFAULT_CONFIG.read_text())
-    d["service"].update({"cycle_budget_ms": 100.0, "watchdog_ms": 1000.0, **service})
+    d["service"].update({"frame_rate_hz": 5.0, "cycle_budget_ms": 100.0, "watchdog_ms": 1000.0, **service})
     return parse_config(d)
 
 
@@ -40,7 +41,7 @@ class Rig:
     """A Cycle, its fakes, the supervisor, the controls and (started by ``async with``) a real
     cycle watchdog over a fake off line that shares the fake output."""
 
-    def __init__(self, cfg: Config | None = None, watchdog: bool = True):
+    def __init__(self, cfg: Config | None = None, watchdog: bool = True, budget_s: float | None = 1.0):
         self.cfg = cfg = cfg or config()
         self.kin = kinematics.build(cfg.robot)
         self.sources = [FakeFrameSource(p.name, tuple(p.spacing_mm)) for p in cfg.imaging.planes]
@@ -70,6 +71,8 @@ class Rig:
             watchdog=self.watchdog,
             focus=self.focus,
         )
+        if budget_s is not None:  # beyond the configuration's range: no deadline miss from this machine's load
+            self.cycle.budget = budget_s
         self.image = speckle(cfg, 0)
 
     async def __aenter__(self) -> Rig:

@@ -71,8 +71,11 @@ async def test_a_corrupt_frame_latches_its_kind():
 
 
 async def test_a_deadline_miss_latches_and_power_goes_off_in_that_cycle():
-    async with Rig(config(cycle_budget_ms=20.0)) as rig:
+    async with Rig(config(cycle_budget_ms=20.0), budget_s=None) as rig:
+        assert rig.cycle.budget == 0.02
+        rig.cycle.budget = 1.0  # power on without a miss from this machine's load
         await rig.powered()
+        rig.cycle.budget = 0.02
         rig.axes[0].read_delay_s = 0.03  # the locate stage reads the drives: now it blows the budget
         out = await rig.step()
         assert not out.deadline_met and out.cycle_ms > 20.0
@@ -80,6 +83,7 @@ async def test_a_deadline_miss_latches_and_power_goes_off_in_that_cycle():
         assert "deadline_missed" in out.verdict.reasons and rig.power.output == (0.0, False)
         assert any(r == "deadline_missed" for _, r in rig.line.trips), "off through the trip line as it overran"
         rig.axes[0].read_delay_s = 0.0
+        rig.cycle.budget = 1.0
         out = await rig.step()
         assert out.deadline_met and "fault_latched" in out.verdict.reasons  # latched until acknowledged
 
