@@ -34,7 +34,7 @@ from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, Pow
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
-from niuts_daemon.plane_tracking import PlaneTracking
+from niuts_daemon.plane_tracking import PlaneTracking, roi
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.stages import (
@@ -184,7 +184,7 @@ class Cycle:
         self.stale_after = s.stale_frame_periods * self.period
         self.pair_tol = s.pair_tolerance_ms / 1000.0
         self.geoms = tuple(
-            PlaneGeom(image_to_ee(cfg, i), tuple(p.spacing_mm)) for i, p in enumerate(cfg.imaging.planes)
+            PlaneGeom(image_to_ee(cfg, i), (p.spacing_mm[0], p.spacing_mm[1])) for i, p in enumerate(cfg.imaging.planes)
         )
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
@@ -228,13 +228,11 @@ class Cycle:
         rng = np.random.default_rng(0)
         for p in self.cfg.imaging.planes:
             img = rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8)
-            tpl = plain.Template.from_roi(img, tuple(p.roi_px))
+            tpl = plain.Template.from_roi(img, roi(p))
             plain.step(plain.start(tpl), img, tpl, self.tracking.params)
             plain.search_frame(img, tpl)
         tpls = tuple(
-            plain.Template.from_roi(
-                rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8), tuple(p.roi_px)
-            )
+            plain.Template.from_roi(rng.integers(0, 255, size=(p.height_px, p.width_px), dtype=np.uint8), roi(p))
             for p in self.cfg.imaging.planes
         )
         q = np.asarray(self.cfg.robot.home, dtype=float)
@@ -480,7 +478,7 @@ class Cycle:
             horizon = age_s + sv.lead_s if sv.prediction != "none" else 0.0  # frame age + command-to-motion
             predicted = None
             if self.predictor is not None:
-                if est.trusted:
+                if est.trusted and est.target_mm is not None:  # a trusted estimate has its target
                     self.predictor.add(t_cap, est.target_mm)
                 if est.trusted and self.predictor.ready:
                     predicted = self.predictor.predict(horizon)

@@ -73,7 +73,7 @@ class TemplateJob:
     event loop (58 MB of frames pickled to the builder stalled the cycle past its watchdog),
     and the clip stays on disk with the treatment's other files."""
 
-    def __init__(self, planes: Sequence[str], seconds: float, rois: list[tuple[int, int, int, int]], directory: Path):
+    def __init__(self, planes: Sequence[str], seconds: float, rois: Sequence[Sequence[int]], directory: Path):
         self.seconds = seconds
         self.rois = rois
         self.planes = list(planes)
@@ -111,7 +111,7 @@ class TemplateJob:
                 if item is None:
                     return
                 for f, img in zip(files, item, strict=True):
-                    f.write(memoryview(np.ascontiguousarray(img)))  # the write releases the GIL
+                    f.write(np.ascontiguousarray(img).data)  # the write releases the GIL
         finally:
             for f in files:
                 f.close()
@@ -145,6 +145,7 @@ class TemplateJob:
                 self.phase = "stopped"  # no more frames taken
             self._q.put(None)
             await writer
+        assert self.shape is not None, "recording ended with frames"  # else the wait above raised
         t = np.asarray(self.times) - self.times[0]
         (self.dir / "meta.json").write_text(
             json.dumps(
@@ -289,7 +290,8 @@ class Operations:
             c.aim_offset_mm = None
             c.planned_level = 0.0 if self.plan is not None else self.cfg.hifu.planned_level
         else:
-            c.aim_offset_mm = tuple(float(x) for x in spot["offset_mm"])
+            x, y, z = (float(v) for v in spot["offset_mm"])  # the request schema checks there are three
+            c.aim_offset_mm = (x, y, z)
             c.planned_level = float(spot["level"])
 
     # -- commands ------------------------------------------------------------------------

@@ -18,8 +18,14 @@ from collections.abc import Sequence
 from typing import Any
 
 from drivers.base import Frame
-from niuts_daemon.config import Config
+from niuts_daemon.config import Config, PlaneConfig
 from niuts_daemon.tracking import plain
+
+
+def roi(plane: PlaneConfig) -> tuple[int, int, int, int]:
+    """A plane's template ROI: x, y, w, h in px of its first frame."""
+    x, y, w, h = plane.roi_px
+    return (x, y, w, h)
 
 
 class PlaneTracking:
@@ -31,7 +37,7 @@ class PlaneTracking:
         self.params = plain.TrackParams(
             t.search_radius_px, cfg.target.min_correlation, t.max_jump_px, t.reacquire_frames
         )
-        self.rois = [tuple(p.roi_px) for p in cfg.imaging.planes]
+        self.rois = [roi(p) for p in cfg.imaging.planes]
         self.planes = len(cfg.imaging.planes)
         self.templates: tuple[plain.Template, ...] | None = None  # what locate reads (the robust ones flattened)
         self.tracks: tuple[plain.PlaneTrack, ...] = ()
@@ -46,6 +52,8 @@ class PlaneTracking:
 
         tpls = []
         for p in self.cfg.imaging.planes:
+            if p.template_file is None:  # the configuration refuses this; said here too
+                raise tm.TemplateError(f"plane {p.name}: tracking.method = robust needs its template_file")
             t = tm.load(p.template_file)
             if t.image.shape[0] > p.height_px or t.image.shape[1] > p.width_px:
                 raise tm.TemplateError(f"{p.template_file}: template {t.size} larger than plane {p.name}'s frames")
