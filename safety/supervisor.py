@@ -12,7 +12,9 @@ The service always starts DISARMED. Pure state and arithmetic; the clock is pass
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import structlog
 
@@ -20,9 +22,24 @@ log = structlog.get_logger("safety")
 
 
 class Mode(enum.Enum):
+    """The operator's mode: power may be on only while IRRADIATING."""
+
     DISARMED = "DISARMED"
     ARMED = "ARMED"
     IRRADIATING = "IRRADIATING"
+
+
+class AuditTrail(Protocol):
+    """Where the supervisor writes its changes (the treatment record)."""
+
+    def mode(self, old: str, new: str, **why: Any) -> None:
+        """A mode change, with why."""
+
+    def fault(self, kind: str, detail: str) -> None:
+        """A fault latched."""
+
+    def acknowledged(self, faults: list[str], who: str) -> None:
+        """Faults acknowledged, by whom."""
 
 
 @dataclass
@@ -33,8 +50,8 @@ class Supervisor:
     mode: Mode = Mode.DISARMED
     faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
     armed_at: float | None = None
-    record: object | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
-    on_event: object | None = None  # a callable(kind, **data), e.g. the session recorder's events
+    record: AuditTrail | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
+    on_event: Callable[..., None] | None = None  # a callable(kind, **data), e.g. the session recorder's events
 
     def _to(self, mode: Mode, **why) -> None:
         if mode is not self.mode:
@@ -57,6 +74,7 @@ class Supervisor:
             log.error("observer_failed", event=event, error=repr(exc))
 
     def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """DISARMED -> ARMED, refused while a fault is latched; (ok, why not)."""
         if self.faults:
             return False, f"faults latched: {sorted(self.faults)}; acknowledge first"
         if self.mode is not Mode.DISARMED:
@@ -66,6 +84,7 @@ class Supervisor:
         return True, ""
 
     def fire(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """ARMED (and unexpired) -> IRRADIATING; (ok, why not)."""
         self.tick(now)
         if self.mode is not Mode.ARMED:
             return False, f"cannot fire from {self.mode.value}: arm first"
@@ -73,6 +92,7 @@ class Supervisor:
         return True, ""
 
     def stop(self, who: str = "operator", reason: str = "stop") -> None:
+        """Any mode -> DISARMED; always accepted."""
         self._to(Mode.DISARMED, by=who, reason=reason)
 
     def fault(self, kind: str, detail: str = "") -> None:
@@ -86,6 +106,7 @@ class Supervisor:
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:
+        """Clear the latched faults (the mode stays DISARMED); the kinds cleared."""
         cleared = sorted(self.faults)
         if cleared:
             log.warning("faults_acknowledged", faults=cleared, by=who)
@@ -101,4 +122,5 @@ class Supervisor:
 
     @property
     def irradiating(self) -> bool:
+        """IRRADIATING with no fault latched."""
         return self.mode is Mode.IRRADIATING and not self.faults
