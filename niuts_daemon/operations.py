@@ -204,6 +204,9 @@ class RunningService(Protocol):
     def off_path_ready(self) -> bool:
         """The cycle watchdog runs and holds its own way to turn the output off."""
 
+    def calibration_refusals(self) -> list[str]:
+        """Why the measured calibration chain forbids arming, each reason named (empty: it allows it)."""
+
     def recording_status(self) -> dict[str, Any] | None:
         """The session recording's status, None when not recording."""
 

@@ -52,6 +52,7 @@ class Rig:
         self.supervisor = Supervisor()
         self.controls = Controls()
         self.outcomes: list[CycleOutcome] = []
+        self.calibration_refusals: list[str] = []  # what the calibration chain says against arming
         self.watchdog = (
             CycleWatchdog(
                 lambda: self.cycle.alive_t, lambda: self.line, cfg.service.watchdog_ms / 1000.0, lambda _: None

@@ -40,6 +40,9 @@ class RigService:
     def off_path_ready(self) -> bool:
         return self.rig.watchdog is not None and self.rig.watchdog.ready
 
+    def calibration_refusals(self) -> list[str]:
+        return list(self.rig.calibration_refusals)
+
     def recording_status(self) -> dict[str, Any] | None:
         return None
 
@@ -122,6 +125,15 @@ async def test_arm_is_refused_without_the_watchdogs_off_path(ops):
     with pytest.raises(Refused, match="the cycle watchdog has no connection to the HIFU output"):
         await ops.arm("op")
     assert rig.supervisor.mode.value == "DISARMED"
+
+
+async def test_arm_is_refused_first_when_the_calibration_chain_forbids_it(ops):
+    ops.rig.calibration_refusals[:] = ["calibration file changed since start-up"]
+    with pytest.raises(Refused, match="calibration: calibration file changed since start-up"):
+        await ops.arm("op")
+    assert ops.rig.supervisor.mode.value == "DISARMED"
+    ops.rig.calibration_refusals.clear()
+    assert (await ops.arm("op"))["mode"] == "ARMED"
 
 
 async def test_arm_is_refused_while_a_fault_is_latched_and_ack_clears_it(ops):
