@@ -26,7 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.base import DeviceState, Frame
-from niuts_daemon.errors import DeviceError, DeviceNotConnected
+from drivers.errors import DeviceError, DeviceNotConnected
 
 
 class FakeDevice:
