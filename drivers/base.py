@@ -117,6 +117,11 @@ class PowerOutput(Device, Protocol):
     def output(self) -> tuple[float, bool]:
         """The last level and enable confirmed by the device."""
 
+    @property
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the device last reported (level, enable, CLOCK_MONOTONIC time of the read),
+        or None while its link is down: for status, never for a safety decision."""
+
 
 @runtime_checkable
 class FocusDriver(Device, Protocol):

@@ -22,6 +22,7 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState
+from niuts_daemon.operator.readback import power_status
 
 log = structlog.get_logger("operations")
 
@@ -249,7 +250,7 @@ class Operations:
             "planes": planes,
             "servo_error_mm": _num(est.error_norm) if est is not None else None,
             "limit_mm": svc.cfg.target.limit_mm,
-            "power": {"level": svc.power.output[0], "enable": svc.power.output[1]},
+            "power": power_status(svc.power),  # as the module last reported it, with its age; or unknown
             "verdict": list(last.verdict.reasons) if last is not None else ["no cycle yet"],
             "cycle_ms": {
                 "last": _num(last.cycle_ms) if last else None,

@@ -27,6 +27,7 @@ from niuts_daemon import sdnotify
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
+from niuts_daemon.operator.readback import power_row, power_status
 from niuts_daemon.robot import kinematics
 from niuts_daemon.stats import summarize
 from safety.supervisor import Supervisor
@@ -82,7 +83,7 @@ class Service:
         self.ops.on_outcome(out)
         if self.recorder is not None:
             try:
-                self.recorder.add(out, self.supervisor.mode.value, self.power.output)
+                self.recorder.add(out, self.supervisor.mode.value, power_row(self.power))
             except Exception as exc:  # the recording stops; the treatment does not
                 log.error("recording_failed", error=repr(exc))
                 self.recorder.error = repr(exc)
@@ -278,7 +279,7 @@ class Service:
             "cycle_max_ms": round(cyc["max"], 3) if window else None,
             "deadline_misses": self.cycle.counters.deadline_misses,
             "dropped_frames": sum(s.dropped for s in self.sources),
-            "power": self.power.output[0],
+            "power": power_status(self.power)["level"],  # read back; None: unknown
         }
         if last is not None:
             for p, tr in zip(self.cfg.imaging.planes, last.planes):

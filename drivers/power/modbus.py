@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import structlog
 from pymodbus import FramerType
@@ -38,6 +39,7 @@ class ModbusPowerOutput(LifecycleMixin):
         self.name = f"{name}({where})"
         self.client: AsyncModbusTcpClient | AsyncModbusSerialClient | None = None
         self._output = (0.0, False)
+        self._read_back: tuple[float, bool, float] | None = None  # (level, enable, CLOCK_MONOTONIC)
         self.watchdog_confirmed = False
         self.connects = 0
         self._lock = asyncio.Lock()
@@ -46,6 +48,12 @@ class ModbusPowerOutput(LifecycleMixin):
     def output(self) -> tuple[float, bool]:
         return self._output
 
+    @property
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the module last reported (level, enable, CLOCK_MONOTONIC time of the read),
+        or None while the link is down: no connection, or its last request failed."""
+        return self._read_back if self.client is not None else None
+
     async def _call(self, what: str, request):
         """``request()`` makes the pymodbus call; it is made inside the guard, since pymodbus
         raises ``ConnectionException`` at the call itself (not at the await) once the link is gone."""
@@ -53,6 +61,7 @@ class ModbusPowerOutput(LifecycleMixin):
             async with asyncio.timeout(self.cfg.timeout_s * 2):
                 r = await request()
         except (TimeoutError, ModbusException, OSError) as exc:
+            self._read_back = None  # no answer: what the module puts out is unknown now
             raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from None
         if r.isError():
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
@@ -139,6 +148,7 @@ class ModbusPowerOutput(LifecycleMixin):
                     )
                 ).bits[0]
             )
+        self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")
             raise DeviceError(

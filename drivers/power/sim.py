@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import structlog
 
@@ -24,10 +25,17 @@ class SimPowerOutput(LifecycleMixin):
         self._timeout = hifu.write_timeout_ms / 1000.0
         self._room = None
         self._output = (0.0, False)
+        self._read_back: tuple[float, bool, float] | None = None  # (level, enable, CLOCK_MONOTONIC)
 
     @property
     def output(self) -> tuple[float, bool]:
         return self._output
+
+    @property
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the room's unit last reported (level, enable, time of the reply), or None
+        while the link is down (the room gone, or its last request unanswered)."""
+        return self._read_back if self._room is not None and self._room.connected else None
 
     async def connect(self) -> None:
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -38,8 +46,14 @@ class SimPowerOutput(LifecycleMixin):
         self._set_state(DeviceState.INACTIVE)
 
     async def _write(self, level: float, enable: bool) -> None:
-        reply = await self._room.request({"op": "power", "level": level, "enable": enable}, self._timeout)
+        try:
+            reply = await self._room.request({"op": "power", "level": level, "enable": enable}, self._timeout)
+        except BaseException:
+            self._read_back = None  # no answer: what the unit puts out is unknown now
+            raise
         back = reply.get("power")
+        if isinstance(back, list) and len(back) == 2 and isinstance(back[0], (int, float)):
+            self._read_back = (float(back[0]), bool(back[1]), time.monotonic())
         if not (
             isinstance(back, list)
             and len(back) == 2

@@ -21,6 +21,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from niuts_daemon.operator.readback import describe
+
 EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 1, 2, 3
 
 
@@ -99,8 +101,7 @@ def render_status(s: dict) -> str:
     """The status as a few lines a person can follow during a treatment."""
     lines = []
     faults = ", ".join(f"{k} ({v})" for k, v in s.get("faults", {}).items()) or "none"
-    pw = s.get("power", {})
-    power = f"ON level {pw.get('level', 0):.2f}" if pw.get("enable") and pw.get("level", 0) > 0 else "off"
+    power = describe(s.get("power", {}))  # as the module last reported it, or UNKNOWN
     lines.append(f"mode {s.get('mode')}   power {power}   faults: {faults}")
     lines.append(
         f"tracking {'on' if s.get('tracking') else 'off'}   following {'on' if s.get('following') else 'off'}   "

@@ -1,6 +1,7 @@
 """``niuts report SESSION.h5``: a session recording as one PNG, in the manner of the NIUTS
 paper's figures 10 and 11: the target's and the focus's trajectories, the correlation of every
-plane, the servo error against its limit, and the HIFU level, over time, with the faults and the
+plane, the servo error against its limit, and the HIFU level as the output read it back (hatched where
+it was unknown), over time, with the faults and the
 operator's mode changes marked."""
 
 from __future__ import annotations
@@ -52,6 +53,19 @@ def plot(session: str | Path, out: str | Path) -> dict:
     ax[3].fill_between(
         t, 0, np.where(on, c["power_level"], 0), step="post", color="tab:orange", alpha=0.6, label="HIFU level"
     )
+    unknown = ~np.isfinite(c["power_level"])  # no read-back from the output: nobody knew what it put out
+    if np.any(unknown):
+        ax[3].fill_between(
+            t,
+            0,
+            1.0,
+            where=unknown,
+            step="post",
+            color="0.55",
+            alpha=0.35,
+            hatch="//",
+            label="power unknown (no read-back)",
+        )
     ax[3].step(t, c["mode"] / 2.0, where="post", color="k", lw=0.8, label="mode (0 disarmed, 0.5 armed, 1 irradiating)")
     ax[3].set_ylabel("level (full scale)")
     ax[3].set_xlabel("time (s)")
@@ -71,6 +85,7 @@ def plot(session: str | Path, out: str | Path) -> dict:
         "cycles": int(len(t)),
         "seconds": float(t[-1]),
         "irradiation_s": round(on_s, 3),
+        "power_unknown_s": round(float(np.sum(np.diff(t, append=t[-1])[unknown])), 3),
         "faults": [e.get("kind") for e in faults],
         "frames_dropped": int(len(s["frames_dropped"])),
     }

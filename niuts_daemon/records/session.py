@@ -10,7 +10,8 @@ are always kept.
 
 Layout::
 
-    /cycles          table: t, seq, cycle_ms, deadline_met, mode, power_level, power_enable,
+    /cycles          table: t, seq, cycle_ms, deadline_met, mode, power_level, power_enable (as the
+                     output last read them back; NaN: unknown, its link down), power_age_ms,
                      servo_error_mm, error_x/y/z, target_x/y/z, focus_x/y/z, true_error_mm,
                      q_0.., setpoint_0.., and per plane score_P, state_P, u_P, v_P
     /verdicts        the reasons power was off, per cycle (a string, "" when on)
@@ -70,8 +71,11 @@ class SessionRecorder:
         self._thread.start()
 
     # -- the cycle's side: never blocks -----------------------------------------------------
-    def add(self, out, mode: str, power: tuple[float, bool]) -> None:
+    def add(self, out, mode: str, power: tuple) -> None:
+        """One cycle: ``power`` is (level, enable[, age_s]) as the output last read it back
+        (NaN where unknown)."""
         est = out.estimate
+        age = power[2] if len(power) > 2 else float("nan")
         row = {
             "t": out.t_end,
             "seq": out.seq,
@@ -79,7 +83,8 @@ class SessionRecorder:
             "deadline_met": out.deadline_met,
             "mode": MODES.get(mode, 9),
             "power_level": power[0],
-            "power_enable": power[1],
+            "power_enable": _f(power[1]),
+            "power_age_ms": _f(age * 1e3),
             "servo_error_mm": _f(est.error_norm if est is not None else None),
             "true_error_mm": _f(out.true_error_mm),
         }

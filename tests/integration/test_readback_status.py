@@ -1,0 +1,145 @@
+"""Status from the device, not from memory: the HIFU power as the output module last read it
+back, with its age, and ``unknown`` once the link is down (a pulled cable): in ``ctl status``
+and ``watch``, in the session recording and in the report."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import subprocess
+import sys
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+from drivers.power.modbus import ModbusPowerOutput
+from niuts_daemon.config import ModbusPowerBackend, parse_config
+from niuts_daemon.errors import DeviceError
+from niuts_daemon.operator.client import render_status
+from niuts_daemon.operator.readback import STALE_S, power_row, power_status
+from niuts_daemon.records.session import read_session
+from niuts_daemon.service import Service
+from simroom.devices.modbus_module import OutputModule, SimModbusModule
+from tests.helpers.run import run_service
+from tests.paths import DEFAULT_CONFIG, REPO
+
+
+@pytest.fixture
+async def module():
+    sim = await SimModbusModule(OutputModule()).start()
+    yield sim
+    await sim.stop()
+
+
+async def test_the_status_is_what_the_module_read_back_and_unknown_once_it_is_silent(module):
+    out = ModbusPowerOutput(backend=ModbusPowerBackend(host="127.0.0.1", port=module.port))
+    await out.connect()
+    try:
+        await out.activate()
+        await out.set_output(0.5, True)
+        s = power_status(out)
+        assert s["state"] == "on" and s["enable"] is True and s["level"] == pytest.approx(0.5, abs=1e-4)
+        assert 0.0 <= s["age_s"] < 0.5
+        assert power_status(out, now=time.monotonic() + STALE_S + 0.5)["state"] == "unknown"  # an old read is not now
+        module.module.silent = True  # the cable is pulled: the module hears and answers nothing
+        with pytest.raises(DeviceError):
+            await out.set_output(0.5, True)
+        await asyncio.sleep(0.25)  # its host watchdog has turned its outputs off meanwhile
+        assert not module.module.powered
+        assert out.output == (0.5, True)  # the last value written and confirmed: what main showed
+        s = power_status(out)
+        assert s["state"] == "unknown" and s["level"] is None and s["enable"] is None, s
+        assert "link is down" in s["why"]
+        assert "UNKNOWN" in render_status({"power": s}) and "ON" not in render_status({"power": s})
+        level, enable, _ = power_row(out)
+        assert math.isnan(level) and math.isnan(enable)
+    finally:
+        await out.close()
+
+
+@pytest.fixture
+def module_proc(tmp_path):
+    """The module in its own process (the cycle watchdog's own connection needs it answering
+    while the daemon's loop is busy starting), with its knobs on stdin."""
+    log = tmp_path / "module.jsonl"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "simroom.devices.modbus_module", "--log", str(log)],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    info = json.loads(proc.stdout.readline())
+    yield proc, info["port"], log
+    proc.stdin.close()
+    proc.wait(timeout=10)
+
+
+def _cfg(port: int, recordings) -> object:
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+    d["recording"]["directory"] = str(recordings)
+    return parse_config(d)
+
+
+async def test_a_pulled_cable_shows_unknown_in_status_watch_and_the_recording(module_proc, tmp_path):
+    proc, port, log = module_proc
+    svc = Service(_cfg(port, tmp_path))
+    seen: dict = {}
+
+    async def during(s: Service) -> None:
+        await s.set_recording(True)
+        await asyncio.sleep(0.5)
+        st = s.ops.status()["power"]
+        seen["before"] = st
+        proc.stdin.write("silent on\n")
+        proc.stdin.flush()
+        t_end = time.monotonic() + 5
+        while s.ops.status()["power"]["state"] != "unknown" and time.monotonic() < t_end:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
+        seen["after"] = s.ops.status()
+        seen["file"] = (await s.set_recording(False))["recording"]["file"]
+
+    assert await run_service(svc, 3.0, during) == 0
+    await asyncio.get_running_loop().shutdown_default_executor()  # the recorder's open and close threads
+    before, after = seen["before"], seen["after"]
+    assert before["state"] == "off" and before["enable"] is False and before["age_s"] < 0.5, before
+    assert after["power"]["state"] == "unknown", after["power"]
+    assert after["power"]["level"] is None and after["power"]["enable"] is None
+    assert after["mode"] == "DISARMED"
+    text = render_status(after)  # what `niuts ctl status` and `watch` print
+    assert "power UNKNOWN" in text
+    c = read_session(seen["file"])["cycles"]
+    assert np.all(np.isfinite(c["power_level"][:5])) and np.all(c["power_age_ms"][:5] < 500)
+    assert np.isnan(c["power_level"][-1]) and np.isnan(c["power_enable"][-1])
+
+
+def test_the_report_marks_the_time_the_power_was_unknown(tmp_path):
+    pytest.importorskip("matplotlib")
+    import h5py
+
+    from niuts_daemon.records.report import plot
+
+    n = 100
+    path = tmp_path / "s.h5"
+    cfg = parse_config(tomllib.loads(DEFAULT_CONFIG.read_text()))
+    with h5py.File(path, "w") as f:
+        g = f.create_group("cycles")
+        t = np.arange(n) / 30.0
+        cols = {"t": t, "mode": np.zeros(n), "servo_error_mm": np.zeros(n), "true_error_mm": np.full(n, np.nan)}
+        level = np.where(np.arange(n) < 60, 0.0, np.nan)  # the link went down at cycle 60
+        cols |= {"power_level": level, "power_enable": level}
+        for a in "xyz":
+            cols[f"target_{a}"] = cols[f"focus_{a}"] = np.zeros(n)
+        for p in cfg.imaging.planes:
+            cols[f"score_{p.name}"] = np.ones(n)
+        for k, v in cols.items():
+            g.create_dataset(k, data=v)
+        f.attrs["config"] = cfg.model_dump_json()
+        f.attrs["planes"] = '["center", "lateral"]'
+    r = plot(path, tmp_path / "s.png")
+    assert r["power_unknown_s"] == pytest.approx(40 / 30.0, abs=0.05)
