@@ -587,6 +587,27 @@ class RecordingConfig(Model):
     )
 
 
+class StreamingConfig(Model):
+    """The OpenIGTLink server for 3D Slicer (OpenIGTLinkIF): each plane's IMAGE with its
+    ImageToReference, the probe, target, focus and plan spots as TRANSFORMs, status STRINGs.
+    Its own process, reading the live snapshot: it never delays the cycle."""
+
+    enabled: bool = Field(False, description="serve OpenIGTLink to 3D Slicer")
+    host: str = Field("127.0.0.1", min_length=1, description="address to listen on (0.0.0.0: every interface)")
+    port: int = Field(18944, ge=1, le=65535, description="TCP port (18944: OpenIGTLink's)")
+
+
+class WebConfig(Model):
+    """The read-only live page in a browser: both planes with the tracked box and the focus,
+    correlation and servo error over the last 30 s, power and mode, faults. It commands nothing."""
+
+    enabled: bool = Field(False, description="serve the live page")
+    host: str = Field("127.0.0.1", min_length=1, description="address to listen on (keep it on localhost)")
+    port: int = Field(8944, ge=0, le=65535, description="TCP port (0: any free one, printed in the log)")
+    socket: str | None = Field(None, description="serve on this Unix socket instead of TCP (behind a proxy)")
+    group: str | None = Field(None, description="group that owns the Unix socket (the operators')")
+
+
 class Config(Model):
     """The whole configuration file."""
 
@@ -602,6 +623,8 @@ class Config(Model):
     focus: FocusConfig
     control: ControlConfig = ControlConfig()
     recording: RecordingConfig = RecordingConfig()
+    streaming: StreamingConfig = StreamingConfig()
+    web: WebConfig = WebConfig()
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")

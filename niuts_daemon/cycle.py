@@ -67,6 +67,7 @@ class CycleOutcome:
     speed_limited: bool = False
     frames: tuple = ()  # the cycle's frames (references, not copies): for the session recorder
     q: tuple[float, ...] = ()  # the joints as the drives reported them
+    base_from_ee: np.ndarray | None = None  # the end-effector pose at the frames' capture (places the images)
 
 
 @dataclass
@@ -546,6 +547,7 @@ class Cycle:
             cmd.speed_limited,
             tuple(frames),
             tuple(float(x) for x in q),
+            base_from_ee,
         )
         self.latest = out
         self.alive_t = out.t_end

@@ -45,6 +45,7 @@ class Service:
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
         self.control = None
         self.recorder = None
+        self.live = None  # the operator's live views (Slicer, browser), when configured
         self.ctx = registry.DeviceContext(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor()
@@ -79,6 +80,8 @@ class Service:
         return [self.power, *self.axes, self.focus, *self.sources]
 
     def _outcome(self, out: CycleOutcome) -> None:
+        if self.live is not None:  # first: before the plan may move its aim on to the next spot
+            self.live.publish(out)
         self._window.append(out)
         self.ops.on_outcome(out)
         if self.recorder is not None:
@@ -121,6 +124,11 @@ class Service:
 
             self.control = ControlServer(self, self.cfg.control)
             await self.control.start()
+        from niuts_daemon.live import LiveViews
+
+        if LiveViews.wanted(self.cfg):
+            self.live = LiveViews(self)
+            self.live.start()
         # start-up made many long-lived objects: move them out of the collector's way, so that
         # full collections stay short and never stall the cycle (measured: 50+ ms otherwise)
         gc.collect()
@@ -232,6 +240,9 @@ class Service:
             self.control = None
         if self.recorder is not None:
             await _bounded(self.set_recording(False), "close recording", timeout=30.0)
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         if self.watchdog is not None:
             self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
         sdnotify.notify("STOPPING=1")
