@@ -189,10 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
 
     from niuts_daemon.operator import client as ctl
-    from niuts_daemon.records import report
+    from niuts_daemon.records import export, report
 
     ctl.build_parser(sub)
     report.add_parser(sub)
+    export.add_parser(sub)
 
     so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
     so.add_argument("--config", metavar="FILE")

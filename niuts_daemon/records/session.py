@@ -13,7 +13,8 @@ Layout::
     /cycles          table: t, seq, cycle_ms, deadline_met, mode, power_level, power_enable (as the
                      output last read them back; NaN: unknown, its link down), power_age_ms,
                      servo_error_mm, error_x/y/z, target_x/y/z, focus_x/y/z, true_error_mm,
-                     q_0.., setpoint_0.., and per plane score_P, state_P, u_P, v_P
+                     q_0.., setpoint_0.., pose_RC (the end-effector pose at the frames' capture,
+                     4x4, row R column C: places the images), and per plane score_P, state_P, u_P, v_P
     /verdicts        the reasons power was off, per cycle (a string, "" when on)
     /frames/P        (n, height, width) uint8, chunked and compressed; /frames/P_seq, P_t
     /frames_dropped  cycle numbers whose frames were dropped
@@ -99,6 +100,10 @@ class SessionRecorder:
             row[f"q_{k}"] = _f(out.q[k] if k < len(out.q) else None)
             sp = out.command.setpoint
             row[f"setpoint_{k}"] = _f(sp[k] if sp is not None else None)
+        pose = getattr(out, "base_from_ee", None)
+        for r in range(4):
+            for c in range(4):
+                row[f"pose_{r}{c}"] = _f(pose[r, c] if pose is not None else None)
         for k, name in enumerate(self.planes):
             tr = out.planes[k] if k < len(out.planes) else None
             row[f"score_{name}"] = _f(tr.score if tr is not None else None)
