@@ -156,10 +156,8 @@ class LiveViews:
             self._spawn("web", cmd, env)
 
     def _spawn(self, name: str, args: list[str], env: dict) -> None:
-        # nice 10: the view takes what the cycle leaves; stdin closed: it reads nothing from us
-        proc = subprocess.Popen(
-            [sys.executable, *args], env=env, stdin=subprocess.DEVNULL, preexec_fn=lambda: os.nice(10)
-        )
+        # the view lowers its own priority (nice 10); stdin closed: it reads nothing from us
+        proc = subprocess.Popen([sys.executable, *args], env=env, stdin=subprocess.DEVNULL)
         self.procs.append((name, proc))
         log.info("live_view_started", view=name, pid=proc.pid, board=str(self.board.path))
 

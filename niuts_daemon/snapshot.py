@@ -78,7 +78,10 @@ class Board:
     def publish(self, meta: dict, images: list[np.ndarray | None]) -> None:
         """Write one snapshot. An image of another shape than the board's is left out (its
         slot says 0 x 0 for this snapshot); a document over META_MAX is cut to its header."""
-        data = json.dumps(clean(meta), separators=(",", ":"), allow_nan=False).encode()
+        try:  # the service builds plain, finite values: cleaning them every cycle would cost 3x the rest
+            data = json.dumps(meta, separators=(",", ":"), allow_nan=False).encode()
+        except (TypeError, ValueError):
+            data = json.dumps(clean(meta), separators=(",", ":"), allow_nan=False).encode()
         if len(data) > META_MAX:
             data = json.dumps({"seq": meta.get("seq"), "error": "snapshot too large"}).encode()
         mm = self._mm

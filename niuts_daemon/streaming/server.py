@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import signal
 import sys
 
@@ -129,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=18944)
     args = ap.parse_args(argv)
+    os.nice(10)  # a view takes what the cycle leaves (here, not in a preexec_fn: the daemon has threads)
     from niuts_daemon import logs
 
     logs.configure("json", "warning")

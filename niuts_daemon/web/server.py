@@ -190,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--socket", default=None)
     ap.add_argument("--group", default=None)
     args = ap.parse_args(argv)
+    os.nice(10)  # a view takes what the cycle leaves (here, not in a preexec_fn: the daemon has threads)
     cv2.setNumThreads(1)  # a PNG now and then: one core at most, never both
     live = Live(Board(args.board))
     try:
