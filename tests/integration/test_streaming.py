@@ -146,8 +146,9 @@ async def test_slicer_gets_both_planes_placed_in_3d_and_transforms_matching_the_
             sys.executable, "-m", "tests.helpers.igtl_client", str(port), "4", str(out), cwd=REPO
         )
         assert await asyncio.wait_for(client.wait(), 60) == 0
+        s.stop_event.set()  # done: the run's duration is only a bound, for a loaded machine
 
-    assert await run_service(svc, 8.0, during) == 0
+    assert await run_service(svc, 90.0, during) == 0
     snaps = _snapshots(out)
     assert len(snaps) > 10, len(snaps)  # 4 s at up to 30 snapshots/s; a busy client drops some
     errs, in_plane, vecs = [], [], []

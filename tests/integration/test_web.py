@@ -57,14 +57,14 @@ def _request(port: int, method: str, path: str) -> tuple[int, bytes]:
 
 
 async def _wait_up(port: int) -> None:
-    for _ in range(200):
+    for _ in range(600):  # the page's process imports numpy and OpenCV first: slow on a loaded machine
         try:
             status, _ = await asyncio.to_thread(_request, port, "GET", "/snapshot.json")
             if status == 200:
                 return
         except OSError:
             pass
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(0.1)
     raise AssertionError("the live page's server did not come up")
 
 
@@ -92,15 +92,15 @@ async def test_the_page_loads_updates_its_images_and_shows_the_numbers_of_status
                 page = browser.pages[0] if browser.pages else await browser.new_page()
                 await page.goto(f"http://127.0.0.1:{port}/")
                 await page.wait_for_function(
-                    "[0, 1].every(i => document.getElementById('plane-' + i) && document.getElementById('plane-' + i).dataset.seq !== '')",
+                    "() => [0, 1].every(i => document.getElementById('plane-' + i) && document.getElementById('plane-' + i).dataset.seq !== '')",
                     timeout=20000,
                 )
                 first = await page.evaluate(
-                    "[0, 1].map(i => [document.getElementById('plane-' + i).dataset.seq, document.getElementById('plane-' + i).toDataURL()])"
+                    "() => [0, 1].map(i => [document.getElementById('plane-' + i).dataset.seq, document.getElementById('plane-' + i).toDataURL()])"
                 )
                 await asyncio.sleep(1.0)
                 later = await page.evaluate(
-                    "[0, 1].map(i => [document.getElementById('plane-' + i).dataset.seq, document.getElementById('plane-' + i).toDataURL()])"
+                    "() => [0, 1].map(i => [document.getElementById('plane-' + i).dataset.seq, document.getElementById('plane-' + i).toDataURL()])"
                 )
                 seen["images"] = (first, later)
                 seen["shown"] = await page.evaluate(
@@ -115,7 +115,7 @@ async def test_the_page_loads_updates_its_images_and_shows_the_numbers_of_status
                     })"""
                 )
                 seen["size"] = await page.evaluate(
-                    "[document.getElementById('plane-0').width, document.getElementById('plane-0').height]"
+                    "() => [document.getElementById('plane-0').width, document.getElementById('plane-0').height]"
                 )
             finally:
                 await browser.close()
@@ -124,8 +124,9 @@ async def test_the_page_loads_updates_its_images_and_shows_the_numbers_of_status
                 status, _ = await asyncio.to_thread(_request, port, method, path)
                 seen.setdefault("refused", []).append(status)
         seen["mode_after"] = s.supervisor.mode.value
+        s.stop_event.set()  # done: the run's duration is only a bound, for a loaded machine
 
-    assert await run_service(svc, 12.0, during) == 0
+    assert await run_service(svc, 90.0, during) == 0
     await asyncio.get_running_loop().shutdown_default_executor()
     first, later = seen["images"]
     assert seen["size"] == [400, 300]
