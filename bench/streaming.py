@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import platform
 import socket
 import subprocess
@@ -78,7 +79,15 @@ def main() -> int:
     ap.add_argument("--phase-s", type=float, default=15.0, help="client connected / not connected phases")
     ap.add_argument("--config", default=None)
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument(
+        "--fifo",
+        action="store_true",
+        help="the daemon under SCHED_FIFO, as systemd/niuts.service runs it (the views and the client stay at "
+        "normal priority); needs root or CAP_SYS_NICE",
+    )
     args = ap.parse_args()
+    if args.fifo:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(50))
     logs.configure("json", "error")
     half = args.minutes * 30.0
     base_cfg = load_config(args.config)
@@ -129,6 +138,8 @@ def main() -> int:
     res["client_snapshots_received"] = received
     res["client_phase_s"] = args.phase_s
     res["minutes"] = args.minutes
+    res["sched_fifo"] = bool(args.fifo)
+    res["load_average"] = os.getloadavg()
     res["python"] = platform.python_version()
     print(f"{'condition':<32}{'cycles':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}{'misses':>8}")
     for name in ("views off", "streaming on, no client", "streaming on, client connected"):
