@@ -58,6 +58,7 @@ def test_a_pyigtl_client_during_a_treatment_gets_poses_that_match_the_rooms_grou
             d.close()
         room.stop()
     truth = [x for x in room.truth() if x.get("target") is not None]
+    assert truth, f"the room wrote no ground truth to {room.info['truth']}"
     tt = np.array([x["t"] for x in truth])
     tp = np.array([x["target"] for x in truth])
 
