@@ -189,6 +189,9 @@ class PowerOutput(Device, Protocol):
     @property
     def connects(self) -> int:
         """Verified connects so far: the cycle watchdog re-makes its own line only after a new one."""
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the device last reported (level, enable, CLOCK_MONOTONIC time of the read),
+        or None while its link is down: for status, never for a safety decision."""
 
 
 @runtime_checkable

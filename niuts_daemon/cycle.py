@@ -83,6 +83,7 @@ class CycleOutcome:
     speed_limited: bool = False
     frames: tuple = ()  # the cycle's frames (references, not copies): for the session recorder
     q: tuple[float, ...] = ()  # the joints as the drives reported them
+    base_from_ee: np.ndarray | None = None  # the end-effector pose at the frames' capture (places the images)
 
 
 @dataclass
@@ -205,6 +206,7 @@ class Cycle:
         self._last_capture: float | None = None
         self._stale_since: float | None = None
         self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
+        self._capture_pose: np.ndarray | None = None  # this cycle's end-effector pose at capture
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
     # -- templates and the servo --------------------------------------------------------
@@ -452,6 +454,7 @@ class Cycle:
         joints = self.joints.read(t0)
         base_from_ee = self.kin.forward(self.joints.at(t_cap, joints.q))
         self._base_rot = base_from_ee[:3, :3]
+        self._capture_pose = base_from_ee  # published with the outcome: it places the images
         trk = self.tracking
         if trk.templates is not None and trk.tracks:
             est = locate(
@@ -609,6 +612,7 @@ class Cycle:
             cmd.speed_limited,
             tuple(frames),
             tuple(float(x) for x in joints.q),
+            self._capture_pose,
         )
         self.latest = out
         self.alive_t = out.t_end

@@ -28,9 +28,9 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState
-from niuts_daemon.errors import OperatorError
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, CycleOutcome
+from niuts_daemon.errors import OperatorError
 from safety.supervisor import Supervisor
 
 log = structlog.get_logger("operations")
@@ -198,6 +198,9 @@ class RunningService(Protocol):
     def power_output(self) -> tuple[float, bool]:
         """The level and enable the HIFU output last confirmed."""
 
+    def power_status(self) -> dict[str, Any]:
+        """The HIFU output as the module last reported it (level, enable, age), or unknown."""
+
     def device_report(self) -> list[dict[str, Any]]:
         """Every device: its name, lifecycle state and fault reason."""
 
@@ -325,7 +328,7 @@ class Operations:
             "planes": planes,
             "servo_error_mm": _num(est.error_norm) if est is not None else None,
             "limit_mm": self.cfg.target.limit_mm,
-            "power": {"level": level, "enable": enable},
+            "power": svc.power_status(),  # as the module last reported it, with its age; or unknown
             "verdict": list(last.verdict.reasons) if last is not None else ["no cycle yet"],
             "cycle_ms": {
                 "last": _num(last.cycle_ms) if last else None,

@@ -16,7 +16,7 @@ import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import structlog
@@ -26,6 +26,7 @@ from niuts_daemon import devices, sdnotify
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
+from niuts_daemon.operator.readback import power_row, power_status
 from niuts_daemon.robot import kinematics
 from niuts_daemon.stats import summarize
 from safety.supervisor import Supervisor
@@ -50,6 +51,7 @@ class Service:
         self.cfg = cfg
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
         self.control = None
+        self.live = None  # the operator's live views (Slicer, browser), when configured
         self.ctx = devices.device_context(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor()
@@ -92,11 +94,13 @@ class Service:
         return [self.power, *self.axes, self.focus, *self.sources]
 
     def _outcome(self, out: CycleOutcome) -> None:
+        if self.live is not None:  # first: before the plan may move its aim on to the next spot
+            self.live.publish(out)
         self._window.append(out)
         self.ops.on_outcome(out)
         if self.session_recorder is not None:
             try:
-                self.session_recorder.add(out, self.supervisor.mode.value, self.power.output)
+                self.session_recorder.add(out, self.supervisor.mode.value, power_row(self.power))
             except Exception as exc:  # the recording stops; the treatment does not
                 log.error("recording_failed", error=repr(exc))
                 self.session_recorder.error = repr(exc)
@@ -137,6 +141,11 @@ class Service:
 
             self.control = ControlServer(self, self.cfg.control)
             await self.control.start()
+        from niuts_daemon.live import LiveViews
+
+        if LiveViews.wanted(self.cfg):
+            self.live = LiveViews(self)
+            self.live.start()
         # start-up made many long-lived objects: move them out of the collector's way, so that
         # full collections stay short and never stall the cycle (measured: 50+ ms otherwise)
         gc.collect()
@@ -258,6 +267,9 @@ class Service:
             self.control = None
         if self.session_recorder is not None:
             await _bounded(self.set_recording(False), "close recording", timeout=30.0)
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
         sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
@@ -304,7 +316,7 @@ class Service:
             "cycle_max_ms": round(cyc["max"], 3) if window else None,
             "deadline_misses": self.cycle.counters.deadline_misses,
             "dropped_frames": sum(s.dropped for s in self.sources),
-            "power": self.power.output[0],
+            "power": power_status(self.power)["level"],  # read back; None: unknown
         }
         if last is not None:
             for p, tr in zip(self.cfg.imaging.planes, last.planes, strict=False):
@@ -388,6 +400,10 @@ class Service:
     def power_output(self) -> tuple[float, bool]:
         """The level and enable the HIFU output last confirmed."""
         return self.power.output
+
+    def power_status(self) -> dict[str, Any]:
+        """The HIFU output as the module last reported it, with its age; or unknown (for status)."""
+        return power_status(self.power)
 
     def device_report(self) -> list[dict]:
         """Every device: its name, lifecycle state and fault reason."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import structlog
 from pymodbus import FramerType
@@ -46,6 +47,7 @@ class ModbusPowerOutput(LifecycleMixin):
         self.name = f"{name}({where})"
         self.client: AsyncModbusTcpClient | AsyncModbusSerialClient | None = None
         self._output = (0.0, False)
+        self._read_back: tuple[float, bool, float] | None = None  # (level, enable, CLOCK_MONOTONIC)
         self.watchdog_confirmed = False
         self._connects = 0
         self._lock = asyncio.Lock()
@@ -64,6 +66,10 @@ class ModbusPowerOutput(LifecycleMixin):
     def connects(self) -> int:
         """Verified connects so far (the cycle watchdog re-makes its own line only after a new one)."""
         return self._connects
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the module last reported (level, enable, CLOCK_MONOTONIC time of the read),
+        or None while the link is down: no connection, or its last request failed."""
+        return self._read_back if self.client is not None else None
 
     async def _call(self, what: str, request):
         """``request()`` makes the pymodbus call; it is made inside the guard, since pymodbus
@@ -72,8 +78,10 @@ class ModbusPowerOutput(LifecycleMixin):
             async with asyncio.timeout(self.cfg.timeout_s * 2):
                 r = await request()
         except TimeoutError as exc:
+            self._read_back = None  # no answer: what the module puts out is unknown now
             raise DeviceTimeout(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from exc
         except (ModbusException, OSError) as exc:
+            self._read_back = None
             raise DeviceError(self.name, f"{what}: {type(exc).__name__} {exc}".strip()) from exc
         if r.isError():
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
@@ -161,6 +169,7 @@ class ModbusPowerOutput(LifecycleMixin):
                     )
                 ).bits[0]
             )
+        self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")
             raise DeviceError(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from typing import Any
 
 import structlog
@@ -28,6 +29,7 @@ class SimPowerOutput(LifecycleMixin):
         self._room: Any = None
         self._output = (0.0, False)
         self._connects = 0
+        self._read_back: tuple[float, bool, float] | None = None  # (level, enable, CLOCK_MONOTONIC)
 
     @property
     def output(self) -> tuple[float, bool]:
@@ -43,6 +45,10 @@ class SimPowerOutput(LifecycleMixin):
     def connects(self) -> int:
         """Verified connects so far."""
         return self._connects
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """What the room's unit last reported (level, enable, time of the reply), or None
+        while the link is down (the room gone, or its last request unanswered)."""
+        return self._read_back if self._room is not None and self._room.connected else None
 
     async def connect(self) -> None:
         """Join the simulated room and write the safe state (read back)."""
@@ -55,8 +61,14 @@ class SimPowerOutput(LifecycleMixin):
         self._set_state(DeviceState.INACTIVE)
 
     async def _write(self, level: float, enable: bool) -> None:
-        reply = await self._room.request({"op": "power", "level": level, "enable": enable}, self._timeout)
+        try:
+            reply = await self._room.request({"op": "power", "level": level, "enable": enable}, self._timeout)
+        except BaseException:
+            self._read_back = None  # no answer: what the unit puts out is unknown now
+            raise
         back = reply.get("power")
+        if isinstance(back, list) and len(back) == 2 and isinstance(back[0], (int, float)):
+            self._read_back = (float(back[0]), bool(back[1]), time.monotonic())
         if not (
             isinstance(back, list)
             and len(back) == 2

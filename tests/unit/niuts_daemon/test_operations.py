@@ -12,6 +12,7 @@ import pytest
 from drivers.base import DeviceState
 from niuts_daemon.cycle import CycleOutcome
 from niuts_daemon.operations import Operations, Refused, RunningService
+from niuts_daemon.operator.readback import power_status
 from niuts_daemon.stages import ServoState
 from safety.interlocks import Verdict
 from tests.unit.niuts_daemon.cycle_rig import Rig
@@ -32,6 +33,9 @@ class RigService:
 
     def power_output(self) -> tuple[float, bool]:
         return self.rig.power.output
+
+    def power_status(self) -> dict[str, Any]:
+        return power_status(self.rig.power)
 
     def device_report(self) -> list[dict[str, Any]]:
         r = self.rig
