@@ -189,6 +189,8 @@ class PowerOutput(Device, Protocol):
     @property
     def connects(self) -> int:
         """Verified connects so far: the cycle watchdog re-makes its own line only after a new one."""
+
+    @property
     def read_back(self) -> tuple[float, bool, float] | None:
         """What the device last reported (level, enable, CLOCK_MONOTONIC time of the read),
         or None while its link is down: for status, never for a safety decision."""

@@ -73,6 +73,10 @@ class FakeDevice:
             if self.on_fault is not None:
                 self.on_fault(self, reason)
 
+    def set_fault_handler(self, handler: Callable[[FakeDevice, str], None] | None) -> None:
+        """Have ``handler(device, reason)`` called the moment the device faults."""
+        self.on_fault = handler
+
     def require(self, *states: DeviceState) -> None:
         """Raise a DeviceError naming the device and its state unless it is in one of ``states``."""
         if self._state not in states:
@@ -169,6 +173,14 @@ class FakeAxis(FakeDevice):
             self._pos += max(-step, min(step, self.setpoint - self._pos))
         self._t = now
 
+    def set_fast_off(self, off: Callable[[str], None] | None) -> None:
+        """The fake has no listener thread of its own: nothing calls ``off``."""
+        self.fast_off = off
+
+    def heartbeat_overdue(self, now: float) -> str | None:
+        """A fake drive has no heartbeat: never overdue."""
+        return None
+
     def actual(self) -> tuple[float, float]:
         """(position, the time it was reported: now)."""
         if self.read_delay_s:
@@ -196,6 +208,23 @@ class FakePowerOutput(FakeDevice):
         self.safe_offs = 0
         self.fail_writes: str | None = None  # set_output raises DeviceError with this while set
         self.write_delay_s = 0.0  # set_output awaits this long before it writes (a hung module)
+        self._read_back: tuple[float, bool, float] | None = None  # (level, enable, time) as last written
+        self.connects = 0
+
+    @property
+    def link_up(self) -> bool:
+        """The fake's link is up unless it faulted."""
+        return self._state is not DeviceState.FAULT
+
+    @property
+    def read_back(self) -> tuple[float, bool, float] | None:
+        """The last write as the device reports it, with its time; None while the link is down."""
+        return self._read_back if self.link_up else None
+
+    async def connect(self) -> None:
+        """Connected (counted, as the real outputs count verified connects)."""
+        await super().connect()
+        self.connects += 1
 
     @property
     def output(self) -> tuple[float, bool]:
@@ -219,12 +248,14 @@ class FakePowerOutput(FakeDevice):
             self.fault(self.fail_writes)
             raise DeviceError(self.name, self.fail_writes)
         self._output = (float(level), bool(enable))
+        self._read_back = (*self._output, time.monotonic())
         self.writes.append(self._output)
 
     async def safe_off(self) -> None:
         """Level 0, enable off; never raises (even while writes fail)."""
         self.safe_offs += 1
         self._output = (0.0, False)
+        self._read_back = (0.0, False, time.monotonic())
         self.writes.append(self._output)
 
     async def close(self) -> None:

@@ -66,6 +66,8 @@ class ModbusPowerOutput(LifecycleMixin):
     def connects(self) -> int:
         """Verified connects so far (the cycle watchdog re-makes its own line only after a new one)."""
         return self._connects
+
+    @property
     def read_back(self) -> tuple[float, bool, float] | None:
         """What the module last reported (level, enable, CLOCK_MONOTONIC time of the read),
         or None while the link is down: no connection, or its last request failed."""

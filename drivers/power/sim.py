@@ -45,6 +45,8 @@ class SimPowerOutput(LifecycleMixin):
     def connects(self) -> int:
         """Verified connects so far."""
         return self._connects
+
+    @property
     def read_back(self) -> tuple[float, bool, float] | None:
         """What the room's unit last reported (level, enable, time of the reply), or None
         while the link is down (the room gone, or its last request unanswered)."""

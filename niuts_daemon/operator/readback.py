@@ -14,13 +14,15 @@ from __future__ import annotations
 import math
 import time
 
+from drivers.base import PowerOutput
+
 STALE_S = 1.0  # the cycle reads the output back every frame (33 ms); a second without one is not "now"
 
 
-def power_status(power, now: float | None = None) -> dict:
+def power_status(power: PowerOutput, now: float | None = None) -> dict:
     """``{"state": "on"|"off"|"unknown", "level", "enable", "age_s", "why"?}`` from the
     device's own read-back (``power.read_back``); level and enable are None when unknown."""
-    rb = getattr(power, "read_back", None)
+    rb = power.read_back
     now = time.monotonic() if now is None else now
     if rb is None:
         return {
@@ -28,7 +30,7 @@ def power_status(power, now: float | None = None) -> dict:
             "level": None,
             "enable": None,
             "age_s": None,
-            "why": f"no read-back from {getattr(power, 'name', 'the output')}: its link is down",
+            "why": f"no read-back from {power.name}: its link is down",
         }
     level, enable, t = rb
     age = max(0.0, now - t)
@@ -48,7 +50,7 @@ def power_status(power, now: float | None = None) -> dict:
     }
 
 
-def power_row(power, now: float | None = None) -> tuple[float, float, float]:
+def power_row(power: PowerOutput, now: float | None = None) -> tuple[float, float, float]:
     """(level, enable, age_s) as numbers for a recording: NaN for level and enable when unknown
     (the age stays, when there was a read-back at all)."""
     s = power_status(power, now)

@@ -78,3 +78,27 @@ def test_an_output_with_a_dropped_link_says_so():
     r = next(r for r in registry.registrations("power") if r.name == "modbus")
     dev = _build(r)
     assert not dev.link_up and dev.connects == 0  # not connected yet: no client
+
+
+def _members(proto: type) -> set[str]:
+    """Every public name a Protocol declares, its bases' included."""
+    return {n for c in proto.__mro__ if c.__module__ == "drivers.base" for n in vars(c) if not n.startswith("_")}
+
+
+@pytest.mark.parametrize(
+    "fake, proto",
+    [
+        ("FakeFrameSource", FrameSource),
+        ("FakeAxis", MotorAxis),
+        ("FakePowerOutput", PowerOutput),
+        ("FakeFocus", FocusDriver),
+    ],
+)
+def test_each_fake_has_every_member_its_protocol_declares(fake, proto):
+    """The in-memory fakes stand in for real devices in the unit tests: a member added to a
+    Protocol and not to its fake would let those tests pass on code that fails on a device."""
+    from drivers import fakes
+
+    dev = getattr(fakes, fake)("fake")
+    missing = sorted(m for m in _members(proto) if not hasattr(dev, m))
+    assert not missing, f"{fake} lacks {missing} of {proto.__name__}"

@@ -252,7 +252,7 @@ async def test_status_reports_mode_planes_power_and_devices(ops):
     assert st["mode"] == "DISARMED" and st["tracking"] and st["watchdog_ready"]
     assert [p["name"] for p in st["planes"]] == ["center", "lateral"]
     assert all(p["state"] == "tracking" for p in st["planes"])
-    assert st["power"] == {"level": 0.0, "enable": False}
+    assert st["power"]["state"] == "off" and (st["power"]["level"], st["power"]["enable"]) == (0.0, False)
     assert st["counters"]["cycles"] == 2 and st["cycle_ms"]["budget"] == rig.cfg.service.cycle_budget_ms
     assert {d["name"] for d in st["devices"]} >= {"power:fake", "axis:X"}
     assert st["verdict"] == ["not_irradiating", "no_power_requested"]
