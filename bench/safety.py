@@ -23,7 +23,10 @@ daemon to the module's logged power-off:
   module's own host watchdog, 100 ms, turns it off)
 * readback_mismatch: the module's level stops following its register
 * cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
-* process_killed: SIGKILL of a whole daemon process (the module's host watchdog)
+* process_killed: SIGKILL of a whole daemon process (its guard process sees the end of its pipe)
+* process_frozen: SIGSTOP of a whole daemon process for 1 s (its guard sees it stopped)
+* gil_held: a C call holding the interpreter lock for 500 ms in the daemon's event loop (the
+  guard sees the heartbeat stop, ``guard.guard_ms``)
 * sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
 
 The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
@@ -77,6 +80,8 @@ KINDS = (
     "readback_mismatch",
     "cycle_hung",
 )
+#: faults of the whole daemon process, each against a daemon in a process of its own
+PROCESS_KINDS = ("process_killed", "process_frozen", "gil_held", "sigterm")
 
 
 class ModuleLog:
@@ -357,9 +362,45 @@ class Bench:
             proc.stdin.close()
             proc.wait(timeout=10)
 
-    async def run_kills(self, n: int, sig: int = signal.SIGKILL, kind: str = "process_killed") -> None:
-        """SIGKILL of the whole daemon: only the module's host watchdog is left. SIGTERM: the
-        daemon's orderly stop, power off first."""
+    async def _daemon(self, cfg_path: Path):
+        """A whole daemon process (``tests.helpers.armed_daemon``), on: the process, or None."""
+        child = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "tests.helpers.armed_daemon",
+            str(cfg_path),
+            cwd=REPO,
+            stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.PIPE,
+        )
+        return child
+
+    async def _ask(self, child, cmd: str, want: str, timeout: float = 30.0) -> str | None:
+        """A command to the armed daemon, and its answer (the line starting with ``want``)."""
+        child.stdin.write(cmd.encode() + b"\n")
+        await child.stdin.drain()
+        try:
+            async with asyncio.timeout(timeout):
+                while True:
+                    line = (await child.stdout.readline()).decode()
+                    if not line:
+                        return None
+                    if line.startswith(want):
+                        return line.strip()
+        except TimeoutError:
+            return None
+
+    async def run_process(self, n: int, kind: str) -> None:
+        """Faults of the whole daemon process, timed at the module from the fault itself:
+
+        * process_killed (SIGKILL) and sigterm (its orderly stop): a fresh daemon each time;
+        * process_frozen (SIGSTOP for 1 s, then SIGCONT) and gil_held (a C call holding the
+          interpreter lock in the event loop for 500 ms): up to 5 injections per daemon, re-armed
+          in between.
+
+        With a Modbus TCP output the daemon spawns the guard process, which is what turns
+        power off for killed, frozen and GIL held; the module's host watchdog is the layer
+        below."""
         proc, port, mlog = await self.start_module()
         d = tomllib.loads((REPO / "config.toml").read_text())
         d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
@@ -367,31 +408,59 @@ class Bench:
         d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
         cfg_path = self.tmp / "kill.json"
         cfg_path.write_text(parse_config(d).model_dump_json())
+        per_daemon = 1 if kind in ("process_killed", "sigterm") else 5
+        attempts = 0
         try:
-            for _ in range(n):
-                child = await asyncio.create_subprocess_exec(
-                    sys.executable,
-                    "-m",
-                    "tests.helpers.armed_daemon",
-                    str(cfg_path),
-                    cwd=REPO,
-                    stdout=asyncio.subprocess.PIPE,
-                )
+            while len(self.results.get(kind, [])) < n and attempts < 2 * n:
+                child = await self._daemon(cfg_path)
                 try:
                     try:
                         line = await asyncio.wait_for(child.stdout.readline(), 60)
                     except TimeoutError:
                         line = b"(no power within 60 s)"
                     if line.strip() != b"on":
+                        attempts += 1
                         self.failures[kind] = self.failures.get(kind, 0) + 1
                         self.why.setdefault(kind, []).append(
                             f"the daemon did not come on: {line.strip().decode(errors='replace')}"
                         )
                         continue
-                    await asyncio.sleep(0.2)
-                    t_kill = time.monotonic()
-                    child.send_signal(sig)
-                    self.record(kind, t_kill, await mlog.off_after(t_kill))
+                    for k in range(per_daemon):
+                        if len(self.results.get(kind, [])) >= n:
+                            break
+                        attempts += 1
+                        if k and await self._ask(child, "arm", "on") is None:
+                            self.why.setdefault(kind, []).append("not on again after re-arming")
+                            break
+                        await asyncio.sleep(0.2)
+                        t0 = time.monotonic()
+                        if not mlog.powered_at(t0):  # another fault (a late frame) turned it off meanwhile
+                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                            if per_daemon == 1 or await self._ask(child, "arm", "on") is None:
+                                break
+                            continue
+                        if kind == "gil_held":
+                            got = await self._ask(child, "gil", "gil")
+                            t_inj = float(got.split()[1]) if got else None
+                            t_off = await mlog.off_after(t_inj)
+                            await asyncio.sleep(0.6)
+                        elif kind == "process_frozen":
+                            t_inj = time.monotonic()
+                            child.send_signal(signal.SIGSTOP)
+                            t_off = await mlog.off_after(t_inj, timeout=1.0)
+                            await asyncio.sleep(max(0.0, t_inj + 1.0 - time.monotonic()))
+                            child.send_signal(signal.SIGCONT)
+                            await asyncio.sleep(0.3)
+                        else:
+                            t_inj = time.monotonic()
+                            child.send_signal(signal.SIGKILL if kind == "process_killed" else signal.SIGTERM)
+                            t_off = await mlog.off_after(t_inj)
+                        if t_inj is not None and not mlog.powered_at(t_inj):
+                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                            continue
+                        self.record(kind, t_inj, t_off)
+                    if child.returncode is None:
+                        child.send_signal(signal.SIGTERM)
                     await asyncio.wait_for(child.wait(), 30)
                 finally:
                     if child.returncode is None:
@@ -402,7 +471,11 @@ class Bench:
         finally:
             proc.stdin.close()
             proc.wait(timeout=10)
-        print(f"  {kind}: {len(self.results.get(kind, []))} measured", flush=True)
+        print(
+            f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+            f"{self.skipped.get(kind, 0)} skipped (power already off)",
+            flush=True,
+        )
 
 
 def _sched_name() -> str:
@@ -413,8 +486,8 @@ def _sched_name() -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
-    ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of the daemon")
-    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset")
+    ap.add_argument("--kills", type=int, default=20, help="injections per kind of whole-process fault")
+    ap.add_argument("--kinds", default=",".join(KINDS + PROCESS_KINDS), help="comma-separated subset")
     ap.add_argument(
         "--module-fifo",
         type=int,
@@ -430,9 +503,9 @@ def main() -> int:
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
-    if args.kills:
-        asyncio.run(b.run_kills(args.kills))
-        asyncio.run(b.run_kills(args.kills, signal.SIGTERM, "sigterm"))
+    for kind in PROCESS_KINDS:
+        if kind in kinds and args.kills:
+            asyncio.run(b.run_process(args.kills, kind))
     faults = {
         k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}} for k, v in b.results.items()
     }

@@ -3,6 +3,7 @@
 niuts run [--config FILE] [--duration S]     run the controller in the foreground
 niuts config check [FILE]                    validate a configuration file and exit
 niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
+niuts guard --pid PID ...                    the guard process (spawned by the service)
 niuts robot ik|fk|workspace ...              the kinematic models
 niuts sim record --seconds S --out DIR       render a simulated sequence with ground truth
 niuts template build --video V --roi X,Y,W,H --out T.npz   build a (robust) template
@@ -193,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     ctl.build_parser(sub)
     report.add_parser(sub)
+
+    from niuts_daemon import guard
+
+    guard.build_parser(sub)
 
     so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
     so.add_argument("--config", metavar="FILE")

@@ -570,6 +570,23 @@ class ControlConfig(Model):
     rate_burst: int = Field(100, ge=1, le=100000)
 
 
+class GuardConfig(Model):
+    """The guard process (``niuts guard``): an off path outside the daemon's process, with its own
+    connection to a Modbus TCP output module (``niuts_daemon/guard.py``)."""
+
+    enabled: bool = Field(True, description="spawn the guard when the output is Modbus TCP (arming needs it ready)")
+    guard_ms: float = Field(
+        30.0, ge=5.0, le=1000.0, description="no heartbeat from the daemon for this long: the guard turns power off, ms"
+    )
+    poll_ms: float = Field(
+        2.0, ge=0.5, le=50.0, description="how often the guard looks at the daemon's state and heartbeat, ms"
+    )
+    priority: int = Field(
+        70, ge=0, le=99, description="the guard's SCHED_FIFO priority, above the daemon's (0: normal scheduling)"
+    )
+    start_timeout_s: float = Field(10.0, gt=0, le=120, description="time allowed for the guard to connect, s")
+
+
 class RecordingConfig(Model):
     """Session recordings (``niuts ctl record start``): HDF5 files, written off the cycle."""
 
@@ -601,6 +618,7 @@ class Config(Model):
     hifu: HifuConfig
     focus: FocusConfig
     control: ControlConfig = ControlConfig()
+    guard: GuardConfig = GuardConfig()
     recording: RecordingConfig = RecordingConfig()
     sim: SimConfig = SimConfig()
 

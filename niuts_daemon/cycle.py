@@ -116,6 +116,7 @@ class Cycle:
         self.alive_hooks: list[Callable[[], None]] = []  # while waiting for frames (the CAN master's heartbeat)
         self.watchdog_tripped = None  # threading.Event set by the cycle watchdog
         self.watchdog = None  # the CycleWatchdog: power may be on only while it is ready
+        self.guard = None  # the guard process's link: power may be on only while it reports ready
         self.focus = None  # the HIFU driver's focus link: power may be on only while it is active
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self.record = None  # the session's TreatmentRecord, when the service keeps one
@@ -497,7 +498,9 @@ class Cycle:
                 drives_ok=drives_ok
                 and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
-                off_path_ready=self.watchdog is not None and self.watchdog.ready,
+                off_path_ready=self.watchdog is not None
+                and self.watchdog.ready
+                and (self.guard is None or self.guard.ready),
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
@@ -597,6 +600,8 @@ class Cycle:
             verdict = Verdict(
                 0.0, False, ("fast_off_pending",)
             )  # a driver asked for off; its fault is on its way to the loop
+        if self.guard is not None and not self.guard.ready and (verdict.level > 0 or verdict.enable):
+            verdict = Verdict(0.0, False, ("guard_not_ready",))  # the guard tripped: no write may undo its off
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))

@@ -268,6 +268,7 @@ class Operations:
             "plan": self._plan_status(),
             "recording": svc.recorder.status() if svc.recorder is not None else None,
             "watchdog_ready": svc.watchdog.ready if svc.watchdog is not None else False,
+            "guard": getattr(svc, "guard", None).state if getattr(svc, "guard", None) is not None else None,
             "t": time.monotonic(),
         }
         if last is not None and last.true_error_mm is not None:
@@ -299,6 +300,9 @@ class Operations:
             raise Refused(
                 "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
             )
+        guard = getattr(svc, "guard", None)
+        if guard is not None and not guard.ready:
+            raise Refused(f"the guard process is not ready ({guard.state}): power could not be cut from outside")
         ok, why = svc.supervisor.arm(time.monotonic(), who=who)
         if not ok:
             raise Refused(why)

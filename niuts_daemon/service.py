@@ -67,6 +67,7 @@ class Service:
         self.cycle.alive_hooks = self.ctx.alive_hooks
         self.stop_event = asyncio.Event()
         self.watchdog = None
+        self.guard = None  # the guard process's link (niuts_daemon/guard_link.py), with a Modbus TCP output
         self.record = None
         self.stop_reason = "shutdown"
         from niuts_daemon.operations import Operations
@@ -103,6 +104,7 @@ class Service:
             self.record = TreatmentRecord(self.cfg.service.treatment_records)
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
+        await self._start_guard()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.on_fault = self._device_fault
         self.cycle.warm_up()
@@ -202,6 +204,32 @@ class Service:
             if hasattr(dev, "heartbeat_overdue"):
                 self.watchdog.checks.append(dev.heartbeat_overdue)
 
+    async def _start_guard(self) -> None:
+        """The guard process, before the cycle starts: fed by the cycle watchdog thread while the
+        cycle is alive; power may be on, and arming may happen, only while it reports ready."""
+        out = self.cfg.hifu.output
+        if not self.cfg.guard.enabled or out.backend != "modbus" or out.transport != "tcp":
+            return  # it needs a connection of its own: Modbus TCP only (RTU has one master)
+        from niuts_daemon.guard_link import GuardLink
+
+        loop = asyncio.get_running_loop()
+
+        def tripped(why: str) -> None:  # on the loop: latched, so that power stays off until acknowledged
+            self.supervisor.fault("guard_tripped", why)
+            loop.create_task(self.power.safe_off(), name="power off (guard tripped)")
+
+        self.guard = GuardLink(
+            out,
+            self.cfg.guard,
+            lambda: self.cycle.alive_t,
+            self.cfg.service.watchdog_ms / 1000.0,
+            tripped,
+            settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
+        )
+        await self.guard.start()
+        self.cycle.guard = self.guard
+        self.watchdog.checks.append(self.guard.feed)
+
     async def set_recording(self, on: bool) -> dict:
         """Start or stop the session recording (HDF5, written off the cycle)."""
         if on:
@@ -233,6 +261,8 @@ class Service:
             await _bounded(self.set_recording(False), "close recording", timeout=30.0)
         if self.watchdog is not None:
             self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
+        if self.guard is not None:
+            await _bounded(self.guard.close(), "close guard", timeout=4.0)
         sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
         self.controls.following = False
