@@ -194,7 +194,8 @@ class Bench:
             except Exception:
                 pass
             if not svc.power.output[1]:
-                svc.supervisor.acknowledge()
+                if svc.supervisor.faults:  # acknowledging disarms: only when something is latched
+                    svc.supervisor.acknowledge()
                 if svc.supervisor.mode.value == "DISARMED":
                     svc.supervisor.arm(time.monotonic())
                 if svc.supervisor.mode.value == "ARMED":

@@ -560,7 +560,15 @@ class ControlConfig(Model):
     allow_service_user: bool = Field(
         True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)"
     )
-    max_clients: int = Field(16, ge=1, le=256)
+    max_clients: int = Field(
+        16, ge=1, le=256, description="connections served in full; beyond, a connection may only send STOP"
+    )
+    idle_timeout_s: float = Field(
+        60.0, gt=0, le=86400, description="a connection that sends nothing for this long (and watches nothing) is closed, s"
+    )
+    stop_only_timeout_s: float = Field(
+        2.0, gt=0, le=60, description="a connection beyond max_clients has this long to send its STOP, s"
+    )
     max_request_bytes: int = Field(
         16384, ge=256, le=1 << 20, description="a longer request line is refused and the connection closed"
     )

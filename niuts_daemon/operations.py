@@ -321,8 +321,12 @@ class Operations:
         return {"mode": svc.supervisor.mode.value, "plan": self._plan_status()}
 
     def stop(self, who: str) -> dict:
-        """Power off and disarm now (synchronously: nothing queued runs before it)."""
+        """Power off through the trip line first, then disarm, then the verified write
+        (synchronously: nothing queued runs before it). Never raises."""
         svc = self.svc
+        off_first = getattr(svc, "off_first", None)
+        if off_first is not None:
+            off_first(f"stop by {who}")
         svc.supervisor.stop(who=who, reason="operator stop")
         svc.controls.planned_level = 0.0
         if self.plan is not None:

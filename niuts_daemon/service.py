@@ -23,7 +23,7 @@ import structlog
 from drivers import registry
 from drivers.base import DeviceState
 from drivers.imaging.health import MonitoredSource
-from niuts_daemon import sdnotify
+from niuts_daemon import logs, sdnotify
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
@@ -34,6 +34,8 @@ from safety.supervisor import Supervisor
 log = structlog.get_logger("service")
 
 SHUTDOWN_STEP_TIMEOUT_S = 2.0
+#: the signals that stop the service in order (power off first): systemd's, a terminal's, a hang-up
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
 class Service:
@@ -93,6 +95,15 @@ class Service:
 
     async def start(self) -> None:
         """Connect and verify every device; come up DISARMED with power off."""
+        loop = asyncio.get_running_loop()
+
+        def log_failed(why: str) -> None:  # from whichever thread logged
+            try:
+                loop.call_soon_threadsafe(self._record_failed, why)
+            except RuntimeError:
+                pass  # the loop is closed: the service is gone
+
+        logs.on_failure = log_failed
         async with asyncio.timeout(self.cfg.service.startup_timeout_s):
             await self.power.connect()  # first: so that power is known off before anything else
             await self.power.safe_off()
@@ -101,7 +112,7 @@ class Service:
         if self.cfg.service.treatment_records:
             from niuts_daemon.records.treatment import TreatmentRecord
 
-            self.record = TreatmentRecord(self.cfg.service.treatment_records)
+            self.record = TreatmentRecord(self.cfg.service.treatment_records, on_failure=self._record_failed)
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
         await self._start_guard()
@@ -134,6 +145,17 @@ class Service:
             joints=list(self.kin.joint_names),
             following=self.controls.following,
         )
+
+    def _record_failed(self, why: str) -> None:
+        """The treatment record or the log cannot be written: latch ``record_failed`` and turn
+        power off (the trip line first); never raises."""
+        try:
+            if self.watchdog is not None:
+                self.watchdog.off_now("record_failed")
+            self.supervisor.record_failed(why)
+            asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (record failed)")
+        except Exception:
+            pass  # the trip line and the fault are what matter; the verified write follows in the cycle
 
     def _device_fault(self, dev, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
@@ -253,6 +275,7 @@ class Service:
 
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
+        self.off_first("shutdown")
         await _bounded(self.power.safe_off(), "power_off")
         if self.control is not None:
             await _bounded(self.control.close(), "close control socket")
@@ -271,8 +294,10 @@ class Service:
         for dev in self.devices:
             await _bounded(dev.close(), f"close {dev.name}")
         if self.record is not None:
-            self.record.close(self.stop_reason)
+            self.record.close(self.stop_reason)  # never raises: a failed write is counted, not thrown
             self.record = None
+        if logs.on_failure is not None:
+            logs.on_failure = None
         await _bounded(self.ctx.close(), "close simulated room", timeout=4.0)
 
     async def _summary_loop(self) -> None:
@@ -325,7 +350,7 @@ class Service:
         """Run until stopped (signal, ``stop_event``, or ``duration`` seconds). Returns the exit code."""
         loop = asyncio.get_running_loop()
         if handle_signals:
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in STOP_SIGNALS:
                 loop.add_signal_handler(sig, self._signal, sig)
         rc = 0
         tasks: list[asyncio.Task] = []
@@ -367,7 +392,7 @@ class Service:
                     rc = rc or 1
             await self.shutdown()
             if handle_signals:
-                for sig in (signal.SIGTERM, signal.SIGINT):
+                for sig in STOP_SIGNALS:
                     loop.remove_signal_handler(sig)
             c = self.cycle.counters
             log.info(
@@ -380,13 +405,29 @@ class Service:
             )
         return rc
 
+    def off_first(self, why: str) -> None:
+        """Power off through the trip line now (one non-blocking send), before anything else:
+        the first step of STOP, a stop signal and shutdown. Never raises."""
+        try:
+            if self.watchdog is not None:
+                self.watchdog.off_now(why)
+        except Exception:
+            pass  # the verified write that follows is the off path then
+
     def _signal(self, sig: signal.Signals) -> None:
-        """Orderly stop: disarm and write the safe state now, then let the cycle end."""
-        log.warning("signal", signal=sig.name)
-        self.stop_reason = f"signal {sig.name}"
-        self.supervisor.stop(who="service", reason=f"signal {sig.name}")
-        asyncio.get_running_loop().create_task(_bounded(self.power.safe_off(), "power_off"), name="power off (signal)")
+        """Orderly stop (SIGTERM, SIGINT, SIGHUP): power off through the trip line first, then
+        disarm, then the verified write and the record, then let the cycle end. Never raises."""
+        self.off_first(f"signal {sig.name}")
         self.stop_event.set()
+        self.stop_reason = f"signal {sig.name}"
+        try:
+            self.supervisor.stop(who="service", reason=f"signal {sig.name}")
+            asyncio.get_running_loop().create_task(
+                _bounded(self.power.safe_off(), "power_off"), name="power off (signal)"
+            )
+            log.warning("signal", signal=sig.name)
+        except Exception:
+            pass
 
 
 async def _bounded(aw, what: str, timeout: float = SHUTDOWN_STEP_TIMEOUT_S) -> None:

@@ -4,9 +4,15 @@
 * fire: ARMED -> IRRADIATING (two-step arming: fire is refused unless armed and unexpired).
 * stop: any state -> DISARMED, always accepted.
 * fault: any state -> DISARMED, and the fault latches.
-* acknowledge: clears latched faults; never re-energises (the state stays DISARMED).
+* acknowledge: clears latched faults; never re-energises: whatever the mode was, it is
+  DISARMED after (a fault or stop that failed half-way cannot leave it IRRADIATING).
 
 The service always starts DISARMED. Pure state and arithmetic; the clock is passed in.
+
+**No transition fails.** The mode changes first; the log line, the treatment record and the
+observer follow, each on its own: a record that cannot be written (disk full, EIO, a read-only
+filesystem) latches the fault ``record_failed`` and raises nothing out of stop, fault,
+acknowledge or tick.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ log = structlog.get_logger("safety")
 
 
 class Mode(enum.Enum):
+    """The operator's mode: power may be on only in IRRADIATING."""
+
     DISARMED = "DISARMED"
     ARMED = "ARMED"
     IRRADIATING = "IRRADIATING"
@@ -37,14 +45,41 @@ class Supervisor:
     on_event: object | None = None  # a callable(kind, **data), e.g. the session recorder's events
 
     def _to(self, mode: Mode, **why) -> None:
-        if mode is not self.mode:
-            log.warning("safety_mode", old=self.mode.value, new=mode.value, **why)
-            if self.record is not None:
-                self.record.mode(self.mode.value, mode.value, **why)
-            self._notify("mode", old=self.mode.value, new=mode.value, **why)
-            self.mode = mode
+        old = self.mode
+        self.mode = mode  # first: nothing below can keep the mode from changing
         if mode is not Mode.ARMED:
             self.armed_at = None
+        if mode is not old:
+            self._log("warning", "safety_mode", old=old.value, new=mode.value, **why)
+            self._write("mode", old.value, mode.value, **why)
+            self._notify("mode", old=old.value, new=mode.value, **why)
+
+    def _log(self, level: str, event: str, **kw) -> None:
+        try:
+            getattr(log, level)(event, **kw)
+        except Exception:
+            pass  # logs.SafeStream already never raises; a renderer that does must not stop a transition
+
+    def _write(self, what: str, *args, **kw) -> None:
+        """One treatment-record line; a failure latches ``record_failed`` (never raises)."""
+        if self.record is None:
+            return
+        try:
+            getattr(self.record, what)(*args, **kw)
+        except Exception as exc:  # TreatmentRecord itself never raises; another record might
+            self.record_failed(f"treatment record: {what}: {exc!r}")
+
+    def record_failed(self, detail: str) -> None:
+        """The treatment record or the log cannot be written: latch ``record_failed`` and
+        disarm, without writing to the record (that is what failed)."""
+        if "record_failed" not in self.faults:
+            self.faults["record_failed"] = detail
+            self._log("error", "fault_latched", fault="record_failed", detail=detail)
+            self._notify("fault", kind="record_failed", detail=detail)
+        if self.mode is not Mode.DISARMED:
+            old, self.mode, self.armed_at = self.mode, Mode.DISARMED, None
+            self._log("warning", "safety_mode", old=old.value, new="DISARMED", reason="record_failed")
+            self._notify("mode", old=old.value, new="DISARMED", reason="record_failed")
 
     def _notify(self, event: str, **data) -> None:
         """Tell an observer (the session recorder); an observer's failure never stops a
@@ -57,6 +92,7 @@ class Supervisor:
             log.error("observer_failed", event=event, error=repr(exc))
 
     def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """DISARMED -> ARMED, refused while a fault is latched: (done, why not)."""
         if self.faults:
             return False, f"faults latched: {sorted(self.faults)}; acknowledge first"
         if self.mode is not Mode.DISARMED:
@@ -66,6 +102,7 @@ class Supervisor:
         return True, ""
 
     def fire(self, now: float, who: str = "operator") -> tuple[bool, str]:
+        """ARMED (unexpired) -> IRRADIATING: (done, why not)."""
         self.tick(now)
         if self.mode is not Mode.ARMED:
             return False, f"cannot fire from {self.mode.value}: arm first"
@@ -73,25 +110,29 @@ class Supervisor:
         return True, ""
 
     def stop(self, who: str = "operator", reason: str = "stop") -> None:
+        """Disarm (always accepted, never raises)."""
         self._to(Mode.DISARMED, by=who, reason=reason)
 
     def fault(self, kind: str, detail: str = "") -> None:
         """Latch a fault and disarm. Repeats of a latched kind are not logged again."""
+        if kind == "record_failed":
+            self.record_failed(detail)
+            return
         if kind not in self.faults:
             self.faults[kind] = detail
-            log.error("fault_latched", fault=kind, detail=detail)
-            if self.record is not None:
-                self.record.fault(kind, detail)
+            self._log("error", "fault_latched", fault=kind, detail=detail)
+            self._write("fault", kind, detail)
             self._notify("fault", kind=kind, detail=detail)
         self._to(Mode.DISARMED, reason=kind)
 
     def acknowledge(self, who: str = "operator") -> list[str]:
+        """Clear the latched faults; the mode is DISARMED after, whatever it was."""
+        self._to(Mode.DISARMED, by=who, reason="acknowledge")
         cleared = sorted(self.faults)
-        if cleared:
-            log.warning("faults_acknowledged", faults=cleared, by=who)
-            if self.record is not None:
-                self.record.acknowledged(cleared, who)
         self.faults.clear()
+        if cleared:
+            self._log("warning", "faults_acknowledged", faults=cleared, by=who)
+            self._write("acknowledged", cleared, who)
         return cleared
 
     def tick(self, now: float) -> None:
@@ -101,4 +142,5 @@ class Supervisor:
 
     @property
     def irradiating(self) -> bool:
+        """IRRADIATING with no fault latched."""
         return self.mode is Mode.IRRADIATING and not self.faults

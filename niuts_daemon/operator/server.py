@@ -11,6 +11,11 @@
   unknown request gets an error reply naming what is wrong and changes nothing.
 * STOP is carried out in the connection's reader the moment its line is parsed, before
   anything queued runs; it also drops every queued command (their requesters are told).
+* **STOP always gets through.** A connection that sends nothing for ``idle_timeout_s`` (and
+  watches nothing) is closed, and a connection beyond ``max_clients`` is not turned away: it
+  may send one line within ``stop_only_timeout_s``, and only a STOP is carried out (anything
+  else is answered ``busy``). So idle or slow clients cannot keep the STOP out. STOP itself
+  never raises: the trip line goes first, then the mode, then the record.
   Other state-changing commands run one at a time, in arrival order, from one queue.
 """
 
@@ -212,9 +217,7 @@ class ControlServer:
         operator = is_operator(peer, self.cfg, self.uid)
         client = Client(writer, peer, operator)
         if len(self.clients) >= self.cfg.max_clients:
-            log.warning("control_refused", reason="too many clients", **peer.describe())
-            await client.send(P.reply_error(None, "busy", f"{self.cfg.max_clients} clients connected already"))
-            writer.close()
+            await self._stop_only(reader, client)
             return
         self.clients.add(client)
         log.info("control_connect", operator=operator[0], **peer.describe())
@@ -222,7 +225,13 @@ class ControlServer:
         try:
             while True:
                 try:
-                    line = await reader.readuntil(b"\n")
+                    line = await self._read_line(reader, client)
+                except TimeoutError:
+                    log.warning("control_idle_closed", idle_s=self.cfg.idle_timeout_s, **peer.describe())
+                    await client.send(
+                        P.reply_error(None, "idle", f"nothing sent for {self.cfg.idle_timeout_s:g} s: closing")
+                    )
+                    return
                 except asyncio.LimitOverrunError:
                     await client.send(
                         P.reply_error(
@@ -276,11 +285,50 @@ class ControlServer:
             writer.close()
             log.info("control_disconnect", pid=peer.pid, uid=peer.uid)
 
+    async def _read_line(self, reader: asyncio.StreamReader, client: Client) -> bytes:
+        """The next request line; TimeoutError after ``idle_timeout_s`` of silence, unless the
+        client watches (a watcher only reads)."""
+        while True:
+            try:
+                async with asyncio.timeout(self.cfg.idle_timeout_s):
+                    return await reader.readuntil(b"\n")
+            except TimeoutError:
+                if client.watch is None or client.watch.done():
+                    raise
+
+    async def _stop_only(self, reader: asyncio.StreamReader, client: Client) -> None:
+        """A connection beyond ``max_clients``: one line, within ``stop_only_timeout_s``; a STOP
+        is carried out, anything else is answered busy. Never counted among the clients."""
+        peer = client.peer
+        log.warning("control_stop_only", reason="too many clients", **peer.describe())
+        busy = f"{self.cfg.max_clients} clients connected already: only STOP is taken on this connection"
+        try:
+            async with asyncio.timeout(self.cfg.stop_only_timeout_s):
+                line = await reader.readuntil(b"\n")
+            try:
+                req = P.parse_request(line.rstrip(b"\r\n"), self.cfg.max_request_bytes)
+            except P.RequestError as exc:
+                await client.send(P.reply_error(exc.id, "busy", busy))
+                return
+            if req.cmd == "stop":
+                await self._stop(client, req)
+            else:
+                await client.send(P.reply_error(req.id, "busy", busy))
+        except (TimeoutError, asyncio.LimitOverrunError, asyncio.IncompleteReadError, ConnectionError, OSError):
+            await client.send(P.reply_error(None, "busy", busy))
+        finally:
+            client.writer.close()
+
     async def _stop(self, client: Client, req) -> None:
         """Power off and disarm now, answer the STOP, then tell the requesters of every
-        dropped queued command."""
+        dropped queued command. Nothing in it raises past the power off."""
         who = client.who
-        result = self.ops.stop(who)
+        try:
+            result = self.ops.stop(who)
+        except Exception as exc:  # the trip line went first; say so, and keep the socket serving
+            log.error("control_stop_failed", error=repr(exc))
+            self.svc.supervisor.stop(who=who, reason="operator stop")
+            result = {"mode": self.svc.supervisor.mode.value, "error": repr(exc)}
         dropped = []
         while not self.queue.empty():
             dropped.append(self.queue.get_nowait())

@@ -27,7 +27,8 @@ from niuts_daemon.service import Service
 async def power_on(svc: Service) -> None:
     """Acknowledge, arm and fire until the output is on."""
     while not svc.power.output[1]:
-        svc.supervisor.acknowledge()
+        if svc.supervisor.faults:  # acknowledging disarms: only when something is latched
+            svc.supervisor.acknowledge()
         if svc.power.state.value == "inactive":
             await svc.power.activate()
         if svc.supervisor.mode.value == "DISARMED":
