@@ -28,6 +28,10 @@ daemon to the module's logged power-off:
 * gil_held: a C call holding the interpreter lock for 500 ms in the daemon's event loop (the
   guard sees the heartbeat stop, ``guard.guard_ms``)
 * sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
+* disk_full: STOP through the control socket just after the treatment record's filesystem
+  filled up (timed from the STOP line's send)
+* socket_flood: STOP through the control socket on a connection beyond ``max_clients`` idle
+  ones (timed from the STOP line's send)
 
 The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
 it stands for dedicated hardware, which answers within a fraction of a millisecond. At normal
@@ -82,6 +86,8 @@ KINDS = (
 )
 #: faults of the whole daemon process, each against a daemon in a process of its own
 PROCESS_KINDS = ("process_killed", "process_frozen", "gil_held", "sigterm")
+#: STOP through the control socket while something else is wrong
+STOP_KINDS = ("disk_full", "socket_flood")
 
 
 class ModuleLog:
@@ -151,6 +157,7 @@ class Bench:
         self.why: dict[str, list[str]] = {}
         self.skipped: dict[str, int] = {}
         self.kind_limit_s = 180.0
+        self.notes: dict[str, str] = {}
 
     async def start_module(self) -> tuple[subprocess.Popen, int, ModuleLog]:
         log = self.tmp / f"module-{time.monotonic_ns()}.jsonl"
@@ -363,6 +370,89 @@ class Bench:
             proc.stdin.close()
             proc.wait(timeout=10)
 
+    async def run_stop_kinds(self, n: int, kind: str) -> None:
+        """STOP through the real control socket while something else is wrong, timed from the
+        STOP line's send to the module's power off:
+
+        * disk_full: the treatment records' filesystem (a 4 MiB tmpfs, or /dev/full under the
+          record where mounting is not allowed) is filled just before the STOP;
+        * socket_flood: every one of ``max_clients`` slots is held by an idle connection, and
+          the STOP comes on one more."""
+        proc, port, mlog = await self.start_module()
+        chan = f"bench-safety-{os.getpid()}"
+        net = canopen.Network()
+        net.connect(interface="virtual", channel=chan)
+        drive = SimCia402Drive(net, 2).start()
+        scl = SimSclDrive().start()
+        records = self.tmp / f"records-{kind}"
+        records.mkdir()
+        mounted = kind == "disk_full" and _mount_tmpfs(records)
+        d = config(port, chan, scl.path).model_dump()
+        d["service"]["treatment_records"] = str(records)
+        d["control"]["socket"] = str(self.tmp / f"{kind}.sock")
+        cfg = parse_config(d)
+        svc = Service(cfg, control=True)
+        task = asyncio.create_task(svc.run())
+        while svc.cycle.latest is None or svc.control is None:
+            if task.done():
+                raise SystemExit(f"service did not start: {task.result()}")
+            await asyncio.sleep(0.05)
+        self.notes[kind] = "tmpfs filled" if mounted else ("/dev/full under the record" if kind == "disk_full" else "")
+        sock = cfg.control.socket
+        try:
+            attempts = 0
+            while len(self.results.get(kind, [])) < n and attempts < 2 * n:
+                attempts += 1
+                svc.controls.planned_level = cfg.hifu.planned_level  # a STOP sets it to 0; fire (here) does not
+                if not await self.power_on(svc, mlog):
+                    self.failures[kind] = self.failures.get(kind, 0) + 1
+                    self.why.setdefault(kind, []).append(f"power not on: {dict(svc.supervisor.faults)}")
+                    continue
+                await asyncio.sleep(0.02)
+                idle, undo = [], None
+                if kind == "socket_flood":
+                    for _ in range(cfg.control.max_clients - len(svc.control.clients)):
+                        idle.append(await asyncio.open_unix_connection(sock))
+                    await asyncio.sleep(0.05)
+                else:
+                    undo = _fill(records, svc.record, mounted)
+                r, w = await asyncio.open_unix_connection(sock)
+                t_inj = time.monotonic()
+                if not mlog.powered_at(t_inj):
+                    self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                    t_inj = None
+                else:
+                    w.write(b'{"id": 1, "cmd": "stop"}\n')
+                    await w.drain()
+                t_off = await mlog.off_after(t_inj)
+                reply = await asyncio.wait_for(r.readline(), 5) if t_inj is not None else b""
+                if t_inj is not None and b'"ok": true' not in reply:
+                    self.why.setdefault(kind, []).append(f"STOP answered {reply[:200]!r}")
+                    t_off = None
+                w.close()
+                for _, iw in idle:
+                    iw.close()
+                if undo is not None:
+                    undo()
+                if t_inj is not None:
+                    self.record(kind, t_inj, t_off)
+                await asyncio.sleep(0.1)
+        finally:
+            svc.stop_event.set()
+            await task
+            drive.stop()
+            net.disconnect()
+            scl.close()
+            proc.stdin.close()
+            proc.wait(timeout=10)
+            if mounted:
+                subprocess.run(["umount", str(records)], check=False)
+        print(
+            f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+            f"{self.skipped.get(kind, 0)} skipped (power already off)",
+            flush=True,
+        )
+
     async def _daemon(self, cfg_path: Path):
         """A whole daemon process (``tests.helpers.armed_daemon``), on: the process, or None."""
         child = await asyncio.create_subprocess_exec(
@@ -479,6 +569,36 @@ class Bench:
         )
 
 
+def _mount_tmpfs(path: Path) -> bool:
+    """A 4 MiB tmpfs at ``path`` (root only); False where mounting is not allowed."""
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(path)], capture_output=True)
+    return r.returncode == 0
+
+
+def _fill(records: Path, record, mounted: bool):
+    """Fill the record's filesystem; returns what undoes it."""
+    if mounted:
+        filler = records / "filler"
+        try:
+            with open(filler, "wb") as f:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+        except OSError:
+            pass  # full
+        return lambda: filler.unlink(missing_ok=True)
+    saved = os.dup(record._fd)
+    full = os.open("/dev/full", os.O_WRONLY)
+    os.dup2(full, record._fd)
+    os.close(full)
+
+    def undo() -> None:
+        os.dup2(saved, record._fd)
+        os.close(saved)
+
+    return undo
+
+
 def _sched_name() -> str:
     pol = os.sched_getscheduler(0)
     return {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(pol, str(pol))
@@ -488,7 +608,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
     ap.add_argument("--kills", type=int, default=20, help="injections per kind of whole-process fault")
-    ap.add_argument("--kinds", default=",".join(KINDS + PROCESS_KINDS), help="comma-separated subset")
+    ap.add_argument("--kinds", default=",".join(KINDS + STOP_KINDS + PROCESS_KINDS), help="comma-separated subset")
     ap.add_argument(
         "--module-fifo",
         type=int,
@@ -504,6 +624,9 @@ def main() -> int:
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
+    for kind in STOP_KINDS:
+        if kind in kinds:
+            asyncio.run(b.run_stop_kinds(args.n, kind))
     for kind in PROCESS_KINDS:
         if kind in kinds and args.kills:
             asyncio.run(b.run_process(args.kills, kind))
@@ -529,6 +652,7 @@ def main() -> int:
                 "skipped": b.skipped,
                 "seconds": time.monotonic() - t0,
                 "scheduling": sched,
+                "notes": b.notes,
             },
         )
     return 0 if not b.failures else 1
