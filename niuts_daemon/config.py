@@ -459,6 +459,31 @@ class ModbusPowerBackend(Model):
         0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe"
     )
     timeout_s: float = Field(0.05, gt=0, le=5, description="one request's timeout, s")
+    watchdog_check_s: float = Field(
+        1.0, gt=0, le=60, description="how often the host watchdog's register and tripped input are read again, s"
+    )
+
+    @property
+    def watchdog_raw(self) -> int:
+        """The register's value: the timeout in units, rounded down (never longer than configured)."""
+        return math.floor(self.watchdog_timeout_ms / self.watchdog_unit_ms + 1e-9)
+
+    @model_validator(mode="after")
+    def _host_watchdog_cannot_be_configured_away(self) -> ModbusPowerBackend:
+        # 0 units is "watchdog off" to the module; more than the register holds would wrap
+        raw = self.watchdog_raw
+        if raw < 1:
+            raise ValueError(
+                f"watchdog_timeout_ms = {self.watchdog_timeout_ms:g} is less than one unit of "
+                f"watchdog_unit_ms = {self.watchdog_unit_ms:g}: it rounds down to 0, which the module reads as "
+                "'host watchdog off'"
+            )
+        if raw > 65535:
+            raise ValueError(
+                f"watchdog_timeout_ms = {self.watchdog_timeout_ms:g} is {raw} units of {self.watchdog_unit_ms:g} ms: "
+                "more than the register holds (65535)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _rtu_needs_a_port(self) -> ModbusPowerBackend:
@@ -564,7 +589,10 @@ class ControlConfig(Model):
         16, ge=1, le=256, description="connections served in full; beyond, a connection may only send STOP"
     )
     idle_timeout_s: float = Field(
-        60.0, gt=0, le=86400, description="a connection that sends nothing for this long (and watches nothing) is closed, s"
+        60.0,
+        gt=0,
+        le=86400,
+        description="a connection that sends nothing for this long (and watches nothing) is closed, s",
     )
     stop_only_timeout_s: float = Field(
         2.0, gt=0, le=60, description="a connection beyond max_clients has this long to send its STOP, s"

@@ -8,7 +8,10 @@ amplifier drive level, a coil is the amplifier enable.
   back) and must be confirmed before the output may be activated (armed): it is the off path
   that does not depend on this process being alive. While active, the daemon writes every
   cycle, which keeps the watchdog fed; a dead or hung daemon stops feeding it and the module
-  drives its outputs safe by itself.
+  drives its outputs safe by itself. The timeout is written rounded down (never longer than
+  configured; a timeout under one unit is refused by the configuration, as 0 is "off"), and
+  every ``watchdog_check_s`` the register and the watchdog-tripped input are read again: a
+  module that lost its setting (it rebooted) or went safe by itself faults the output.
 * :meth:`safe_off` (level 0, enable off) never raises, is shielded from cancellation and
   bounded by the request timeout.
 """
@@ -41,6 +44,7 @@ class ModbusPowerOutput(LifecycleMixin):
         self.watchdog_confirmed = False
         self.connects = 0
         self._lock = asyncio.Lock()
+        self._t_watchdog_check = 0.0
 
     @property
     def output(self) -> tuple[float, bool]:
@@ -80,7 +84,7 @@ class ModbusPowerOutput(LifecycleMixin):
             if not await self.client.connect():
                 raise DeviceError(self.name, f"cannot connect to the output module at {self.name}")
             await self._write(0.0, False)
-            raw = int(round(c.watchdog_timeout_ms / c.watchdog_unit_ms))
+            raw = c.watchdog_raw
             try:
                 await self._call(
                     "write host watchdog",
@@ -156,10 +160,45 @@ class ModbusPowerOutput(LifecycleMixin):
                 self.name, "not connected (dropped after a failed safe off: the host watchdog holds the output safe)"
             )
         try:
+            await self._check_host_watchdog()
             await self._write(level, enable)
         except DeviceError as exc:
             self._fault(str(exc))
             raise
+
+    async def _check_host_watchdog(self) -> None:
+        """Every ``watchdog_check_s``, before a write: the timeout register still holds what was
+        written, and the module has not gone safe by itself since the last write (DeviceError)."""
+        c = self.cfg
+        now = asyncio.get_running_loop().time()
+        if now < self._t_watchdog_check:
+            return
+        self._t_watchdog_check = now + c.watchdog_check_s
+        cl = self.client
+        try:
+            back = (
+                await self._call(
+                    "read host watchdog",
+                    lambda: cl.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
+                )
+            ).registers[0]
+            tripped = (
+                await self._call(
+                    "read watchdog tripped",
+                    lambda: cl.read_discrete_inputs(c.watchdog_tripped_input, count=1, device_id=c.device_id),
+                )
+            ).bits[0]
+        except DeviceError:
+            self._t_watchdog_check = 0.0  # a link that fails is the write's to name (it follows); check again next time
+            return
+        if back != c.watchdog_raw:
+            self.watchdog_confirmed = False
+            raise DeviceError(
+                self.name,
+                f"the module's host watchdog reads {back}, not {c.watchdog_raw}: it lost its setting (rebooted?)",
+            )
+        if tripped and self._output[1]:
+            raise DeviceError(self.name, "the module's host watchdog tripped: it drove its outputs safe by itself")
 
     async def safe_off(self) -> None:
         """Level 0, enable off, read back. Never raises. When that fails, the connection is
