@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -28,10 +30,49 @@ ERROR_LIMIT_MM = {"stone": 1.5, "tumour": 2.5}
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_config.toml")
 
 
+def _numeric(annotation) -> bool:
+    """A number (int or float), an optional one, or a list of them."""
+    if annotation in (int, float):
+        return True
+    args = typing.get_args(annotation)
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _numeric(args[0])
+    if origin in (list, tuple):
+        return bool(args) and all(_numeric(a) or a is Ellipsis for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return any(_numeric(a) for a in args) and not any(a is bool for a in args)
+    return False
+
+
+def reject_bool_numbers(model_cls, data):
+    """A model's before-validator: a boolean is never a number (pydantic's lax mode takes
+    ``level = true`` as 1.0, which for a drive level is full power). Names every such key."""
+    if not isinstance(data, dict):
+        return data
+    bad = []
+    for name, field in model_cls.model_fields.items():
+        key = field.alias or name
+        if key not in data:
+            continue
+        value = data[key]
+        items = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, bool) for v in items) and _numeric(field.annotation):
+            bad.append(f"{key} = {value!r}")
+    if bad:
+        raise ValueError(f"a boolean is not a number: {', '.join(bad)}")
+    return data
+
+
 class Model(BaseModel):
-    """Base of all configuration models: frozen, strict about unknown keys."""
+    """Base of all configuration models: frozen, strict about unknown keys, no boolean numbers."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, data):
+        return reject_bool_numbers(cls, data)
 
 
 Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
@@ -498,6 +539,12 @@ class HifuConfig(Model):
     output: Annotated[SimPowerBackend | ModbusPowerBackend, Field(discriminator="backend")]
     planned_level: float = Field(0.5, ge=0, le=1, description="planned drive level, fraction of full scale")
     write_timeout_ms: float = Field(20.0, gt=0, le=1000, description="a power write slower than this is a fault, ms")
+    unplanned_max_continuous_s: float = Field(
+        10.0, gt=0, le=3600, description="without a plan: power on for this long without a break stops it, s"
+    )
+    unplanned_max_energy_level_s: float = Field(
+        20.0, gt=0, le=36000, description="without a plan: this much energy in the session (level x s) stops it"
+    )
 
 
 class SimFocusBackend(Model):
@@ -584,6 +631,9 @@ class ControlConfig(Model):
     operator_groups: list[str] = Field(default_factory=list, description="groups (names or gids) allowed the same")
     allow_service_user: bool = Field(
         True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)"
+    )
+    fire_by_other_operator: bool = Field(
+        False, description="another operator may fire what one armed (default: who armed must fire)"
     )
     max_clients: int = Field(
         16, ge=1, le=256, description="connections served in full; beyond, a connection may only send STOP"

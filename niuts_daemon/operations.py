@@ -180,6 +180,8 @@ class Operations:
         self.template_info: list[dict] | None = None
         self._recent = collections.deque(maxlen=300)  # cycle times, ms
         self._last_t_end: float | None = None
+        self._on_s = 0.0  # without a plan: power on without a break, s
+        self.unplanned_energy_level_s = 0.0  # without a plan: the session's energy, level x s
 
     # -- called by the service with every cycle outcome ---------------------------------
     def on_outcome(self, out) -> None:
@@ -189,7 +191,10 @@ class Operations:
         dt = 0.0 if self._last_t_end is None else min(out.t_end - self._last_t_end, 0.1)
         self._last_t_end = out.t_end
         p = self.plan
-        if p is None or not p.running:
+        if p is None:
+            self._unplanned(out, dt)
+            return
+        if not p.running:
             return
         sup = self.svc.supervisor
         if not sup.irradiating:
@@ -213,6 +218,31 @@ class Operations:
                 log.warning("plan_complete", plan=p.name, spots=len(p.done))
                 if self.svc.record is not None:
                     self.svc.record.write("plan_complete", plan=p.name, spots=len(p.done))
+
+    def _unplanned(self, out, dt: float) -> None:
+        """Without a plan: stop at ``hifu.unplanned_max_continuous_s`` of power on without a
+        break, or ``hifu.unplanned_max_energy_level_s`` of energy in the session."""
+        h = self.svc.cfg.hifu
+        on = self.svc.supervisor.irradiating and out.verdict.enable and out.verdict.level > 0
+        if not on:
+            self._on_s = 0.0
+            return
+        self._on_s += dt
+        self.unplanned_energy_level_s += out.verdict.level * dt
+        why = None
+        if self._on_s >= h.unplanned_max_continuous_s:
+            why = f"irradiation without a plan for {self._on_s:.1f} s (limit {h.unplanned_max_continuous_s:g} s)"
+        elif self.unplanned_energy_level_s >= h.unplanned_max_energy_level_s:
+            why = (
+                f"energy without a plan {self.unplanned_energy_level_s:.2f} level-s "
+                f"(limit {h.unplanned_max_energy_level_s:g})"
+            )
+        if why is not None:
+            log.warning("unplanned_limit", why=why)
+            self.stop("unplanned limit")
+            if self.svc.record is not None:
+                self.svc.record.write("unplanned_limit", why=why)
+            self._on_s = 0.0
 
     def _aim(self) -> None:
         c = self.svc.controls
@@ -290,8 +320,10 @@ class Operations:
             "dwell_goal_s": cur["dwell_s"] if cur else None,
         }
 
-    async def arm(self, who: str) -> dict:
+    async def arm(self, who: str, operator: str | None = None) -> dict:
         svc = self.svc
+        if self.template_job is not None:
+            raise Refused("a template acquisition is running: the target may change under it")
         if svc.power.state is DeviceState.INACTIVE:
             await svc.power.activate()  # refuses when the module's host watchdog is unconfirmed
         elif svc.power.state is not DeviceState.ACTIVE:
@@ -303,20 +335,23 @@ class Operations:
         guard = getattr(svc, "guard", None)
         if guard is not None and not guard.ready:
             raise Refused(f"the guard process is not ready ({guard.state}): power could not be cut from outside")
-        ok, why = svc.supervisor.arm(time.monotonic(), who=who)
+        ok, why = svc.supervisor.arm(time.monotonic(), who=who, operator=operator)
         if not ok:
             raise Refused(why)
         return {"mode": svc.supervisor.mode.value, "expires_s": svc.supervisor.arm_timeout_s}
 
-    async def fire(self, who: str) -> dict:
+    async def fire(self, who: str, operator: str | None = None) -> dict:
         svc = self.svc
+        if self.template_job is not None:
+            raise Refused("a template acquisition is running: the target may change under it")
         if self.plan is not None and self.plan.finished:
             raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
-        ok, why = svc.supervisor.fire(time.monotonic(), who=who)
+        ok, why = svc.supervisor.fire(time.monotonic(), who=who, operator=operator)
         if not ok:
             raise Refused(why)
         if self.plan is not None:
             self.plan.running = True
+        self._on_s = 0.0  # continuous irradiation without a plan counts from here
         self._aim()
         return {"mode": svc.supervisor.mode.value, "plan": self._plan_status()}
 
@@ -355,6 +390,8 @@ class Operations:
 
     async def follow(self, on: bool) -> dict:
         svc = self.svc
+        if not on and svc.supervisor.mode.value != "DISARMED":
+            raise Refused(f"following off while {svc.supervisor.mode.value}: stop first")
         if on:
             for a in svc.axes:
                 if a.state is DeviceState.INACTIVE:
@@ -373,8 +410,8 @@ class Operations:
         return {"tracking": on, "template": "robust" if self.svc.cycle.robust is not None else "first frame"}
 
     def load_plan(self, name: str, spots: list[dict]) -> dict:
-        if self.plan is not None and self.plan.running and self.svc.supervisor.irradiating:
-            raise Refused(f"plan {self.plan.name!r} is running: stop first")
+        if self.svc.supervisor.mode.value != "DISARMED":
+            raise Refused(f"a plan cannot be loaded while {self.svc.supervisor.mode.value}: stop first")
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
         if self.svc.record is not None:

@@ -48,7 +48,7 @@ class Service:
         self.recorder = None
         self.ctx = registry.DeviceContext(cfg)
         self.kin = kinematics.build(cfg.robot)
-        self.supervisor = Supervisor()
+        self.supervisor = Supervisor(fire_by_other_operator=cfg.control.fire_by_other_operator)
         self.controls = Controls()
         self._on_outcome = on_outcome
         self._window: list[CycleOutcome] = []

@@ -41,6 +41,8 @@ class Supervisor:
     mode: Mode = Mode.DISARMED
     faults: dict[str, str] = field(default_factory=dict)  # kind -> first detail
     armed_at: float | None = None
+    armed_by: str | None = None  # the operator (user) who armed
+    fire_by_other_operator: bool = False  # default: who armed must fire
     record: object | None = None  # a TreatmentRecord: every mode change, fault and acknowledgement
     on_event: object | None = None  # a callable(kind, **data), e.g. the session recorder's events
 
@@ -91,21 +93,28 @@ class Supervisor:
         except Exception as exc:
             log.error("observer_failed", event=event, error=repr(exc))
 
-    def arm(self, now: float, who: str = "operator") -> tuple[bool, str]:
-        """DISARMED -> ARMED, refused while a fault is latched: (done, why not)."""
+    def arm(self, now: float, who: str = "operator", operator: str | None = None) -> tuple[bool, str]:
+        """DISARMED -> ARMED, refused while a fault is latched: (done, why not). ``operator``:
+        the user arming (the control socket's peer), whom fire then compares."""
         if self.faults:
             return False, f"faults latched: {sorted(self.faults)}; acknowledge first"
         if self.mode is not Mode.DISARMED:
             return False, f"cannot arm from {self.mode.value}"
         self._to(Mode.ARMED, by=who)
         self.armed_at = now
+        self.armed_by = operator
         return True, ""
 
-    def fire(self, now: float, who: str = "operator") -> tuple[bool, str]:
-        """ARMED (unexpired) -> IRRADIATING: (done, why not)."""
+    def fire(self, now: float, who: str = "operator", operator: str | None = None) -> tuple[bool, str]:
+        """ARMED (unexpired) -> IRRADIATING: (done, why not). Unless ``fire_by_other_operator``,
+        only the operator who armed may fire."""
         self.tick(now)
         if self.mode is not Mode.ARMED:
             return False, f"cannot fire from {self.mode.value}: arm first"
+        if not self.fire_by_other_operator and self.armed_by is not None and operator != self.armed_by:
+            return False, (
+                f"armed by {self.armed_by}: the operator who armed must fire (control.fire_by_other_operator)"
+            )
         self._to(Mode.IRRADIATING, by=who)
         return True, ""
 

@@ -22,7 +22,7 @@ import json
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
 
 Id = Annotated[str, Field(max_length=64)] | Annotated[int, Field(ge=-(2**53), le=2**53)] | None
 
@@ -95,6 +95,13 @@ class Spot(BaseModel):
     )
     level: float = Field(gt=0.0, le=1.0, description="HIFU level, fraction of the calibrated full scale")
     dwell_s: float = Field(gt=0.0, le=600.0, description="irradiation time at the spot (counted only while on), s")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, data):
+        from niuts_daemon.config import reject_bool_numbers
+
+        return reject_bool_numbers(cls, data)
 
     @field_validator("offset_mm")
     @classmethod

@@ -366,9 +366,9 @@ class ControlServer:
         log.warning("control_command", cmd=req.cmd, by=who)
         o = self.ops
         if req.cmd == "arm":
-            return await o.arm(who)
+            return await o.arm(who, operator=client.peer.user)
         if req.cmd == "fire":
-            return await o.fire(who)
+            return await o.fire(who, operator=client.peer.user)
         if req.cmd == "acknowledge":
             return await o.acknowledge(who)
         if req.cmd == "track":
