@@ -52,16 +52,43 @@ def _run(args: argparse.Namespace) -> int:
         return asyncio.run(main())
 
 
+def _output_section(path: str | None):
+    """Only the ``[hifu.output]`` section of the configuration, validated alone: the last off
+    path must not depend on the rest of the file being valid. Raises ConfigError."""
+    import tomllib
+
+    from pydantic import ValidationError
+
+    from niuts_daemon.config import ModbusPowerBackend, SimPowerBackend
+
+    p = path or str(DEFAULT_CONFIG_PATH)
+    try:
+        with open(p, "rb") as f:
+            d = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{p}: {exc}") from None
+    section = d.get("hifu", {}).get("output") if isinstance(d.get("hifu"), dict) else None
+    if not isinstance(section, dict):
+        raise ConfigError(f"{p}: no [hifu.output] section")
+    model = {"modbus": ModbusPowerBackend, "sim": SimPowerBackend}.get(section.get("backend"))
+    if model is None:
+        raise ConfigError(f"{p}: [hifu.output]: backend {section.get('backend')!r}: expected 'modbus' or 'sim'")
+    try:
+        return model.model_validate(section)
+    except ValidationError as exc:
+        raise ConfigError(f"{p}: [hifu.output]: {exc}") from None
+
+
 def _safe_off(args: argparse.Namespace) -> int:
     """Write the safe state (level 0, enable off) to the HIFU output unit straight from the
-    configuration, without the daemon: the service unit's ExecStopPost, so that power is off
-    however the daemon ended (crash, SIGKILL, OOM)."""
+    configuration's ``[hifu.output]`` section alone (the rest may be broken), without the
+    daemon: the service unit's ExecStopPost, so that power is off however the daemon ended
+    (crash, SIGKILL, OOM)."""
     try:
-        cfg = load_config(args.config)
+        out = _output_section(args.config)
     except ConfigError as exc:
         print(f"niuts: {exc}", file=sys.stderr)
         return 2
-    out = cfg.hifu.output
     if out.backend != "modbus":
         print(f"niuts: safe-off: the {out.backend} output goes off with the simulated room; nothing to write")
         return 0

@@ -41,9 +41,17 @@ from niuts_daemon.operator import requests as P
 log = structlog.get_logger("control")
 
 
+#: where the installed service's socket is (systemd's RuntimeDirectory=niuts)
+INSTALLED_SOCKET = Path("/run/niuts/control.sock")
+
+
 def default_socket_path() -> Path:
+    """The socket when the config names none: the service's runtime directory, the installed
+    service's socket (so that `niuts ctl` finds it without flags), else a per-user one."""
     if os.environ.get("RUNTIME_DIRECTORY"):
         return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0]) / "control.sock"
+    if INSTALLED_SOCKET.is_socket():
+        return INSTALLED_SOCKET
     if os.environ.get("XDG_RUNTIME_DIR"):
         return Path(os.environ["XDG_RUNTIME_DIR"]) / "niuts" / "control.sock"
     return Path(f"/tmp/niuts-{os.getuid()}") / "control.sock"
@@ -178,12 +186,19 @@ class ControlServer:
             )
         finally:
             os.umask(old)
-        os.chmod(self.path, self.cfg.mode)
-        if self.cfg.group:
-            try:
-                os.chown(self.path, -1, grp.getgrnam(self.cfg.group).gr_gid)
-            except (KeyError, PermissionError) as exc:
-                log.error("control_socket_group", group=self.cfg.group, error=str(exc))
+        try:  # a socket the operators cannot reach (or anyone can) is no control socket: no READY
+            os.chmod(self.path, self.cfg.mode)
+            if self.cfg.group:
+                try:
+                    gid = grp.getgrnam(self.cfg.group).gr_gid
+                except KeyError:
+                    raise OSError(f"control.group {self.cfg.group!r}: no such group") from None
+                os.chown(self.path, -1, gid)
+        except OSError as exc:
+            self.server.close()
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+            raise OSError(f"control socket {self.path}: cannot set its mode or group: {exc}") from None
         self._worker = asyncio.create_task(self._work(), name="control-queue")
         log.info("control_socket", path=str(self.path), mode=oct(self.cfg.mode), group=self.cfg.group)
 
