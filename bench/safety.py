@@ -132,6 +132,7 @@ def config(module_port: int, can_channel: str, scl_port: str):
         0.0  # still: the robot does not follow here, and a 1 mm drift takes the error past the power law's zero
     )
     d["service"]["auto_follow"] = False
+    d["service"]["startup_timeout_s"] = 120.0  # a loaded shared machine: start-up is not what is measured
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module_port}
     bus = {"interface": "virtual", "channel": can_channel}
     d["motion"]["axes"] = [
@@ -497,6 +498,7 @@ class Bench:
         d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
         d["sim"]["drift_mm"] = 0.0
         d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+        d["service"]["startup_timeout_s"] = 120.0
         cfg_path = self.tmp / "kill.json"
         cfg_path.write_text(parse_config(d).model_dump_json())
         per_daemon = 1 if kind in ("process_killed", "sigterm") else 5

@@ -3,8 +3,10 @@
 The protocol is pyigtl's (``MessageBase.parse_header``, ``ImageMessage.unpack``); the
 transport is an asyncio stream, not pyigtl's client thread (a pure-Python thread that polls
 every 10 ms: it would hold the daemon's GIL). Only IMAGE messages from the configured device
-name are used; others are skipped. When the server goes away the source keeps reconnecting
-every ``reconnect_s`` and logs the loss and the recovery.
+name are used; others are skipped. When the server goes away the source keeps reconnecting,
+with a backoff (10 ms, doubling up to ``reconnect_s``, back to 10 ms after a frame), and logs
+the loss and the recovery: a server that accepts and closes at once (a cable pulled on the
+scanner's side) is tried a few times a second, not 1,600 times on the real-time loop.
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ log = structlog.get_logger("igtl")
 
 HEADER = pyigtl.MessageBase.IGTL_HEADER_SIZE
 MAX_BODY = 64 * 1024 * 1024
+
+
+#: the first reconnect after a loss; each failed one doubles it, up to ``reconnect_s``
+BACKOFF_MIN_S = 0.01
 
 
 def image_to_grey(img: np.ndarray) -> np.ndarray:
@@ -88,6 +94,7 @@ class IgtlSource(FrameSourceBase):
             ) from None
 
     async def connect(self) -> None:
+        """Connect to the server (DeviceNotConnected) and start reading its images."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         reader, self._writer = await self._open()
@@ -96,12 +103,16 @@ class IgtlSource(FrameSourceBase):
 
     async def _run(self, reader: asyncio.StreamReader | None) -> None:
         lost = False
+        backoff = BACKOFF_MIN_S
+        self.reconnects = 0
         while True:
             if reader is None:
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, self._o.reconnect_s)  # until a frame comes through
+                self.reconnects += 1
                 try:
                     reader, self._writer = await self._open()
                 except DeviceNotConnected:
-                    await asyncio.sleep(self._o.reconnect_s)
                     continue
                 log.warning("igtl_recovered", plane=self._plane.name)
                 lost = False
@@ -114,6 +125,7 @@ class IgtlSource(FrameSourceBase):
                 self._close_writer()
                 reader = None
                 continue
+            backoff = BACKOFF_MIN_S
             now = time.monotonic()
             if self._o.clock == "sender":
                 # the sender stamps the acquisition with this host's CLOCK_MONOTONIC (the same
@@ -141,6 +153,7 @@ class IgtlSource(FrameSourceBase):
             self._writer = None
 
     async def close(self) -> None:
+        """Stop reading and close the connection."""
         await stop_task(self._task)
         self._task = None
         self._close_writer()
