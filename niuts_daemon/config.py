@@ -561,6 +561,9 @@ class UartFocusBackend(Model):
     baudrate: int = Field(115200)
     range_mm: float = Field(5.0, gt=0, le=20, description="electronic steering range, +- mm")
     reply_timeout_ms: float = Field(50.0, gt=0, le=5000)
+    poll_ms: float = Field(
+        100.0, gt=0, le=5000, description="a liveness PING at this period; silence or a bad reply faults the link, ms"
+    )
 
 
 class FocusConfig(Model):

@@ -1,7 +1,12 @@
 """The focus data to the HIFU driver over a USB-UART (pyserial, non-blocking on the event loop):
 the framed protocol of :mod:`drivers.focus.protocol`. Every command's reply is awaited with a
 timeout and checked (the focus reply is the read-back of the applied offset); a NAK, a bad
-frame, garbage, silence or a late reply faults the driver with the reason."""
+frame, garbage, silence or a late reply faults the driver with the reason.
+
+**The link is alive, or the driver is faulted.** From connect on, a PING is sent every
+``poll_ms`` whenever no other command is in flight; silence, a short or garbled reply, or a
+closed port (a USB-UART unplugged) faults the driver, and the service turns power off
+(``on_fault``). A read error removes the port's reader (a dead fd stays readable: no busy loop)."""
 
 from __future__ import annotations
 
@@ -25,12 +30,20 @@ class UartFocusDriver(LifecycleMixin):
         self._waiter: asyncio.Future | None = None
         self._lock = asyncio.Lock()
         self.offset = (0.0, 0.0, 0.0)
+        self._poll: asyncio.Task | None = None
+        self.polls = 0
 
     def _readable(self) -> None:
         try:
             data = self.ser.read(self.ser.in_waiting or 1)
+            if not data:
+                raise OSError("end of file (the port is gone)")
         except (serial.SerialException, OSError) as exc:
-            self._complete(exc=DeviceError(self.name, f"serial read failed: {exc}"))
+            why = f"serial read failed: {exc}"
+            self._drop_reader()  # a dead port stays readable: no busy loop on the event loop
+            self._complete(exc=DeviceError(self.name, why))
+            if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+                self._fault(why)
             return
         try:
             frames = self._dec.feed(data)
@@ -70,7 +83,32 @@ class UartFocusDriver(LifecycleMixin):
             )
         return rc, rp
 
+    def _drop_reader(self) -> None:
+        if self.ser is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self.ser.fileno())
+            except (ValueError, OSError, RuntimeError, serial.SerialException):
+                pass
+
+    async def _liveness(self) -> None:
+        """PING every ``poll_ms`` while the link is up; any failure faults the driver."""
+        period = self.cfg.poll_ms / 1000.0
+        while self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            await asyncio.sleep(period)
+            if self._lock.locked() or self.ser is None:
+                continue  # a command is in flight: its reply is the sign of life
+            try:
+                rc, rp = await self._request(P.PING)
+                if rc != P.PONG or len(rp) != 1:
+                    raise DeviceError(self.name, f"reply 0x{rc:02X} {rp.hex()} to the liveness PING is not PONG")
+            except DeviceError as exc:
+                if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+                    self._fault(f"liveness: {exc.args[-1] if exc.args else exc}")
+                return
+            self.polls += 1
+
     async def connect(self) -> None:
+        """Open the port, PING, centre the focus (read back); then poll the link's liveness."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         try:
@@ -87,6 +125,7 @@ class UartFocusDriver(LifecycleMixin):
             self._close_port()
             raise
         self._set_state(DeviceState.INACTIVE)
+        self._poll = asyncio.get_running_loop().create_task(self._liveness(), name=f"{self.name} liveness")
 
     async def set_focus(self, offset_mm, _connecting: bool = False) -> None:
         if not _connecting:
@@ -110,13 +149,30 @@ class UartFocusDriver(LifecycleMixin):
 
     def _close_port(self) -> None:
         if self.ser is not None:
+            self._drop_reader()
             try:
-                asyncio.get_running_loop().remove_reader(self.ser.fileno())
-            except (ValueError, OSError, RuntimeError):
+                self.ser.close()
+            except (serial.SerialException, OSError):
                 pass
-            self.ser.close()
             self.ser = None
 
+    async def reset_fault(self) -> None:
+        """After an acknowledged fault: the port opened again, PING, the focus centred, and
+        active again (the focus link energises nothing by itself)."""
+        await self.close()
+        self._set_state(DeviceState.UNCONFIGURED, why="reset after a fault")
+        self._dec = P.Decoder()
+        await self.connect()
+        await self.activate()
+
     async def close(self) -> None:
+        """Stop polling and close the port."""
+        if self._poll is not None:
+            self._poll.cancel()
+            try:
+                await self._poll
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._poll = None
         self._close_port()
         self._set_state(DeviceState.CLOSED)

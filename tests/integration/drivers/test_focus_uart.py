@@ -69,3 +69,50 @@ async def test_each_fault_knob_is_a_fault_with_its_reason(sim, mode, reason):
     sim.mode = "ok"
     await asyncio.sleep(0.35)
     await drv.close()
+
+
+async def _connected_with_poll(sim) -> tuple[UartFocusDriver, list]:
+    drv = UartFocusDriver(ctx=None, backend=UartFocusBackend(port=sim.path, reply_timeout_ms=50.0, poll_ms=20.0))
+    faults = []
+    drv.on_fault = lambda dev, why: faults.append(why)
+    await drv.connect()
+    await drv.activate()
+    return drv, faults
+
+
+async def test_the_link_is_polled_and_silence_faults_it(sim):
+    drv, faults = await _connected_with_poll(sim)
+    try:
+        await asyncio.sleep(0.2)
+        assert drv.polls >= 3 and drv.state.value == "active"  # polled, and answered
+        sim.mode = "silent"
+        await asyncio.sleep(0.3)
+        assert drv.state.value == "fault" and faults and "liveness" in faults[0] and "no reply" in faults[0]
+        sim.mode = "ok"
+        await drv.reset_fault()  # acknowledge brings it back
+        assert drv.state.value == "active"
+    finally:
+        await drv.close()
+
+
+async def test_a_garbled_reply_to_the_poll_faults_the_link(sim):
+    drv, faults = await _connected_with_poll(sim)
+    try:
+        sim.mode = "garbage"
+        await asyncio.sleep(0.3)
+        assert drv.state.value == "fault" and faults
+    finally:
+        await drv.close()
+
+
+async def test_a_port_that_goes_away_faults_the_link_and_its_reader_is_removed(sim):
+    drv, faults = await _connected_with_poll(sim)
+    fd = drv.ser.fileno()
+    try:
+        sim.close()  # the USB-UART unplugged: the other end of the pty is gone
+        await asyncio.sleep(0.3)
+        assert drv.state.value == "fault" and faults
+        loop = asyncio.get_running_loop()
+        assert not loop.remove_reader(fd)  # no reader left on the dead port (no busy loop)
+    finally:
+        await drv.close()
