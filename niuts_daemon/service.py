@@ -115,6 +115,9 @@ class Service:
             self.record = TreatmentRecord(self.cfg.service.treatment_records, on_failure=self._record_failed)
             self.supervisor.record = self.cycle.record = self.record
         self._start_watchdog()
+        from niuts_daemon import rt
+
+        self.rt_threads = rt.raise_threads()  # the watchdog and CAN listener above the loop, not below it
         await self._start_guard()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.on_fault = self._device_fault

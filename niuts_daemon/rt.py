@@ -1,0 +1,51 @@
+"""Real-time threads stay real-time: the threads that guard the loop run at SCHED_FIFO above it.
+
+Under systemd the daemon runs at SCHED_FIFO 50 with ``CPUSchedulingResetOnFork=yes``, which
+keeps spawned workers (the template builder, the simulated room) from inheriting a real-time
+slot. But reset-on-fork applies to every ``clone``, threads included: the cycle watchdog and the
+CAN listener (python-can's notifier) would run at SCHED_OTHER, *below* the loop they guard
+(reproduced with ``chrt -f -R``). :func:`raise_threads` gives each an explicit SCHED_FIFO
+priority ``above`` the loop's (within ``LimitRTPRIO``), with reset-on-fork kept. Where the loop
+itself is not real-time (a terminal, the tests), nothing changes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import structlog
+
+log = structlog.get_logger("rt")
+
+#: the threads that guard the loop: the cycle watchdog, the CAN listener (python-can's notifier)
+GUARD_THREADS = ("cycle-watchdog", "can.notifier")
+
+
+def policy_of(tid: int) -> tuple[str, int]:
+    """(policy name, priority) of a thread (a native thread id) or process."""
+    pol = os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    name = {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(pol, str(pol))
+    return name, os.sched_getparam(tid).sched_priority
+
+
+def raise_threads(prefixes: tuple[str, ...] = GUARD_THREADS, above: int = 5) -> dict[str, str]:
+    """Every live thread whose name starts with one of ``prefixes``: SCHED_FIFO at the loop's
+    (this, the main, thread's) priority + ``above``, reset-on-fork kept. What each got, by name."""
+    main_pol, main_prio = policy_of(0)
+    if main_pol not in ("fifo", "rr"):
+        return {}
+    prio = min(main_prio + above, os.sched_get_priority_max(os.SCHED_FIFO))
+    flags = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    got = {}
+    for t in threading.enumerate():
+        if t.native_id is None or not t.name.startswith(prefixes):
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, flags, os.sched_param(prio))
+            got[t.name] = f"fifo {prio}"
+        except OSError as exc:  # no LimitRTPRIO for it: say so, the thread runs as it is
+            got[t.name] = f"refused: {exc}"
+            log.error("rt_thread_refused", thread=t.name, priority=prio, error=str(exc))
+    log.info("rt_threads", loop=f"{main_pol} {main_prio}", threads=got)
+    return got
