@@ -17,7 +17,8 @@ daemon to the module's logged power-off:
   watchdog's 1.8 frame periods, 60 ms at 30 fps, by design)
 * deadline_miss: the end of the stage that overran the cycle budget
 * drive_fault: the simulated CiA 402 drive faults (its EMCY goes on the bus)
-* heartbeat_lost: the drive's last heartbeat + the heartbeat age limit (the moment it is lost)
+* heartbeat_lost: the drive stops sending its heartbeat (so this includes the age limit,
+  ``max_heartbeat_age_ms``: timed from the fault itself, not from when the daemon could know)
 * serial_silent: the SCL drive goes silent (so this includes the 100 ms reply timeout)
 * modbus_failure: the module starts refusing writes (the daemon then goes silent and the
   module's own host watchdog, 100 ms, turns it off)
@@ -259,7 +260,6 @@ class Bench:
             return fwd(q)
 
         svc.cycle.kin.forward = forward
-        x_axis = svc.axes[0]
         try:
             for kind in kinds:
                 attempts = 0
@@ -318,9 +318,9 @@ class Bench:
                         drive.inject_fault()
                         t_off = await mlog.off_after(t_inj)
                     elif kind == "heartbeat_lost":
+                        t_inj = time.monotonic()  # from the fault itself: the drive stops sending
                         drive.mute_heartbeat()
-                        t_off = await mlog.off_after(time.monotonic())
-                        t_inj = (x_axis.t_heartbeat or 0.0) + x_axis.cfg.max_heartbeat_age_ms / 1000.0
+                        t_off = await mlog.off_after(t_inj)
                         drive.mute_heartbeat(False)
                         await asyncio.sleep(0.05)
                     elif kind == "serial_silent":
