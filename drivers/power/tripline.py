@@ -227,7 +227,10 @@ class TripLine:
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(pdu, 'exception_code', '?')}")
         if pdu.function_code != fc:
             raise DeviceError(self.name, f"{what}: a reply of function {pdu.function_code}, not {fc}")
-        got = int(bool(pdu.bits[0])) if fc in (1, 5) else int(pdu.registers[0])
+        try:  # an empty read-back is a device error, not an exception that ends the watchdog thread
+            got = int(bool(pdu.bits[0])) if fc in (1, 5) else int(pdu.registers[0])
+        except (IndexError, AttributeError, TypeError, ValueError):
+            raise DeviceError(self.name, f"{what}: a reply with no value") from None
         if got != value:
             raise (ReadBackMismatch if fc in (1, 3) else DeviceError)(
                 self.name, f"{what}: the module has {got}, not {value}"
