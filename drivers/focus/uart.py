@@ -4,8 +4,8 @@ timeout and checked (the focus reply is the read-back of the applied offset); a 
 frame, garbage, silence or a late reply faults the driver with the reason.
 
 **The link is alive, or the driver is faulted.** From connect on, a PING is sent every
-``poll_ms`` whenever no other command is in flight; silence, a short or garbled reply, or a
-closed port (a USB-UART unplugged) faults the driver, and the service turns power off
+``poll_ms`` whenever no other command is in flight; silence for two polls, a short or garbled
+reply, or a closed port (a USB-UART unplugged) faults the driver, and the service turns power off
 (``on_fault``). A read error removes the port's reader (a dead fd stays readable: no busy loop)."""
 
 from __future__ import annotations
@@ -91,8 +91,11 @@ class UartFocusDriver(LifecycleMixin):
                 pass
 
     async def _liveness(self) -> None:
-        """PING every ``poll_ms`` while the link is up; any failure faults the driver."""
+        """PING every ``poll_ms`` while the link is up. Silence for two polls in a row (one late
+        reply on a loaded machine is not a dead link), or at once a wrong or garbled reply or a
+        port error, faults the driver."""
         period = self.cfg.poll_ms / 1000.0
+        misses = 0
         while self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             await asyncio.sleep(period)
             if self._lock.locked() or self.ser is None:
@@ -102,9 +105,14 @@ class UartFocusDriver(LifecycleMixin):
                 if rc != P.PONG or len(rp) != 1:
                     raise DeviceError(self.name, f"reply 0x{rc:02X} {rp.hex()} to the liveness PING is not PONG")
             except DeviceError as exc:
+                why = str(exc.args[-1] if exc.args else exc)
+                misses += 1
+                if "no reply" in why and misses < 2 and self.ser is not None:
+                    continue
                 if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
-                    self._fault(f"liveness: {exc.args[-1] if exc.args else exc}")
+                    self._fault(f"liveness: {why}")
                 return
+            misses = 0
             self.polls += 1
 
     async def connect(self) -> None:
