@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -63,11 +64,16 @@ class Room:
         return bool(before) and before[-1]["enable"] and before[-1]["level"] > 0
 
     def off_after(self, t: float, timeout: float = 3.0) -> float | None:
+        e = self.off_entry_after(t, timeout)
+        return e["t"] if e is not None else None
+
+    def off_entry_after(self, t: float, timeout: float = 3.0) -> dict | None:
+        """The module's first power-off entry at or after t (its "why": a write, or its host watchdog)."""
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             for e in self.module_log():
                 if e["t"] >= t and not (e["enable"] and e["level"] > 0):
-                    return e["t"]
+                    return e
             time.sleep(0.01)
         return None
 
@@ -254,18 +260,51 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         assert set(offs) == {"contact_loss", "drive_fault", "cable_pull"}, offs
         assert all(ms < 1200 for ms in offs.values()), offs  # cable pull: 2 frame periods; bench/safety.py measures it
 
-        # SIGKILL of the daemon while irradiating: the module's own host watchdog
-        for _ in range(10):
-            d.irradiate(timeout=45)
-            time.sleep(0.3)
-            t_kill = time.monotonic()
-            if room.power_on_at(t_kill - 0.01):
-                break  # on, as the room's module says: kill it now
-        assert room.power_on_at(t_kill - 0.01), "power never stayed on long enough to kill the daemon under it"
+        def on_now() -> float:
+            for _ in range(10):
+                d.irradiate(timeout=45)
+                time.sleep(0.3)
+                t = time.monotonic()
+                if room.power_on_at(t - 0.01):
+                    return t  # on, as the room's module says
+            raise AssertionError("power never stayed on long enough to fault the daemon under it")
+
+        # the daemon frozen (SIGSTOP) while irradiating: its guard process turns power off
+        # while it is stopped (a write, not the module's host watchdog), and the resumed
+        # daemon latches guard_tripped
+        t_stop = on_now()
+        d.proc.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        off = room.off_entry_after(t_stop, timeout=0.1)
+        d.proc.send_signal(signal.SIGCONT)
+        assert off is not None and off["why"] == "write", f"frozen daemon: {off}"
+        d.wait_for(lambda s: "guard_tripped" in s["faults"] and not s["power"]["enable"], 10, "no guard_tripped")
+
+        # flooded: every control slot held by an idle connection, and STOP still gets through
+        t_on = on_now()
+        idle = []
+        for _ in range(16):  # control.max_clients
+            c = socket.socket(socket.AF_UNIX)
+            c.connect(d.sock)
+            idle.append(c)
+        time.sleep(0.2)
+        late = Connection(d.sock, timeout=10)
+        t_sent = time.monotonic()
+        r = late.call("stop")
+        assert r["ok"], r
+        assert room.off_after(max(t_on, t_sent)) is not None, "STOP behind the flood: power stayed on"
+        for c in idle:
+            c.close()
+        late.close()
+
+        # SIGKILL of the daemon while irradiating: its guard turns power off at once (a write;
+        # the module's own host watchdog is the layer below)
+        t_kill = on_now()
         d.proc.kill()
         d.proc.wait()
-        t_off = room.off_after(t_kill)
-        assert t_off is not None and (t_off - t_kill) < 0.5, "the host watchdog did not turn power off"
+        off = room.off_entry_after(t_kill)
+        assert off is not None and (off["t"] - t_kill) < 0.5, "power stayed on after SIGKILL"
+        assert off["why"] == "write", f"killed daemon: turned off by {off['why']}, not its guard"
         d.close()
 
         # restart: DISARMED, power off, whatever the last session was doing
