@@ -17,14 +17,22 @@ daemon to the module's logged power-off:
   watchdog's 1.8 frame periods, 60 ms at 30 fps, by design)
 * deadline_miss: the end of the stage that overran the cycle budget
 * drive_fault: the simulated CiA 402 drive faults (its EMCY goes on the bus)
-* heartbeat_lost: the drive's last heartbeat + the heartbeat age limit (the moment it is lost)
+* heartbeat_lost: the drive stops sending its heartbeat (so this includes the age limit,
+  ``max_heartbeat_age_ms``: timed from the fault itself, not from when the daemon could know)
 * serial_silent: the SCL drive goes silent (so this includes the 100 ms reply timeout)
 * modbus_failure: the module starts refusing writes (the daemon then goes silent and the
   module's own host watchdog, 100 ms, turns it off)
 * readback_mismatch: the module's level stops following its register
 * cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
-* process_killed: SIGKILL of a whole daemon process (the module's host watchdog)
+* process_killed: SIGKILL of a whole daemon process (its guard process sees the end of its pipe)
+* process_frozen: SIGSTOP of a whole daemon process for 1 s (its guard sees it stopped)
+* gil_held: a C call holding the interpreter lock for 500 ms in the daemon's event loop (the
+  guard sees the heartbeat stop, ``guard.guard_ms``)
 * sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
+* disk_full: STOP through the control socket just after the treatment record's filesystem
+  filled up (timed from the STOP line's send)
+* socket_flood: STOP through the control socket on a connection beyond ``max_clients`` idle
+  ones (timed from the STOP line's send)
 
 The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
 it stands for dedicated hardware, which answers within a fraction of a millisecond. At normal
@@ -77,6 +85,10 @@ KINDS = (
     "readback_mismatch",
     "cycle_hung",
 )
+#: faults of the whole daemon process, each against a daemon in a process of its own
+PROCESS_KINDS = ("process_killed", "process_frozen", "gil_held", "sigterm")
+#: STOP through the control socket while something else is wrong
+STOP_KINDS = ("disk_full", "socket_flood")
 
 
 class ModuleLog:
@@ -121,6 +133,7 @@ def config(module_port: int, can_channel: str, scl_port: str):
         0.0  # still: the robot does not follow here, and a 1 mm drift takes the error past the power law's zero
     )
     d["service"]["auto_follow"] = False
+    d["service"]["startup_timeout_s"] = 120.0  # a loaded shared machine: start-up is not what is measured
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module_port}
     bus = {"interface": "virtual", "channel": can_channel}
     d["motion"]["axes"] = [
@@ -146,6 +159,7 @@ class Bench:
         self.why: dict[str, list[str]] = {}
         self.skipped: dict[str, int] = {}
         self.kind_limit_s = 180.0
+        self.notes: dict[str, str] = {}
 
     async def start_module(self) -> tuple[subprocess.Popen, int, ModuleLog]:
         log = self.tmp / f"module-{time.monotonic_ns()}.jsonl"
@@ -189,7 +203,8 @@ class Bench:
             except Exception:
                 pass
             if not svc.power.output[1]:
-                svc.supervisor.acknowledge()
+                if svc.supervisor.faults:  # acknowledging disarms: only when something is latched
+                    svc.supervisor.acknowledge()
                 if svc.supervisor.mode.value == "DISARMED":
                     svc.supervisor.arm(time.monotonic())
                 if svc.supervisor.mode.value == "ARMED":
@@ -245,7 +260,6 @@ class Bench:
             return fwd(q)
 
         svc.cycle.kin.forward = forward
-        x_axis = svc.axes[0]
         try:
             for kind in kinds:
                 attempts = 0
@@ -304,9 +318,9 @@ class Bench:
                         drive.inject_fault()
                         t_off = await mlog.off_after(t_inj)
                     elif kind == "heartbeat_lost":
+                        t_inj = time.monotonic()  # from the fault itself: the drive stops sending
                         drive.mute_heartbeat()
-                        t_off = await mlog.off_after(time.monotonic())
-                        t_inj = (x_axis.t_heartbeat or 0.0) + x_axis.cfg.max_heartbeat_age_ms / 1000.0
+                        t_off = await mlog.off_after(t_inj)
                         drive.mute_heartbeat(False)
                         await asyncio.sleep(0.05)
                     elif kind == "serial_silent":
@@ -357,41 +371,189 @@ class Bench:
             proc.stdin.close()
             proc.wait(timeout=10)
 
-    async def run_kills(self, n: int, sig: int = signal.SIGKILL, kind: str = "process_killed") -> None:
-        """SIGKILL of the whole daemon: only the module's host watchdog is left. SIGTERM: the
-        daemon's orderly stop, power off first."""
+    async def run_stop_kinds(self, n: int, kind: str) -> None:
+        """STOP through the real control socket while something else is wrong, timed from the
+        STOP line's send to the module's power off:
+
+        * disk_full: the treatment records' filesystem (a 4 MiB tmpfs, or /dev/full under the
+          record where mounting is not allowed) is filled just before the STOP;
+        * socket_flood: every one of ``max_clients`` slots is held by an idle connection, and
+          the STOP comes on one more."""
+        proc, port, mlog = await self.start_module()
+        chan = f"bench-safety-{os.getpid()}"
+        net = canopen.Network()
+        net.connect(interface="virtual", channel=chan)
+        drive = SimCia402Drive(net, 2).start()
+        scl = SimSclDrive().start()
+        records = self.tmp / f"records-{kind}"
+        records.mkdir()
+        mounted = kind == "disk_full" and _mount_tmpfs(records)
+        d = config(port, chan, scl.path).model_dump()
+        d["service"]["treatment_records"] = str(records)
+        d["control"]["socket"] = str(self.tmp / f"{kind}.sock")
+        cfg = parse_config(d)
+        svc = Service(cfg, control=True)
+        task = asyncio.create_task(svc.run())
+        while svc.cycle.latest is None or svc.control is None:
+            if task.done():
+                raise SystemExit(f"service did not start: {task.result()}")
+            await asyncio.sleep(0.05)
+        self.notes[kind] = "tmpfs filled" if mounted else ("/dev/full under the record" if kind == "disk_full" else "")
+        sock = cfg.control.socket
+        try:
+            attempts = 0
+            while len(self.results.get(kind, [])) < n and attempts < 2 * n:
+                attempts += 1
+                svc.controls.planned_level = cfg.hifu.planned_level  # a STOP sets it to 0; fire (here) does not
+                if not await self.power_on(svc, mlog):
+                    self.failures[kind] = self.failures.get(kind, 0) + 1
+                    self.why.setdefault(kind, []).append(f"power not on: {dict(svc.supervisor.faults)}")
+                    continue
+                await asyncio.sleep(0.02)
+                idle, undo = [], None
+                if kind == "socket_flood":
+                    for _ in range(cfg.control.max_clients - len(svc.control.clients)):
+                        idle.append(await asyncio.open_unix_connection(sock))
+                    await asyncio.sleep(0.05)
+                else:
+                    undo = _fill(records, svc.record, mounted)
+                r, w = await asyncio.open_unix_connection(sock)
+                t_inj = time.monotonic()
+                if not mlog.powered_at(t_inj):
+                    self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                    t_inj = None
+                else:
+                    w.write(b'{"id": 1, "cmd": "stop"}\n')
+                    await w.drain()
+                t_off = await mlog.off_after(t_inj)
+                reply = await asyncio.wait_for(r.readline(), 5) if t_inj is not None else b""
+                if t_inj is not None and b'"ok": true' not in reply:
+                    self.why.setdefault(kind, []).append(f"STOP answered {reply[:200]!r}")
+                    t_off = None
+                w.close()
+                for _, iw in idle:
+                    iw.close()
+                if undo is not None:
+                    undo()
+                if t_inj is not None:
+                    self.record(kind, t_inj, t_off)
+                await asyncio.sleep(0.1)
+        finally:
+            svc.stop_event.set()
+            await task
+            drive.stop()
+            net.disconnect()
+            scl.close()
+            proc.stdin.close()
+            proc.wait(timeout=10)
+            if mounted:
+                subprocess.run(["umount", str(records)], check=False)
+        print(
+            f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+            f"{self.skipped.get(kind, 0)} skipped (power already off)",
+            flush=True,
+        )
+
+    async def _daemon(self, cfg_path: Path):
+        """A whole daemon process (``tests.helpers.armed_daemon``), on: the process, or None."""
+        child = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "tests.helpers.armed_daemon",
+            str(cfg_path),
+            cwd=REPO,
+            stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.PIPE,
+        )
+        return child
+
+    async def _ask(self, child, cmd: str, want: str, timeout: float = 30.0) -> str | None:
+        """A command to the armed daemon, and its answer (the line starting with ``want``)."""
+        child.stdin.write(cmd.encode() + b"\n")
+        await child.stdin.drain()
+        try:
+            async with asyncio.timeout(timeout):
+                while True:
+                    line = (await child.stdout.readline()).decode()
+                    if not line:
+                        return None
+                    if line.startswith(want):
+                        return line.strip()
+        except TimeoutError:
+            return None
+
+    async def run_process(self, n: int, kind: str) -> None:
+        """Faults of the whole daemon process, timed at the module from the fault itself:
+
+        * process_killed (SIGKILL) and sigterm (its orderly stop): a fresh daemon each time;
+        * process_frozen (SIGSTOP for 1 s, then SIGCONT) and gil_held (a C call holding the
+          interpreter lock in the event loop for 500 ms): up to 5 injections per daemon, re-armed
+          in between.
+
+        With a Modbus TCP output the daemon spawns the guard process, which is what turns
+        power off for killed, frozen and GIL held; the module's host watchdog is the layer
+        below."""
         proc, port, mlog = await self.start_module()
         d = tomllib.loads((REPO / "config.toml").read_text())
         d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
         d["sim"]["drift_mm"] = 0.0
         d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+        d["service"]["startup_timeout_s"] = 120.0
         cfg_path = self.tmp / "kill.json"
         cfg_path.write_text(parse_config(d).model_dump_json())
+        per_daemon = 1 if kind in ("process_killed", "sigterm") else 5
+        attempts = 0
         try:
-            for _ in range(n):
-                child = await asyncio.create_subprocess_exec(
-                    sys.executable,
-                    "-m",
-                    "tests.helpers.armed_daemon",
-                    str(cfg_path),
-                    cwd=REPO,
-                    stdout=asyncio.subprocess.PIPE,
-                )
+            while len(self.results.get(kind, [])) < n and attempts < 2 * n:
+                child = await self._daemon(cfg_path)
                 try:
                     try:
                         line = await asyncio.wait_for(child.stdout.readline(), 60)
                     except TimeoutError:
                         line = b"(no power within 60 s)"
                     if line.strip() != b"on":
+                        attempts += 1
                         self.failures[kind] = self.failures.get(kind, 0) + 1
                         self.why.setdefault(kind, []).append(
                             f"the daemon did not come on: {line.strip().decode(errors='replace')}"
                         )
                         continue
-                    await asyncio.sleep(0.2)
-                    t_kill = time.monotonic()
-                    child.send_signal(sig)
-                    self.record(kind, t_kill, await mlog.off_after(t_kill))
+                    for k in range(per_daemon):
+                        if len(self.results.get(kind, [])) >= n:
+                            break
+                        attempts += 1
+                        if k and await self._ask(child, "arm", "on") is None:
+                            self.why.setdefault(kind, []).append("not on again after re-arming")
+                            break
+                        await asyncio.sleep(0.2)
+                        t0 = time.monotonic()
+                        if not mlog.powered_at(t0):  # another fault (a late frame) turned it off meanwhile
+                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                            if per_daemon == 1 or await self._ask(child, "arm", "on") is None:
+                                break
+                            continue
+                        if kind == "gil_held":
+                            got = await self._ask(child, "gil", "gil")
+                            t_inj = float(got.split()[1]) if got else None
+                            t_off = await mlog.off_after(t_inj)
+                            await asyncio.sleep(0.6)
+                        elif kind == "process_frozen":
+                            t_inj = time.monotonic()
+                            child.send_signal(signal.SIGSTOP)
+                            t_off = await mlog.off_after(t_inj, timeout=1.0)
+                            await asyncio.sleep(max(0.0, t_inj + 1.0 - time.monotonic()))
+                            child.send_signal(signal.SIGCONT)
+                            await asyncio.sleep(0.3)
+                        else:
+                            t_inj = time.monotonic()
+                            child.send_signal(signal.SIGKILL if kind == "process_killed" else signal.SIGTERM)
+                            t_off = await mlog.off_after(t_inj)
+                        if t_inj is not None and not mlog.powered_at(t_inj):
+                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                            continue
+                        self.record(kind, t_inj, t_off)
+                    if child.returncode is None:
+                        child.send_signal(signal.SIGTERM)
                     await asyncio.wait_for(child.wait(), 30)
                 finally:
                     if child.returncode is None:
@@ -402,7 +564,41 @@ class Bench:
         finally:
             proc.stdin.close()
             proc.wait(timeout=10)
-        print(f"  {kind}: {len(self.results.get(kind, []))} measured", flush=True)
+        print(
+            f"  {kind}: {len(self.results.get(kind, []))} measured, {self.failures.get(kind, 0)} failed, "
+            f"{self.skipped.get(kind, 0)} skipped (power already off)",
+            flush=True,
+        )
+
+
+def _mount_tmpfs(path: Path) -> bool:
+    """A 4 MiB tmpfs at ``path`` (root only); False where mounting is not allowed."""
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(path)], capture_output=True)
+    return r.returncode == 0
+
+
+def _fill(records: Path, record, mounted: bool):
+    """Fill the record's filesystem; returns what undoes it."""
+    if mounted:
+        filler = records / "filler"
+        try:
+            with open(filler, "wb") as f:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+        except OSError:
+            pass  # full
+        return lambda: filler.unlink(missing_ok=True)
+    saved = os.dup(record._fd)
+    full = os.open("/dev/full", os.O_WRONLY)
+    os.dup2(full, record._fd)
+    os.close(full)
+
+    def undo() -> None:
+        os.dup2(saved, record._fd)
+        os.close(saved)
+
+    return undo
 
 
 def _sched_name() -> str:
@@ -413,8 +609,8 @@ def _sched_name() -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=200, help="injections per fault kind")
-    ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of the daemon")
-    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset")
+    ap.add_argument("--kills", type=int, default=20, help="injections per kind of whole-process fault")
+    ap.add_argument("--kinds", default=",".join(KINDS + STOP_KINDS + PROCESS_KINDS), help="comma-separated subset")
     ap.add_argument(
         "--module-fifo",
         type=int,
@@ -430,9 +626,12 @@ def main() -> int:
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
-    if args.kills:
-        asyncio.run(b.run_kills(args.kills))
-        asyncio.run(b.run_kills(args.kills, signal.SIGTERM, "sigterm"))
+    for kind in STOP_KINDS:
+        if kind in kinds:
+            asyncio.run(b.run_stop_kinds(args.n, kind))
+    for kind in PROCESS_KINDS:
+        if kind in kinds and args.kills:
+            asyncio.run(b.run_process(args.kills, kind))
     faults = {
         k: {"n": len(v), **{f"{s}_ms": summarize(v)[s] for s in ("median", "p99", "max")}} for k, v in b.results.items()
     }
@@ -455,6 +654,7 @@ def main() -> int:
                 "skipped": b.skipped,
                 "seconds": time.monotonic() - t0,
                 "scheduling": sched,
+                "notes": b.notes,
             },
         )
     return 0 if not b.failures else 1

@@ -3,6 +3,7 @@
 niuts run [--config FILE] [--duration S]     run the controller in the foreground
 niuts config check [FILE]                    validate a configuration file and exit
 niuts safe-off [--config FILE]               write level 0 / enable off to the HIFU output unit
+niuts guard --pid PID ...                    the guard process (spawned by the service)
 niuts robot ik|fk|workspace ...              the kinematic models
 niuts volume build --sequence S --config X --out V   3-D reconstruction (PLUS device set)
 niuts segment / niuts plan make|evaluate     Livewire segmentation, spot plans, evaluation
@@ -53,14 +54,43 @@ def _run(args: argparse.Namespace) -> int:
         return asyncio.run(main())
 
 
+def _output_section(path: str | None):
+    """Only the ``[hifu.output]`` section of the configuration, validated alone: the last off
+    path must not depend on the rest of the file being valid. Raises ConfigError."""
+    import tomllib
+
+    from pydantic import ValidationError
+
+    from niuts_daemon.config import ModbusPowerBackend, SimPowerBackend
+
+    p = path or str(DEFAULT_CONFIG_PATH)
+    try:
+        with open(p, "rb") as f:
+            d = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{p}: {exc}") from None
+    section = d.get("hifu", {}).get("output") if isinstance(d.get("hifu"), dict) else None
+    if not isinstance(section, dict):
+        raise ConfigError(f"{p}: no [hifu.output] section")
+    model = {"modbus": ModbusPowerBackend, "sim": SimPowerBackend}.get(section.get("backend"))
+    if model is None:
+        raise ConfigError(f"{p}: [hifu.output]: backend {section.get('backend')!r}: expected 'modbus' or 'sim'")
+    try:
+        return model.model_validate(section)
+    except ValidationError as exc:
+        raise ConfigError(f"{p}: [hifu.output]: {exc}") from None
+
+
 def _safe_off(args: argparse.Namespace) -> int:
     """Write the safe state (level 0, enable off) to the HIFU output unit straight from the
-    configuration, without the daemon: the service unit's ExecStopPost, so that power is off
-    however the daemon ended (crash, SIGKILL, OOM)."""
-    cfg = load_or_report(args.config)
-    if cfg is None:
+    configuration's ``[hifu.output]`` section alone (the rest may be broken), without the
+    daemon: the service unit's ExecStopPost, so that power is off however the daemon ended
+    (crash, SIGKILL, OOM)."""
+    try:
+        out = _output_section(args.config)
+    except ConfigError as exc:
+        print(f"niuts: {exc}", file=sys.stderr)
         return 2
-    out = cfg.hifu.output
     if out.backend != "modbus":
         print(f"niuts: safe-off: the {out.backend} output goes off with the simulated room; nothing to write")
         return 0
@@ -193,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.build_parser(sub)
     report.add_parser(sub)
     export.add_parser(sub)
+
+    from niuts_daemon import guard
+
+    guard.build_parser(sub)
 
     so = sub.add_parser("safe-off", help="write the safe state to the HIFU output unit (systemd ExecStopPost)")
     so.add_argument("--config", metavar="FILE")

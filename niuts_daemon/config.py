@@ -303,6 +303,12 @@ class HifuConfig(Model):
     output: PowerBackend
     planned_level: float = Field(0.5, ge=0, le=1, description="planned drive level, fraction of full scale")
     write_timeout_ms: float = Field(20.0, gt=0, le=1000, description="a power write slower than this is a fault, ms")
+    unplanned_max_continuous_s: float = Field(
+        10.0, gt=0, le=3600, description="without a plan: power on for this long without a break stops it, s"
+    )
+    unplanned_max_energy_level_s: float = Field(
+        20.0, gt=0, le=36000, description="without a plan: this much energy in the session (level x s) stops it"
+    )
 
 
 class FocusConfig(Model):
@@ -374,7 +380,21 @@ class ControlConfig(Model):
     allow_service_user: bool = Field(
         True, description="the daemon's own user is an operator (the simulator; set false on the treatment PC)"
     )
-    max_clients: int = Field(16, ge=1, le=256)
+    fire_by_other_operator: bool = Field(
+        False, description="another operator may fire what one armed (default: who armed must fire)"
+    )
+    max_clients: int = Field(
+        16, ge=1, le=256, description="connections served in full; beyond, a connection may only send STOP"
+    )
+    idle_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        le=86400,
+        description="a connection that sends nothing for this long (and watches nothing) is closed, s",
+    )
+    stop_only_timeout_s: float = Field(
+        2.0, gt=0, le=60, description="a connection beyond max_clients has this long to send its STOP, s"
+    )
     max_request_bytes: int = Field(
         16384, ge=256, le=1 << 20, description="a longer request line is refused and the connection closed"
     )
@@ -382,6 +402,23 @@ class ControlConfig(Model):
         50.0, gt=0, le=10000, description="requests per second per connection (STOP is never limited)"
     )
     rate_burst: int = Field(100, ge=1, le=100000)
+
+
+class GuardConfig(Model):
+    """The guard process (``niuts guard``): an off path outside the daemon's process, with its own
+    connection to a Modbus TCP output module (``niuts_daemon/guard.py``)."""
+
+    enabled: bool = Field(True, description="spawn the guard when the output is Modbus TCP (arming needs it ready)")
+    guard_ms: float = Field(
+        30.0, ge=5.0, le=1000.0, description="no heartbeat from the daemon for this long: the guard turns power off, ms"
+    )
+    poll_ms: float = Field(
+        2.0, ge=0.5, le=50.0, description="how often the guard looks at the daemon's state and heartbeat, ms"
+    )
+    priority: int = Field(
+        70, ge=0, le=99, description="the guard's SCHED_FIFO priority, above the daemon's (0: normal scheduling)"
+    )
+    start_timeout_s: float = Field(10.0, gt=0, le=120, description="time allowed for the guard to connect, s")
 
 
 class RecordingConfig(Model):
@@ -414,6 +451,8 @@ class CalibrationConfig(Model):
     max_validation_3d_mm: float = Field(2.0, gt=0, le=10, description="limit on each probe's validation 3-D error, mm")
     max_hand_eye_residual_mm: float = Field(1.0, gt=0, le=10, description="limit on the hand-eye residual, mm")
     max_hand_eye_residual_deg: float = Field(0.5, gt=0, le=10, description="limit on the hand-eye residual, deg")
+
+
 class StreamingConfig(Model):
     """The OpenIGTLink server for 3D Slicer (OpenIGTLinkIF): each plane's IMAGE with its
     ImageToReference, the probe, target, focus and plan spots as TRANSFORMs, status STRINGs.
@@ -449,6 +488,7 @@ class Config(Model):
     hifu: HifuConfig
     focus: FocusConfig
     control: ControlConfig = ControlConfig()
+    guard: GuardConfig = GuardConfig()
     recording: RecordingConfig = RecordingConfig()
     streaming: StreamingConfig = StreamingConfig()
     web: WebConfig = WebConfig()

@@ -25,7 +25,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import structlog
@@ -63,6 +63,14 @@ T = TypeVar("T")
 
 #: called after every power write with (level, enable, reasons): the treatment record's audit
 PowerAudit = Callable[[float, bool, tuple[str, ...]], None]
+
+
+class GuardReady(Protocol):
+    """What the cycle needs of the guard process's link: whether the guard is ready."""
+
+    @property
+    def ready(self) -> bool:
+        """The guard holds its own line to the output and has not tripped."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,6 +185,7 @@ class Cycle:
         self.on_power = on_power
         self.cycle_hooks = cycle_hooks
         self.alive_hooks = alive_hooks
+        self.guard: GuardReady | None = None  # the guard process, once spawned: power only while it is ready
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self._last_power = (0.0, False)
         s = cfg.service
@@ -208,6 +217,11 @@ class Cycle:
         self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
         self._capture_pose: np.ndarray | None = None  # this cycle's end-effector pose at capture
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
+
+    def attach_guard(self, guard: GuardReady) -> None:
+        """The guard process, spawned by the service at start-up (before the first cycle): from
+        then on every power write needs it ready, so a daemon it has given up on cannot undo its off."""
+        self.guard = guard
 
     # -- templates and the servo --------------------------------------------------------
     def use_templates(self, tpls: Sequence[Any]) -> None:
@@ -555,7 +569,9 @@ class Cycle:
                 drives_ok=joints.ok
                 and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
-                off_path_ready=self.watchdog is not None and self.watchdog.ready,
+                off_path_ready=self.watchdog is not None
+                and self.watchdog.ready
+                and (self.guard is None or self.guard.ready),
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
@@ -627,6 +643,8 @@ class Cycle:
         if wd is not None and wd.off_pending and (verdict.level > 0 or verdict.enable):
             # a driver asked for off; its fault is on its way to the loop
             verdict = Verdict(0.0, False, ("fast_off_pending",))
+        if self.guard is not None and not self.guard.ready and (verdict.level > 0 or verdict.enable):
+            verdict = Verdict(0.0, False, ("guard_not_ready",))  # the guard tripped: no write may undo its off
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))

@@ -210,6 +210,15 @@ class RunningService(Protocol):
     def calibration_refusals(self) -> list[str]:
         """Why the measured calibration chain forbids arming, each reason named (empty: it allows it)."""
 
+    def guard_ready(self) -> bool | None:
+        """The guard process reports ready (None: no guard is configured, e.g. a simulated output)."""
+
+    def guard_state(self) -> str | None:
+        """The guard process's state, for status (None when there is none)."""
+
+    def off_first(self, why: str) -> None:
+        """Power off through the trip line now, before anything else (never raises)."""
+
     def recording_status(self) -> dict[str, Any] | None:
         """The session recording's status, None when not recording."""
 
@@ -256,6 +265,8 @@ class Operations:
         self.template_info: list[dict] | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=300)  # cycle times, ms
         self._last_t_end: float | None = None
+        self._on_s = 0.0  # without a plan: power on without a break, s
+        self.unplanned_energy_level_s = 0.0  # without a plan: the session's energy, level x s
 
     # -- called by the service with every cycle outcome ---------------------------------
     def on_outcome(self, out: CycleOutcome) -> None:
@@ -267,7 +278,10 @@ class Operations:
         dt = 0.0 if self._last_t_end is None else min(out.t_end - self._last_t_end, 0.1)
         self._last_t_end = out.t_end
         p = self.plan
-        if p is None or not p.running:
+        if p is None:
+            self._unplanned(out, dt)
+            return
+        if not p.running:
             return
         sup = self.supervisor
         if not sup.irradiating:
@@ -289,6 +303,31 @@ class Operations:
                 sup.stop(who="plan", reason="plan complete")
                 log.warning("plan_complete", plan=p.name, spots=len(p.done))
                 self.svc.audit("plan_complete", plan=p.name, spots=len(p.done))
+
+    def _unplanned(self, out, dt: float) -> None:
+        """Without a plan: stop at ``hifu.unplanned_max_continuous_s`` of power on without a
+        break, or ``hifu.unplanned_max_energy_level_s`` of energy in the session."""
+        h = self.cfg.hifu
+        on = self.supervisor.irradiating and out.verdict.enable and out.verdict.level > 0
+        if not on:
+            self._on_s = 0.0
+            return
+        self._on_s += dt
+        self.unplanned_energy_level_s += out.verdict.level * dt
+        why = None
+        if self._on_s >= h.unplanned_max_continuous_s:
+            why = f"irradiation without a plan for {self._on_s:.1f} s (limit {h.unplanned_max_continuous_s:g} s)"
+        elif self.unplanned_energy_level_s >= h.unplanned_max_energy_level_s:
+            why = (
+                f"energy without a plan {self.unplanned_energy_level_s:.2f} level-s "
+                f"(limit {h.unplanned_max_energy_level_s:g})"
+            )
+        if why is not None:
+            log.warning("unplanned_limit", why=why)
+            self.stop("unplanned limit")
+            if self.svc.record is not None:
+                self.svc.record.write("unplanned_limit", why=why)
+            self._on_s = 0.0
 
     def _aim(self) -> None:
         c = self.controls
@@ -344,6 +383,7 @@ class Operations:
             "plan": self._plan_status(),
             "recording": svc.recording_status(),
             "watchdog_ready": svc.off_path_ready(),
+            "guard": svc.guard_state(),
             "t": time.monotonic(),
         }
         if last is not None and last.true_error_mm is not None:
@@ -365,10 +405,13 @@ class Operations:
             "dwell_goal_s": cur["dwell_s"] if cur else None,
         }
 
-    async def arm(self, who: str) -> dict:
-        """DISARMED -> ARMED, with the output active and the watchdog's off path there."""
+    async def arm(self, who: str, operator: str | None = None) -> dict:
+        """DISARMED -> ARMED, with the output active, the watchdog's off path and the guard there.
+        ``operator``: the user arming (the control socket's peer), whom fire then compares."""
         if bad := self.svc.calibration_refusals():  # first: before any device is touched
             raise Refused("calibration: " + "; ".join(bad))
+        if self.template_job is not None:
+            raise Refused("a template acquisition is running: the target may change under it")
         stuck = await self.svc.activate_power_output()  # refuses when the module's host watchdog is unconfirmed
         if stuck is not None:
             raise Refused(f"the HIFU output is {stuck.value}: acknowledge to reconnect it")
@@ -376,25 +419,35 @@ class Operations:
             raise Refused(
                 "the cycle watchdog has no connection to the HIFU output: power could not be cut independently"
             )
-        ok, why = self.supervisor.arm(time.monotonic(), who=who)
+        if self.svc.guard_ready() is False:
+            raise Refused(
+                f"the guard process is not ready ({self.svc.guard_state()}): power could not be cut from outside"
+            )
+        ok, why = self.supervisor.arm(time.monotonic(), who=who, operator=operator)
         if not ok:
             raise Refused(why)
         return {"mode": self.supervisor.mode.value, "expires_s": self.supervisor.arm_timeout_s}
 
-    async def fire(self, who: str) -> dict:
-        """ARMED -> IRRADIATING, and the plan (if any) runs from its current spot."""
+    async def fire(self, who: str, operator: str | None = None) -> dict:
+        """ARMED -> IRRADIATING, and the plan (if any) runs from its current spot. Unless
+        configured otherwise, only the operator who armed may fire."""
+        if self.template_job is not None:
+            raise Refused("a template acquisition is running: the target may change under it")
         if self.plan is not None and self.plan.finished:
             raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
-        ok, why = self.supervisor.fire(time.monotonic(), who=who)
+        ok, why = self.supervisor.fire(time.monotonic(), who=who, operator=operator)
         if not ok:
             raise Refused(why)
         if self.plan is not None:
             self.plan.running = True
+        self._on_s = 0.0  # continuous irradiation without a plan counts from here
         self._aim()
         return {"mode": self.supervisor.mode.value, "plan": self._plan_status()}
 
     def stop(self, who: str) -> dict:
-        """Power off and disarm now (synchronously: nothing queued runs before it)."""
+        """Power off through the trip line first, then disarm, then the verified write
+        (synchronously: nothing queued runs before it). Never raises."""
+        self.svc.off_first(f"stop by {who}")
         self.supervisor.stop(who=who, reason="operator stop")
         self.controls.planned_level = 0.0
         if self.plan is not None:
@@ -411,7 +464,10 @@ class Operations:
         return {"cleared": cleared, "devices_not_recovered": problems}
 
     async def follow(self, on: bool) -> dict:
-        """Start (every drive enabled first) or stop following the target."""
+        """Start (every drive enabled first) or stop following the target (refused while armed
+        or irradiating: stop first)."""
+        if not on and self.supervisor.mode.value != "DISARMED":
+            raise Refused(f"following off while {self.supervisor.mode.value}: stop first")
         if on:
             stuck = await self.svc.activate_axes()
             if stuck is not None:
@@ -428,9 +484,10 @@ class Operations:
         return {"tracking": on, "template": self.svc.template_kind}
 
     def load_plan(self, name: str, spots: list[dict]) -> dict:
-        """Load a treatment plan (refused while one is irradiating)."""
-        if self.plan is not None and self.plan.running and self.supervisor.irradiating:
-            raise Refused(f"plan {self.plan.name!r} is running: stop first")
+        """Load a treatment plan (refused unless DISARMED: the target of the dose must not change
+        while power may be on)."""
+        if self.supervisor.mode.value != "DISARMED":
+            raise Refused(f"a plan cannot be loaded while {self.supervisor.mode.value}: stop first")
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
         self.svc.audit("plan_loaded", plan=name, spots=spots)

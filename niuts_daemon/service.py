@@ -22,7 +22,7 @@ import numpy as np
 import structlog
 
 from drivers.base import Device, DeviceState, FocusDriver, FrameSource, MotorAxis, PowerOutput
-from niuts_daemon import devices, sdnotify
+from niuts_daemon import devices, logs, sdnotify
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
@@ -33,12 +33,15 @@ from safety.supervisor import Supervisor
 from safety.watchdog import CycleWatchdog
 
 if TYPE_CHECKING:  # imported where used: h5py and the record's files only when asked for
+    from niuts_daemon.guard_link import GuardLink
     from niuts_daemon.records.session import SessionRecorder
     from niuts_daemon.records.treatment import TreatmentRecord
 
 log = structlog.get_logger("service")
 
 SHUTDOWN_STEP_TIMEOUT_S = 2.0
+#: the signals that stop the service in order (power off first): systemd's, a terminal's, a hang-up
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
 class Service:
@@ -54,7 +57,7 @@ class Service:
         self.live = None  # the operator's live views (Slicer, browser), when configured
         self.ctx = devices.device_context(cfg)
         self.kin = kinematics.build(cfg.robot)
-        self.supervisor = Supervisor()
+        self.supervisor = Supervisor(fire_by_other_operator=cfg.control.fire_by_other_operator)
         self.controls = Controls()
         self._on_outcome = on_outcome
         self._window: list[CycleOutcome] = []
@@ -83,6 +86,7 @@ class Service:
         self.stop_event = asyncio.Event()
         self.treatment_record: TreatmentRecord | None = None  # the treatment's audit record (JSON lines)
         self.session_recorder: SessionRecorder | None = None  # the session recording (HDF5), while on
+        self.guard: GuardLink | None = None  # the guard process's link, once spawned (a Modbus TCP output)
         self.stop_reason = "shutdown"
         from niuts_daemon.operations import Operations
 
@@ -111,6 +115,15 @@ class Service:
     async def start(self) -> None:
         """Connect and verify every device; come up DISARMED with power off."""
         self._loop = asyncio.get_running_loop()
+        loop = self._loop
+
+        def log_failed(why: str) -> None:  # from whichever thread logged
+            try:
+                loop.call_soon_threadsafe(self._record_failed, why)
+            except RuntimeError:
+                pass  # the loop is closed: the service is gone
+
+        logs.on_failure = log_failed
         async with asyncio.timeout(self.cfg.service.startup_timeout_s):
             await self.power.connect()  # first: so that power is known off before anything else
             await self.power.safe_off()
@@ -120,10 +133,14 @@ class Service:
             from niuts_daemon.calibration.chain import record_fields
             from niuts_daemon.records.treatment import TreatmentRecord
 
-            self.treatment_record = TreatmentRecord(self.cfg.service.treatment_records)
+            self.treatment_record = TreatmentRecord(self.cfg.service.treatment_records, on_failure=self._record_failed)
             self.treatment_record.write("calibration", **record_fields(self.chain_guard))
             self.supervisor.record = self.treatment_record
         self._start_watchdog()
+        from niuts_daemon import rt
+
+        self.rt_threads = rt.raise_threads()  # the watchdog and CAN listener above the loop, not below it
+        await self._start_guard()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.set_fault_handler(self._device_fault)
         self.cycle.warm_up()
@@ -158,6 +175,17 @@ class Service:
             joints=list(self.kin.joint_names),
             following=self.controls.following,
         )
+
+    def _record_failed(self, why: str) -> None:
+        """The treatment record or the log cannot be written: latch ``record_failed`` and turn
+        power off (the trip line first); never raises."""
+        try:
+            if self.watchdog is not None:
+                self.watchdog.off_now("record_failed")
+            self.supervisor.record_failed(why)
+            asyncio.get_running_loop().create_task(self.power.safe_off(), name="power off (record failed)")
+        except Exception:
+            pass  # the trip line and the fault are what matter; the verified write follows in the cycle
 
     def _device_fault(self, dev: Device, reason: str) -> None:
         """A device reported a fault between cycles: latch it and turn power off at once."""
@@ -233,6 +261,32 @@ class Service:
         if self.treatment_record is not None:
             self.treatment_record.power(level, enable, reasons)
 
+    async def _start_guard(self) -> None:
+        """The guard process, before the cycle starts: fed by the cycle watchdog thread while the
+        cycle is alive; power may be on, and arming may happen, only while it reports ready."""
+        out = self.cfg.hifu.output
+        if not self.cfg.guard.enabled or out.backend != "modbus" or out.transport != "tcp":
+            return  # it needs a connection of its own: Modbus TCP only (RTU has one master)
+        from niuts_daemon.guard_link import GuardLink
+
+        loop = asyncio.get_running_loop()
+
+        def tripped(why: str) -> None:  # on the loop: latched, so that power stays off until acknowledged
+            self.supervisor.fault("guard_tripped", why)
+            loop.create_task(self.power.safe_off(), name="power off (guard tripped)")
+
+        self.guard = GuardLink(
+            out,
+            self.cfg.guard,
+            lambda: self.cycle.alive_t,
+            self.cfg.service.watchdog_ms / 1000.0,
+            tripped,
+            settle_s=self.cfg.hifu.write_timeout_ms / 1000.0 + 0.01,
+        )
+        await self.guard.start()
+        self.cycle.attach_guard(self.guard)
+        self.watchdog.checks.append(self.guard.feed)
+
     async def set_recording(self, on: bool) -> dict:
         """Start or stop the session recording (HDF5, written off the cycle)."""
         if on:
@@ -248,7 +302,9 @@ class Service:
             self.supervisor.on_event = self.session_recorder.event
             from niuts_daemon.calibration.chain import record_fields
 
-            self.session_recorder.event("calibration", **record_fields(self.chain_guard))  # the chain's hash in the recording
+            self.session_recorder.event(
+                "calibration", **record_fields(self.chain_guard)
+            )  # the chain's hash in the recording
             log.warning("recording_started", file=str(path))
             return {"recording": self.session_recorder.status()}
         rec, self.session_recorder = self.session_recorder, None
@@ -261,6 +317,7 @@ class Service:
 
     async def shutdown(self) -> None:
         """Power off first, then stop motion, then close every device. Never raises."""
+        self.off_first("shutdown")
         await _bounded(self.power.safe_off(), "power_off")
         if self.control is not None:
             await _bounded(self.control.close(), "close control socket")
@@ -271,6 +328,8 @@ class Service:
             self.live.close()
             self.live = None
         self.watchdog.stop()  # joins its thread: it polls every 2 ms, its close is one bounded write
+        if self.guard is not None:
+            await _bounded(self.guard.close(), "close guard", timeout=4.0)
         sdnotify.notify("STOPPING=1")
         self.supervisor.stop(who="service", reason="shutdown")
         self.controls.following = False
@@ -281,6 +340,8 @@ class Service:
         if self.treatment_record is not None:
             self.treatment_record.close(self.stop_reason)
             self.treatment_record = None
+        if logs.on_failure is not None:
+            logs.on_failure = None
         await _bounded(self.ctx.close(), "close simulated room", timeout=4.0)
 
     async def _summary_loop(self) -> None:
@@ -333,7 +394,7 @@ class Service:
         """Run until stopped (signal, ``stop_event``, or ``duration`` seconds). Returns the exit code."""
         loop = asyncio.get_running_loop()
         if handle_signals:
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in STOP_SIGNALS:
                 loop.add_signal_handler(sig, self._signal, sig)
         rc = 0
         tasks: list[asyncio.Task] = []
@@ -375,7 +436,7 @@ class Service:
                     rc = rc or 1
             await self.shutdown()
             if handle_signals:
-                for sig in (signal.SIGTERM, signal.SIGINT):
+                for sig in STOP_SIGNALS:
                     loop.remove_signal_handler(sig)
             c = self.cycle.counters
             log.info(
@@ -407,10 +468,7 @@ class Service:
 
     def device_report(self) -> list[dict]:
         """Every device: its name, lifecycle state and fault reason."""
-        return [
-            {"name": dev.name, "state": dev.state.value, "reason": dev.fault_reason}
-            for dev in self.devices
-        ]
+        return [{"name": dev.name, "state": dev.state.value, "reason": dev.fault_reason} for dev in self.devices]
 
     def calibration_refusals(self) -> list[str]:
         """Why the measured calibration chain forbids arming (none when it allows it or none is configured)."""
@@ -479,13 +537,37 @@ class Service:
         """Track with these robust templates from the next cycle on."""
         self.cycle.use_templates(tpls)
 
+    def off_first(self, why: str) -> None:
+        """Power off through the trip line now (one non-blocking send), before anything else:
+        the first step of STOP, a stop signal and shutdown. Never raises."""
+        try:
+            if self.watchdog is not None:
+                self.watchdog.off_now(why)
+        except Exception:
+            pass  # the verified write that follows is the off path then
+
+    def guard_ready(self) -> bool | None:
+        """The guard process reports ready; None when none is configured (a simulated output)."""
+        return self.guard.ready if self.guard is not None else None
+
+    def guard_state(self) -> str | None:
+        """The guard process's state for status; None when none is configured."""
+        return self.guard.state if self.guard is not None else None
+
     def _signal(self, sig: signal.Signals) -> None:
-        """Orderly stop: disarm and write the safe state now, then let the cycle end."""
-        log.warning("signal", signal=sig.name)
-        self.stop_reason = f"signal {sig.name}"
-        self.supervisor.stop(who="service", reason=f"signal {sig.name}")
-        asyncio.get_running_loop().create_task(_bounded(self.power.safe_off(), "power_off"), name="power off (signal)")
+        """Orderly stop (SIGTERM, SIGINT, SIGHUP): power off through the trip line first, then
+        disarm, then the verified write and the record, then let the cycle end. Never raises."""
+        self.off_first(f"signal {sig.name}")
         self.stop_event.set()
+        self.stop_reason = f"signal {sig.name}"
+        try:
+            self.supervisor.stop(who="service", reason=f"signal {sig.name}")
+            asyncio.get_running_loop().create_task(
+                _bounded(self.power.safe_off(), "power_off"), name="power off (signal)"
+            )
+            log.warning("signal", signal=sig.name)
+        except Exception:
+            pass
 
 
 async def _bounded(aw, what: str, timeout: float = SHUTDOWN_STEP_TIMEOUT_S) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -44,6 +45,31 @@ class ModbusPowerBackend(Model):
         0, ge=0, le=65535, description="discrete input set while the watchdog holds the outputs safe"
     )
     timeout_s: float = Field(0.05, gt=0, le=5, description="one request's timeout, s")
+    watchdog_check_s: float = Field(
+        1.0, gt=0, le=60, description="how often the host watchdog's register and tripped input are read again, s"
+    )
+
+    @property
+    def watchdog_raw(self) -> int:
+        """The register's value: the timeout in units, rounded down (never longer than configured)."""
+        return math.floor(self.watchdog_timeout_ms / self.watchdog_unit_ms + 1e-9)
+
+    @model_validator(mode="after")
+    def _host_watchdog_cannot_be_configured_away(self) -> ModbusPowerBackend:
+        # 0 units is "watchdog off" to the module; more than the register holds would wrap
+        raw = self.watchdog_raw
+        if raw < 1:
+            raise ValueError(
+                f"watchdog_timeout_ms = {self.watchdog_timeout_ms:g} is less than one unit of "
+                f"watchdog_unit_ms = {self.watchdog_unit_ms:g}: it rounds down to 0, which the module reads as "
+                "'host watchdog off'"
+            )
+        if raw > 65535:
+            raise ValueError(
+                f"watchdog_timeout_ms = {self.watchdog_timeout_ms:g} is {raw} units of {self.watchdog_unit_ms:g} ms: "
+                "more than the register holds (65535)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _rtu_needs_a_port(self) -> ModbusPowerBackend:

@@ -47,6 +47,16 @@ class RigService:
     def calibration_refusals(self) -> list[str]:
         return list(self.rig.calibration_refusals)
 
+    def guard_ready(self) -> bool | None:
+        return None
+
+    def guard_state(self) -> str | None:
+        return None
+
+    def off_first(self, why: str) -> None:
+        if self.rig.watchdog is not None:
+            self.rig.watchdog.off_now(why)
+
     def recording_status(self) -> dict[str, Any] | None:
         return None
 
