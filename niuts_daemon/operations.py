@@ -325,8 +325,7 @@ class Operations:
         if why is not None:
             log.warning("unplanned_limit", why=why)
             self.stop("unplanned limit")
-            if self.svc.record is not None:
-                self.svc.record.write("unplanned_limit", why=why)
+            self.svc.audit("unplanned_limit", why=why)
             self._on_s = 0.0
 
     def _aim(self) -> None:

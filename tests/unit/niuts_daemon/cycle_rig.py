@@ -7,15 +7,18 @@ on the focus's pixel): with the operator's consent and every device healthy, pow
 
 from __future__ import annotations
 
+import asyncio
 import time
 import tomllib
 from typing import Any
 
 import numpy as np
 
+from drivers.base import DeviceState
 from drivers.fakes import FakeAxis, FakeFocus, FakeFrameSource, FakeOffLine, FakePowerOutput
 from niuts_daemon.config import Config, parse_config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
+from niuts_daemon.operator.readback import power_status
 from niuts_daemon.robot import kinematics
 from safety.supervisor import Supervisor
 from safety.watchdog import CycleWatchdog
@@ -118,3 +121,86 @@ class Rig:
         out = await self.step(self.cfg.target.settle_cycles + 1)
         assert out.verdict.enable and self.power.powered, out.verdict.reasons
         return out
+
+
+class RigService:
+    """RunningService over the rig's cycle and fakes (what Service does over real devices)."""
+
+    def __init__(self, rig: Rig):
+        self.rig = rig
+        self.audited: list[tuple[str, dict[str, Any]]] = []
+
+    def latest_outcome(self) -> CycleOutcome | None:
+        return self.rig.cycle.latest
+
+    def cycle_counters(self) -> dict[str, int]:
+        return dict(vars(self.rig.cycle.counters))
+
+    def power_output(self) -> tuple[float, bool]:
+        return self.rig.power.output
+
+    def power_status(self) -> dict[str, Any]:
+        return power_status(self.rig.power)
+
+    def device_report(self) -> list[dict[str, Any]]:
+        r = self.rig
+        return [{"name": d.name, "state": d.state.value, "reason": d.fault_reason} for d in (r.power, *r.axes)]
+
+    def off_path_ready(self) -> bool:
+        return self.rig.watchdog is not None and self.rig.watchdog.ready
+
+    def calibration_refusals(self) -> list[str]:
+        return list(self.rig.calibration_refusals)
+
+    def guard_ready(self) -> bool | None:
+        return None
+
+    def guard_state(self) -> str | None:
+        return None
+
+    def off_first(self, why: str) -> None:
+        if self.rig.watchdog is not None:
+            self.rig.watchdog.off_now(why)
+
+    def recording_status(self) -> dict[str, Any] | None:
+        return None
+
+    def audit(self, event: str, **values: Any) -> None:
+        self.audited.append((event, values))
+
+    def power_off_soon(self, why: str) -> None:
+        asyncio.get_running_loop().create_task(self.rig.power.safe_off(), name=f"power off ({why})")
+
+    async def activate_power_output(self) -> DeviceState | None:
+        p = self.rig.power
+        if p.state is DeviceState.INACTIVE:
+            await p.activate()
+        elif p.state is not DeviceState.ACTIVE:
+            return p.state
+        return None
+
+    async def activate_axes(self) -> tuple[str, DeviceState] | None:
+        for a in self.rig.axes:
+            if a.state is DeviceState.INACTIVE:
+                await a.activate()
+            elif a.state is not DeviceState.ACTIVE:
+                return a.name, a.state
+        return None
+
+    async def reset_faulted_devices(self) -> list[str]:
+        for a in self.rig.axes:
+            if a.state is DeviceState.FAULT:
+                await a.reset_fault()
+                if self.rig.controls.following:
+                    await a.activate()
+        return []
+
+    def restart_servo(self) -> None:
+        self.rig.cycle.restart_servo()
+
+    @property
+    def template_kind(self) -> str:
+        return self.rig.cycle.template_kind
+
+    def use_templates(self, tpls: Any) -> None:
+        self.rig.cycle.use_templates(tpls)
