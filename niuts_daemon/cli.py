@@ -150,12 +150,9 @@ def _template_build(args: argparse.Namespace) -> int:
         print(f"niuts: {exc}", file=sys.stderr)
         return 1
     template.save(t, args.out)
-    p = t.params
-    extra = f", mask keeps {p['kept_fraction'] * 100:.0f} % (v_th {p['v_th']:.1f})" if t.method == "robust" else ""
-    print(
-        f"{args.out}: {t.method} template {t.size[0]}x{t.size[1]} from {len(t.t)} frames, breathing "
-        f"{p['breathing_hz']:.2f} Hz, power above 1 Hz {p['power_above_1hz'] * 100:.2f} %{extra}"
-    )
+    print(offline.summary(t, args.out), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.json:
+        offline.write_diagnostics(args.json, t, args.out)
     return 0
 
 
@@ -211,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--method", choices=("robust", "plain"), default="robust")
     tb.add_argument("--out", required=True, metavar="T.npz")
     tb.add_argument("--fps", type=float, default=30.0, help="frame rate of a PNG/TIFF folder (it has no timestamps)")
+    tb.add_argument("--json", metavar="FILE", help="write the build's diagnostics as JSON ('-' for stdout)")
     tb.set_defaults(func=_template_build)
 
     tr = sub.add_parser("track", help="track a template through a recording into a CSV")

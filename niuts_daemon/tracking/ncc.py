@@ -18,6 +18,8 @@ shadow or lost contact can never become a match.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -91,6 +93,30 @@ class PreparedTemplate:
         r[bad] = -1.0
         np.clip(r, -1.0, 1.0, out=r)
         return r
+
+
+def clip_box(
+    x0: int, y0: int, x1: int, y1: int, frame_shape: tuple[int, ...], tpl_shape: tuple[int, ...]
+) -> tuple[int, int, int, int] | None:
+    """The top-left positions of the box (x0, y0, x1, y1, inclusive) that keep a template of
+    ``tpl_shape`` inside the frame, or None when none does.
+
+    The one place where a search window meets the frame's edge: every tracker asks here."""
+    H, W = frame_shape[:2]
+    h, w = tpl_shape[:2]
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W - w, x1), min(H - h, y1)
+    if x1 < x0 or y1 < y0:
+        return None
+    return x0, y0, x1, y1
+
+
+def search_box(
+    cx: float, cy: float, r: int, frame_shape: tuple[int, ...], tpl_shape: tuple[int, ...]
+) -> tuple[int, int, int, int] | None:
+    """:func:`clip_box` of the top-left positions within +-r px of (cx, cy)."""
+    return clip_box(
+        math.floor(cx) - r, math.floor(cy) - r, math.ceil(cx) + r, math.ceil(cy) + r, frame_shape, tpl_shape
+    )
 
 
 def _parabola(cm: float, c0: float, cp: float) -> float:

@@ -16,7 +16,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from niuts_daemon.tracking.ncc import subpixel
+from niuts_daemon.tracking.ncc import clip_box, search_box, subpixel
 
 TrackState = Literal["tracking", "lost", "reacquiring"]
 
@@ -67,6 +67,7 @@ class PlaneTrack:
 
     @property
     def trusted(self) -> bool:
+        """A position the power law may use."""
         return self.state == "tracking" and self.pos is not None
 
     def center(self, template: Template) -> tuple[float, float] | None:
@@ -95,14 +96,10 @@ def match(image: np.ndarray, template: Template, window: tuple[int, int, int, in
     """
     w, h = template.size
     H, W = image.shape
-    if window is None:
-        x0, y0, x1, y1 = 0, 0, W - w, H - h
-    else:
-        x0, y0, x1, y1 = window
-        x0, y0 = max(0, x0), max(0, y0)
-        x1, y1 = min(W - w, x1), min(H - h, y1)
-    if x1 < x0 or y1 < y0:
+    box = clip_box(*(window or (0, 0, W - w, H - h)), image.shape, (h, w))
+    if box is None:
         return None
+    x0, y0, x1, y1 = box
     region = image[y0 : y1 + h, x0 : x1 + w]
     if region.dtype != template.image.dtype:
         region = region.astype(template.image.dtype)
@@ -144,8 +141,8 @@ def step(prev: PlaneTrack, image: np.ndarray, template: Template, p: TrackParams
     r = p.search_radius_px
     if prev.state == "tracking":
         cx, cy = prev.last_pos
-        win = (int(np.floor(cx)) - r, int(np.floor(cy)) - r, int(np.ceil(cx)) + r, int(np.ceil(cy)) + r)
-        m = match(image, template, win)
+        box = search_box(cx, cy, r, image.shape, template.image.shape)
+        m = None if box is None else match(image, template, box)
         if m is None or m[2] < p.min_correlation:
             return replace(prev, state="lost", pos=None, score=m[2] if m else float("nan"), consistent=0)
         x, y, s = m

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
 
 
 @dataclass(frozen=True)
@@ -170,10 +170,11 @@ class PlaneTracker:
         (cx, cy) (all of the window when None): a rival further out than the motion model
         allows could not be accepted anyway, so it is not a reason to doubt the best one."""
         H, W = img.shape
-        x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
-        y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
-        x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
-        y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
+        box = search_box(cx, cy, r, img.shape, (self.h, self.w))
+        if box is None:  # no position within the window keeps the template inside the frame
+            self.at_border, self.last_margin, self.last_drop = True, 0.0, 0.0
+            return float(np.clip(cx, 0, W - self.w)), float(np.clip(cy, 0, H - self.h)), -1.0
+        x0, y0, x1, y1 = box
         region = img[y0 : y1 + self.h, x0 : x1 + self.w]
         px, py, s, sc, k = self._best(region, self._prepared)
         self.entry = k

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 
@@ -13,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from niuts_daemon.tracking import template as tm
+from niuts_daemon.tracking import trajectory as tj
 from niuts_daemon.tracking.ncc import PreparedTemplate, peak
 from tests.paths import REPO
 
@@ -80,10 +82,15 @@ def test_lowpass_keeps_breathing_and_removes_spikes():
     clean = np.column_stack([10 * np.sin(2 * np.pi * 0.25 * t), 3 * np.cos(2 * np.pi * 0.25 * t)])
     noisy = clean.copy()
     noisy[::37] += 6.0  # spike-like mismatches
-    ml = tm.lowpass(noisy, 3.0, fs)
+    ml = tj.lowpass(noisy, 3.0, fs)
     assert np.abs(ml - clean)[40:-40].max() < 2.0 < np.abs(noisy - clean).max()
-    f0, hi = tm.breathing_spectrum(clean, fs)
+    f0, hi = tj.breathing_spectrum(clean, fs)
     assert f0 == pytest.approx(0.25, abs=0.04) and hi < 0.01
+    b = tj.breathing(clean, fs, 30.0, 3.0)
+    assert b.found and b.hz == pytest.approx(0.25, abs=0.04) and b.periods > 7
+    ramp = np.column_stack([t * 0.8, t * 0.1])  # a stepper's travel: no period, whatever the spectrum says
+    b = tj.breathing(ramp, fs, 30.0, 3.0)
+    assert not b.found and "does not repeat" in b.why_not
 
 
 def _sequence(n=300, fs=20.0, period=4.0):
@@ -121,10 +128,56 @@ def test_robust_template_masks_the_shadow_and_saves_with_a_version(tmp_path):
         tm.load(bad)
 
 
-def test_too_short_a_recording_is_refused():
+def test_a_short_clip_still_builds_and_says_the_period_check_could_not_be_made():
     frames, ts = _sequence()  # the motion repeats every 4 s; 8 s are 2 periods
-    with pytest.raises(tm.TemplateError, match="under 3 breathing periods"):
-        tm.build(frames[:160], ts[:160], (170, 100, 40, 40))
+    t = tm.build(frames[:160], ts[:160], (170, 100, 40, 40))
+    d = t.diagnostics
+    assert t.method == "robust" and not d["period"]["found"]
+    assert "2.0 breathing periods" in d["period"]["why_not"] and any(
+        "breathing period" in c for c in d["checks_skipped"]
+    )
+    assert d["shadow_pixels"] > 0 and t.mask[:, 37:].mean() < 0.3  # steps 2-3 still ran along the measured path
+    assert all(r["offset_px"] <= 0.5 for r in d["reference"] if r["kept"]) and d["bank_entries"] >= 1
+
+
+def test_a_stepper_recording_without_breathing_builds_and_tracks():
+    """A phantom on a stepper: a slow ramp, no period. Built, and the trajectory follows the ramp."""
+    rng = np.random.default_rng(8)
+    big = speckle(rng, 260, 300, blur=2.0)
+    frames, ts = [], np.arange(120) / 10.0
+    for t in ts:
+        m = np.float32([[1, 0, 1.5 * t], [0, 1, 0.2 * t]])
+        frames.append(cv2.warpAffine(big, m, (300, 260), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT))
+    tpl = tm.build(frames, ts, (100, 100, 32, 32))
+    assert not tpl.diagnostics["period"]["found"] and "does not repeat" in tpl.diagnostics["period"]["why_not"]
+    np.testing.assert_allclose(tpl.ml_xy[:, 0] - 100, 1.5 * ts, atol=0.3)
+    assert tpl.diagnostics["warnings"] == []
+
+
+def test_a_plain_template_is_t_org_and_never_checked(tmp_path):
+    frames, ts = _sequence()
+    for roi, n in (((255, 100, 40, 40), 300), ((170, 100, 40, 40), 2)):  # leaves the image; two frames
+        t = tm.build(frames[:n], ts[:n], roi, tm.BuildParams(method="plain"))
+        x, y, w, h = roi
+        np.testing.assert_array_equal(t.image, frames[0][y : y + h, x : x + w])
+        assert t.method == "plain" and t.mask.all() and t.entries()[0][1] is None and len(t.entries()) == 1
+    tm.save(t, tmp_path / "p.npz")
+    assert tm.load(tmp_path / "p.npz").method == "plain"
+    with pytest.raises(tm.TemplateError, match="not inside"):  # what cannot be built at all still is not
+        tm.build(frames, ts, (290, 10, 40, 40), tm.BuildParams(method="plain"))
+
+
+def test_bank_entries_that_do_not_register_to_t_org_are_named_and_dropped():
+    frames, ts = _sequence()
+    img = frames[0]
+    off, s = tm.register_offset(img, 60, 60, img[62:102, 61:101].copy(), None)
+    assert off == pytest.approx(np.hypot(1, 2), abs=0.1) and s > 0.99
+    t = tm.build(frames, ts, (60, 60, 40, 40))
+    ref = t.diagnostics["reference"]
+    assert ref[0]["entry"] == 0 and ref[0]["offset_px"] < 0.05
+    assert len(t.bank) == sum(r["kept"] for r in ref) >= 3
+    assert all(r["offset_px"] <= 0.5 for r in ref if r["kept"])
+    assert all(r["offset_px"] > 0.5 for r in ref if not r["kept"])
 
 
 def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
@@ -135,14 +188,21 @@ def test_template_build_and_track_cli_write_the_csv_contract(tmp_path):
         cv2.imwrite(str(folder / f"{i:04d}.png"), f)
     out = tmp_path / "t.npz"
     cmd = [sys.executable, "-m", "niuts_daemon.cli"]
+    diag = tmp_path / "t.json"
     r = subprocess.run(
-        cmd + ["template", "build", "--video", str(folder), "--roi", "60,60,40,40", "--out", str(out), "--fps", "20"],
+        cmd
+        + ["template", "build", "--video", str(folder), "--roi", "60,60,40,40", "--out", str(out), "--fps", "20"]
+        + ["--json", str(diag)],
         capture_output=True,
         text=True,
         timeout=120,
         cwd=REPO,
     )
     assert r.returncode == 0, r.stderr
+    d = json.loads(diag.read_text())
+    for key in ("period", "shadow_pixels", "texture_pixels", "v_th", "bank_entries", "reference", "warnings"):
+        assert key in d, key
+    assert d["period"]["found"] and d["period"]["hz"] == pytest.approx(0.25, abs=0.06) and d["roi"] == [60, 60, 40, 40]
     traj = tmp_path / "traj.csv"
     r = subprocess.run(
         cmd + ["track", "--video", str(folder), "--template", str(out), "--out", str(traj), "--fps", "20"],
@@ -222,9 +282,10 @@ def test_tracker_with_prediction_follows_known_motion_and_reacquires():
     assert states[:2] == ["reacquiring", "reacquiring"] and states[2] == "tracking"
 
 
-def test_an_roi_over_a_sliding_boundary_is_refused_one_on_one_tissue_is_not():
+def test_an_roi_over_a_sliding_boundary_is_built_on_the_part_holding_its_centre():
     """Two layers slide over each other (the upper moves 12 px, the lower 4 px per breath): an
-    ROI across the boundary has no single motion; one inside a layer is accepted."""
+    ROI across the boundary, its centre in the upper layer, is built on the upper layer, with a
+    warning naming the shear; one inside a layer has no warning."""
     rng = np.random.default_rng(5)
     upper, lower = speckle(rng, 260, 300, blur=2.0), speckle(rng, 260, 300, blur=2.0)
     frames, ts = [], []
@@ -244,13 +305,19 @@ def test_an_roi_over_a_sliding_boundary_is_refused_one_on_one_tissue_is_not():
         frames.append(np.vstack([a[:130], b[130:]]))
         ts.append(t)
     ts = np.array(ts)
-    with pytest.raises(tm.TemplateError, match="straddles tissues that move differently"):
-        tm.build(frames, ts, (120, 110, 40, 40))
+    t = tm.build(frames, ts, (120, 100, 40, 40))  # rows 100-139: 30 rows upper, 10 lower
+    (warning,) = t.diagnostics["warnings"]
+    assert "straddles tissues that move differently (shear)" in warning and "part holding the ROI's centre" in warning
+    assert t.mask[32:].sum() == 0 and t.mask[:25].mean() > 0.7  # the lower layer's rows are masked out
+    truth = 120 + 12 * np.sin(np.pi * ts / 4.0) ** 4
+    assert np.abs(t.ml_xy[:, 0] - truth).max() < 1.0  # the upper layer's motion, not a blend
     ok = tm.build(frames, ts, (120, 40, 40, 40))
-    assert ok.params["internal_motion_px"] < 1.0
+    assert ok.params["internal_motion_px"] < 1.0 and ok.diagnostics["warnings"] == []
 
 
-def test_a_target_the_breathing_carries_out_of_the_image_is_refused():
+def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
     frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
-    with pytest.raises(tm.TemplateError, match="out of the image"):
-        tm.build(frames, ts, (255, 100, 40, 40))
+    t = tm.build(frames, ts, (255, 100, 40, 40))  # out of the image in about 40 % of the frames: built
+    assert 0.2 < t.diagnostics["edge_frames"] / len(frames) < 0.5
+    with pytest.raises(tm.TemplateError, match="the original template is lost|leaves the image"):
+        tm.build(frames, ts, (259, 100, 40, 40))  # in about 70 %
