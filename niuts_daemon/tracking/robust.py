@@ -48,9 +48,11 @@ class TrackerParams:
     predict: bool = True
     path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
     min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
-    min_peak_drop: float = 0.05  # ... and drop by this much within +-4 px along x and along y
+    min_peak_drop: float = 0.05  # ... and drop by this much a quarter template (>= 4 px) away along x and y
     forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
     forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
+    min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
+    agree_px: float = 2.0  # ... within this distance of each other, each at min_correlation or better
 
 
 @dataclass
@@ -61,6 +63,7 @@ class TrackOutput:
     pos: tuple[float, float] | None
     score: float
     predicted: tuple[float, float] | None = None
+    why: str = ""  # why the position is not trusted (empty when it is)
 
 
 class Predictor:
@@ -132,6 +135,7 @@ class PlaneTracker:
         self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
         self.last_drop = 1.0
+        self.last_support = 1
         self.at_border = False
         self.box = None
         if self.pattern_xy is not None and len(self.pattern_xy):
@@ -155,13 +159,38 @@ class PlaneTracker:
         return p
 
     def _best(self, region: np.ndarray, prepared) -> tuple[float, float, float, np.ndarray, int]:
+        """The best entry's peak (x, y, score, score map, entry); counts in ``last_support``
+        the entries that agree with it: independent evidence that it is the target, since a
+        look-alike rarely resembles the target at more than one breathing phase."""
+        peaks = []
         best = None
         for k in range(len(self.entries)):
             sc = prepared(k, region.shape).scores(region)
             px, py, s = peak(sc)
+            peaks.append((px, py, s))
             if best is None or s > best[2]:
                 best = (px, py, s, sc, k)
+        bx, by = best[0], best[1]
+        p = self.params
+        self.last_support = sum(
+            1 for px, py, s in peaks if s >= p.min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
+        )
         return best
+
+    def _doubt(self, s: float) -> str:
+        """Why the last match is not to be trusted on its own evidence ('' when it is)."""
+        p = self.params
+        if s < p.min_correlation:
+            return "correlation"
+        if self.at_border:
+            return "frame edge"
+        if self.last_margin < p.min_peak_margin:
+            return "rival peak"
+        if self.last_drop < p.min_peak_drop:
+            return "ridge"
+        if len(self.entries) >= 2 and self.last_support < min(p.min_bank_agreement, len(self.entries)):
+            return "bank disagrees"
+        return ""
 
     def match_window(self, img: np.ndarray, cx: float, cy: float, r: int, rivals_px: float | None = None):
         """Best match with its top-left within +-r px of (cx, cy); (x, y, score).
@@ -182,7 +211,7 @@ class PlaneTracker:
             yy, xx = np.mgrid[y0 : y0 + sc.shape[0], x0 : x0 + sc.shape[1]]
             sc = np.where((xx - cx) ** 2 + (yy - cy) ** 2 <= rivals_px**2, sc, -1.0)
         self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
-        self.last_drop = _peak_drop(sc, px, py, s, 4)
+        self.last_drop = _peak_drop(sc, px, py, s, max(4, min(self.w, self.h) // 4))
         x, y = x0 + px, y0 + py
         # a peak on the frame's edge is where a window clipped by the edge ends: the target may
         # be leaving the image, and the best match is then a look-alike, not a position
@@ -235,16 +264,14 @@ class PlaneTracker:
             H, W = img.shape
             if not (0.5 <= pred[0] <= W - self.w - 0.5 and 0.5 <= pred[1] <= H - self.h - 0.5):
                 self.at_border = True  # the motion carries the target out of the image
-            if (
-                s < p.min_correlation
-                or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
-                or self.last_margin < p.min_peak_margin
-                or self.last_drop < p.min_peak_drop
-                or self.at_border
-                or not self._on_path(x, y)
-            ):
+            why = self._doubt(s)
+            if not why and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px:
+                why = "jump off the prediction"
+            if not why and not self._on_path(x, y):
+                why = "off the breathing path"
+            if why:
                 self.state, self.consistent = "lost", 0
-                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), why)
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         pred = self._forecast(t)
@@ -252,20 +279,15 @@ class PlaneTracker:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
             x, y, s = self.search_frame(img)
-        if (
-            s < p.min_correlation
-            or self.last_margin < p.min_peak_margin
-            or self.last_drop < p.min_peak_drop
-            or self.at_border
-            or not self._on_path(x, y)
-        ):
+        why = self._doubt(s) or ("" if self._on_path(x, y) else "off the breathing path")
+        if why:
             self.state, self.consistent = "lost", 0
-            return TrackOutput("lost", None, s)
+            return TrackOutput("lost", None, s, why=why)
         if pred is not None and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px + p.forecast_slack_px_s * (
             t - self.hist_t[-1]
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
-            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
             p.max_jump_px, p.r_max_px / 2
         )
@@ -287,7 +309,7 @@ class PlaneTracker:
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
         pr = None if pred is None else (float(pred[0]), float(pred[1]))
-        return TrackOutput("reacquiring", None, s, pr)
+        return TrackOutput("reacquiring", None, s, pr, "re-acquiring")
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
@@ -329,9 +351,11 @@ class PlaneTracker:
 
 
 def _peak_margin(scores: np.ndarray, px: float, py: float, best: float, exclude: int) -> float:
-    """Best score minus the best score outside a (2*exclude+1)^2 box around the peak."""
+    """Best score minus the best rival peak (a local maximum) outside a (2*exclude+1)^2 box around
+    the peak. Rivals are other peaks, not the best one's own shoulder: an echo elongated by the
+    lateral point-spread function has a broad peak, and its flank is no second candidate."""
     bx, by = int(round(px)), int(round(py))
-    sc = scores.copy()
+    sc = np.where(scores >= cv2.dilate(scores, np.ones((3, 3), np.uint8)), scores, -1.0)
     sc[max(0, by - exclude) : by + exclude + 1, max(0, bx - exclude) : bx + exclude + 1] = -1.0
     return float(best - sc.max()) if sc.size else 1.0
 

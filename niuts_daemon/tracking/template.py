@@ -61,6 +61,7 @@ class BuildParams:
     shadow_fraction: float = 0.05
     mad_k: float = 2.0
     min_keep: float = 0.5
+    min_energy: float = 0.5  # ... and the kept pixels must hold this much of the template's contrast energy
     bank_size: int = 6
     bank_min_score: float = 0.6  # a bank entry is cut only from frames where T_org matched this well
     max_internal_px: float = 3.0  # parts moving apart by more than this over a breath: a shear
@@ -260,7 +261,7 @@ def _masks(frames, ml, good, t_org: np.ndarray, part: np.ndarray, p: BuildParams
     mad = float(np.median(np.abs(vals - med))) * 1.4826
     v_th = med + p.mad_k * mad
     floor_th = float(np.quantile(vals, 1 - p.min_keep * keep.mean())) if keep.any() else v_th
-    v_th = max(v_th, floor_th)
+    v_th = max(v_th, floor_th, energy_floor(va, t_org, keep, p.min_energy))
     texture = keep & (va > v_th)
     keep &= va <= v_th
     if keep.sum() < max(16, 0.1 * w * h) or float(t_org[keep].std()) < 1.0:
@@ -273,6 +274,26 @@ def _masks(frames, ml, good, t_org: np.ndarray, part: np.ndarray, p: BuildParams
         "frames_used": used,
     }
     return keep.astype(np.uint8), shadow_mask, diag
+
+
+def energy_floor(va: np.ndarray, tpl: np.ndarray, keep: np.ndarray, min_energy: float) -> float:
+    """The lowest v_th at which the pixels of ``keep`` with v_a <= v_th hold ``min_energy`` of
+    the template's contrast energy (sum of squared deviations from its mean) within ``keep``.
+
+    Step 3's outlier rule alone removes what changes most, and on a target in a flat background
+    (a wire echo in water, a stone in fluid) that is the target itself: the mask would keep
+    featureless background, which matches anywhere."""
+    if not keep.any():
+        return 0.0
+    t = tpl.astype(np.float64)[keep]
+    e = (t - t.mean()) ** 2
+    v = va[keep]
+    order = np.argsort(v)
+    cum = np.cumsum(e[order])
+    if cum[-1] <= 0:
+        return 0.0
+    i = int(np.searchsorted(cum, min_energy * cum[-1]))
+    return float(v[order[min(i, len(v) - 1)]])
 
 
 def register_offset(frame: np.ndarray, x: int, y: int, image: np.ndarray, mask: np.ndarray | None, r: int = 4):
@@ -343,7 +364,11 @@ def phase_bank(
         keep = ~shadow_mask
         vals = va[keep] if keep.any() else va.ravel()
         m0 = float(np.median(vals))
-        th = max(m0 + p.mad_k * 1.4826 * float(np.median(np.abs(vals - m0))), float(np.quantile(vals, 1 - p.min_keep)))
+        th = max(
+            m0 + p.mad_k * 1.4826 * float(np.median(np.abs(vals - m0))),
+            float(np.quantile(vals, 1 - p.min_keep)),
+            energy_floor(va, rep, keep, p.min_energy),
+        )
         keep &= va <= th
         if keep.sum() < max(16, 0.1 * w * h) or float(rep[keep].std()) < 1.0:
             continue

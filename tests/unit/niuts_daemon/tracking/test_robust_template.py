@@ -321,3 +321,26 @@ def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
     assert 0.2 < t.diagnostics["edge_frames"] / len(frames) < 0.5
     with pytest.raises(tm.TemplateError, match="the original template is lost|leaves the image"):
         tm.build(frames, ts, (259, 100, 40, 40))  # in about 70 %
+
+
+def test_a_look_alike_of_one_bank_entry_is_not_trusted_the_target_is():
+    """Independent evidence: a match that only one bank entry supports is not the target."""
+    from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+
+    rng = np.random.default_rng(9)
+    target = speckle(rng, 32, 32)
+    phases = [
+        np.clip(target.astype(int) + rng.integers(-12, 13, target.shape), 0, 255).astype(np.uint8) for _ in range(3)
+    ]
+    stranger = speckle(rng, 32, 32)  # an entry cut where step 1 was on something else
+    entries = [(e, np.ones_like(e)) for e in (*phases, stranger)]
+    frame = speckle(rng, 200, 200)
+    frame[80:112, 90:122] = target
+    tr = PlaneTracker(target, None, TrackerParams(predict=False), entries=entries)
+    tr.start_at(90, 80, 0.0)
+    out = tr.step(frame, 0.05)
+    assert out.state == "tracking" and out.pos == pytest.approx((90, 80), abs=0.2) and tr.last_support >= 3
+    other = speckle(rng, 200, 200)
+    other[82:114, 93:125] = stranger  # the target is gone; the stranger entry matches perfectly nearby
+    out = tr.step(other, 0.1)
+    assert out.state == "lost" and out.pos is None and out.why == "bank disagrees"
