@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import time
 from pathlib import Path
@@ -49,7 +50,14 @@ SETS = (*sim_sets.OWN, *sim_sets.PSF)
 
 def evaluate(s: scoring.ScoringSet, n_small: int, n_large: int) -> dict:
     """Every method on every ROI of the set; figures per size class, and the ROIs behind the worst."""
-    res: dict = {"what": s.what, "mm_per_px": s.mm_per_px, "live_frames": len(s.live), "refusals": [], "worst": {}}
+    res: dict = {
+        "what": s.what,
+        "mm_per_px": s.mm_per_px,
+        "live_frames": len(s.live),
+        "refusals": [],
+        "worst": {},
+        "per_roi": [],
+    }
     for size_class, n, sizes in (("small", n_small, scoring.SMALL), ("large", n_large, scoring.LARGE)):
         errs: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}
         refused = {m: 0 for m in METHODS}
@@ -71,6 +79,17 @@ def evaluate(s: scoring.ScoringSet, n_small: int, n_large: int) -> dict:
                 )
                 errs[m].append(e)
                 fin = e[np.isfinite(e)]
+                why = collections.Counter(o.why for o in outs if o.why)
+                res["per_roi"].append(
+                    {
+                        "roi": list(roi),
+                        "method": m,
+                        "miss_pct": float(100 * np.mean(e > 1.5)),
+                        "max_mm": float(fin.max()) if fin.size else None,
+                        "untrusted_why": dict(why.most_common(4)),
+                        "warnings": t.diagnostics.get("warnings", []),
+                    }
+                )
                 w = res["worst"].setdefault(m, {"largest_trusted_error_mm": 0.0})
                 if fin.size and fin.max() > w["largest_trusted_error_mm"]:
                     res["worst"][m] = {
@@ -139,7 +158,8 @@ def main() -> int:
     ap.add_argument("--large", type=int, default=8, help="large ROIs (56-80 px) per set")
     ap.add_argument("--sets", default=",".join(SETS), help=f"comma-separated, of: {', '.join(SETS)}")
     ap.add_argument("--fps", type=float, default=15.0, help="frame rate of the simulated recordings")
-    ap.add_argument("--seconds", type=float, default=20.0, help="length of each pre-operative and live recording")
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each pre-operative recording, s")
+    ap.add_argument("--live-seconds", type=float, default=30.0, help="length of each live recording, s")
     ap.add_argument("--reps", type=int, default=300, help="repetitions of the speed measurement")
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-wires", action="store_true")
@@ -152,7 +172,9 @@ def main() -> int:
             ap.error(f"--sets: unknown set {name!r} (one of {', '.join(SETS)})")
         make = sim_sets.own_set if name in sim_sets.OWN else sim_sets.psf_set
         t0 = time.perf_counter()
-        r = res["sets"][name] = evaluate(make(name, args.fps, args.seconds, args.seconds), args.templates, args.large)
+        r = res["sets"][name] = evaluate(
+            make(name, args.fps, args.seconds, args.live_seconds), args.templates, args.large
+        )
         print(f"set {name} ({time.perf_counter() - t0:.0f} s): {r['what']}")
         print(
             f"  {'method':<13}{'size':<7}{'ROIs':>5}{'refused':>8}{'miss %':>8}{'mean mm':>9}{'p95 mm':>8}{'max mm':>8}{'>2.5mm':>8}"

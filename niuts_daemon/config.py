@@ -318,6 +318,9 @@ class TrackingConfig(Model):
     max_depth_disagreement_mm: float = Field(
         1.5, gt=0, description="two planes disagreeing on depth by more is a loss, mm"
     )
+    bank_agreement: int = Field(
+        2, ge=1, le=16, description="robust: bank entries that must agree on the target's place before it is trusted"
+    )
 
 
 class ServoConfig(Model):

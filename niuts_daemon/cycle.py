@@ -175,22 +175,23 @@ class Cycle:
         configured files at start-up, or the ones the operator built from the pre-operative clip."""
         from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
 
-        trackers, plain = [], []
+        trackers, firsts = [], []
         for t in tpls:
             params = TrackerParams(
                 min_correlation=max(0.3, self.cfg.target.min_correlation - 0.2),
                 r_max_px=self.cfg.tracking.search_radius_px,
                 max_jump_px=self.cfg.tracking.max_jump_px,
                 reacquire_frames=self.cfg.tracking.reacquire_frames,
+                min_bank_agreement=self.cfg.tracking.bank_agreement,
             )
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here
             # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
             trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
-            plain.append(plain.Template(t.image, tuple(t.roi[:2])))
+            firsts.append(plain.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
-        self._robust_templates = tuple(plain)
+        self._robust_templates = tuple(firsts)
         self.tracks = ()
 
     def warm_up(self) -> None:

@@ -6,7 +6,9 @@ under its centre in the first pre-operative frame, moved as the simulator moves 
 
 from __future__ import annotations
 
+import os
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +62,20 @@ PSF = {
 }
 
 
+def _frames(key: str, render: Callable[[float], np.ndarray], ts: np.ndarray) -> list[np.ndarray]:
+    """The rendered frames, from $NIUTS_BENCH_CACHE when it holds them (rendering dominates a
+    short run, and the frames of a set never change for given settings)."""
+    cache = os.environ.get("NIUTS_BENCH_CACHE")
+    path = Path(cache) / f"{key}-{len(ts)}-{ts[0]:.3f}-{ts[-1]:.3f}.npy" if cache else None
+    if path is not None and path.exists():
+        return list(np.load(path))
+    frames = [render(float(t)) for t in ts]
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, np.stack(frames))
+    return frames
+
+
 def own_set(name: str, fps: float, pre_s: float, live_s: float) -> ScoringSet:
     """A set from the project's simulator (centre plane, static probe, 0.3 mm/px)."""
     what, scenario = OWN[name]
@@ -71,8 +87,8 @@ def own_set(name: str, fps: float, pre_s: float, live_s: float) -> ScoringSet:
     room = Room(parse_config(d))
     t_pre = np.arange(int(pre_s * fps)) / fps
     t_live = pre_s + np.arange(int(live_s * fps)) / fps
-    pre = [room.render(t)[1][0] for t in t_pre]
-    live = [room.render(t)[1][0] for t in t_live]
+    frames = _frames(name, lambda t: room.render(t)[1][0], np.concatenate([t_pre, t_live]))
+    pre, live = frames[: len(t_pre)], frames[len(t_pre) :]
     pose = room.plane_poses()[0]
     pose_inv = np.linalg.inv(pose)
     px = 0.3
@@ -101,7 +117,7 @@ def psf_set(name: str, fps: float, pre_s: float, live_s: float) -> ScoringSet:
     t_pre = np.arange(int(pre_s * fps)) / fps
     t_live = pre_s + np.arange(int(live_s * fps)) / fps
     t_all = np.concatenate([t_pre, t_live])
-    frames = [world.render(t) for t in t_all]
+    frames = _frames(name, world.render, t_all)
     pre, live = frames[: len(t_pre)], frames[len(t_pre) :]
 
     def truth(roi: Roi) -> np.ndarray | None:

@@ -9,10 +9,14 @@
   Without a pattern it falls back to constant velocity.
 * **Search window** centred on the prediction, its half-size grown with the predicted
   step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
-* **Loss**: a peak correlation under the threshold, a match on the frame's edge (the target
-  leaving the image), a match further from the prediction than the motion model allows, a match off the breathing path (the pre-operative curve plus
-  a margin for drift), or an ambiguous peak (another peak nearly as high, or a ridge: a score
-  that hardly falls along one axis). A lost target has no position.
+* **Loss** (independent evidence must agree before a position is trusted; distrust is cheap,
+  power only pauses, a trusted error is not): a peak correlation under the threshold, a match
+  on the frame's edge (the target leaving the image), a rival peak (another local maximum
+  nearly as high), a ridge (a score that hardly falls along one axis), phase-bank entries that
+  disagree (fewer than ``min_bank_agreement`` put the target within ``agree_px``), a match
+  further from the prediction than the motion model allows, or off the breathing path (the
+  pre-operative curve plus a margin for drift). A lost target has no position; the output
+  says why.
 * **Phase bank**: with a template bank (:func:`niuts_daemon.tracking.template.phase_bank`) every entry
   is matched and the best one wins, so the template fits the current breathing phase.
 * **Re-acquisition**: for a short loss (up to ``forecast_s``) the breathing pattern is
