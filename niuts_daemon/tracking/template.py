@@ -15,7 +15,9 @@ on a stepper, a breath hold, a short clip) still gets steps 2-3 along its measur
 and the diagnostics say which checks could not be made; an ROI straddling tissues that move
 differently is built on the part holding the ROI's centre, with a warning naming the shear.
 Refused (:class:`TemplateError`) is only what cannot be built: a bad ROI, too few frames, a
-target that leaves the image (or cannot be matched) in most frames.
+target that leaves the image (or cannot be matched) in most frames, and an ROI so deep in a
+shear that under half of it moves with its centre (it lies on the sliding interface itself:
+tracked, its bias grows with the breath, a trusted wrong position).
 
 Every entry (T_org with its mask, each phase-bank entry) must register to T_org at the
 operator's frame within ``max_reference_px``; one that does not would carry a shifted
@@ -65,6 +67,7 @@ class BuildParams:
     bank_size: int = 6
     bank_min_score: float = 0.6  # a bank entry is cut only from frames where T_org matched this well
     max_internal_px: float = 3.0  # parts moving apart by more than this over a breath: a shear
+    min_part: float = 0.5  # ... built on the part moving with the ROI's centre when it is this much of the ROI
     max_edge_fraction: float = 0.5  # refuse a target out of the image in more of the frames than this
     max_reference_px: float = 0.5  # an entry must register to T_org at the operator's frame this well
 
@@ -148,8 +151,14 @@ def build(
     part = np.ones((h, w), bool)
     if internal > p.max_internal_px:
         part = tj.centre_part(w, h, from_centre, p.max_internal_px)
-        if part.all() or part.sum() < max(16, 0.1 * w * h):
+        if part.all() and internal <= 2 * p.max_internal_px:
             part = np.ones((h, w), bool)  # no part moves apart from the centre alone: keep it whole
+        elif part.all() or part.mean() < p.min_part:
+            raise TemplateError(
+                f"ROI {roi} straddles tissues that move differently: its parts move {internal:.1f} px apart "
+                f"over a breath, and the part that moves with its centre is only {part.mean() * 100:.0f} % "
+                "of it (a sliding interface, not a target): draw the ROI on one tissue"
+            )
         warnings.append(
             f"ROI {roi} straddles tissues that move differently (shear): its parts move {internal:.1f} px "
             f"apart over a breath (limit {p.max_internal_px:g} px); built on the part holding the ROI's "

@@ -313,6 +313,10 @@ def test_an_roi_over_a_sliding_boundary_is_built_on_the_part_holding_its_centre(
     assert np.abs(t.ml_xy[:, 0] - truth).max() < 1.0  # the upper layer's motion, not a blend
     ok = tm.build(frames, ts, (120, 40, 40, 40))
     assert ok.params["internal_motion_px"] < 1.0 and ok.diagnostics["warnings"] == []
+    on = (120, 122, 40, 16)  # on the interface itself: barely half of it moves with its centre
+    assert tm.build(frames, ts, on).diagnostics["shear_masked_pixels"] > 0.4 * 40 * 16
+    with pytest.raises(tm.TemplateError, match=r"the part that moves with its centre is only 5\d % of it"):
+        tm.build(frames, ts, on, tm.BuildParams(min_part=0.6))
 
 
 def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
