@@ -21,6 +21,8 @@ from niuts_daemon.tracking.robust import Predictor
 
 
 class BreathingPredictor:
+    """The target's breathing pattern in the base frame, and its analog forecast."""
+
     def __init__(
         self,
         fs: float,
@@ -37,10 +39,12 @@ class BreathingPredictor:
         self.p: deque[np.ndarray] = deque(maxlen=int(pattern_s * fs) + 1)
 
     def reset(self) -> None:
+        """Forget the pattern (after a loss longer than ``max_gap_s``)."""
         self.t.clear()
         self.p.clear()
 
     def add(self, t: float, p: np.ndarray) -> None:
+        """A trusted position p (mm) at time t (s); out-of-order samples are ignored."""
         if self.t and (t <= self.t[-1] or t - self.t[-1] > self.max_gap_s):
             if t <= self.t[-1]:
                 return
@@ -50,6 +54,7 @@ class BreathingPredictor:
 
     @property
     def ready(self) -> bool:
+        """The pattern is long enough for the analog forecast."""
         return len(self.t) >= self.min_n
 
     def predict(self, horizon_s: float) -> np.ndarray | None:
