@@ -146,9 +146,13 @@ def build(
     skipped: list[str] = []
     raw, xy, good = _trajectory(frames, t_org, roi, p, None)
     ml, b = _ml(xy, fs, duration, p, warnings, skipped)
-    internal, from_centre = tj.block_motion(frames, ml, good, w, h, p.shadow_ratio)
-    d["internal_motion_px"] = internal
     part = np.ones((h, w), bool)
+    internal = float("nan")
+    if b.found:  # parts moving apart "over a breath" needs breaths: a sweep or a ramp has none
+        internal, from_centre = tj.block_motion(frames, ml, good, w, h, p.shadow_ratio)
+    else:
+        skipped.append("shear (parts of the ROI moving apart over a breath): no breathing period")
+    d["internal_motion_px"] = _finite(internal)
     if internal > p.max_internal_px:
         part = tj.centre_part(w, h, from_centre, p.max_internal_px)
         if part.all() and internal <= 2 * p.max_internal_px:
@@ -193,7 +197,7 @@ def build(
         "power_above_1hz": b.power_above_1hz,
         "duration_s": duration,
         "outlier_frames": d["outlier_frames"],
-        "internal_motion_px": internal,
+        "internal_motion_px": internal,  # NaN when not measured
         "v_th": m["v_th"],
         "shadow_pixels": m["shadow_pixels"],
         "kept_fraction": m["kept_fraction"],
