@@ -147,17 +147,15 @@ def build(
     raw, xy, good = _trajectory(frames, t_org, roi, p, None)
     ml, b = _ml(xy, fs, duration, p, warnings, skipped)
     part = np.ones((h, w), bool)
-    internal = float("nan")
-    if b.found:  # parts moving apart "over a breath" needs breaths: a sweep or a ramp has none
-        internal, from_centre = tj.block_motion(frames, ml, good, w, h, p.shadow_ratio)
-    else:
-        skipped.append("shear (parts of the ROI moving apart over a breath): no breathing period")
-    d["internal_motion_px"] = _finite(internal)
+    internal, from_centre = tj.block_motion(frames, ml, good, w, h, p.shadow_ratio)
+    d["internal_motion_px"] = internal
+    if not b.found:  # "over a breath" needs breaths: on a sweep or a ramp the measure only warns
+        skipped.append("shear refusal (parts moving apart over a breath): no breathing period")
     if internal > p.max_internal_px:
         part = tj.centre_part(w, h, from_centre, p.max_internal_px)
-        if part.all() and internal <= 2 * p.max_internal_px:
+        if part.all() and (internal <= 2 * p.max_internal_px or not b.found):
             part = np.ones((h, w), bool)  # no part moves apart from the centre alone: keep it whole
-        elif part.all() or part.mean() < p.min_part:
+        elif b.found and (part.all() or part.mean() < p.min_part):
             raise TemplateError(
                 f"ROI {roi} straddles tissues that move differently: its parts move {internal:.1f} px apart "
                 f"over a breath, and the part that moves with its centre is only {part.mean() * 100:.0f} % "
@@ -197,7 +195,7 @@ def build(
         "power_above_1hz": b.power_above_1hz,
         "duration_s": duration,
         "outlier_frames": d["outlier_frames"],
-        "internal_motion_px": internal,  # NaN when not measured
+        "internal_motion_px": internal,
         "v_th": m["v_th"],
         "shadow_pixels": m["shadow_pixels"],
         "kept_fraction": m["kept_fraction"],
