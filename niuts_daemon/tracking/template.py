@@ -153,8 +153,8 @@ def build(
         skipped.append("shear refusal (parts moving apart over a breath): no breathing period")
     if internal > p.max_internal_px:
         part = tj.centre_part(w, h, from_centre, p.max_internal_px)
-        if part.all() and (internal <= 2 * p.max_internal_px or not b.found):
-            part = np.ones((h, w), bool)  # no part moves apart from the centre alone: keep it whole
+        if (part.all() or part.mean() < p.min_part) and (internal <= 2 * p.max_internal_px or not b.found):
+            part = np.ones((h, w), bool)  # no part, or too small a part, moves with the centre: keep it whole
         elif b.found and (part.all() or part.mean() < p.min_part):
             raise TemplateError(
                 f"ROI {roi} straddles tissues that move differently: its parts move {internal:.1f} px apart "
