@@ -153,7 +153,8 @@ def build(
         skipped.append("shear refusal (parts moving apart over a breath): no breathing period")
     if internal > p.max_internal_px:
         part = tj.centre_part(w, h, from_centre, p.max_internal_px)
-        if (part.all() or part.mean() < p.min_part) and (internal <= 2 * p.max_internal_px or not b.found):
+        tiny = part.sum() < max(16, 0.1 * w * h)  # too small to build on
+        if (part.all() and internal <= 2 * p.max_internal_px) or (not b.found and (part.all() or tiny)):
             part = np.ones((h, w), bool)  # no part, or too small a part, moves with the centre: keep it whole
         elif b.found and (part.all() or part.mean() < p.min_part):
             raise TemplateError(
