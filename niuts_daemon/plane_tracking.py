@@ -72,6 +72,7 @@ class PlaneTracking:
                 r_max_px=self.cfg.tracking.search_radius_px,
                 max_jump_px=self.cfg.tracking.max_jump_px,
                 reacquire_frames=self.cfg.tracking.reacquire_frames,
+                min_bank_agreement=self.cfg.tracking.bank_agreement,
             )
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here

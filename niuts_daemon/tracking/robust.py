@@ -9,10 +9,14 @@
   Without a pattern it falls back to constant velocity.
 * **Search window** centred on the prediction, its half-size grown with the predicted
   step: ``r = r_min + k * |step|`` (bounded), so slow phases cost little.
-* **Loss**: a peak correlation under the threshold, a match on the frame's edge (the target
-  leaving the image), a match further from the prediction than the motion model allows, a match off the breathing path (the pre-operative curve plus
-  a margin for drift), or an ambiguous peak (another peak nearly as high, or a ridge: a score
-  that hardly falls along one axis). A lost target has no position.
+* **Loss** (independent evidence must agree before a position is trusted; distrust is cheap,
+  power only pauses, a trusted error is not): a peak correlation under the threshold, a match
+  on the frame's edge (the target leaving the image), a rival peak (another local maximum
+  nearly as high), a ridge (a score that hardly falls along one axis), phase-bank entries that
+  disagree (fewer than ``min_bank_agreement`` put the target within ``agree_px``), a match
+  further from the prediction than the motion model allows, or off the breathing path (the
+  pre-operative curve plus a margin for drift). A lost target has no position; the output
+  says why.
 * **Phase bank**: with a template bank (:func:`niuts_daemon.tracking.template.phase_bank`) every entry
   is matched and the best one wins, so the template fits the current breathing phase.
 * **Re-acquisition**: for a short loss (up to ``forecast_s``) the breathing pattern is
@@ -31,7 +35,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
 
 
 @dataclass(frozen=True)
@@ -48,9 +52,11 @@ class TrackerParams:
     predict: bool = True
     path_margin_px: float = 12.0  # matches must lie within the pre-operative trajectory's box + this
     min_peak_margin: float = 0.08  # the best peak must beat the best one elsewhere by this much
-    min_peak_drop: float = 0.05  # ... and drop by this much within +-4 px along x and along y
+    min_peak_drop: float = 0.05  # ... and drop by this much a quarter template (>= 4 px) away along x and y
     forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
     forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
+    min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
+    agree_px: float = 2.0  # ... within this distance of each other, each at min_correlation or better
 
 
 @dataclass
@@ -61,6 +67,7 @@ class TrackOutput:
     pos: tuple[float, float] | None
     score: float
     predicted: tuple[float, float] | None = None
+    why: str = ""  # why the position is not trusted (empty when it is)
 
 
 class Predictor:
@@ -132,6 +139,7 @@ class PlaneTracker:
         self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
         self.last_drop = 1.0
+        self.last_support = 1
         self.at_border = False
         self.box = None
         if self.pattern_xy is not None and len(self.pattern_xy):
@@ -155,13 +163,38 @@ class PlaneTracker:
         return p
 
     def _best(self, region: np.ndarray, prepared) -> tuple[float, float, float, np.ndarray, int]:
+        """The best entry's peak (x, y, score, score map, entry); counts in ``last_support``
+        the entries that agree with it: independent evidence that it is the target, since a
+        look-alike rarely resembles the target at more than one breathing phase."""
+        peaks = []
         best = None
         for k in range(len(self.entries)):
             sc = prepared(k, region.shape).scores(region)
             px, py, s = peak(sc)
+            peaks.append((px, py, s))
             if best is None or s > best[2]:
                 best = (px, py, s, sc, k)
+        bx, by = best[0], best[1]
+        p = self.params
+        self.last_support = sum(
+            1 for px, py, s in peaks if s >= p.min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
+        )
         return best
+
+    def _doubt(self, s: float) -> str:
+        """Why the last match is not to be trusted on its own evidence ('' when it is)."""
+        p = self.params
+        if s < p.min_correlation:
+            return "correlation"
+        if self.at_border:
+            return "frame edge"
+        if self.last_margin < p.min_peak_margin:
+            return "rival peak"
+        if self.last_drop < p.min_peak_drop:
+            return "ridge"
+        if len(self.entries) >= 2 and self.last_support < min(p.min_bank_agreement, len(self.entries)):
+            return "bank disagrees"
+        return ""
 
     def match_window(self, img: np.ndarray, cx: float, cy: float, r: int, rivals_px: float | None = None):
         """Best match with its top-left within +-r px of (cx, cy); (x, y, score).
@@ -170,10 +203,11 @@ class PlaneTracker:
         (cx, cy) (all of the window when None): a rival further out than the motion model
         allows could not be accepted anyway, so it is not a reason to doubt the best one."""
         H, W = img.shape
-        x0 = int(np.clip(np.floor(cx) - r, 0, W - self.w))
-        y0 = int(np.clip(np.floor(cy) - r, 0, H - self.h))
-        x1 = int(np.clip(np.ceil(cx) + r, 0, W - self.w))
-        y1 = int(np.clip(np.ceil(cy) + r, 0, H - self.h))
+        box = search_box(cx, cy, r, img.shape, (self.h, self.w))
+        if box is None:  # no position within the window keeps the template inside the frame
+            self.at_border, self.last_margin, self.last_drop = True, 0.0, 0.0
+            return float(np.clip(cx, 0, W - self.w)), float(np.clip(cy, 0, H - self.h)), -1.0
+        x0, y0, x1, y1 = box
         region = img[y0 : y1 + self.h, x0 : x1 + self.w]
         px, py, s, sc, k = self._best(region, self._prepared)
         self.entry = k
@@ -181,7 +215,7 @@ class PlaneTracker:
             yy, xx = np.mgrid[y0 : y0 + sc.shape[0], x0 : x0 + sc.shape[1]]
             sc = np.where((xx - cx) ** 2 + (yy - cy) ** 2 <= rivals_px**2, sc, -1.0)
         self.last_margin = _peak_margin(sc, px, py, s, max(3, min(self.w, self.h) // 4))
-        self.last_drop = _peak_drop(sc, px, py, s, 4)
+        self.last_drop = _peak_drop(sc, px, py, s, max(4, min(self.w, self.h) // 4))
         x, y = x0 + px, y0 + py
         # a peak on the frame's edge is where a window clipped by the edge ends: the target may
         # be leaving the image, and the best match is then a look-alike, not a position
@@ -234,16 +268,14 @@ class PlaneTracker:
             H, W = img.shape
             if not (0.5 <= pred[0] <= W - self.w - 0.5 and 0.5 <= pred[1] <= H - self.h - 0.5):
                 self.at_border = True  # the motion carries the target out of the image
-            if (
-                s < p.min_correlation
-                or np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px
-                or self.last_margin < p.min_peak_margin
-                or self.last_drop < p.min_peak_drop
-                or self.at_border
-                or not self._on_path(x, y)
-            ):
+            why = self._doubt(s)
+            if not why and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px:
+                why = "jump off the prediction"
+            if not why and not self._on_path(x, y):
+                why = "off the breathing path"
+            if why:
                 self.state, self.consistent = "lost", 0
-                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+                return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), why)
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         pred = self._forecast(t)
@@ -251,20 +283,15 @@ class PlaneTracker:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
             x, y, s = self.search_frame(img)
-        if (
-            s < p.min_correlation
-            or self.last_margin < p.min_peak_margin
-            or self.last_drop < p.min_peak_drop
-            or self.at_border
-            or not self._on_path(x, y)
-        ):
+        why = self._doubt(s) or ("" if self._on_path(x, y) else "off the breathing path")
+        if why:
             self.state, self.consistent = "lost", 0
-            return TrackOutput("lost", None, s)
+            return TrackOutput("lost", None, s, why=why)
         if pred is not None and np.hypot(x - pred[0], y - pred[1]) > p.max_jump_px + p.forecast_slack_px_s * (
             t - self.hist_t[-1]
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
-            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])))
+            return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
             p.max_jump_px, p.r_max_px / 2
         )
@@ -286,7 +313,7 @@ class PlaneTracker:
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
         pr = None if pred is None else (float(pred[0]), float(pred[1]))
-        return TrackOutput("reacquiring", None, s, pr)
+        return TrackOutput("reacquiring", None, s, pr, "re-acquiring")
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
@@ -328,9 +355,11 @@ class PlaneTracker:
 
 
 def _peak_margin(scores: np.ndarray, px: float, py: float, best: float, exclude: int) -> float:
-    """Best score minus the best score outside a (2*exclude+1)^2 box around the peak."""
+    """Best score minus the best rival peak (a local maximum) outside a (2*exclude+1)^2 box around
+    the peak. Rivals are other peaks, not the best one's own shoulder: an echo elongated by the
+    lateral point-spread function has a broad peak, and its flank is no second candidate."""
     bx, by = int(round(px)), int(round(py))
-    sc = scores.copy()
+    sc = np.where(scores >= cv2.dilate(scores, np.ones((3, 3), np.uint8)), scores, -1.0)
     sc[max(0, by - exclude) : by + exclude + 1, max(0, bx - exclude) : bx + exclude + 1] = -1.0
     return float(best - sc.max()) if sc.size else 1.0
 
