@@ -170,10 +170,11 @@ def _roi(text: str) -> tuple[int, int, int, int]:
 
 def _template_build(args: argparse.Namespace) -> int:
     from niuts_daemon.errors import FrameError
+    from niuts_daemon.recordings import read_all
     from niuts_daemon.tracking import offline, template
 
     try:
-        t = offline.build_template(args.video, args.roi, args.method, fps=args.fps)
+        t = offline.build_template(*read_all(args.video, fps=args.fps), args.roi, args.method)
     except (template.TemplateError, FrameError) as exc:
         print(f"niuts: {exc}", file=sys.stderr)
         return 1
@@ -186,11 +187,12 @@ def _template_build(args: argparse.Namespace) -> int:
 
 def _track(args: argparse.Namespace) -> int:
     from niuts_daemon.errors import FrameError
+    from niuts_daemon.recordings import read_all
     from niuts_daemon.tracking import offline, template
 
     try:
         t = template.load(args.template)
-        frames, ts = offline.read_all(args.video, fps=args.fps)
+        frames, ts = read_all(args.video, fps=args.fps)
     except (template.TemplateError, FrameError) as exc:
         print(f"niuts: {exc}", file=sys.stderr)
         return 1

@@ -18,23 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.imaging.recording import open_recording
 from niuts_daemon.tracking import template as tmpl
 from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams, TrackOutput
 
 
-def read_all(path: str | Path, fps: float = 30.0) -> tuple[list[np.ndarray], np.ndarray]:
-    """Every frame of a recording, with its times (s); ``fps`` only for frame folders."""
-    frames, ts = [], []
-    for _, t, img in open_recording(path, fps=fps).frames():
-        frames.append(img)
-        ts.append(t)
-    return frames, np.asarray(ts)
-
-
-def build_template(video: str | Path, roi, method: str = "robust", fps: float = 30.0) -> tmpl.BuiltTemplate:
-    """Build a template (robust or plain) from the recording at ``video``, ROI in its first frame."""
-    frames, ts = read_all(video, fps)
+def build_template(frames: list[np.ndarray], ts: np.ndarray, roi, method: str = "robust") -> tmpl.BuiltTemplate:
+    """Build a template (robust or plain) from a recording's frames and times, ROI in its first frame."""
     return tmpl.build(frames, ts, tuple(roi), tmpl.BuildParams(method=method))
 
 

@@ -225,6 +225,7 @@ async def test_a_corrupt_frame_in_a_replay_is_a_named_fault_not_a_crash(tmp_path
 async def test_robust_tracking_from_template_files(tmp_path):
     """Templates built offline from a simulated pre-operative recording drive the daemon."""
     from niuts_daemon.config import parse_config
+    from niuts_daemon.recordings import read_all
     from niuts_daemon.tracking import offline
     from niuts_daemon.tracking import template as tm
 
@@ -260,7 +261,7 @@ async def test_robust_tracking_from_template_files(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     for p in d["imaging"]["planes"]:
-        t = offline.build_template(rec / f"{p['name']}.mkv", tuple(p["roi_px"]), "robust")
+        t = offline.build_template(*read_all(rec / f"{p['name']}.mkv"), tuple(p["roi_px"]), "robust")
         tm.save(t, tmp_path / f"{p['name']}.npz")
         p["template_file"] = str(tmp_path / f"{p['name']}.npz")
     d["tracking"]["method"] = "robust"

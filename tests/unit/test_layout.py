@@ -40,7 +40,6 @@ FORBIDDEN = (
 #: holds for everything else. An entry that no longer breaks the rule fails the test (the list
 #: only shrinks).
 KNOWN = {
-    ("niuts_daemon.tracking.offline", "drivers.imaging.recording"): "the offline CLI reads recordings (issue 13)",
 }
 
 
