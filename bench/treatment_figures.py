@@ -1,0 +1,168 @@
+"""The figures of one simulated treatment, from the room's own records (pure: files in, numbers out).
+
+* duty: the time the room's output module had power on (enable and level > 0) over the time
+  the plan was fired, from ``module.jsonl`` (every change of the outputs, CLOCK_MONOTONIC);
+* energy: the level (fraction of full scale) integrated over the fired window, against the
+  plan's level times that window;
+* the true error while power is on: per rendered frame (``truth.jsonl``) with power on, the
+  distance from the HIFU focus to the tracked tissue (the room's target shifted by where the
+  tissue under the ROI was at the pre-operative clip's start, when the focus was on it);
+* the servo error: the same distance over every frame of the fired window, power on or off;
+* faults latched (the daemon's treatment records), per minute, and why power was off.
+
+Used by ``bench/treatment.py``; tested on hand-made records in ``tests/unit/bench``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+Window = tuple[float, float]
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    """Every JSON line of a file (blank lines skipped)."""
+    return [json.loads(x) for x in Path(path).read_text().splitlines() if x.strip()]
+
+
+def power_intervals(
+    module_log: Sequence[dict], window: Window, full_scale: int = 32767
+) -> list[tuple[float, float, float]]:
+    """The (start, end, level fraction) pieces of the window during which the output was on,
+    from the module's log of changes (each entry holds from its time until the next)."""
+    t0, t1 = window
+    if t1 <= t0:
+        raise ValueError(f"empty fired window {window}")
+    out = []
+    log = sorted(module_log, key=lambda e: e["t"])
+    for k, e in enumerate(log):
+        start = max(e["t"], t0)
+        end = min(log[k + 1]["t"] if k + 1 < len(log) else math.inf, t1)
+        if end <= start or not (e["enable"] and e["level"] > 0):
+            continue
+        out.append((start, end, e["level"] / full_scale))
+    return out
+
+
+def duty_and_energy(module_log: Sequence[dict], window: Window, planned_level: float, full_scale: int = 32767) -> dict:
+    """Duty (time on / time fired), on-periods, delivered and planned energy (level x s)."""
+    pieces = power_intervals(module_log, window, full_scale)
+    fired = window[1] - window[0]
+    on_s = sum(b - a for a, b, _ in pieces)
+    delivered = sum((b - a) * lv for a, b, lv in pieces)
+    planned = planned_level * fired
+    # a new on-period is one that does not start where the previous one ended (a level change is no pause)
+    periods = sum(1 for k, p in enumerate(pieces) if k == 0 or p[0] > pieces[k - 1][1] + 1e-9)
+    return {
+        "fired_s": fired,
+        "on_s": on_s,
+        "duty": on_s / fired,
+        "on_periods": periods,
+        "delivered_level_s": delivered,
+        "planned_level_s": planned,
+        "energy_ratio": delivered / planned if planned > 0 else float("nan"),
+    }
+
+
+def tissue_shift(truth: Sequence[dict], clip_start_t: float) -> np.ndarray:
+    """Where the tracked tissue is relative to the room's target: at the clip's first frame the
+    robot was at home with the focus on the tissue under the ROIs, so focus minus target then."""
+    rows = [x for x in truth if x.get("target") is not None]
+    if not rows:
+        raise ValueError("the room's truth has no frame with a target")
+    at = min(rows, key=lambda x: abs(x["t"] - clip_start_t))
+    return np.asarray(at["focus"], float) - np.asarray(at["target"], float)
+
+
+def true_errors(truth: Iterable[dict], shift: np.ndarray, window: Window) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame in the window: (focus-to-tissue distance mm, power on as the room saw it)."""
+    errs, on = [], []
+    for x in truth:
+        if x.get("target") is None or not window[0] <= x["t"] <= window[1]:
+            continue
+        tissue = np.asarray(x["target"], float) + shift
+        errs.append(float(np.linalg.norm(np.asarray(x["focus"], float) - tissue)))
+        on.append(bool(x["enable"] and x["level"] > 0))
+    return np.asarray(errs), np.asarray(on, bool)
+
+
+def distribution(a: np.ndarray) -> dict:
+    """median, p95, p99, max and n of a sample (None when empty)."""
+    a = np.asarray(a, float)
+    if a.size == 0:
+        return {"median": None, "p95": None, "p99": None, "max": None, "n": 0}
+    return {
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def faults_and_off_reasons(records: Sequence[dict], window: Window) -> dict:
+    """Faults latched in the window (by kind, per minute) and, from the power changes, the time
+    power was off per reason the daemon gave (an off interval counts for each of its reasons)."""
+    t0, t1 = window
+    kinds: dict[str, int] = {}
+    for e in records:
+        if e["event"] == "fault" and t0 <= e["t_mono"] <= t1:
+            kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
+    powers = sorted((e for e in records if e["event"] == "power"), key=lambda e: e["t_mono"])
+    off: dict[str, float] = {}
+    for k, e in enumerate(powers):
+        if e["enable"] and e["level"] > 0:
+            continue
+        a = max(e["t_mono"], t0)
+        b = min(powers[k + 1]["t_mono"] if k + 1 < len(powers) else t1, t1)
+        for r in e.get("reasons") or ["(none given)"]:
+            if b > a:
+                off[r.split(":")[0]] = off.get(r.split(":")[0], 0.0) + (b - a)
+    n = sum(kinds.values())
+    return {
+        "faults": n,
+        "faults_per_min": n / ((t1 - t0) / 60.0),
+        "fault_kinds": kinds,
+        "off_s_by_reason": dict(sorted(off.items(), key=lambda kv: -kv[1])),
+    }
+
+
+def estimate_vs_truth(
+    cycles: dict[str, np.ndarray], truth: Sequence[dict], shift: np.ndarray, window: Window, max_age_s: float
+) -> dict:
+    """The daemon's servo-error estimate against the room's truth for the frame it was made
+    from (the newest frame rendered before the cycle ended, within ``max_age_s``): the
+    distribution of |estimate - true| (mm), over cycles with an estimate."""
+    rows = sorted((x for x in truth if x.get("target") is not None), key=lambda x: x["t"])
+    if not rows or "t" not in cycles:
+        return {"abs_diff_mm": distribution(np.zeros(0)), "under_mm": distribution(np.zeros(0))}
+    ts = np.asarray([x["t"] for x in rows])
+    diff, under = [], []
+    for t, e in zip(cycles["t"], cycles["servo_error_mm"], strict=True):
+        if not (window[0] <= t <= window[1]) or not np.isfinite(e):
+            continue
+        k = int(np.searchsorted(ts, t, side="right")) - 1
+        if k < 0 or t - ts[k] > max_age_s:
+            continue
+        x = rows[k]
+        true = float(np.linalg.norm(np.asarray(x["focus"], float) - np.asarray(x["target"], float) - shift))
+        diff.append(abs(float(e) - true))
+        under.append(true - float(e))  # > 0: the estimate said less than the truth (the side that matters)
+    return {"abs_diff_mm": distribution(np.asarray(diff)), "under_mm": distribution(np.asarray(under))}
+
+
+__all__ = [
+    "read_jsonl",
+    "power_intervals",
+    "duty_and_energy",
+    "tissue_shift",
+    "true_errors",
+    "distribution",
+    "faults_and_off_reasons",
+    "estimate_vs_truth",
+]
