@@ -99,11 +99,13 @@ class PlaneScanner:
 
     def select(self, plane_offset: float, d_normal: float) -> list[tuple[int, int]]:
         """Index ranges of the scatterers within the slab around the plane for this displacement."""
-        out = []
         w = self.SLAB_MM + self.bin_half * abs(d_normal)
-        for (a, b), f in zip(self.bins, self.bin_f):
-            c = plane_offset - f * d_normal
-            lo, hi = np.searchsorted(self.n_sorted[a:b], [c - w, c + w])
+        c = plane_offset - self.bin_f * d_normal
+        # the keys in the array's own dtype: mixed dtypes make searchsorted copy the whole slice
+        keys = np.stack([c - w, c + w], axis=1).astype(self.n_sorted.dtype)
+        out = []
+        for (a, b), k in zip(self.bins, keys, strict=True):
+            lo, hi = np.searchsorted(self.n_sorted[a:b], k)
             if hi > lo:
                 out.append((a + int(lo), a + int(hi)))
         return out
