@@ -53,9 +53,11 @@ _spec.loader.exec_module(figures)
 LEVEL = 0.5
 
 
-def room_config(base: Path, amplitude_mm: float, rate_hz: float, gain: float, out: Path) -> Path:
-    """The case's room configuration: the base file with this breathing, frame rate and gain."""
+def room_config(base: Path, amplitude_mm: float, rate_hz: float, gain: float, out: Path, target: dict) -> Path:
+    """The case's room configuration: the base file with this breathing, frame rate, gain and
+    power law (``target``: keys of ``[target]``)."""
     d = tomllib.loads(base.read_text())
+    d["target"].update(target)
     d["sim"]["breathing_pp_mm"] = [amplitude_mm, amplitude_mm * 0.1, amplitude_mm * 0.4]
     d["service"]["frame_rate_hz"] = rate_hz
     d["servo"]["gain"] = gain
@@ -147,12 +149,15 @@ class Case:
 
 
 def run_case(args, amplitude: float, rate: float) -> dict:
-    name = f"breath{amplitude:g}_fps{rate:g}"
+    name = f"breath{amplitude:g}_fps{rate:g}_{args.power_law}"
     work = Path(args.dir) / name
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     gain = args.gain15 if rate <= 20 else args.gain30
-    cfg = room_config(Path(args.config), amplitude, rate, gain, work / "room-config.toml")
+    target = {"power_law": args.power_law}
+    if args.power_law == "predicted":
+        target.update(confidence=args.confidence, model_margin_mm=args.model_margin_mm)
+    cfg = room_config(Path(args.config), amplitude, rate, gain, work / "room-config.toml", target)
     load = os.getloadavg()
     case = Case(work, cfg)
     refires = 0
@@ -208,6 +213,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         "breathing_pp_mm": amplitude,
         "frame_rate_hz": rate,
         "servo_gain": gain,
+        "target": target,
         **figures.duty_and_energy(module, window, LEVEL),
         "true_error_on_mm": figures.distribution(errs[on]),
         "on_frames_over_limit": int((errs[on] > args.limit_mm).sum()),
@@ -252,12 +258,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--rates", default="15,30", help="frame rates, frames/s (comma list)")
     ap.add_argument("--fire-s", type=float, default=120.0, help="time fired per case, s")
-    ap.add_argument("--template-s", type=float, default=20.0, help="the pre-operative clip, s")
+    ap.add_argument("--template-s", type=float, default=30.0, help="the pre-operative clip, s")
     ap.add_argument("--template-tries", type=int, default=3, help="pre-operative clips to try before giving up")
     ap.add_argument("--settle-s", type=float, default=5.0, help="following before the recording and the fire, s")
     ap.add_argument("--config", default=str(REPO / "examples" / "sim-room.toml"), help="the room configuration to vary")
     ap.add_argument("--gain15", type=float, default=0.4, help="servo gain per cycle at 15 frames/s")
     ap.add_argument("--gain30", type=float, default=0.7, help="servo gain per cycle at 30 frames/s")
+    ap.add_argument("--power-law", choices=("margin", "predicted"), default="margin", help="target.power_law")
+    ap.add_argument("--confidence", type=float, default=0.99, help="predicted law: the residual quantile")
+    ap.add_argument("--model-margin-mm", type=float, default=0.25, help="predicted law: the margin no residual shows")
     ap.add_argument("--limit-mm", type=float, default=1.5, help="the error limit the on-frames are judged by, mm")
     ap.add_argument("--dir", default="/tmp/niuts-treatment", help="work folder (one subfolder per case)")
     ap.add_argument("--keep", action="store_true", help="keep each case's room folder (logs, truth, records)")

@@ -106,6 +106,22 @@ class TargetConfig(Model):
         description="the power law uses the largest servo error of the last "
         "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power",
     )
+    power_law: Literal["margin", "predicted"] = Field(
+        "margin",
+        description='"margin": the measured error, worst of settle_cycles, zero estimate_margin_mm before the limit; '
+        '"predicted": the error predicted over the interval the power acts in, plus its measured uncertainty '
+        "(niuts_daemon.power_law)",
+    )
+    confidence: float = Field(
+        0.99, ge=0.5, lt=1.0, description="predicted law: the quantile of the prediction residuals taken as uncertainty"
+    )
+    model_margin_mm: float = Field(
+        0.25,
+        ge=0,
+        le=2.0,
+        description="predicted law: what no residual shows (calibration, a bias common to every frame), mm "
+        "(bench/treatment.py measures the estimate against the ground truth)",
+    )
 
     @model_validator(mode="after")
     def _limit_not_above_paper(self) -> TargetConfig:
@@ -115,6 +131,8 @@ class TargetConfig(Model):
         limit = self.error_limit_mm if self.error_limit_mm is not None else cap
         if self.estimate_margin_mm >= limit:
             raise ValueError(f"estimate_margin_mm {self.estimate_margin_mm} leaves nothing of the {limit} mm limit")
+        if self.model_margin_mm >= limit:
+            raise ValueError(f"model_margin_mm {self.model_margin_mm} leaves nothing of the {limit} mm limit")
         return self
 
     @property
@@ -333,6 +351,11 @@ class ServoConfig(Model):
     prediction: Literal["pattern", "velocity", "none"] = Field(
         "pattern",
         description="goal across the latency: the breathing-pattern forecast, the velocity feed-forward, or the last measured target",
+    )
+    feed_forward: bool = Field(
+        False,
+        description="feed the predicted target velocity forward into the joint setpoints, so that the gain corrects "
+        "only the error (without it, a goal moving at v lags by v dt (1 - gain) / gain)",
     )
 
 

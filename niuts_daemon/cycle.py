@@ -26,6 +26,7 @@ import structlog
 from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
+from niuts_daemon.power_law import PredictedErrorLaw
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.stages import (
@@ -149,6 +150,12 @@ class Cycle:
         self._recent_err = collections.deque(
             maxlen=max(0, cfg.target.settle_cycles - 1)
         )  # the previous cycles' servo errors
+        tc = cfg.target
+        self.power_law = (
+            PredictedErrorLaw(tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm)
+            if tc.power_law == "predicted"
+            else None
+        )
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -290,7 +297,7 @@ class Cycle:
                     tr.score,
                     tc.min_correlation,
                     plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
-                    tc.limit_mm - tc.estimate_margin_mm,
+                    tc.limit_mm - tc.estimate_margin_mm if self.power_law is None else self.power_law.screen_limit_mm,
                 )
                 if why is not None:
                     self._off_now(f"{self.cfg.imaging.planes[i].name}: {why}")
@@ -434,6 +441,10 @@ class Cycle:
                     self.predictor.add(min(caps), est.target_mm)
                 if est.trusted and self.predictor.ready:
                     predicted = self.predictor.predict(horizon)
+            goal_velocity = None
+            if sv.feed_forward:  # the predicted target velocity at the horizon, else the measured one
+                ahead = self.predictor.predict(horizon + dt) if predicted is not None else None
+                goal_velocity = (ahead - predicted) / dt if ahead is not None else self.servo_state.velocity
             off = self.controls.aim_offset_mm
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
             if est.error_mm is not None:  # each plane's own view of the error: power is judged by the worst
@@ -461,15 +472,23 @@ class Cycle:
                 smoothing=sv.velocity_smoothing,
                 amax=self.amax,
                 predicted=predicted,
+                goal_velocity=goal_velocity,
             )
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
-            level = power_request(
-                self.controls.planned_level, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err)
-            )
+            if self.power_law is not None:  # the error predicted over the interval this write acts in
+                self.power_law.observe(min(caps), est.error_mm)
+                level = self.power_law.level(self.controls.planned_level, est, min(caps), time.monotonic())
+            else:
+                level = power_request(
+                    self.controls.planned_level,
+                    est,
+                    tc.limit_mm - tc.estimate_margin_mm,
+                    recent=tuple(self._recent_err),
+                )
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
@@ -514,6 +533,8 @@ class Cycle:
             except DeviceError as exc:
                 await self._trip("drive_fault", str(exc))
         await self._write_power(verdict)
+        if self.power_law is not None:
+            self.power_law.wrote(time.monotonic())
         for hook in self.cycle_hooks:  # e.g. the CAN master's SYNC and heartbeat: only from a live cycle
             try:
                 hook()

@@ -188,6 +188,7 @@ def servo(
     smoothing: float = 0.3,
     amax: np.ndarray | None = None,
     predicted: np.ndarray | None = None,
+    goal_velocity: np.ndarray | None = None,
 ) -> tuple[ServoState, MotionCommand]:
     """One step of the visual servo: move the focus toward the target.
 
@@ -202,6 +203,11 @@ def servo(
     (``speed_limited``, ``lag_mm``) rather than command the impossible. Whenever it is not
     following a trusted target it forgets everything, so it restarts from the measured
     position. Raises Unreachable if the goal needs a joint outside its range.
+
+    ``goal_velocity`` (mm/s, base frame; the predicted target velocity): fed forward, so that
+    the joints move with the goal and ``gain`` corrects only the error (without it, a goal
+    moving at v leaves a lag of v dt (1 - gain) / gain: 2 mm at 20 mm/s, 15 frames/s, gain 0.4).
+    The braking cap then applies to the motion relative to the goal.
     """
     if not following or est.follow is None:
         return ServoState(), MotionCommand(None)
@@ -218,17 +224,22 @@ def servo(
     v_prev = state.joint_velocity if state.joint_velocity is not None else np.zeros_like(base)
     q_goal = kin.solve_focus(goal, base)
     dt = max(dt, 1e-6)
-    v_want = gain * (q_goal - base) / dt
+    ff = np.zeros_like(base)
+    if goal_velocity is not None:  # the goal's own motion, in joint space, one cycle on
+        ff = (kin.solve_focus(goal + np.asarray(goal_velocity, dtype=float) * dt, q_goal) - q_goal) / dt
+    v_want = ff + gain * (q_goal - base) / dt
     v = np.clip(v_want, -vmax, vmax)
     if amax is not None:
         v = np.clip(v, v_prev - amax * dt, v_prev + amax * dt)
         # no faster than it can still stop from within the distance left, in whole cycles: the
         # steps v dt + (v - a dt) dt + ... never exceed v^2 / 2a + v dt, so v^2 / 2a + v dt <= d
         # suffices; but it cannot shed more than amax * dt of speed in one cycle either
+        # (relative to the goal's own motion, when that is fed forward)
         d = np.abs(q_goal - base)
         stop = amax * (np.sqrt(dt * dt + 2.0 * d / amax) - dt)
-        cap = np.maximum(stop, np.abs(v_prev) - amax * dt)
-        v = np.clip(v, -cap, cap)
+        cap = np.maximum(stop, np.abs(v_prev - ff) - amax * dt)
+        v = ff + np.clip(v - ff, -cap, cap)
+        v = np.clip(v, -vmax, vmax)
     limited = bool(np.any(np.abs(v - v_want) > 1e-6 * (1.0 + np.abs(v_want))))
     q = base + v * dt
     kin.check(q)

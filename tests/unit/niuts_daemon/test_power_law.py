@@ -1,0 +1,158 @@
+"""The predicted-error power law: power only while the error predicted over the interval the
+power acts in, plus its measured uncertainty, is within the limit."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from niuts_daemon.config import parse_config
+from niuts_daemon.errors import ConfigError
+from niuts_daemon.power_law import PredictedErrorLaw, ramp
+from niuts_daemon.stages import TargetEstimate
+from tests.paths import DEFAULT_CONFIG
+
+P = 1 / 30  # frame period, s
+LIMIT = 1.5
+
+
+def est(e, planes=None) -> TargetEstimate:
+    e = None if e is None else np.asarray(e, float)
+    n = None if e is None else float(np.linalg.norm(e))
+    return TargetEstimate(
+        e is not None, e, e, np.zeros(3), 0.0, 0.9, plane_errors_mm=(n, n) if planes is None else planes
+    )
+
+
+def feed(law: PredictedErrorLaw, errors, t0: float = 0.0, latency: float = 0.02) -> float:
+    """Cycles with these error vectors, each written ``latency`` after its capture; the last time."""
+    t = t0
+    for k, e in enumerate(errors):
+        t = t0 + k * P
+        law.observe(t, None if e is None else np.asarray(e, float))
+        law.wrote(t + latency)
+    return t
+
+
+def test_no_power_until_the_uncertainty_is_measured():
+    law = PredictedErrorLaw(LIMIT, P, min_samples=30)
+    t = feed(law, [[0.1, 0, 0]] * 10)
+    assert law.level(0.5, est([0.1, 0, 0]), t, t + 0.02) == 0.0
+    t = feed(law, [[0.1, 0, 0]] * 40, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0]), t, t + 0.02) == 0.5
+
+
+def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
+    t = feed(law, [[0.2, 0.0, 0.0]] * 60)
+    b = law.bound_mm(est([0.2, 0, 0]), t, t + 0.02)
+    assert b == pytest.approx(0.2 + 0.25, abs=1e-9)  # no motion, no residual: the error plus the model margin
+    assert law.level(0.5, est([0.2, 0, 0]), t, t + 0.02) == 0.5
+    law2 = PredictedErrorLaw(LIMIT, P)
+    t = feed(law2, [[1.3, 0.0, 0.0]] * 60)
+    assert law2.level(0.5, est([1.3, 0, 0]), t, t + 0.02) == 0.0
+
+
+def test_an_error_growing_toward_the_limit_is_cut_before_it_gets_there():
+    # the error grows 1 mm/s: 0.83 mm now (full power by the margin law's measure), past full
+    # power's 0.75 mm... and further by the end of the interval this write acts in
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10)
+    errs = [[0.2 + 1.0 * k * P, 0, 0] for k in range(60)]
+    t = feed(law, errs[:20])
+    now = np.asarray(errs[19])
+    b = law.bound_mm(est(now), t, t + 0.02)
+    h1 = 0.02 + law.act_interval_s()
+    assert b >= float(now[0]) + 1.0 * h1 - 1e-6  # the end of the interval the power acts in
+    assert law.level(0.5, est(now), t, t + 0.02) < 0.5  # past full power already
+
+
+def test_jitter_is_measured_and_widens_the_bound():
+    rng = np.random.default_rng(0)
+    calm, noisy = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P)
+    feed(calm, [[0.3, 0, 0]] * 200)
+    t = feed(noisy, [[0.3 + rng.normal(0, 0.1), rng.normal(0, 0.1), 0] for _ in range(200)])
+    assert noisy.uncertainty_mm(0.05) > 0.2 > calm.uncertainty_mm(0.05)
+    assert noisy.bound_mm(est([0.3, 0, 0]), t, t + 0.02) > calm.bound_mm(est([0.3, 0, 0]), t, t + 0.02) + 0.2
+
+
+def test_a_gap_forgets_the_rate_and_waits_for_three_estimates():
+    law = PredictedErrorLaw(LIMIT, P)
+    t = feed(law, [[0.1, 0, 0]] * 60)
+    law.observe(t + P, None)  # lost
+    for k in range(2):
+        law.observe(t + (2 + k) * P, np.array([0.1, 0, 0]))
+        assert law.bound_mm(est([0.1, 0, 0]), t + (2 + k) * P, t + (2 + k) * P + 0.02) is None
+    law.observe(t + 4 * P, np.array([0.1, 0, 0]))
+    assert law.bound_mm(est([0.1, 0, 0]), t + 4 * P, t + 4 * P + 0.02) is not None
+
+
+def test_a_plane_that_sees_more_counts_against_power():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
+    t = feed(law, [[0.2, 0, 0]] * 60)
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, 1.3)), t, t + 0.02) == 0.0
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, None)), t, t + 0.02) == 0.0  # a plane without a view
+
+
+def test_the_early_screen_limit_implies_zero_power():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.3)
+    t = feed(law, [[0.1, 0, 0]] * 60)
+    s = law.screen_limit_mm
+    assert law.level(0.5, est([0.1, 0, 0], planes=(0.1, s)), t, t + 0.02) == 0.0
+
+
+def test_bad_plans_and_settings_are_refused_with_the_reason():
+    law = PredictedErrorLaw(LIMIT, P)
+    for bad in (1.5, -0.1, math.nan, math.inf, True):
+        with pytest.raises(ValueError, match="outside the calibrated range"):
+            law.level(bad, est([0.1, 0, 0]), 0.0, 0.02)
+    with pytest.raises(ValueError, match="confidence"):
+        PredictedErrorLaw(LIMIT, P, confidence=1.0)
+    with pytest.raises(ValueError, match="leaves nothing"):
+        PredictedErrorLaw(LIMIT, P, model_margin_mm=1.5)
+
+
+def test_the_config_selects_it_and_validates_its_margin():
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["target"].update(power_law="predicted", confidence=0.995, model_margin_mm=0.3)
+    cfg = parse_config(d)
+    assert cfg.target.power_law == "predicted" and cfg.target.confidence == 0.995
+    d["target"]["model_margin_mm"] = 1.6
+    with pytest.raises(ConfigError, match="model_margin_mm"):
+        parse_config(d)
+
+
+def test_ramp_is_the_papers_law_on_the_bound():
+    assert ramp(0.5, 0.5, 1.5) == 0.5
+    assert ramp(0.5, 1.125, 1.5) == pytest.approx(0.25)
+    assert ramp(0.5, 1.5, 1.5) == 0.0 and ramp(0.5, None, 1.5) == 0.0 and ramp(0.5, math.nan, 1.5) == 0.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.none(), st.tuples(*[st.floats(-3, 3, allow_nan=False)] * 3).map(list)),
+        min_size=1,
+        max_size=80,
+    ),
+    st.floats(0.0, 0.2),
+)
+def test_power_only_while_the_bound_is_under_the_limit(errors, latency):
+    """Whatever the history: a level above zero means the measured error, every plane's view,
+    and the bound are all under the limit."""
+    law = PredictedErrorLaw(LIMIT, P, min_samples=5)
+    t = 0.0
+    for k, e in enumerate(errors):
+        t = k * P
+        law.observe(t, None if e is None else np.asarray(e, float))
+        x = est(e)
+        lv = law.level(0.5, x, t, t + latency)
+        law.wrote(t + latency)
+        if lv > 0:
+            b = law.bound_mm(x, t, t + latency)
+            assert b is not None and b < LIMIT
+            assert x.worst_error_mm is not None and x.worst_error_mm + law.model_margin_mm <= b + 1e-9
