@@ -41,8 +41,10 @@ REPO = Path(__file__).resolve().parents[1]
 PREDICTION = ("none", "velocity", "pattern")
 
 
-def config(pp_mm: float, prediction: str, lead_s: float | None = None):
+def config(pp_mm: float, prediction: str, lead_s: float | None = None, overrides: dict | None = None):
     d = tomllib.loads((REPO / "config.toml").read_text())
+    for section, values in (overrides or {}).items():
+        d[section].update(values)
     d["sim"]["breathing_pp_mm"] = [pp_mm, pp_mm * 0.1, pp_mm * 0.4]
     d["servo"]["prediction"] = prediction
     if lead_s is not None:
@@ -70,8 +72,8 @@ def lag_ms(cmd: np.ndarray, meas: np.ndarray, dt: float, max_lag: int = 10) -> f
     return (k + frac) * dt * 1e3
 
 
-def run_case(pp_mm: float, prediction: str, seconds: float, settle: float) -> dict:
-    cfg = config(pp_mm, prediction)
+def run_case(pp_mm: float, prediction: str, seconds: float, settle: float, overrides: dict | None = None) -> dict:
+    cfg = config(pp_mm, prediction, overrides=overrides)
     rows = []
 
     def keep(o):
@@ -118,9 +120,23 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=120.0, help="closed-loop time per case")
     ap.add_argument("--settle", type=float, default=10.0, help="not scored: acquisition and the first breaths")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--predictions", default=",".join(PREDICTION), help="comma list of " + ", ".join(PREDICTION))
+    ap.add_argument(
+        "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
+    )
+    ap.add_argument("--rate", type=float, help="service.frame_rate_hz (default config.toml's)")
+    ap.add_argument("--gain", type=float, help="servo.gain (default config.toml's)")
     args = ap.parse_args()
     logs.configure("json", "error")
-    cases = [run_case(pp, pr, args.seconds + args.settle, args.settle) for pp in (15.0, 25.0) for pr in PREDICTION]
+    preds = args.predictions.split(",")
+    if not set(preds) <= set(PREDICTION):
+        ap.error(f"--predictions: each of {PREDICTION} (got {args.predictions!r})")
+    over: dict = {"servo": {"feed_forward": args.feed_forward}, "service": {}}
+    if args.rate is not None:
+        over["service"]["frame_rate_hz"] = args.rate
+    if args.gain is not None:
+        over["servo"]["gain"] = args.gain
+    cases = [run_case(pp, pr, args.seconds + args.settle, args.settle, over) for pp in (15.0, 25.0) for pr in preds]
     print(
         f"{'breathing':>10}{'prediction':>12}{'RMS mm':>9}{'p95 mm':>9}{'max mm':>9}{'trusted %':>11}{'limited %':>11}{'cmd->motion ms':>16}"
     )
@@ -131,7 +147,7 @@ def main() -> int:
             f"{c['max_mm']:>9.3f}{c['trusted_pct']:>11.1f}{c['speed_limited_pct']:>11.1f}{lat:>16}"
         )
     if args.json:
-        write_json(args.json, {"seconds": args.seconds, "cases": cases})
+        write_json(args.json, {"seconds": args.seconds, "overrides": over, "cases": cases})
     return 0
 
 

@@ -53,11 +53,22 @@ _spec.loader.exec_module(figures)
 LEVEL = 0.5
 
 
-def room_config(base: Path, amplitude_mm: float, rate_hz: float, gain: float, out: Path, target: dict) -> Path:
-    """The case's room configuration: the base file with this breathing, frame rate, gain and
-    power law (``target``: keys of ``[target]``)."""
+def room_config(
+    base: Path,
+    amplitude_mm: float,
+    rate_hz: float,
+    gain: float,
+    out: Path,
+    target: dict,
+    feed_forward: bool,
+    service: dict,
+) -> Path:
+    """The case's room configuration: the base file with this breathing, frame rate, gain,
+    power law (``target``: keys of ``[target]``) and servo feed-forward."""
     d = tomllib.loads(base.read_text())
     d["target"].update(target)
+    d["servo"]["feed_forward"] = feed_forward
+    d["service"].update(service)
     d["sim"]["breathing_pp_mm"] = [amplitude_mm, amplitude_mm * 0.1, amplitude_mm * 0.4]
     d["service"]["frame_rate_hz"] = rate_hz
     d["servo"]["gain"] = gain
@@ -149,15 +160,18 @@ class Case:
 
 
 def run_case(args, amplitude: float, rate: float) -> dict:
-    name = f"breath{amplitude:g}_fps{rate:g}_{args.power_law}"
+    name = f"breath{amplitude:g}_fps{rate:g}_{args.power_law}{'_ff' if args.feed_forward else ''}{f'_late{args.late_tolerance}' if args.late_tolerance else ''}"
     work = Path(args.dir) / name
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     gain = args.gain15 if rate <= 20 else args.gain30
+    service = {"late_tolerance": args.late_tolerance}
     target = {"power_law": args.power_law}
     if args.power_law == "predicted":
         target.update(confidence=args.confidence, model_margin_mm=args.model_margin_mm)
-    cfg = room_config(Path(args.config), amplitude, rate, gain, work / "room-config.toml", target)
+    cfg = room_config(
+        Path(args.config), amplitude, rate, gain, work / "room-config.toml", target, args.feed_forward, service
+    )
     load = os.getloadavg()
     case = Case(work, cfg)
     refires = 0
@@ -214,6 +228,8 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         "frame_rate_hz": rate,
         "servo_gain": gain,
         "target": target,
+        "feed_forward": args.feed_forward,
+        "late_tolerance": args.late_tolerance,
         **figures.duty_and_energy(module, window, LEVEL),
         "true_error_on_mm": figures.distribution(errs[on]),
         "on_frames_over_limit": int((errs[on] > args.limit_mm).sum()),
@@ -267,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--power-law", choices=("margin", "predicted"), default="margin", help="target.power_law")
     ap.add_argument("--confidence", type=float, default=0.99, help="predicted law: the residual quantile")
     ap.add_argument("--model-margin-mm", type=float, default=0.25, help="predicted law: the margin no residual shows")
+    ap.add_argument(
+        "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
+    )
+    ap.add_argument("--late-tolerance", type=int, default=0, help="service.late_tolerance (0: every late one latches)")
     ap.add_argument("--limit-mm", type=float, default=1.5, help="the error limit the on-frames are judged by, mm")
     ap.add_argument("--dir", default="/tmp/niuts-treatment", help="work folder (one subfolder per case)")
     ap.add_argument("--keep", action="store_true", help="keep each case's room folder (logs, truth, records)")

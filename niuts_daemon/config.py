@@ -55,6 +55,14 @@ class ServiceConfig(Model):
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
     stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
+    late_tolerance: int = Field(
+        0,
+        ge=0,
+        le=100,
+        description="late cycles or stale-frame waits within late_window_s that only withhold power (off at once, "
+        "kept off until a cycle is on time) instead of latching a fault; 0: every one latches (niuts_daemon.lateness)",
+    )
+    late_window_s: float = Field(10.0, gt=0, le=3600.0, description="the window late_tolerance counts in, s")
     treatment_records: str | None = Field(
         None, description="directory for the per-session treatment record (JSON lines, fsync'd); none: no record"
     )

@@ -26,6 +26,7 @@ import structlog
 from drivers.base import DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
+from niuts_daemon.lateness import LateTolerance
 from niuts_daemon.power_law import PredictedErrorLaw
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
@@ -156,6 +157,7 @@ class Cycle:
             if tc.power_law == "predicted"
             else None
         )
+        self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -227,6 +229,20 @@ class Cycle:
         self.servo_state = ServoState()  # restart from the measured position
         await asyncio.shield(self.power.safe_off())
 
+    async def _late(self, kind: str, detail: str, gap: bool) -> None:
+        """A late cycle or a late frame: power off now, and a latched fault unless it is within
+        ``service.late_tolerance`` (:mod:`niuts_daemon.lateness`); then the next cycle's verdict
+        is off too (its ``last_deadline_met``), and after a gap (``gap``) the servo restarts from
+        the measured position."""
+        if self.lateness.latches(time.monotonic()):
+            await self._trip(kind, detail)
+            return
+        self._off_now(kind)
+        self.last_deadline_met = False
+        if gap:
+            self.servo_state = ServoState()
+        log.warning("late_withheld", kind=kind, detail=detail)
+
     # -- acquire ----------------------------------------------------------------------
     async def _acquire(self) -> list[Frame] | None:
         try:
@@ -255,7 +271,7 @@ class Cycle:
             if self._stale_since is None:
                 self._stale_since = time.monotonic() - self.stale_after
             self.counters.stale += 1
-            await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
+            await self._late("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms", gap=True)
         except FrameError as exc:
             await self._trip(exc.kind, str(exc))
         except DeviceNotConnected as exc:
@@ -368,7 +384,7 @@ class Cycle:
             await self._trip("planes_out_of_sync", f"capture skew {(max(caps) - min(caps)) * 1e3:.1f} ms")
             fresh = False
         if t0 - min(caps) > self.stale_after:
-            await self._trip("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival")
+            await self._late("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival", gap=True)
             fresh = False
         if self._last_capture is not None and min(caps) < self._last_capture:
             await self._trip("frame_error", "capture timestamps went backwards")
@@ -548,7 +564,9 @@ class Cycle:
         self.counters.cycles += 1
         if not met:
             self.counters.deadline_misses += 1
-            await self._trip("deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms")
+            await self._late(
+                "deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms", gap=False
+            )
         self.last_deadline_met = met
         truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
