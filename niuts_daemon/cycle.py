@@ -497,7 +497,7 @@ class Cycle:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(min(caps), est.error_mm)
-                level = self.power_law.level(self.controls.planned_level, est, min(caps), time.monotonic())
+                level = self.power_law.level(self.controls.planned_level, est)
             else:
                 level = power_request(
                     self.controls.planned_level,
@@ -550,7 +550,7 @@ class Cycle:
                 await self._trip("drive_fault", str(exc))
         await self._write_power(verdict)
         if self.power_law is not None:
-            self.power_law.wrote(time.monotonic())
+            self.power_law.wrote(time.monotonic(), min(caps))
         for hook in self.cycle_hooks:  # e.g. the CAN master's SYNC and heartbeat: only from a live cycle
             try:
                 hook()

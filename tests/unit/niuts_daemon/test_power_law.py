@@ -35,81 +35,93 @@ def feed(law: PredictedErrorLaw, errors, t0: float = 0.0, latency: float = 0.02)
     for k, e in enumerate(errors):
         t = t0 + k * P
         law.observe(t, None if e is None else np.asarray(e, float))
-        law.wrote(t + latency)
+        law.wrote(t + latency, t)
     return t
 
 
 def test_no_power_until_the_uncertainty_is_measured():
     law = PredictedErrorLaw(LIMIT, P, min_samples=30)
-    t = feed(law, [[0.1, 0, 0]] * 10)
-    assert law.level(0.5, est([0.1, 0, 0]), t, t + 0.02) == 0.0
-    t = feed(law, [[0.1, 0, 0]] * 40, t0=t + P)
-    assert law.level(0.5, est([0.1, 0, 0]), t, t + 0.02) == 0.5
+    feed(law, [[0.1, 0, 0]] * 10)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0
+    feed(law, [[0.1, 0, 0]] * 40, t0=10 * P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+
+
+def test_the_horizon_is_the_frames_age_and_the_interval_the_power_acts_in():
+    law = PredictedErrorLaw(LIMIT, P)
+    feed(law, [[0.1, 0, 0]] * 60, latency=0.02)
+    assert law.horizon_s() == pytest.approx(0.02 + P, abs=1e-6)
+    assert law.frames_back() == 2
 
 
 def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
-    t = feed(law, [[0.2, 0.0, 0.0]] * 60)
-    b = law.bound_mm(est([0.2, 0, 0]), t, t + 0.02)
-    assert b == pytest.approx(0.2 + 0.25, abs=1e-9)  # no motion, no residual: the error plus the model margin
-    assert law.level(0.5, est([0.2, 0, 0]), t, t + 0.02) == 0.5
+    feed(law, [[0.2, 0.0, 0.0]] * 60)
+    assert law.bound_mm(est([0.2, 0, 0])) == pytest.approx(0.2 + 0.25, abs=1e-9)  # no motion: error plus margin
+    assert law.level(0.5, est([0.2, 0, 0])) == 0.5
     law2 = PredictedErrorLaw(LIMIT, P)
-    t = feed(law2, [[1.3, 0.0, 0.0]] * 60)
-    assert law2.level(0.5, est([1.3, 0, 0]), t, t + 0.02) == 0.0
+    feed(law2, [[1.3, 0.0, 0.0]] * 60)
+    assert law2.level(0.5, est([1.3, 0, 0])) == 0.0
 
 
-def test_an_error_growing_toward_the_limit_is_cut_before_it_gets_there():
-    # the error grows 1 mm/s: 0.83 mm now (full power by the margin law's measure), past full
-    # power's 0.75 mm... and further by the end of the interval this write acts in
+def test_an_error_that_moves_fast_widens_the_bound_by_its_motion_over_the_horizon():
+    # the error swings 1 mm/s back and forth: over the horizon it moves that much, and the bound knows
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10)
-    errs = [[0.2 + 1.0 * k * P, 0, 0] for k in range(60)]
-    t = feed(law, errs[:20])
-    now = np.asarray(errs[19])
-    b = law.bound_mm(est(now), t, t + 0.02)
-    h1 = 0.02 + law.act_interval_s()
-    assert b >= float(now[0]) + 1.0 * h1 - 1e-6  # the end of the interval the power acts in
-    assert law.level(0.5, est(now), t, t + 0.02) < 0.5  # past full power already
+    errs = [[0.2 + 0.3 * np.sin(2 * np.pi * k * P / 0.6), 0, 0] for k in range(120)]
+    feed(law, errs)
+    assert law.frames_back() == 2  # 20 ms of age and one period; 3 until the intervals were measured
+
+    def swing(m):
+        return max(
+            abs(0.3 * (np.sin(2 * np.pi * (k + m) * P / 0.6) - np.sin(2 * np.pi * k * P / 0.6))) for k in range(60)
+        )
+
+    assert 0.9 * swing(2) <= law.uncertainty_mm() <= 1.1 * swing(3)
+    assert law.bound_mm(est([0.2, 0, 0])) == pytest.approx(0.2 + law.uncertainty_mm())
 
 
 def test_jitter_is_measured_and_widens_the_bound():
     rng = np.random.default_rng(0)
     calm, noisy = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P)
     feed(calm, [[0.3, 0, 0]] * 200)
-    t = feed(noisy, [[0.3 + rng.normal(0, 0.1), rng.normal(0, 0.1), 0] for _ in range(200)])
-    assert noisy.uncertainty_mm(0.05) > 0.2 > calm.uncertainty_mm(0.05)
-    assert noisy.bound_mm(est([0.3, 0, 0]), t, t + 0.02) > calm.bound_mm(est([0.3, 0, 0]), t, t + 0.02) + 0.2
+    feed(noisy, [[0.3 + rng.normal(0, 0.1), rng.normal(0, 0.1), 0] for _ in range(200)])
+    assert noisy.uncertainty_mm() > 0.2 > calm.uncertainty_mm()
+    assert noisy.bound_mm(est([0.3, 0, 0])) > calm.bound_mm(est([0.3, 0, 0])) + 0.2
 
 
-def test_a_gap_forgets_the_rate_and_waits_for_three_estimates():
+def test_a_gap_waits_for_a_horizon_of_estimates():
     law = PredictedErrorLaw(LIMIT, P)
     t = feed(law, [[0.1, 0, 0]] * 60)
     law.observe(t + P, None)  # lost
-    for k in range(2):
+    m = law.frames_back()
+    for k in range(m):
         law.observe(t + (2 + k) * P, np.array([0.1, 0, 0]))
-        assert law.bound_mm(est([0.1, 0, 0]), t + (2 + k) * P, t + (2 + k) * P + 0.02) is None
-    law.observe(t + 4 * P, np.array([0.1, 0, 0]))
-    assert law.bound_mm(est([0.1, 0, 0]), t + 4 * P, t + 4 * P + 0.02) is not None
+        assert law.bound_mm(est([0.1, 0, 0])) is None
+    law.observe(t + (2 + m) * P, np.array([0.1, 0, 0]))
+    assert law.bound_mm(est([0.1, 0, 0])) is not None
+    law.observe(t + 30 * P, np.array([0.1, 0, 0]))  # frames stopped for a second: a gap too
+    assert law.bound_mm(est([0.1, 0, 0])) is None
 
 
 def test_a_plane_that_sees_more_counts_against_power():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
-    t = feed(law, [[0.2, 0, 0]] * 60)
-    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, 1.3)), t, t + 0.02) == 0.0
-    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, None)), t, t + 0.02) == 0.0  # a plane without a view
+    feed(law, [[0.2, 0, 0]] * 60)
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, 1.3))) == 0.0
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, None))) == 0.0  # a plane without a view
 
 
 def test_the_early_screen_limit_implies_zero_power():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.3)
-    t = feed(law, [[0.1, 0, 0]] * 60)
+    feed(law, [[0.1, 0, 0]] * 60)
     s = law.screen_limit_mm
-    assert law.level(0.5, est([0.1, 0, 0], planes=(0.1, s)), t, t + 0.02) == 0.0
+    assert law.level(0.5, est([0.1, 0, 0], planes=(0.1, s))) == 0.0
 
 
 def test_bad_plans_and_settings_are_refused_with_the_reason():
     law = PredictedErrorLaw(LIMIT, P)
     for bad in (1.5, -0.1, math.nan, math.inf, True):
         with pytest.raises(ValueError, match="outside the calibrated range"):
-            law.level(bad, est([0.1, 0, 0]), 0.0, 0.02)
+            law.level(bad, est([0.1, 0, 0]))
     with pytest.raises(ValueError, match="confidence"):
         PredictedErrorLaw(LIMIT, P, confidence=1.0)
     with pytest.raises(ValueError, match="leaves nothing"):
@@ -143,16 +155,15 @@ def test_ramp_is_the_papers_law_on_the_bound():
 )
 def test_power_only_while_the_bound_is_under_the_limit(errors, latency):
     """Whatever the history: a level above zero means the measured error, every plane's view,
-    and the bound are all under the limit."""
+    plus the margin, and the bound are all under the limit."""
     law = PredictedErrorLaw(LIMIT, P, min_samples=5)
-    t = 0.0
     for k, e in enumerate(errors):
         t = k * P
         law.observe(t, None if e is None else np.asarray(e, float))
         x = est(e)
-        lv = law.level(0.5, x, t, t + latency)
-        law.wrote(t + latency)
+        lv = law.level(0.5, x)
+        law.wrote(t + latency, t)
         if lv > 0:
-            b = law.bound_mm(x, t, t + latency)
+            b = law.bound_mm(x)
             assert b is not None and b < LIMIT
             assert x.worst_error_mm is not None and x.worst_error_mm + law.model_margin_mm <= b + 1e-9
