@@ -91,6 +91,14 @@ class Case:
             text=True,
         )
         self.info = json.loads(self.room.stdout.readline())
+        try:
+            self._start_daemon()
+        except RuntimeError:
+            self.close()
+            raise
+
+    def _start_daemon(self) -> None:
+        work = self.work
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", self.info["config"]],
             cwd=REPO,
@@ -173,7 +181,15 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         Path(args.config), amplitude, rate, gain, work / "room-config.toml", target, args.feed_forward, service
     )
     load = os.getloadavg()
-    case = Case(work, cfg)
+    for attempt in range(3):  # a loaded machine can time out a drive's SDO at start-up
+        try:
+            case = Case(work, cfg)
+            break
+        except RuntimeError as exc:
+            print(f"{name}: start attempt {attempt + 1}: {exc}", file=sys.stderr, flush=True)
+            time.sleep(2.0)
+    else:
+        raise RuntimeError(f"{name}: the room and the daemon did not start in 3 attempts")
     refires = 0
     try:
         clip_t = None
