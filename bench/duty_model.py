@@ -13,8 +13,9 @@ over the next period (CiA 402 cyclic synchronous position; the room's command-to
 period), and the power law (the margin law, or :class:`PredictedErrorLaw`), whose level acts
 from its write to the next. The true error (focus to target) is sampled every millisecond.
 
-Per case: the servo error's distribution, its parts (the frame's age, the prediction error at
-the horizon, the servo's lag), and per power law the duty, the true error while on (median,
+Per case: the servo error's distribution, its parts (p95: how far the target moves during
+the frame's age, the forecast's error at its horizon, and the command's own error: where it
+puts the focus against where the target is when the drive gets there), and per power law the duty, the true error while on (median,
 p99, max) and the time on with the error over the limit.
 
     python bench/duty_model.py --json bench/results/duty_model.json
@@ -64,14 +65,14 @@ def simulate(amp: float, rate: float, gain: float, ff: bool, laws: dict, args, s
     level = {k: 0.0 for k in laws}
     recent = {k: [] for k in laws}
     pl = {
-        k: PredictedErrorLaw(LIMIT, P, confidence=v[1], model_margin_mm=v[2])
+        k: PredictedErrorLaw(LIMIT, P, confidence=v[1], model_margin_mm=v[2], adaptive=v[3] if len(v) > 3 else True)
         for k, v in laws.items()
         if v[0] == "predicted"
     }
     n = int(args.seconds * rate)
     settle = int(args.settle * rate)
     fine = []  # (true error, per law: on) at each millisecond after the settle time
-    parts = {"age": [], "prediction": [], "lag": []}
+    parts = {"age": [], "prediction": [], "at_effect": []}
 
     def q_at(t):  # the drive interpolates to its setpoint over one period from the command
         a = min(max((t - t_cmd) / P, 0.0), 1.0)
@@ -106,7 +107,8 @@ def simulate(amp: float, rate: float, gain: float, ff: bool, laws: dict, args, s
             goal_t = t_cap + horizon
             parts["age"].append(float(np.linalg.norm(target(t_est) - target(t_cap))))
             parts["prediction"].append(float(np.linalg.norm(predicted - target(goal_t))))
-            parts["lag"].append(float(np.linalg.norm(KIN.forward(cmd.setpoint)[:3, 3] - predicted)))
+            # where the command puts the focus against where the target is when the drive gets there
+            parts["at_effect"].append(float(np.linalg.norm(KIN.forward(cmd.setpoint)[:3, 3] - target(t_est + P))))
         q_from, q_to, t_cmd = q_at(t_est), np.asarray(cmd.setpoint, float), t_est
         for x, (kind, *_rest) in laws.items():
             if kind == "margin":
@@ -158,10 +160,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lead-ms", type=float, default=20.0, help="servo.lead_s, ms")
     ap.add_argument("--gain15", type=float, default=0.4)
     ap.add_argument("--gain30", type=float, default=0.7)
+    ap.add_argument("--feed-forward", choices=("both", "yes", "no"), default="both", help="servo.feed_forward cases")
     ap.add_argument("--sweep", action="store_true", help="also the predicted law at several confidences and margins")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
-    laws = {"margin": ("margin", None, 0.6), "predicted": ("predicted", 0.99, 0.25)}
+    laws = {
+        "margin": ("margin", None, 0.6),
+        "predicted": ("predicted", 0.99, 0.25),
+        "predicted, quantile of all moves": ("predicted", 0.99, 0.25, False),
+    }
     if args.sweep:
         for c in (0.9, 0.99, 0.999):
             for m in (0.0, 0.1, 0.25, 0.5):
@@ -174,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     for rate in [float(x) for x in args.rates.split(",")]:
         gain = args.gain15 if rate <= 20 else args.gain30
         for amp in [float(x) for x in args.amplitudes.split(",")]:
-            for ff in (False, True):
+            for ff in {"both": (False, True), "yes": (True,), "no": (False,)}[args.feed_forward]:
                 r = simulate(amp, rate, gain, ff, laws, args)
                 cases.append(r)
                 s = r["servo_error_mm"]

@@ -10,11 +10,15 @@ error that matters is the error over that interval. This law (``target.power_law
 * takes the interval the power will act in, from the frame's capture: ``h = h0 + I``, the
   frame's age at the write (its median over the recent cycles) plus the write-to-write
   interval (its p99, at least one frame period), and ``m = ceil(h / period)`` frames;
-* measures how far the error moves in that time: each cycle, the distance between this
-  estimate of the error vector and the one ``m`` frames before; the ``confidence`` quantile of
-  those distances (the last ``window`` cycles) is the uncertainty. It holds the tracking noise
-  twice over and the error's own motion over the horizon (a servo lagging a fast breath, a
-  prediction that misses), so it grows with what the loop does, not with a configured guess.
+* measures how far the error moves in that time: each cycle, the move, the distance between
+  this estimate of the error vector and the one ``m`` frames before. The uncertainty is the
+  last move plus the ``confidence`` quantile (over the last ``window`` cycles) of how much a
+  move differs from the one before it: the move persists, and what it may change by is
+  measured. It holds the tracking noise and the error's own motion over the horizon (a servo
+  lagging a fast breath, a forecast that misses), so it grows with what the loop does, not
+  with a configured guess, and a breath's long rest needs less of it than its fast phase.
+  (The quantile of all moves alone, ``adaptive=False``, is as safe but gives a quarter of the
+  duty at 25 mm and 15 frames/s in ``bench/duty_model.py``.)
   (Extrapolating the error along its measured rate was tried and is worse: the rate of a noisy
   estimate is noisier than the error itself, ``bench/duty_model.py``);
 * adds ``model_margin_mm``, what no difference between frames can show (a bias common to
@@ -22,8 +26,8 @@ error that matters is the error over that interval. This law (``target.power_law
   the ground truth by ``bench/treatment.py``;
 * and gives the plan's level while ``error + uncertainty + margin`` is within
   ``full_fraction`` of the limit, linearly down to zero at the limit, zero beyond, and zero
-  while it cannot tell: fewer than ``min_samples`` distances, fewer than ``m + 1`` consecutive
-  estimates since a gap (a loss, a re-acquisition), or no estimate. The error is the largest of
+  while it cannot tell: fewer than ``min_samples`` measurements, fewer than ``2 m + 1``
+  consecutive estimates since a gap (a loss, a re-acquisition), or no estimate. The error is the largest of
   the combined estimate's and each plane's own view: planes that disagree count against power.
 
 Pure: the cycle passes its times in (CLOCK_MONOTONIC seconds).
@@ -76,6 +80,7 @@ class PredictedErrorLaw:
     full_fraction: float = 0.5
     window: int = 600
     min_samples: int = 30
+    adaptive: bool = True  # the recent move plus how much the move changes, not the quantile of all moves
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
     _ages: collections.deque = field(init=False)
@@ -125,7 +130,11 @@ class PredictedErrorLaw:
         h.append((t_cap, e))
         m = self.frames_back()
         if len(h) > m:
-            self._moves.append(float(np.linalg.norm(e - h[-1 - m][1])))
+            move = float(np.linalg.norm(e - h[-1 - m][1]))
+            if not self.adaptive:
+                self._moves.append(move)
+            elif len(h) > 2 * m:  # how far this move is from the one before it (the persistence forecast's miss)
+                self._moves.append(abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
 
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
@@ -137,18 +146,27 @@ class PredictedErrorLaw:
             self._ages.append(t - t_cap)
 
     def uncertainty_mm(self) -> float | None:
-        """The ``confidence`` quantile of how far the error moved over the horizon; None until
-        there are ``min_samples`` of them."""
+        """How far the error may move over the horizon, with the required confidence; None
+        until there are ``min_samples`` measurements. Adaptive: the last move over the horizon
+        plus the ``confidence`` quantile of how much a move differs from the one before it (a
+        breath's rest needs little margin, its fast phase much). Otherwise the quantile of all
+        moves."""
         if len(self._moves) < self.min_samples:
             return None
-        return float(np.quantile(self._moves, self.confidence))
+        q = float(np.quantile(self._moves, self.confidence))
+        if not self.adaptive:
+            return q
+        h, m = self._history, self.frames_back()
+        if len(h) <= m:
+            return None
+        return q + float(np.linalg.norm(h[-1][1] - h[-1 - m][1]))
 
     def bound_mm(self, est: TargetEstimate) -> float | None:
         """The error the power written now may meet while it acts, with the required
         confidence (mm); None when it cannot be told."""
         worst = est.worst_error_mm
         u = self.uncertainty_mm()
-        if worst is None or u is None or len(self._history) <= self.frames_back():
+        if worst is None or u is None or len(self._history) <= (2 if self.adaptive else 1) * self.frames_back():
             return None
         return worst + u + self.model_margin_mm
 

@@ -66,7 +66,7 @@ def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
 
 def test_an_error_that_moves_fast_widens_the_bound_by_its_motion_over_the_horizon():
     # the error swings 1 mm/s back and forth: over the horizon it moves that much, and the bound knows
-    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10)
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10, adaptive=False)
     errs = [[0.2 + 0.3 * np.sin(2 * np.pi * k * P / 0.6), 0, 0] for k in range(120)]
     feed(law, errs)
     assert law.frames_back() == 2  # 20 ms of age and one period; 3 until the intervals were measured
@@ -78,6 +78,38 @@ def test_an_error_that_moves_fast_widens_the_bound_by_its_motion_over_the_horizo
 
     assert 0.9 * swing(2) <= law.uncertainty_mm() <= 1.1 * swing(3)
     assert law.bound_mm(est([0.2, 0, 0])) == pytest.approx(0.2 + law.uncertainty_mm())
+
+
+def test_the_adaptive_uncertainty_covers_the_next_move_and_shrinks_at_rest():
+    """A breath-like error (fast swings, then rest) with tracking noise: the adaptive
+    uncertainty at a cycle covers how far the error really moves over the next horizon in
+    at least 97 % of cycles, and is smaller at rest than mid-swing."""
+    rng = np.random.default_rng(1)
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0)
+
+    def e_true(k):
+        ph = (k * P) % 4.0
+        return np.array([2.0 * np.sin(np.pi * ph / 0.8) ** 2 if ph < 0.8 else 0.0, 0.0, 0.0])
+
+    us, moves, rest, swing = [], [], [], []
+    n = 1200
+    for k in range(n):
+        t = k * P
+        law.observe(t, e_true(k) + rng.normal(0, 0.03, 3))
+        law.wrote(t + 0.02, t)
+        u = law.uncertainty_mm()
+        if k > 300 and k < n - 5 and u is not None:
+            m = law.frames_back()
+            us.append(u)
+            moves.append(float(np.linalg.norm(e_true(k + m) - e_true(k))))
+            ph = (k * P) % 4.0
+            if ph > 2.0:
+                rest.append(u)
+            elif 0.2 < ph < 0.6:
+                swing.append(u)
+    covered = np.mean(np.asarray(moves) <= np.asarray(us))
+    assert covered >= 0.97
+    assert np.median(rest) < 0.6 * np.median(swing)
 
 
 def test_jitter_is_measured_and_widens_the_bound():
@@ -93,7 +125,7 @@ def test_a_gap_waits_for_a_horizon_of_estimates():
     law = PredictedErrorLaw(LIMIT, P)
     t = feed(law, [[0.1, 0, 0]] * 60)
     law.observe(t + P, None)  # lost
-    m = law.frames_back()
+    m = 2 * law.frames_back()  # the move and the one before it
     for k in range(m):
         law.observe(t + (2 + k) * P, np.array([0.1, 0, 0]))
         assert law.bound_mm(est([0.1, 0, 0])) is None
