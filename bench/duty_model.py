@@ -65,7 +65,7 @@ def simulate(amp: float, rate: float, gain: float, ff: bool, laws: dict, args, s
     level = {k: 0.0 for k in laws}
     recent = {k: [] for k in laws}
     pl = {
-        k: PredictedErrorLaw(LIMIT, P, confidence=v[1], model_margin_mm=v[2], adaptive=v[3] if len(v) > 3 else True)
+        k: PredictedErrorLaw(LIMIT, P, confidence=v[1], model_margin_mm=v[2], adaptive=v[3] if len(v) > 3 else False)
         for k, v in laws.items()
         if v[0] == "predicted"
     }
@@ -166,8 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     laws = {
         "margin": ("margin", None, 0.6),
-        "predicted": ("predicted", 0.99, 0.25),
-        "predicted, quantile of all moves": ("predicted", 0.99, 0.25, False),
+        "predicted": ("predicted", 0.9, 0.5),
     }
     if args.sweep:
         for c in (0.9, 0.99, 0.999):

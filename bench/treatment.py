@@ -297,8 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gain15", type=float, default=0.4, help="servo gain per cycle at 15 frames/s")
     ap.add_argument("--gain30", type=float, default=0.7, help="servo gain per cycle at 30 frames/s")
     ap.add_argument("--power-law", choices=("margin", "predicted"), default="margin", help="target.power_law")
-    ap.add_argument("--confidence", type=float, default=0.99, help="predicted law: the residual quantile")
-    ap.add_argument("--model-margin-mm", type=float, default=0.25, help="predicted law: the margin no residual shows")
+    ap.add_argument("--confidence", type=float, default=0.9, help="predicted law: the residual quantile")
+    ap.add_argument("--model-margin-mm", type=float, default=0.5, help="predicted law: the margin no residual shows")
     ap.add_argument(
         "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
     )

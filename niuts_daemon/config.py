@@ -121,10 +121,10 @@ class TargetConfig(Model):
         "(niuts_daemon.power_law)",
     )
     confidence: float = Field(
-        0.99, ge=0.5, lt=1.0, description="predicted law: the quantile of the prediction residuals taken as uncertainty"
+        0.9, ge=0.5, lt=1.0, description="predicted law: the quantile of the error's moves over the horizon taken as uncertainty"
     )
     model_margin_mm: float = Field(
-        0.25,
+        0.5,
         ge=0,
         le=2.0,
         description="predicted law: what no residual shows (calibration, a bias common to every frame), mm "

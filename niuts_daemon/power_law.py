@@ -11,16 +11,14 @@ error that matters is the error over that interval. This law (``target.power_law
   frame's age at the write (its median over the recent cycles) plus the write-to-write
   interval (its p99, at least one frame period), and ``m = ceil(h / period)`` frames;
 * measures how far the error moves in that time: each cycle, the move, the distance between
-  this estimate of the error vector and the one ``m`` frames before. The uncertainty is the
-  last move plus the ``confidence`` quantile (over the last ``window`` cycles) of how much a
-  move differs from the one before it: the move persists, and what it may change by is
-  measured. It holds the tracking noise and the error's own motion over the horizon (a servo
-  lagging a fast breath, a forecast that misses), so it grows with what the loop does, not
-  with a configured guess, and a breath's long rest needs less of it than its fast phase.
-  (The quantile of all moves alone, ``adaptive=False``, is as safe but gives a quarter of the
-  duty at 25 mm and 15 frames/s in ``bench/duty_model.py``.)
-  (Extrapolating the error along its measured rate was tried and is worse: the rate of a noisy
-  estimate is noisier than the error itself, ``bench/duty_model.py``);
+  this estimate of the error vector and the one ``m`` frames before; the ``confidence``
+  quantile of the moves (the last ``window`` cycles) is the uncertainty. It holds the tracking
+  noise twice over and the error's own motion over the horizon (a servo lagging a fast
+  breath, a forecast that misses), so it grows with what the loop does, not with a configured
+  guess. (Two alternatives were measured in ``bench/duty_model.py`` and give less duty for no
+  less error: extrapolating the error along its measured rate, since the rate of a noisy
+  estimate is noisier than the error itself; and ``adaptive=True``, the last move plus the
+  quantile of how much a move changes, which counts the noise twice more);
 * adds ``model_margin_mm``, what no difference between frames can show (a bias common to
   every frame: the calibration chain, tracking a point beside the tissue), measured against
   the ground truth by ``bench/treatment.py``;
@@ -75,12 +73,12 @@ class PredictedErrorLaw:
 
     limit_mm: float
     frame_period_s: float
-    confidence: float = 0.99
-    model_margin_mm: float = 0.25
+    confidence: float = 0.9
+    model_margin_mm: float = 0.5
     full_fraction: float = 0.5
     window: int = 600
     min_samples: int = 30
-    adaptive: bool = True  # the recent move plus how much the move changes, not the quantile of all moves
+    adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
     _ages: collections.deque = field(init=False)

@@ -66,7 +66,7 @@ def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
 
 def test_an_error_that_moves_fast_widens_the_bound_by_its_motion_over_the_horizon():
     # the error swings 1 mm/s back and forth: over the horizon it moves that much, and the bound knows
-    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10, adaptive=False)
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10)
     errs = [[0.2 + 0.3 * np.sin(2 * np.pi * k * P / 0.6), 0, 0] for k in range(120)]
     feed(law, errs)
     assert law.frames_back() == 2  # 20 ms of age and one period; 3 until the intervals were measured
@@ -85,7 +85,7 @@ def test_the_adaptive_uncertainty_covers_the_next_move_and_shrinks_at_rest():
     uncertainty at a cycle covers how far the error really moves over the next horizon in
     at least 97 % of cycles, and is smaller at rest than mid-swing."""
     rng = np.random.default_rng(1)
-    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0)
+    law = PredictedErrorLaw(LIMIT, P, confidence=0.99, model_margin_mm=0.0, adaptive=True)
 
     def e_true(k):
         ph = (k * P) % 4.0
@@ -125,7 +125,7 @@ def test_a_gap_waits_for_a_horizon_of_estimates():
     law = PredictedErrorLaw(LIMIT, P)
     t = feed(law, [[0.1, 0, 0]] * 60)
     law.observe(t + P, None)  # lost
-    m = 2 * law.frames_back()  # the move and the one before it
+    m = law.frames_back()
     for k in range(m):
         law.observe(t + (2 + k) * P, np.array([0.1, 0, 0]))
         assert law.bound_mm(est([0.1, 0, 0])) is None
