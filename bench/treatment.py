@@ -77,13 +77,20 @@ def room_config(
     return out
 
 
+def _sched(prio: int) -> list[str]:
+    """The command prefix for SCHED_FIFO at ``prio`` (0: normal scheduling)."""
+    return ["chrt", "-f", str(prio)] if prio > 0 else []
+
+
 class Case:
     """One treatment: the room and the daemon as processes, and the operator's connection."""
 
-    def __init__(self, work: Path, cfg: Path):
+    def __init__(self, work: Path, cfg: Path, fifo: int = 0, room_fifo: int = 0):
         self.work = work
+        self.fifo = fifo
         self.room = subprocess.Popen(
-            [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(work), "--config", str(cfg)],
+            _sched(room_fifo)
+            + [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(work), "--config", str(cfg)],
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -100,7 +107,7 @@ class Case:
     def _start_daemon(self) -> None:
         work = self.work
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", self.info["config"]],
+            _sched(self.fifo) + [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", self.info["config"]],
             cwd=REPO,
             stdout=subprocess.DEVNULL,
             stderr=open(work / "daemon.log", "w"),
@@ -183,7 +190,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
     load = os.getloadavg()
     for attempt in range(3):  # a loaded machine can time out a drive's SDO at start-up
         try:
-            case = Case(work, cfg)
+            case = Case(work, cfg, args.fifo, args.room_fifo)
             break
         except RuntimeError as exc:
             print(f"{name}: start attempt {attempt + 1}: {exc}", file=sys.stderr, flush=True)
@@ -246,6 +253,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         "target": target,
         "feed_forward": args.feed_forward,
         "late_tolerance": args.late_tolerance,
+        "fifo": {"daemon": args.fifo, "room": args.room_fifo},
         **figures.duty_and_energy(module, window, LEVEL),
         "true_error_on_mm": figures.distribution(errs[on]),
         "on_frames_over_limit": int((errs[on] > args.limit_mm).sum()),
@@ -303,6 +311,18 @@ def main(argv: list[str] | None = None) -> int:
         "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
     )
     ap.add_argument("--late-tolerance", type=int, default=0, help="service.late_tolerance (0: every late one latches)")
+    ap.add_argument(
+        "--fifo",
+        type=int,
+        default=0,
+        help="run the daemon at SCHED_FIFO PRIO, as systemd/niuts.service does (0: normal)",
+    )
+    ap.add_argument(
+        "--room-fifo",
+        type=int,
+        default=0,
+        help="run the room (renderer, devices) at SCHED_FIFO PRIO, below the daemon's: dedicated hardware does not wait",
+    )
     ap.add_argument("--limit-mm", type=float, default=1.5, help="the error limit the on-frames are judged by, mm")
     ap.add_argument("--dir", default="/tmp/niuts-treatment", help="work folder (one subfolder per case)")
     ap.add_argument("--keep", action="store_true", help="keep each case's room folder (logs, truth, records)")
