@@ -62,12 +62,15 @@ def room_config(
     target: dict,
     feed_forward: bool,
     service: dict,
+    lead_ff_s: float = 0.0,
 ) -> Path:
     """The case's room configuration: the base file with this breathing, frame rate, gain,
     power law (``target``: keys of ``[target]``) and servo feed-forward."""
     d = tomllib.loads(base.read_text())
     d["target"].update(target)
     d["servo"]["feed_forward"] = feed_forward
+    if feed_forward:  # its step times the command for the drive's period: lead_s is only a delay beyond it
+        d["servo"]["lead_s"] = lead_ff_s
     d["service"].update(service)
     d["sim"]["breathing_pp_mm"] = [amplitude_mm, amplitude_mm * 0.1, amplitude_mm * 0.4]
     d["service"]["frame_rate_hz"] = rate_hz
