@@ -93,7 +93,7 @@ def simulate(amp: float, rate: float, gain: float, ff: bool, laws: dict, args, s
         views = tuple(float(np.linalg.norm(e_meas - nn * float(nn @ e_meas))) for nn in NORMALS)
         est = TargetEstimate(True, e_meas, focus_cap + e_meas, focus_cap, 0.0, 0.9, plane_errors_mm=views)
         pred.add(t_cap, est.target_mm)
-        horizon = (t_est - t_cap) + args.lead_ms / 1e3
+        horizon = (t_est - t_cap) + (args.lead_ff_ms if ff else args.lead_ms) / 1e3
         predicted = pred.predict(horizon) if pred.ready else None
         gv = None
         if ff:
@@ -157,7 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settle", type=float, default=15.0, help="not scored: the forecast's pattern fills, s")
     ap.add_argument("--noise-mm", type=float, default=0.08, help="tracking noise per axis (sigma), mm")
     ap.add_argument("--latency-ms", type=float, default=22.0, help="capture to the cycle's write, ms")
-    ap.add_argument("--lead-ms", type=float, default=20.0, help="servo.lead_s, ms")
+    ap.add_argument("--lead-ms", type=float, default=20.0, help="servo.lead_s without feed-forward, ms")
+    ap.add_argument(
+        "--lead-ff-ms",
+        type=float,
+        default=0.0,
+        help="servo.lead_s with feed-forward, ms: the feed-forward step already times the command for the end of "
+        "the drive's interpolation period, so only a delay beyond it belongs here",
+    )
     ap.add_argument("--gain15", type=float, default=0.4)
     ap.add_argument("--gain30", type=float, default=0.7)
     ap.add_argument("--feed-forward", choices=("both", "yes", "no"), default="both", help="servo.feed_forward cases")

@@ -188,7 +188,15 @@ def run_case(args, amplitude: float, rate: float) -> dict:
     if args.power_law == "predicted":
         target.update(confidence=args.confidence, model_margin_mm=args.model_margin_mm)
     cfg = room_config(
-        Path(args.config), amplitude, rate, gain, work / "room-config.toml", target, args.feed_forward, service
+        Path(args.config),
+        amplitude,
+        rate,
+        gain,
+        work / "room-config.toml",
+        target,
+        args.feed_forward,
+        service,
+        args.lead_ff_s,
     )
     load = os.getloadavg()
     for attempt in range(3):  # a loaded machine can time out a drive's SDO at start-up
@@ -313,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
     )
+    ap.add_argument("--lead-ff-s", type=float, default=0.0, help="servo.lead_s with --feed-forward, s")
     ap.add_argument("--late-tolerance", type=int, default=0, help="service.late_tolerance (0: every late one latches)")
     ap.add_argument(
         "--fifo",
