@@ -121,7 +121,10 @@ class TargetConfig(Model):
         "(niuts_daemon.power_law)",
     )
     confidence: float = Field(
-        0.9, ge=0.5, lt=1.0, description="predicted law: the quantile of the error's moves over the horizon taken as uncertainty"
+        0.9,
+        ge=0.5,
+        lt=1.0,
+        description="predicted law: the quantile of the error's moves over the horizon taken as uncertainty",
     )
     model_margin_mm: float = Field(
         0.5,
