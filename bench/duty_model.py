@@ -150,6 +150,7 @@ def simulate(amp: float, rate: float, gain: float, ff: bool, laws: dict, args, s
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the cases, print the table, write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--amplitudes", default="10,15,25", help="breathing peak to peak along the body axis, mm")
     ap.add_argument("--rates", default="15,30", help="frame rates, frames/s")

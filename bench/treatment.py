@@ -128,18 +128,22 @@ class Case:
                 time.sleep(0.2)
 
     def call(self, cmd: str, **args) -> dict:
+        """One request over the control socket; its reply."""
         return self.c.call(cmd, **args)
 
     def ok(self, cmd: str, **args) -> dict:
+        """One request that must succeed; its result (RuntimeError with the daemon's reason)."""
         r = self.call(cmd, **args)
         if not r["ok"]:
             raise RuntimeError(f"{cmd}: {r['error']['message']}")
         return r["result"]
 
     def status(self) -> dict:
+        """The daemon's status."""
         return self.ok("status")
 
     def template(self, seconds: float) -> float:
+        """The pre-operative clip and the robust template; the clip's start (CLOCK_MONOTONIC)."""
         rid = self.c.send("template", seconds=seconds)
         while True:
             r = self.c.read()
@@ -162,7 +166,8 @@ class Case:
         return False
 
     def close(self) -> None:
-        if self.daemon.poll() is None:
+        """SIGTERM to the daemon, quit to the room (killed when they do not go)."""
+        if getattr(self, "daemon", None) is not None and self.daemon.poll() is None:
             self.daemon.send_signal(signal.SIGTERM)
             try:
                 self.daemon.wait(timeout=20)
@@ -178,6 +183,7 @@ class Case:
 
 
 def run_case(args, amplitude: float, rate: float) -> dict:
+    """One whole treatment at this breathing amplitude and frame rate; its figures."""
     name = f"breath{amplitude:g}_fps{rate:g}_{args.power_law}{'_ff' if args.feed_forward else ''}{f'_late{args.late_tolerance}' if args.late_tolerance else ''}"
     work = Path(args.dir) / name
     shutil.rmtree(work, ignore_errors=True)
@@ -288,6 +294,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
 
 
 def print_row(r: dict) -> None:
+    """One case as a Markdown table row."""
     e = r["true_error_on_mm"]
 
     def f(x, p=3):
@@ -303,6 +310,7 @@ def print_row(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the cases, print the table, write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
         "--amplitudes", default="10,15,25", help="breathing peak to peak along the body axis, mm (comma list)"
