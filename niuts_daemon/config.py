@@ -68,6 +68,14 @@ class ServiceConfig(Model):
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
     stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
+    late_tolerance: int = Field(
+        0,
+        ge=0,
+        le=100,
+        description="late cycles or stale-frame waits within late_window_s that only withhold power (off at once, "
+        "kept off until a cycle is on time) instead of latching a fault; 0: every one latches (niuts_daemon.lateness)",
+    )
+    late_window_s: float = Field(10.0, gt=0, le=3600.0, description="the window late_tolerance counts in, s")
     treatment_records: str | None = Field(
         None, description="directory for the per-session treatment record (JSON lines, fsync'd); none: no record"
     )
@@ -120,6 +128,25 @@ class TargetConfig(Model):
         description="the power law uses the largest servo error of the last "
         "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power",
     )
+    power_law: Literal["margin", "predicted"] = Field(
+        "margin",
+        description='"margin": the measured error, worst of settle_cycles, zero estimate_margin_mm before the limit; '
+        '"predicted": the error predicted over the interval the power acts in, plus its measured uncertainty '
+        "(niuts_daemon.power_law)",
+    )
+    confidence: float = Field(
+        0.9,
+        ge=0.5,
+        lt=1.0,
+        description="predicted law: the quantile of the error's moves over the horizon taken as uncertainty",
+    )
+    model_margin_mm: float = Field(
+        0.5,
+        ge=0,
+        le=2.0,
+        description="predicted law: what no residual shows (calibration, a bias common to every frame), mm "
+        "(bench/treatment.py measures the estimate against the ground truth)",
+    )
 
     @model_validator(mode="after")
     def _limit_not_above_paper(self) -> TargetConfig:
@@ -129,6 +156,8 @@ class TargetConfig(Model):
         limit = self.error_limit_mm if self.error_limit_mm is not None else cap
         if self.estimate_margin_mm >= limit:
             raise ValueError(f"estimate_margin_mm {self.estimate_margin_mm} leaves nothing of the {limit} mm limit")
+        if self.model_margin_mm >= limit:
+            raise ValueError(f"model_margin_mm {self.model_margin_mm} leaves nothing of the {limit} mm limit")
         return self
 
     @property
@@ -280,6 +309,11 @@ class ServoConfig(Model):
     prediction: Literal["pattern", "velocity", "none"] = Field(
         "pattern",
         description="goal across the latency: the breathing-pattern forecast, the velocity feed-forward, or the last measured target",
+    )
+    feed_forward: bool = Field(
+        False,
+        description="feed the predicted target velocity forward into the joint setpoints, so that the gain corrects "
+        "only the error (without it, a goal moving at v lags by v dt (1 - gain) / gain)",
     )
 
 

@@ -7,8 +7,9 @@ longer than ``stale_frame_periods`` frame periods: a slow or missing frame is a 
 power goes off. Frames that queued up while a cycle ran are dropped by the sources (only the
 newest is processed), so a late cycle never causes a burst of catch-up cycles. Every stage is
 timed (:class:`~niuts_daemon.timing.StageClock`); a cycle longer than its budget is a deadline
-miss, counted and latched as a fault. Each outcome is published (``latest``) for the watchdog
-and the status readers.
+miss, counted and latched as a fault (a late cycle or a stale-frame wait within
+``service.late_tolerance`` only withholds power: :mod:`niuts_daemon.lateness`). Each outcome
+is published (``latest``) for the watchdog and the status readers.
 
 **Early tracking.** With two planes, each plane's frame is tracked the moment it comes, while
 the other plane's may still be in transit (:class:`EarlyTracks`), and, while power may be on,
@@ -34,7 +35,9 @@ from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, Pow
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
+from niuts_daemon.lateness import LateTolerance
 from niuts_daemon.plane_tracking import PlaneTracking, roi
+from niuts_daemon.power_law import PredictedErrorLaw
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.stages import (
@@ -198,6 +201,14 @@ class Cycle:
         self._recent_err: collections.deque[float | None] = collections.deque(
             maxlen=max(0, cfg.target.settle_cycles - 1)
         )
+        tc = cfg.target
+        # target.power_law = "predicted": the error predicted over the interval the power acts in
+        self.power_law = (
+            PredictedErrorLaw(tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm)
+            if tc.power_law == "predicted"
+            else None
+        )
+        self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -262,6 +273,20 @@ class Cycle:
         if clock.over(self.budget) and self._power_may_be_on():
             self._off_now("deadline_missed")
 
+    async def _late(self, kind: str, detail: str, gap: bool) -> None:
+        """A late cycle or a late frame: power off now, and a latched fault unless it is within
+        ``service.late_tolerance`` (:mod:`niuts_daemon.lateness`); then the next cycle's verdict
+        is off too (its ``last_deadline_met``), and after a gap (``gap``) the servo restarts from
+        the measured position."""
+        if self.lateness.latches(time.monotonic()):
+            await self._trip(kind, detail)
+            return
+        self._off_now(kind)
+        self.last_deadline_met = False
+        if gap:
+            self.servo_state = ServoState()
+        log.warning("late_withheld", kind=kind, detail=detail)
+
     # -- acquire ------------------------------------------------------------------------
     async def _acquire(self) -> list[Frame] | None:
         """Every plane's next frame, paired by capture time; None (and a fault) when none came."""
@@ -291,7 +316,7 @@ class Cycle:
             if self._stale_since is None:
                 self._stale_since = time.monotonic() - self.stale_after
             self.counters.stale += 1
-            await self._trip("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms")
+            await self._late("stale_frames", f"no frame within {self.stale_after * 1e3:.0f} ms", gap=True)
         except FrameError as exc:
             await self._trip(exc.kind, str(exc))
         except DeviceNotConnected as exc:
@@ -336,7 +361,7 @@ class Cycle:
             tr.score,
             tc.min_correlation,
             plane_error(tr, tpl, self.geoms[i], self.focus_in_ee, self._offset_in_ee()) if tr.trusted else None,
-            tc.limit_mm - tc.estimate_margin_mm,
+            tc.limit_mm - tc.estimate_margin_mm if self.power_law is None else self.power_law.screen_limit_mm,
         )
 
     def _offset_in_ee(self) -> np.ndarray | None:
@@ -392,12 +417,12 @@ class Cycle:
         self._check_budget(clock)
         with clock.stage("servo"):
             est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
-            level = await self._power_level(est)
+            level = await self._power_level(est, t_cap)
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
         with clock.stage("write"):
-            await self._write(cmd, verdict)
+            await self._write(cmd, verdict, t_cap)
         return await self._finish(clock, frames, est, cmd, verdict, joints)
 
     async def _check_frames(self, frames: list[Frame], t0: float) -> tuple[bool, float]:
@@ -409,7 +434,7 @@ class Cycle:
             await self._trip("planes_out_of_sync", f"capture skew {(max(caps) - min(caps)) * 1e3:.1f} ms")
             fresh = False
         if t0 - min(caps) > self.stale_after:
-            await self._trip("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival")
+            await self._late("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival", gap=True)
             fresh = False
         if self._last_capture is not None and min(caps) < self._last_capture:
             await self._trip("frame_error", "capture timestamps went backwards")
@@ -482,6 +507,10 @@ class Cycle:
                     self.predictor.add(t_cap, est.target_mm)
                 if est.trusted and self.predictor.ready:
                     predicted = self.predictor.predict(horizon)
+            goal_velocity = None
+            if sv.feed_forward:  # the predicted target velocity at the horizon, else the measured one
+                ahead = self.predictor.predict(horizon + dt) if predicted is not None else None
+                goal_velocity = (ahead - predicted) / dt if ahead is not None else self.servo_state.velocity
             off = self.controls.aim_offset_mm
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot
             if est.error_mm is not None:  # each plane's own view of the error: power is judged by the worst
@@ -511,19 +540,29 @@ class Cycle:
                 smoothing=sv.velocity_smoothing,
                 amax=self.amax,
                 predicted=predicted,
+                goal_velocity=goal_velocity,
             )
         except Unreachable as exc:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         return est, cmd
 
-    async def _power_level(self, est: TargetEstimate) -> float:
-        """The power law's level for this cycle (0 for a bad plan, which latches)."""
+    async def _power_level(self, est: TargetEstimate, t_cap: float) -> float:
+        """The power law's level for this cycle (0 for a bad plan, which latches): the margin
+        law, or with ``target.power_law = "predicted"`` the error predicted over the interval
+        this write acts in (the estimate of the frames captured at ``t_cap``)."""
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
-            level = power_request(
-                self.controls.planned_level, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err)
-            )
+            if self.power_law is not None:  # the error predicted over the interval this write acts in
+                self.power_law.observe(t_cap, est.error_mm)
+                level = self.power_law.level(self.controls.planned_level, est)
+            else:
+                level = power_request(
+                    self.controls.planned_level,
+                    est,
+                    tc.limit_mm - tc.estimate_margin_mm,
+                    recent=tuple(self._recent_err),
+                )
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
@@ -560,8 +599,9 @@ class Cycle:
             self._off_now(",".join(verdict.reasons))  # before the motion commands and the verified write
         return verdict
 
-    async def _write(self, cmd: MotionCommand, verdict: Verdict) -> None:
-        """The motion setpoints, the verified power write, then the end-of-cycle hooks."""
+    async def _write(self, cmd: MotionCommand, verdict: Verdict, t_cap: float) -> None:
+        """The motion setpoints, the verified power write (timed for the predicted power law,
+        from the capture ``t_cap`` of this cycle's frames), then the end-of-cycle hooks."""
         if cmd.setpoint is not None:
             try:
                 for axis, value in zip(self.axes, cmd.setpoint, strict=True):
@@ -569,6 +609,8 @@ class Cycle:
             except DeviceError as exc:
                 await self._trip("drive_fault", str(exc))
         await self._write_power(verdict)
+        if self.power_law is not None:
+            self.power_law.wrote(time.monotonic(), t_cap)
         for hook in self.cycle_hooks:  # e.g. the CAN master's SYNC and heartbeat: only from a live cycle
             try:
                 hook()
@@ -590,7 +632,9 @@ class Cycle:
         self.counters.cycles += 1
         if not met:
             self.counters.deadline_misses += 1
-            await self._trip("deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms")
+            await self._late(
+                "deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms", gap=False
+            )
         self.last_deadline_met = met
         truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None

@@ -1,0 +1,201 @@
+"""The predicted-error power law: power only while the error predicted over the interval the
+power acts in, plus its measured uncertainty, is within the limit."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from niuts_daemon.config import parse_config
+from niuts_daemon.errors import ConfigError
+from niuts_daemon.power_law import PredictedErrorLaw, ramp
+from niuts_daemon.stages import TargetEstimate
+from tests.paths import DEFAULT_CONFIG
+
+P = 1 / 30  # frame period, s
+LIMIT = 1.5
+
+
+def est(e, planes=None) -> TargetEstimate:
+    e = None if e is None else np.asarray(e, float)
+    n = None if e is None else float(np.linalg.norm(e))
+    return TargetEstimate(
+        e is not None, e, e, np.zeros(3), 0.0, 0.9, plane_errors_mm=(n, n) if planes is None else planes
+    )
+
+
+def feed(law: PredictedErrorLaw, errors, t0: float = 0.0, latency: float = 0.02) -> float:
+    """Cycles with these error vectors, each written ``latency`` after its capture; the last time."""
+    t = t0
+    for k, e in enumerate(errors):
+        t = t0 + k * P
+        law.observe(t, None if e is None else np.asarray(e, float))
+        law.wrote(t + latency, t)
+    return t
+
+
+def test_no_power_until_the_uncertainty_is_measured():
+    law = PredictedErrorLaw(LIMIT, P, min_samples=30)
+    feed(law, [[0.1, 0, 0]] * 10)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0
+    feed(law, [[0.1, 0, 0]] * 40, t0=10 * P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+
+
+def test_the_horizon_is_the_frames_age_and_the_interval_the_power_acts_in():
+    law = PredictedErrorLaw(LIMIT, P)
+    feed(law, [[0.1, 0, 0]] * 60, latency=0.02)
+    assert law.horizon_s() == pytest.approx(0.02 + P, abs=1e-6)
+    assert law.frames_back() == 2
+
+
+def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
+    feed(law, [[0.2, 0.0, 0.0]] * 60)
+    assert law.bound_mm(est([0.2, 0, 0])) == pytest.approx(0.2 + 0.25, abs=1e-9)  # no motion: error plus margin
+    assert law.level(0.5, est([0.2, 0, 0])) == 0.5
+    law2 = PredictedErrorLaw(LIMIT, P)
+    feed(law2, [[1.3, 0.0, 0.0]] * 60)
+    assert law2.level(0.5, est([1.3, 0, 0])) == 0.0
+
+
+def test_an_error_that_moves_fast_widens_the_bound_by_its_motion_over_the_horizon():
+    # the error swings 1 mm/s back and forth: over the horizon it moves that much, and the bound knows
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.0, min_samples=10)
+    errs = [[0.2 + 0.3 * np.sin(2 * np.pi * k * P / 0.6), 0, 0] for k in range(120)]
+    feed(law, errs)
+    assert law.frames_back() == 2  # 20 ms of age and one period; 3 until the intervals were measured
+
+    def swing(m):
+        return max(
+            abs(0.3 * (np.sin(2 * np.pi * (k + m) * P / 0.6) - np.sin(2 * np.pi * k * P / 0.6))) for k in range(60)
+        )
+
+    assert 0.9 * swing(2) <= law.uncertainty_mm() <= 1.1 * swing(3)
+    assert law.bound_mm(est([0.2, 0, 0])) == pytest.approx(0.2 + law.uncertainty_mm())
+
+
+def test_the_adaptive_uncertainty_covers_the_next_move_and_shrinks_at_rest():
+    """A breath-like error (fast swings, then rest) with tracking noise: the adaptive
+    uncertainty at a cycle covers how far the error really moves over the next horizon in
+    at least 97 % of cycles, and is smaller at rest than mid-swing."""
+    rng = np.random.default_rng(1)
+    law = PredictedErrorLaw(LIMIT, P, confidence=0.99, model_margin_mm=0.0, adaptive=True)
+
+    def e_true(k):
+        ph = (k * P) % 4.0
+        return np.array([2.0 * np.sin(np.pi * ph / 0.8) ** 2 if ph < 0.8 else 0.0, 0.0, 0.0])
+
+    us, moves, rest, swing = [], [], [], []
+    n = 1200
+    for k in range(n):
+        t = k * P
+        law.observe(t, e_true(k) + rng.normal(0, 0.03, 3))
+        law.wrote(t + 0.02, t)
+        u = law.uncertainty_mm()
+        if k > 300 and k < n - 5 and u is not None:
+            m = law.frames_back()
+            us.append(u)
+            moves.append(float(np.linalg.norm(e_true(k + m) - e_true(k))))
+            ph = (k * P) % 4.0
+            if ph > 2.0:
+                rest.append(u)
+            elif 0.2 < ph < 0.6:
+                swing.append(u)
+    covered = np.mean(np.asarray(moves) <= np.asarray(us))
+    assert covered >= 0.97
+    assert np.median(rest) < 0.6 * np.median(swing)
+
+
+def test_jitter_is_measured_and_widens_the_bound():
+    rng = np.random.default_rng(0)
+    calm, noisy = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P)
+    feed(calm, [[0.3, 0, 0]] * 200)
+    feed(noisy, [[0.3 + rng.normal(0, 0.1), rng.normal(0, 0.1), 0] for _ in range(200)])
+    assert noisy.uncertainty_mm() > 0.2 > calm.uncertainty_mm()
+    assert noisy.bound_mm(est([0.3, 0, 0])) > calm.bound_mm(est([0.3, 0, 0])) + 0.2
+
+
+def test_a_gap_waits_for_a_horizon_of_estimates():
+    law = PredictedErrorLaw(LIMIT, P)
+    t = feed(law, [[0.1, 0, 0]] * 60)
+    law.observe(t + P, None)  # lost
+    m = law.frames_back()
+    for k in range(m):
+        law.observe(t + (2 + k) * P, np.array([0.1, 0, 0]))
+        assert law.bound_mm(est([0.1, 0, 0])) is None
+    law.observe(t + (2 + m) * P, np.array([0.1, 0, 0]))
+    assert law.bound_mm(est([0.1, 0, 0])) is not None
+    law.observe(t + 30 * P, np.array([0.1, 0, 0]))  # frames stopped for a second: a gap too
+    assert law.bound_mm(est([0.1, 0, 0])) is None
+
+
+def test_a_plane_that_sees_more_counts_against_power():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
+    feed(law, [[0.2, 0, 0]] * 60)
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, 1.3))) == 0.0
+    assert law.level(0.5, est([0.2, 0, 0], planes=(0.2, None))) == 0.0  # a plane without a view
+
+
+def test_the_early_screen_limit_implies_zero_power():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.3)
+    feed(law, [[0.1, 0, 0]] * 60)
+    s = law.screen_limit_mm
+    assert law.level(0.5, est([0.1, 0, 0], planes=(0.1, s))) == 0.0
+
+
+def test_bad_plans_and_settings_are_refused_with_the_reason():
+    law = PredictedErrorLaw(LIMIT, P)
+    for bad in (1.5, -0.1, math.nan, math.inf, True):
+        with pytest.raises(ValueError, match="outside the calibrated range"):
+            law.level(bad, est([0.1, 0, 0]))
+    with pytest.raises(ValueError, match="confidence"):
+        PredictedErrorLaw(LIMIT, P, confidence=1.0)
+    with pytest.raises(ValueError, match="leaves nothing"):
+        PredictedErrorLaw(LIMIT, P, model_margin_mm=1.5)
+
+
+def test_the_config_selects_it_and_validates_its_margin():
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["target"].update(power_law="predicted", confidence=0.995, model_margin_mm=0.3)
+    cfg = parse_config(d)
+    assert cfg.target.power_law == "predicted" and cfg.target.confidence == 0.995
+    d["target"]["model_margin_mm"] = 1.6
+    with pytest.raises(ConfigError, match="model_margin_mm"):
+        parse_config(d)
+
+
+def test_ramp_is_the_papers_law_on_the_bound():
+    assert ramp(0.5, 0.5, 1.5) == 0.5
+    assert ramp(0.5, 1.125, 1.5) == pytest.approx(0.25)
+    assert ramp(0.5, 1.5, 1.5) == 0.0 and ramp(0.5, None, 1.5) == 0.0 and ramp(0.5, math.nan, 1.5) == 0.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.none(), st.tuples(*[st.floats(-3, 3, allow_nan=False)] * 3).map(list)),
+        min_size=1,
+        max_size=80,
+    ),
+    st.floats(0.0, 0.2),
+)
+def test_power_only_while_the_bound_is_under_the_limit(errors, latency):
+    """Whatever the history: a level above zero means the measured error, every plane's view,
+    plus the margin, and the bound are all under the limit."""
+    law = PredictedErrorLaw(LIMIT, P, min_samples=5)
+    for k, e in enumerate(errors):
+        t = k * P
+        law.observe(t, None if e is None else np.asarray(e, float))
+        x = est(e)
+        lv = law.level(0.5, x)
+        law.wrote(t + latency, t)
+        if lv > 0:
+            b = law.bound_mm(x)
+            assert b is not None and b < LIMIT
+            assert x.worst_error_mm is not None and x.worst_error_mm + law.model_margin_mm <= b + 1e-9
