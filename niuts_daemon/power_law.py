@@ -1,0 +1,177 @@
+"""The power law on the predicted error: HIFU power decided on where the error will be while
+the power acts, with the estimate's own uncertainty measured as it runs.
+
+The margin law (:func:`niuts_daemon.stages.power_request`) judges the error measured in the
+frame, takes the worst of the last cycles and subtracts a fixed margin. But the power written
+now acts from the write until the next write, while the frame was captured a latency ago: the
+error that matters is the error over that interval. This law (``target.power_law =
+"predicted"``):
+
+* takes the interval the power will act in, from the frame's capture: ``h = h0 + I``, the
+  frame's age at the write (its median over the recent cycles) plus the write-to-write
+  interval (its p99, at least one frame period), and ``m = ceil(h / period)`` frames;
+* measures how far the error moves in that time: each cycle, the move, the distance between
+  this estimate of the error vector and the one ``m`` frames before; the ``confidence``
+  quantile of the moves (the last ``window`` cycles) is the uncertainty. It holds the tracking
+  noise twice over and the error's own motion over the horizon (a servo lagging a fast
+  breath, a forecast that misses), so it grows with what the loop does, not with a configured
+  guess. (Two alternatives were measured in ``bench/duty_model.py`` and give less duty for no
+  less error: extrapolating the error along its measured rate, since the rate of a noisy
+  estimate is noisier than the error itself; and ``adaptive=True``, the last move plus the
+  quantile of how much a move changes, which counts the noise twice more);
+* adds ``model_margin_mm``, what no difference between frames can show (a bias common to
+  every frame: the calibration chain, tracking a point beside the tissue), measured against
+  the ground truth by ``bench/treatment.py``;
+* and gives the plan's level while ``error + uncertainty + margin`` is within
+  ``full_fraction`` of the limit, linearly down to zero at the limit, zero beyond, and zero
+  while it cannot tell: fewer than ``min_samples`` measurements, fewer than ``2 m + 1``
+  consecutive estimates since a gap (a loss, a re-acquisition), or no estimate. The error is the largest of
+  the combined estimate's and each plane's own view: planes that disagree count against power.
+
+Pure: the cycle passes its times in (CLOCK_MONOTONIC seconds).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from niuts_daemon.stages import TargetEstimate
+
+
+def _check_level(planned_level: float) -> None:
+    if (
+        isinstance(planned_level, bool)
+        or not isinstance(planned_level, (int, float))
+        or not math.isfinite(planned_level)
+        or not 0.0 <= planned_level <= 1.0
+    ):
+        raise ValueError(f"planned level {planned_level!r} is outside the calibrated range [0, 1]")
+
+
+def ramp(planned_level: float, bound_mm: float | None, limit_mm: float, full_fraction: float = 0.5) -> float:
+    """The paper's solution 2-1 on a bound of the error: the plan's level up to ``full_fraction``
+    of the limit, linearly to zero at the limit, zero beyond or when the bound is unknown. A
+    planned level outside [0, 1], NaN or inf is rejected (ValueError), never clamped."""
+    _check_level(planned_level)
+    if bound_mm is None or not math.isfinite(bound_mm) or bound_mm >= limit_mm:
+        return 0.0
+    full = full_fraction * limit_mm
+    if bound_mm <= full:
+        return float(planned_level)
+    return float(planned_level * (limit_mm - bound_mm) / (limit_mm - full))
+
+
+@dataclass
+class PredictedErrorLaw:
+    """The predicted-error power law's state: the recent error estimates, the distances they
+    moved over the horizon, the frames' ages and the write-to-write intervals (see the module
+    docstring)."""
+
+    limit_mm: float
+    frame_period_s: float
+    confidence: float = 0.9
+    model_margin_mm: float = 0.5
+    full_fraction: float = 0.5
+    window: int = 600
+    min_samples: int = 30
+    adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
+    _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
+    _moves: collections.deque = field(init=False)
+    _ages: collections.deque = field(init=False)
+    _intervals: collections.deque = field(init=False)
+    _last_write: float | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.limit_mm) and self.limit_mm > 0):
+            raise ValueError(f"bad limit {self.limit_mm!r} mm")
+        if not 0.5 <= self.confidence < 1.0:
+            raise ValueError(f"confidence {self.confidence!r} is outside [0.5, 1)")
+        if not 0.0 <= self.model_margin_mm < self.limit_mm:
+            raise ValueError(f"model margin {self.model_margin_mm!r} mm leaves nothing of the {self.limit_mm} mm limit")
+        self._history = collections.deque(maxlen=64)
+        self._moves = collections.deque(maxlen=self.window)
+        self._ages = collections.deque(maxlen=self.window)
+        self._intervals = collections.deque(maxlen=self.window)
+
+    @property
+    def screen_limit_mm(self) -> float:
+        """A plane's own view of the error at or past this gives zero power under this law
+        (the bound is at least that view plus the model margin): the early screen's limit."""
+        return self.limit_mm - self.model_margin_mm
+
+    def horizon_s(self) -> float:
+        """From a frame's capture to the end of the interval its power acts in (the median
+        age at the write plus the p99 write-to-write interval, at least one period)."""
+        age = float(np.median(self._ages)) if self._ages else self.frame_period_s
+        if len(self._intervals) < 10:
+            return age + 2.0 * self.frame_period_s
+        return age + max(self.frame_period_s, float(np.percentile(self._intervals, 99)))
+
+    def frames_back(self) -> int:
+        """The horizon in frames (at least one)."""
+        return max(1, math.ceil(self.horizon_s() / self.frame_period_s - 1e-9))
+
+    def observe(self, t_cap: float, error_mm: np.ndarray | None) -> None:
+        """This cycle's estimate of the error vector at its frame's capture time (None: no
+        estimate, a gap). Scores how far the error moved over the horizon."""
+        if error_mm is None or not np.all(np.isfinite(error_mm)):
+            self._history.clear()
+            return
+        h = self._history
+        if h and not (h[-1][0] < t_cap <= h[-1][0] + 3.0 * self.frame_period_s):
+            h.clear()  # a gap: what came before says nothing about the step across it
+        e = np.asarray(error_mm, dtype=float)
+        h.append((t_cap, e))
+        m = self.frames_back()
+        if len(h) > m:
+            move = float(np.linalg.norm(e - h[-1 - m][1]))
+            if not self.adaptive:
+                self._moves.append(move)
+            elif len(h) > 2 * m:  # how far this move is from the one before it (the persistence forecast's miss)
+                self._moves.append(abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
+
+    def wrote(self, t: float, t_cap: float | None = None) -> None:
+        """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
+        write-to-write interval and the frame's age at the write are measured."""
+        if self._last_write is not None and t > self._last_write:
+            self._intervals.append(t - self._last_write)
+        self._last_write = t
+        if t_cap is not None and t >= t_cap:
+            self._ages.append(t - t_cap)
+
+    def uncertainty_mm(self) -> float | None:
+        """How far the error may move over the horizon, with the required confidence; None
+        until there are ``min_samples`` measurements. Adaptive: the last move over the horizon
+        plus the ``confidence`` quantile of how much a move differs from the one before it (a
+        breath's rest needs little margin, its fast phase much). Otherwise the quantile of all
+        moves."""
+        if len(self._moves) < self.min_samples:
+            return None
+        q = float(np.quantile(self._moves, self.confidence))
+        if not self.adaptive:
+            return q
+        h, m = self._history, self.frames_back()
+        if len(h) <= m:
+            return None
+        return q + float(np.linalg.norm(h[-1][1] - h[-1 - m][1]))
+
+    def bound_mm(self, est: TargetEstimate) -> float | None:
+        """The error the power written now may meet while it acts, with the required
+        confidence (mm); None when it cannot be told."""
+        worst = est.worst_error_mm
+        u = self.uncertainty_mm()
+        if worst is None or u is None or len(self._history) <= (2 if self.adaptive else 1) * self.frames_back():
+            return None
+        return worst + u + self.model_margin_mm
+
+    def level(self, planned_level: float, est: TargetEstimate) -> float:
+        """The level asked of safety for this cycle (see :func:`ramp`)."""
+        _check_level(planned_level)
+        return ramp(planned_level, self.bound_mm(est), self.limit_mm, self.full_fraction)
+
+
+__all__ = ["PredictedErrorLaw", "ramp"]

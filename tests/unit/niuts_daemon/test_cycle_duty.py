@@ -1,0 +1,88 @@
+"""Issue 18's options wired into the staged cycle (over the in-memory fakes): the late-cycle
+tolerance, the predicted-error power law and the servo feed-forward. Each is off by default."""
+
+from __future__ import annotations
+
+import tomllib
+from typing import Any
+
+import numpy as np
+
+from niuts_daemon.config import Config, parse_config
+from niuts_daemon.power_law import PredictedErrorLaw
+from tests.paths import DEFAULT_CONFIG
+from tests.unit.niuts_daemon.cycle_rig import Rig
+
+
+def config(**sections: dict[str, Any]) -> Config:
+    """The rig's configuration (5 frames/s, 100 ms budget) with these sections' keys replaced."""
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["service"].update({"frame_rate_hz": 5.0, "cycle_budget_ms": 100.0, "watchdog_ms": 1000.0})
+    for name, values in sections.items():
+        d[name].update(values)
+    return parse_config(d)
+
+
+async def test_every_option_is_off_by_default():
+    async with Rig() as rig:
+        assert rig.cycle.power_law is None and rig.cycle.lateness.tolerance == 0
+        assert rig.cfg.servo.feed_forward is False
+
+
+async def test_a_deadline_miss_within_the_late_tolerance_only_withholds_power():
+    async with Rig(config(service={"late_tolerance": 1, "late_window_s": 60.0}), budget_s=None) as rig:
+        rig.cycle.budget = 1.0
+        await rig.powered()
+        rig.cycle.budget = 0.02
+        rig.axes[0].read_delay_s = 0.03  # the locate stage blows the budget
+        out = await rig.step()
+        assert not out.deadline_met and rig.power.output == (0.0, False)
+        assert not rig.supervisor.faults and rig.cycle.lateness.withheld == 1  # withheld, not latched
+        rig.axes[0].read_delay_s = 0.0
+        rig.cycle.budget = 1.0
+        out = await rig.step()  # on time, but the last cycle was late: still off
+        assert out.deadline_met and "deadline_missed" in out.verdict.reasons
+        out = await rig.step()
+        assert out.verdict.enable and rig.power.powered, out.verdict.reasons  # back on, never re-armed
+        rig.cycle.budget = 0.02
+        rig.axes[0].read_delay_s = 0.03
+        await rig.step()  # the second within the window latches
+        assert "deadline_miss" in rig.supervisor.faults and not rig.power.powered
+
+
+async def test_a_stale_frame_wait_within_the_late_tolerance_only_withholds_power():
+    async with Rig(config(service={"late_tolerance": 1})) as rig:
+        await rig.powered()
+        assert await rig.cycle.once() is None  # nobody pushes a frame
+        assert not rig.supervisor.faults and not rig.power.powered and rig.cycle.lateness.withheld == 1
+        out = await rig.step()  # a frame again, but the cycle before was late: still off
+        assert not out.verdict.enable and not rig.supervisor.faults
+        assert await rig.cycle.once() is None  # the second within the window latches
+        assert "stale_frames" in rig.supervisor.faults
+
+
+async def test_the_predicted_power_law_decides_the_level_and_screens_with_its_own_limit():
+    async with Rig(config(target={"power_law": "predicted"})) as rig:
+        law = rig.cycle.power_law
+        assert isinstance(law, PredictedErrorLaw)
+        rig.consent()
+        out = await rig.step(5)
+        assert out.verdict.level == 0.0, "no power before the law has its samples"
+        for _ in range(law.min_samples + 10):
+            out = await rig.step()
+            if out.verdict.enable:
+                break
+        assert out.verdict.enable and 0.0 < out.verdict.level <= rig.cfg.hifu.planned_level, out.verdict.reasons
+        assert law._ages and law._intervals, "the cycle times its writes from the frames' capture"
+        assert all(0.0 <= a < 1.0 for a in law._ages)
+        assert rig.cycle._screen(0, rig.cycle.tracking.tracks[0]) is None
+
+
+async def test_feed_forward_follows_with_a_command_every_cycle():
+    async with Rig(config(servo={"feed_forward": True, "lead_s": 0.0})) as rig:
+        rig.controls.tracking = True
+        rig.controls.following = True
+        for _ in range(6):
+            out = await rig.step()
+            assert out.command.setpoint is not None and np.all(np.isfinite(out.command.setpoint))
+        assert not rig.supervisor.faults
