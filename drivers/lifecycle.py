@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+from typing import cast
 
 import structlog
 
-from drivers.base import DeviceState, FaultHandler
+from drivers.base import Device, DeviceState, FaultHandler
 from drivers.errors import DeviceError, DeviceNotConnected
 
 log = structlog.get_logger("device")
@@ -43,7 +44,8 @@ class LifecycleMixin:
             log.error("device_fault", device=self.name, reason=reason)
             self._state = DeviceState.FAULT
             if self._on_fault is not None:
-                self._on_fault(self, reason)
+                # the mixin is only used by device backends, which add connect(): a Device
+                self._on_fault(cast(Device, self), reason)
 
     def _require(self, *states: DeviceState) -> None:
         if self._state not in states:

@@ -113,7 +113,8 @@ def _geometry(hdr: dict[str, str], kind: str, path: Path):
             if "space directions" in hdr:
                 dirs = re.findall(r"\(([^)]*)\)", hdr["space directions"])
                 if len(dirs) >= 2:
-                    spacing = tuple(float(np.linalg.norm([float(x) for x in d.split(",")])) for d in dirs[:2])
+                    su, sv = (float(np.linalg.norm([float(x) for x in d.split(",")])) for d in dirs[:2])
+                    spacing = (su, sv)
         else:
             sizes = [int(x) for x in hdr["DimSize"].split()]
             dtype = _TYPES[hdr["ElementType"]]

@@ -8,15 +8,15 @@ and the frame.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from drivers.errors import FrameError
-from drivers.imaging.plus import read_sequence
+from drivers.imaging.plus import Sequence, read_sequence
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 PLUS_SUFFIXES = (".mha", ".nrrd")
@@ -45,10 +45,14 @@ class Recording:
     length: int | None
     fps: float | None
     spacing: tuple[float, float] | None
-    _reader: object = None
+    _reader: Callable[[], Iterator[tuple[int, float, np.ndarray]]] | None = None
+    #: the PLUS sequence itself (``kind == "plus"`` only)
+    sequence: Sequence | None = field(default=None, repr=False, compare=False)
 
     def frames(self) -> Iterator[tuple[int, float, np.ndarray]]:
         """(index, t_s, grey image) of every frame, from the start."""
+        if self._reader is None:  # every open_recording() kind gives one
+            raise TypeError(f"recording {self.path} was made without a frame reader")
         return self._reader()
 
 

@@ -4,15 +4,23 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Iterator
+from typing import NoReturn
 
 import numpy as np
 
 from drivers.base import DeviceState, Frame, PlaneSpec
 from drivers.errors import DeviceNotConnected, FrameError
 from drivers.imaging.config import ReplayFramesBackend
-from drivers.imaging.recording import open_recording
+from drivers.imaging.recording import Recording, open_recording
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
+
+
+async def _forever() -> NoReturn:
+    """Wait until cancelled."""
+    await asyncio.Event().wait()  # nobody else holds this event: it is never set
+    raise AssertionError("unreachable")
 
 
 class ReplaySource(FrameSourceBase):
@@ -24,8 +32,8 @@ class ReplaySource(FrameSourceBase):
     def __init__(self, cfg: ReplayFramesBackend, spec: PlaneSpec, ctx: object = None):
         super().__init__(spec)
         self._opts = cfg
-        self._rec = None
-        self._it = None
+        self._rec: Recording | None = None
+        self._it: Iterator[tuple[int, float, np.ndarray]] | None = None
         self._task: asyncio.Task | None = None
         self._error: Exception | None = None
 
@@ -40,6 +48,8 @@ class ReplaySource(FrameSourceBase):
         )
 
     def _next_raw(self) -> tuple[float, np.ndarray] | None:
+        if self._rec is None or self._it is None:
+            raise DeviceNotConnected(self.name, "the recording is not open")
         try:
             _, t, img = next(self._it)
         except StopIteration:
@@ -90,7 +100,7 @@ class ReplaySource(FrameSourceBase):
         if self._opts.pace == "fast":
             item = self._next_raw()
             if item is None:
-                await asyncio.Event().wait()  # the recording is over: no more frames, ever
+                await _forever()  # the recording is over: no more frames, ever
             return self._frame(item[1], time.monotonic())
         while True:
             if self._error is not None:

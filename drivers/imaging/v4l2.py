@@ -67,6 +67,12 @@ def studio_swing_lut() -> np.ndarray:
     return np.clip(np.round((x - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
 
 
+def _rect(v: list[int]) -> tuple[int, int, int, int]:
+    """x, y, w, h (px) from the configuration's list (whose validation fixed its length at 4)."""
+    x, y, w, h = v
+    return (x, y, w, h)
+
+
 def process(img: np.ndarray, clip: tuple[int, int, int, int] | None, lut: np.ndarray | None) -> np.ndarray:
     """Grey, cropped, range-fixed 8-bit frame from what the grabber delivered."""
     if img.ndim == 3:
@@ -88,7 +94,7 @@ class V4l2Source(FrameSourceBase):
         super().__init__(spec)
         self._o = cfg
         self._lut = studio_swing_lut() if self._o.studio_swing else None
-        self._clip = tuple(self._o.clip_px) if self._o.clip_px else None
+        self._clip = _rect(self._o.clip_px) if self._o.clip_px else None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -102,7 +108,7 @@ class V4l2Source(FrameSourceBase):
         if not cap.isOpened():
             cap.release()
             raise DeviceNotConnected(self.name, f"cannot open {path} with V4L2 (busy, or no permission: group video?)")
-        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self._o.fourcc))
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*self._o.fourcc))
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, self._o.width)
         cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self._o.height)
         cap.set(cv2.CAP_PROP_FPS, self._o.fps)
@@ -121,6 +127,8 @@ class V4l2Source(FrameSourceBase):
         self._set_state(DeviceState.INACTIVE, device=self.path)
 
     def _run(self, cap: cv2.VideoCapture | None) -> None:
+        loop = self._loop
+        assert loop is not None, "connect() sets the loop before it starts this thread"
         lost = False
         while not self._stop.is_set():
             if cap is None:
@@ -147,9 +155,13 @@ class V4l2Source(FrameSourceBase):
                 log.error("grabber_bad_frame", device=self.path, error=str(exc))
                 continue
             frame.flags.writeable = False
-            self._loop.call_soon_threadsafe(lambda f=frame, t=t: self._push(self._frame(f, t)))
+            loop.call_soon_threadsafe(self._deliver, frame, t)
         if cap is not None:
             cap.release()
+
+    def _deliver(self, img: np.ndarray, t: float) -> None:
+        """On the loop: the grabbed image (captured at monotonic time ``t``, s) as the next frame."""
+        self._push(self._frame(img, t))
 
     async def close(self) -> None:
         """Stop the capture thread and release the grabber: CLOSED."""

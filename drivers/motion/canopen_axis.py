@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from typing import TYPE_CHECKING
 
 import canopen
 import structlog
@@ -37,6 +38,9 @@ from drivers.motion.axis import AxisBase
 from drivers.motion.cia402 import Command, State
 from drivers.motion.config import Cia402AxisBackend
 from drivers.registry import DeviceContext
+
+if TYPE_CHECKING:
+    from drivers.motion.canopen_bus import CanBus
 
 log = structlog.get_logger("cia402")
 
@@ -57,7 +61,7 @@ class Cia402Axis(AxisBase):
         self.max_tpdo_age = spec.max_status_age_s
         self.period_s = spec.period_s
         self._t_hb_heard: float | None = None  # written by the CAN notifier's thread only
-        self.bus = None
+        self.bus: CanBus | None = None
         self.node: canopen.RemoteNode | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self.statusword: int | None = None
@@ -70,6 +74,13 @@ class Cia402Axis(AxisBase):
         self._bootup: asyncio.Event | None = None
         self._subs: list[tuple[int, object]] = []
         self._monitor: asyncio.Task | None = None
+
+    def _last_tpdo(self) -> tuple[int, float, float]:
+        """The last TPDO's statusword, position (joint units) and arrival time (monotonic s).
+        :meth:`connect` awaits the first TPDO, so only a call before it finds none (DeviceError)."""
+        if self.statusword is None or self.position is None or self.t_tpdo is None:
+            raise DeviceError(self.name, "no TPDO from the drive yet")
+        return self.statusword, self.position, self.t_tpdo
 
     # -- notifier-thread callbacks: record, and hand anything that matters to the loop -----
     def _on_tpdo(self, m) -> None:
@@ -194,7 +205,8 @@ class Cia402Axis(AxisBase):
         except BaseException:
             await self._teardown()
             raise
-        self._set_state(DeviceState.INACTIVE, position=round(self.position, 4), status=f"0x{self.statusword:04X}")
+        sw, pos, _t = self._last_tpdo()
+        self._set_state(DeviceState.INACTIVE, position=round(pos, 4), status=f"0x{sw:04X}")
         self._monitor = asyncio.create_task(self._watch(), name=f"watch {self.name}")
 
     async def _watch(self) -> None:
@@ -274,7 +286,7 @@ class Cia402Axis(AxisBase):
         rx.transmit()
 
     def _drive_state(self) -> State:
-        return cia402.decode_status(self.statusword)
+        return cia402.decode_status(self._last_tpdo()[0])
 
     async def _walk(self, path: dict, goal: State, timeout: float) -> None:
         """Drive the power state machine to ``goal`` by ``path``, one awaited step at a time."""
@@ -292,7 +304,7 @@ class Cia402Axis(AxisBase):
                     cmd = path.get(state)
                     self._status_changed.clear()
                     if cmd is not None:
-                        self._send(cmd.value, int(round(self.position * self.k)))
+                        self._send(cmd.value, int(round(self._last_tpdo()[1] * self.k)))
                     await self._status_changed.wait()
         except TimeoutError as exc:
             raise DeviceTimeout(
@@ -316,7 +328,8 @@ class Cia402Axis(AxisBase):
     def actual(self) -> tuple[float, float]:
         """The last TPDO's position and its arrival time."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE, DeviceState.FAULT)
-        return self.position, self.t_tpdo
+        _sw, pos, t = self._last_tpdo()
+        return pos, t
 
     @property
     def healthy(self) -> tuple[bool, str]:
@@ -332,7 +345,7 @@ class Cia402Axis(AxisBase):
         if self.t_tpdo is None or now - self.t_tpdo > self.max_tpdo_age:
             return False, f"no TPDO for {(now - (self.t_tpdo or 0.0)) * 1e3:.0f} ms (statusword and position are stale)"
         if self._state is DeviceState.ACTIVE:
-            why = self._status_problem(self.statusword)
+            why = self._status_problem(self._last_tpdo()[0])  # t_tpdo is set: so is the statusword
             if why:
                 return False, why
         return True, ""

@@ -130,8 +130,21 @@ class SclAxis(AxisBase):
         self._sent: int | None = None
         self._poll: asyncio.Task | None = None
 
+    def _line(self) -> SerialLine:
+        """The open serial line; DeviceError when the port is not open (before connect, after close)."""
+        if self.line is None:
+            raise DeviceError(self.name, "not connected")
+        return self.line
+
+    def _last_state(self) -> tuple[float, float]:
+        """The last polled position (joint units) and its time (monotonic s); :meth:`connect` reads
+        one, so only a call before it finds none (DeviceError)."""
+        if self.position is None or self.t_status is None:
+            raise DeviceError(self.name, "no position read from the drive yet")
+        return self.position, self.t_status
+
     async def _expect(self, cmd: str, ok: tuple[str, ...] = ("%", "*")) -> str:
-        reply = await self.line.request(cmd)
+        reply = await self._line().request(cmd)
         if reply in ok:
             return reply
         if reply.startswith("?"):
@@ -139,7 +152,7 @@ class SclAxis(AxisBase):
         raise SclError(self.name, f"reply {reply!r} to {cmd!r} is not one of {', '.join(ok)}")
 
     async def _query(self, cmd: str, form: re.Pattern) -> str:
-        reply = await self.line.request(cmd)
+        reply = await self._line().request(cmd)
         head = f"{cmd}="
         if reply.startswith("?"):
             raise SclError(self.name, f"drive refused {cmd!r} ({reply})")
@@ -179,7 +192,7 @@ class SclAxis(AxisBase):
             self.line = None
             raise
         self._poll = asyncio.create_task(self._poll_loop(), name=f"poll {self.name}")
-        self._set_state(DeviceState.INACTIVE, position=round(self.position, 4))
+        self._set_state(DeviceState.INACTIVE, position=round(self._last_state()[0], 4))
 
     async def _poll_loop(self) -> None:
         period = self.cfg.poll_ms / 1000.0
@@ -195,7 +208,7 @@ class SclAxis(AxisBase):
         except DeviceError as exc:
             self._fault(str(exc))
             try:  # best effort: stop the axis (it may be the line that failed)
-                await self.line.request("MD")
+                await self._line().request("MD")
             except DeviceError:
                 pass
 
@@ -204,7 +217,7 @@ class SclAxis(AxisBase):
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE)
         if self._state is DeviceState.ACTIVE:
             return
-        self._sent = self._setpoint = int(round(self.position * self.k))
+        self._sent = self._setpoint = int(round(self._last_state()[0] * self.k))
         await self._expect("ME")
         await self._expect(f"DI{self._sent}")
         self._set_state(DeviceState.ACTIVE)
@@ -218,7 +231,7 @@ class SclAxis(AxisBase):
     def actual(self) -> tuple[float, float]:
         """The last polled position and its time."""
         self._require(DeviceState.INACTIVE, DeviceState.ACTIVE, DeviceState.FAULT)
-        return self.position, self.t_status
+        return self._last_state()
 
     @property
     def healthy(self) -> tuple[bool, str]:

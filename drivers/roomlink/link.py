@@ -93,7 +93,7 @@ class RoomLink:
             while True:
                 kind, obj = await read_message(self._reader)
                 now = time.monotonic()
-                if kind == "F":
+                if isinstance(obj, FrameMsg):  # kind "F": every other kind is a JSON object
                     cb = self._frame_subs.get(obj.plane)
                     if cb is not None:
                         cb(obj, now)
@@ -102,7 +102,8 @@ class RoomLink:
                     if not first.done():
                         first.set_result(None)
                 elif kind == "R":
-                    fut = self._pending.pop(obj.get("id"), None)
+                    rid = obj.get("id")  # the id of our request; a reply without one answers none
+                    fut = self._pending.pop(rid, None) if isinstance(rid, int) else None
                     if fut is not None and not fut.done():
                         fut.set_result(obj)
         except asyncio.CancelledError:

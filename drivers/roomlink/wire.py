@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,11 @@ def encode_frame(plane: int, seq: int, t_capture: float, image: np.ndarray, trut
     return _LEN.pack(1 + len(head) + h * w) + b"F" + head + np.ascontiguousarray(image).tobytes()
 
 
-def _decode(kind: int, body: bytes) -> tuple[str, object]:
+#: a decoded message: a FrameMsg for kind "F", the JSON object for every other kind
+Payload = FrameMsg | dict[str, Any]
+
+
+def _decode(kind: int, body: bytes) -> tuple[str, Payload]:
     if kind == ord("F"):
         if len(body) < _FRAME.size:
             raise WireError("truncated frame header")
@@ -81,7 +86,7 @@ class Decoder:
     def __init__(self) -> None:
         self._buf = bytearray()
 
-    def feed(self, data: bytes) -> list[tuple[str, object]]:
+    def feed(self, data: bytes) -> list[tuple[str, Payload]]:
         """Every whole message in the bytes so far, as (kind, object); WireError on garbage."""
         self._buf += data
         out = []
@@ -100,7 +105,7 @@ class Decoder:
         return out
 
 
-async def read_message(reader) -> tuple[str, object]:
+async def read_message(reader) -> tuple[str, Payload]:
     """Read exactly one message from an asyncio StreamReader (raises IncompleteReadError at EOF)."""
     (n,) = _LEN.unpack(await reader.readexactly(_LEN.size))
     if n < 1 or n > MAX_MESSAGE:
