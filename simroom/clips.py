@@ -50,7 +50,7 @@ def record(
     writers = []
     for p in cfg.imaging.planes:
         path = out / f"{p.name}.mkv"
-        w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (p.width_px, p.height_px), isColor=False)
+        w = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"FFV1"), fps, (p.width_px, p.height_px), isColor=False)
         if not w.isOpened():
             raise OSError(f"OpenCV cannot write FFV1 video to {path}")
         writers.append(w)
@@ -112,7 +112,7 @@ def record(
         if first_px
         else list(p0.roi_px),
         "sim": cfg.sim.model_dump(),
-        "scatterers": int(len(room.phantom.pos)),
+        "scatterers": int(len(room.world_phantom().pos)),
         "render_ms_per_frame": {"median": float(np.median(render_ms)), "p99": float(np.percentile(render_ms, 99))},
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2))

@@ -367,7 +367,8 @@ async def serve(cfg: Config, workdir: Path, faults: list[dict]) -> int:
     def command() -> None:
         line = sys.stdin.readline()
         if not line:
-            return loop.remove_reader(sys.stdin.fileno())  # stdin closed: run on until a signal
+            loop.remove_reader(sys.stdin.fileno())  # stdin closed: run on until a signal
+            return
         parts = line.split()
         if not parts:
             return

@@ -62,7 +62,7 @@ class Phantom:
     def __init__(self, params: PhantomParams, boxes: list[tuple[np.ndarray, np.ndarray]]):
         self.p = params
         rng = np.random.default_rng(params.seed)
-        pos, amp = [], []
+        pos: list[np.ndarray] = []
         for lo, hi in boxes:
             n = int(np.prod(hi - lo) * params.density_per_mm3)
             pts = (lo + rng.random((n, 3)) * (hi - lo)).astype(np.float32)
@@ -90,10 +90,14 @@ class Phantom:
         for zf in (8.5, pp.wall_depth_mm - 0.8):
             e[np.abs(z - zf) < 0.6] = ECHO["fascia"]
         # liver vessels: a few anechoic tubes along y and x
-        for c, r, axis in (((25.0, 0.0, 40.0), 3.5, 1), ((-30.0, 0.0, 95.0), 5.0, 1), ((0.0, 30.0, 100.0), 4.0, 0)):
-            d = p - np.asarray(c)
+        for centre, radius, axis in (
+            ((25.0, 0.0, 40.0), 3.5, 1),
+            ((-30.0, 0.0, 95.0), 5.0, 1),
+            ((0.0, 30.0, 100.0), 4.0, 0),
+        ):
+            d = p - np.asarray(centre)
             d[:, axis] = 0
-            e[(np.sqrt((d * d).sum(1)) < r) & ~wall] = ECHO["vessel"]
+            e[(np.sqrt((d * d).sum(1)) < radius) & ~wall] = ECHO["vessel"]
         # kidney
         r = _ellipsoid_r(p, pp.kidney_center, pp.kidney_axes)
         kid = r < 1.0

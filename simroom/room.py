@@ -18,6 +18,8 @@ import select
 import socket
 import sys
 import time
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
 
 import numpy as np
 
@@ -71,6 +73,18 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
     return [(lo, hi) for lo, hi in out if np.all(hi > lo)]
 
 
+def _vec3(v: Sequence[float]) -> tuple[float, float, float]:
+    """A 3-vector from the configuration (whose validation fixed its length at 3)."""
+    x, y, z = v
+    return (x, y, z)
+
+
+def _vec2(v: Sequence[float]) -> tuple[float, float]:
+    """A 2-vector from the configuration (whose validation fixed its length at 2)."""
+    x, y = v
+    return (x, y)
+
+
 class Room:
     """The simulated world. Pure state and arithmetic; the I/O is in :func:`serve`."""
 
@@ -79,7 +93,7 @@ class Room:
         s = cfg.sim
         self.breathing = Breathing(
             BreathingParams(
-                tuple(s.breathing_pp_mm),
+                _vec3(s.breathing_pp_mm),
                 s.breathing_period_s,
                 s.breathing_shape_n,
                 s.period_jitter,
@@ -96,23 +110,29 @@ class Room:
         self.vmax = np.asarray([j.max_speed for j in cfg.robot.joints], dtype=float)
         self.enabled = {j: False for j in self.joints}
         self.power = (0.0, False)
-        self.focus_offset = (0.0, 0.0, 0.0)
+        self.focus_offset: tuple[float, ...] = (0.0, 0.0, 0.0)  # as the last focus command gave it
         self.focus_in_ee = np.asarray(cfg.robot.focus_in_ee_mm, dtype=float)
         self.image_to_ee = [image_to_ee(cfg, i) for i in range(len(cfg.imaging.planes))]
         home_pose = self.robot.ee_pose(self.home)
         poses = [home_pose @ m for m in self.image_to_ee]
         self.target0 = (home_pose @ np.append(self.focus_in_ee, 1.0))[:3]  # tracked tissue starts at the focus
         self.seq = 0
-        self.phantom = None
-        self.scanners = []
+        self.phantom: Phantom | None = None
+        self.scanners: list[PlaneScanner] = []
         if not world:  # the room's device process: axes, power and focus only
             return
         params = PhantomParams(stone=s.stone, rib=s.rib, stone_center=tuple(self.target0), seed=s.seed)
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
         self.scanners = [
-            PlaneScanner(self.phantom, p.width_px, p.height_px, tuple(p.spacing_mm), pose, seed=s.seed * 100 + i)
+            PlaneScanner(self.phantom, p.width_px, p.height_px, _vec2(p.spacing_mm), pose, seed=s.seed * 100 + i)
             for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses, strict=True))
         ]
+
+    def world_phantom(self) -> Phantom:
+        """The phantom; only a room made with ``world=True`` has one (the device process's has none)."""
+        if self.phantom is None:
+            raise RuntimeError("this room has no world: it was made with world=False")
+        return self.phantom
 
     def apply(self, cmd: dict) -> dict | None:
         """Apply one command; return the reply for those that want one."""
@@ -153,7 +173,7 @@ class Room:
 
     def target_at(self, t: float) -> np.ndarray:
         """Ground truth: the tracked target in the base frame at room time t (s)."""
-        return self.phantom.position(self.target0, self.breathing.displacement(t))[0]
+        return self.world_phantom().position(self.target0, self.breathing.displacement(t))[0]
 
     def plane_poses(self) -> list[np.ndarray]:
         """image -> base of every plane for the robot's actual pose."""
@@ -167,7 +187,7 @@ class Room:
         ee = self.robot.ee_pose(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
         frames = [sc.render(pose, d, t, nl, focus) for sc, pose in zip(self.scanners, self.plane_poses(), strict=True)]
-        return self.phantom.position(self.target0, d)[0], frames
+        return self.world_phantom().position(self.target0, d)[0], frames
 
     def status(self, t_mono: float) -> dict:
         """The status message: the time, every axis's position and enable, the output."""
@@ -238,13 +258,14 @@ def serve(sock: socket.socket, cfg: Config) -> None:
         if mine.recv()[0] != "ready":
             return
         period = cfg.service.frame_period_s
+        waitable: list[socket.socket | Connection] = [sock, mine]
         t_start = time.monotonic()
         next_tick = t_start
         last = t_start
         busy = False
         while True:
             timeout = max(0.0, next_tick - time.monotonic()) if not busy else 0.005
-            readable, writable, _ = select.select([sock, mine], [sock] if out else [], [], timeout)
+            readable, writable, _ = select.select(waitable, [sock] if out else [], [], timeout)
             now = time.monotonic()
             room.step(now - last)
             last = now
@@ -261,7 +282,7 @@ def serve(sock: socket.socket, cfg: Config) -> None:
                     return
                 try:
                     for kind, obj in dec.feed(data or b""):
-                        if kind == "C":
+                        if kind == "C" and isinstance(obj, dict):  # the decoder gives "C" as a JSON object
                             reply = room.apply(obj)
                             if reply is not None:
                                 out.extend(encode_json(b"R", reply))  # replies are never dropped

@@ -131,8 +131,8 @@ class PlaneScanner:
         grid_re, grid_im = self._splat(u, v, re, im)
         if nl.nf4 > 0 and focus_base is not None:
             self._bubbles(grid_re, grid_im, image_to_base, focus_base, t, nl.nf4)
-        grid_re = cv2.sepFilter2D(grid_re, -1, self.k_lat, self.k_ax)
-        grid_im = cv2.sepFilter2D(grid_im, -1, self.k_lat, self.k_ax)
+        grid_re = self._psf(grid_re)
+        grid_im = self._psf(grid_im)
         trans = self._transmission(image_to_base, d32, nl)
         if trans is not None:
             grid_re *= trans
@@ -146,7 +146,7 @@ class PlaneScanner:
             grid_re += self.noise_bank[k, oy : oy + self.H, ox : ox + self.W] * s
             k, oy, ox = self.rng.integers(0, 4), self.rng.integers(0, 32), self.rng.integers(0, 32)
             grid_im += self.noise_bank[k, oy : oy + self.H, ox : ox + self.W] * s
-        env = cv2.magnitude(grid_re, grid_im) * self.gain
+        env: np.ndarray = cv2.magnitude(grid_re, grid_im) * self.gain
         if nl.nf5 > 0:
             n = max(2, int(round(nl.nf5 * 9)))
             env = cv2.blur(env, (n, 1))
@@ -154,6 +154,10 @@ class PlaneScanner:
         db = 20.0 * np.log10(env * np.float32(1.0 / self.ref))
         out = (db + np.float32(self.DYNAMIC_RANGE_DB * 0.55)) * np.float32(255.0 / self.DYNAMIC_RANGE_DB)
         return np.clip(out, 0, 255).astype(np.uint8)
+
+    def _psf(self, grid: np.ndarray) -> np.ndarray:
+        """``grid`` convolved with the point-spread function (lateral and axial kernels)."""
+        return cv2.sepFilter2D(grid, -1, self.k_lat, self.k_ax)
 
     def _splat(self, u, v, re, im):
         iu = u.astype(np.int32)

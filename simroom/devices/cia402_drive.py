@@ -31,6 +31,7 @@ import time
 
 import canopen
 from canopen.objectdictionary import ODVariable
+from canopen.sdo import SdoVariable
 
 from drivers.motion import cia402
 from drivers.motion.cia402 import Command, State
@@ -41,7 +42,18 @@ _FMT = {1: "?", 2: "b", 3: "h", 4: "i", 5: "B", 6: "H", 7: "I"}  # CANopen data 
 
 
 def _fmt(od: ODVariable) -> str:
+    if od.data_type is None:
+        raise KeyError(f"0x{od.index:04X}:{od.subindex:02X} has no data type")
     return "<" + _FMT[od.data_type]
+
+
+def _raw_int(var: SdoVariable) -> int:
+    """The value of an integer object as the SDO server reads it (every object this drive reads as a
+    number is an integer type in the EDS)."""
+    raw = var.raw
+    if not isinstance(raw, int):
+        raise TypeError(f"0x{var.index:04X}:{var.subindex:02X} is not an integer object: {raw!r}")
+    return raw
 
 
 class SimCia402Drive:
@@ -81,7 +93,7 @@ class SimCia402Drive:
         self.tpdo_muted = False
         self._unplugged = False
         self._tpdo_next = 0.0
-        self._rpdo_cob = None
+        self._rpdo_cob: int | None = None
         self.emcy_sent: list[int] = []
         self.misreport: dict[tuple[int, int], int] = {}  # knob: (index, sub) -> the value SDO reads return
         if max_speed:
@@ -95,6 +107,18 @@ class SimCia402Drive:
         self._hb_sub: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-cia402-{node_id}", daemon=True)
+
+    def _sdo(self, index: int, subindex: int | None = None) -> int:
+        """The integer value of object ``index`` (a variable), or of its ``subindex`` (an array or
+        record), read through the node's own SDO server (so the read callbacks apply)."""
+        obj = self.node.sdo[index]
+        if subindex is None:
+            if not isinstance(obj, SdoVariable):
+                raise TypeError(f"0x{index:04X} is an array or record: name the sub-index")
+            return _raw_int(obj)
+        if isinstance(obj, SdoVariable):
+            raise TypeError(f"0x{index:04X} is a variable: it has no sub-index {subindex}")
+        return _raw_int(obj[subindex])
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> SimCia402Drive:
@@ -148,7 +172,7 @@ class SimCia402Drive:
         if muted:
             self.node.nmt.stop_heartbeat()
         else:
-            self.node.nmt.start_heartbeat(self.node.sdo[0x1017].raw)
+            self.node.nmt.start_heartbeat(self._sdo(0x1017))
 
     def unplug(self) -> None:
         """The cable is pulled: the drive sends nothing more and hears nothing."""
@@ -161,7 +185,7 @@ class SimCia402Drive:
         return int(round(self.pos))
 
     # -- object dictionary hooks (called from the bus's notifier thread) -----------------
-    def _on_read(self, index: int, subindex: int, od):
+    def _on_read(self, index: int, subindex: int, od: ODVariable) -> int | None:
         if (index, subindex) in self.misreport:
             return self.misreport[(index, subindex)]
         with self._lock:
@@ -179,10 +203,12 @@ class SimCia402Drive:
                 return int(round(self.demand - self.pos))
         return None
 
-    def _on_write(self, index: int, subindex: int, od, data: bytes):
+    def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
         if self._unplugged:
             return
-        value = struct.unpack(_fmt(od), data)[0] if od.data_type in _FMT else None
+        if od.data_type not in _FMT:
+            return  # not an integer object: none of the objects acted on below (all integers)
+        value: int = struct.unpack(_fmt(od), data)[0]
         with self._lock:
             if index == 0x6040:
                 self._on_controlword(value)
@@ -194,7 +220,7 @@ class SimCia402Drive:
                 self._subscribe_heartbeat(value)
 
     def _mode(self) -> int:
-        m = self.node.sdo[0x6060].raw
+        m = self._sdo(0x6060)
         return m if m in (cia402.MODE_PROFILE_POSITION, cia402.MODE_CSP) else 0
 
     def _on_controlword(self, word: int) -> None:
@@ -233,10 +259,10 @@ class SimCia402Drive:
         return self.node.nmt.state == "OPERATIONAL"
 
     def _map(self, map_index: int) -> list[tuple[int, int, ODVariable]]:
-        n = self.node.sdo[map_index][0].raw
+        n = self._sdo(map_index, 0)
         out = []
         for s in range(1, n + 1):
-            entry = self.node.sdo[map_index][s].raw
+            entry = self._sdo(map_index, s)
             idx, sub = entry >> 16, (entry >> 8) & 0xFF
             obj = self.node.object_dictionary[idx]
             od = obj if isinstance(obj, ODVariable) else obj[sub]
@@ -244,14 +270,14 @@ class SimCia402Drive:
         return out
 
     def _enter_operational(self) -> None:
-        cob = self.node.sdo[0x1400][1].raw & 0x7FF
+        cob = self._sdo(0x1400, 1) & 0x7FF
         if self._rpdo_cob is not None:
             self.network.unsubscribe(self._rpdo_cob, self._on_rpdo)
         self._rpdo_map = self._map(0x1600)
         self._tpdo_map = self._map(0x1A00)
-        self._tpdo_cob = self.node.sdo[0x1800][1].raw & 0x7FF
-        self._tpdo_valid = not self.node.sdo[0x1800][1].raw & 0x80000000
-        self._tpdo_period = self.node.sdo[0x1800][5].raw / 1000.0
+        self._tpdo_cob = self._sdo(0x1800, 1) & 0x7FF
+        self._tpdo_valid = not self._sdo(0x1800, 1) & 0x80000000
+        self._tpdo_period = self._sdo(0x1800, 5) / 1000.0
         self._rpdo_cob = cob
         self.network.subscribe(cob, self._on_rpdo)
 
@@ -325,12 +351,12 @@ class SimCia402Drive:
             if send:
                 self.network.send_message(self._tpdo_cob, payload)
 
-    def _tpdo_value(self, idx: int, od) -> int:
+    def _tpdo_value(self, idx: int, od: ODVariable) -> int:
         v = self._on_read(idx, 0, od)
-        return v if v is not None else self.node.sdo[idx].raw
+        return v if v is not None else self._sdo(idx)
 
     def _check_heartbeat(self, now: float) -> None:
-        raw = self.node.sdo[0x1016][1].raw
+        raw = self._sdo(0x1016, 1)
         period = (raw & 0xFFFF) / 1000.0
         if not period or self._hb_seen is None or self._hb_lost:
             return
@@ -342,7 +368,7 @@ class SimCia402Drive:
             self._comm_lost_reaction()
 
     def _comm_lost_reaction(self) -> None:
-        option = self.node.sdo[0x6007].raw
+        option = self._sdo(0x6007)
         if option == 1:
             self._enter_fault(cia402.EMCY_HEARTBEAT)
         elif option == 2 and self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
@@ -351,17 +377,17 @@ class SimCia402Drive:
             self.state = State.QUICK_STOP_ACTIVE
 
     def _step(self, now: float, dt: float) -> None:
-        vmax = float(self.node.sdo[0x607F].raw) or 1e12
-        amax = float(self.node.sdo[0x6083].raw) or 1e12
+        vmax = float(self._sdo(0x607F)) or 1e12
+        amax = float(self._sdo(0x6083)) or 1e12
         moving = self.state is State.OPERATION_ENABLED
         if moving:
-            period = self.node.sdo[0x60C2][1].raw * 10.0 ** self.node.sdo[0x60C2][2].raw
+            period = self._sdo(0x60C2, 1) * 10.0 ** self._sdo(0x60C2, 2)
             if self._mode() == cia402.MODE_CSP and period > 0:
                 f = min(1.0, (now - self._interp_t0) / period)
                 d = self._interp_from + f * (self._interp_to - self._interp_from)
             else:
                 d = self._interp_to
-            lo, hi = self.node.sdo[0x607D][1].raw, self.node.sdo[0x607D][2].raw
+            lo, hi = self._sdo(0x607D, 1), self._sdo(0x607D, 2)
             self._limit_active = not lo <= d <= hi
             self.demand = min(max(d, lo), hi)
             v_want = (self.demand - self.pos) / max(dt, 1e-4)
@@ -375,10 +401,10 @@ class SimCia402Drive:
             self.vel = 0.0  # no torque: the brake holds
         self.pos += self.vel * dt
         if moving:
-            window = self.node.sdo[0x6065].raw
+            window = self._sdo(0x6065)
             if window != 0xFFFFFFFF and abs(self.demand - self.pos) > window:
                 self._fe_since = self._fe_since or now
-                if now - self._fe_since > self.node.sdo[0x6066].raw / 1000.0:
+                if now - self._fe_since > self._sdo(0x6066) / 1000.0:
                     self._enter_fault(cia402.EMCY_FOLLOWING_ERROR)
             else:
                 self._fe_since = None
@@ -386,5 +412,5 @@ class SimCia402Drive:
             self.vel = 0.0
             if self.state is State.FAULT_REACTION_ACTIVE:
                 self.state = State.FAULT
-            elif self.state is State.QUICK_STOP_ACTIVE and self.node.sdo[0x605A].raw in (1, 2, 3):
+            elif self.state is State.QUICK_STOP_ACTIVE and self._sdo(0x605A) in (1, 2, 3):
                 self.state = State.SWITCH_ON_DISABLED

@@ -34,11 +34,15 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pymodbus import FramerType
 from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import SimData, SimDevice
+
+if TYPE_CHECKING:
+    from simroom.devices.pty import NullModem
 
 FC_READ_COILS, FC_READ_DI, FC_READ_HR, FC_READ_IR = 1, 2, 3, 4
 FC_WRITE_COIL, FC_WRITE_HR, FC_WRITE_COILS, FC_WRITE_HRS = 5, 6, 15, 16
@@ -176,7 +180,7 @@ class SimModbusModule:
         self.tick_s = tick_s
         self.rtu = rtu
         self.rtu_path: str | None = None
-        self._cable = None
+        self._cable: NullModem | None = None
         self.server: ModbusTcpServer | ModbusSerialServer | None = None
         self._tick: asyncio.Task | None = None
 
@@ -193,10 +197,14 @@ class SimModbusModule:
             )
         else:
             self.server = ModbusTcpServer(placeholder, address=("127.0.0.1", self.port), trace_packet=self._trace)
-        self.server.context = _Context(self.module)  # the module's own behaviour behind the real server
+        # the module's own behaviour behind the real server; pymodbus annotates ``context`` as its own
+        # context classes, but the server only calls device_ids/async_getValues/async_setValues on it
+        self.server.context = _Context(self.module)  # type: ignore[assignment]
         await self.server.serve_forever(background=True)
         if not self.rtu and self.port == 0:
-            self.port = self.server.transport.sockets[0].getsockname()[1]
+            # pymodbus annotates ``transport`` as asyncio.BaseTransport; a listening TCP server's is
+            # the asyncio.Server, which has the sockets
+            self.port = self.server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
         self._tick = asyncio.create_task(self._watchdog_loop(), name="sim-modbus-watchdog")
         return self
 

@@ -119,26 +119,10 @@ class SimSclDrive(PtyDevice):
                 value = float(arg) if arg else None
             except ValueError:
                 return "?4"  # a parameter that is not a number
-            if cmd in ("EG", "VE", "AC", "DE", "DI") and value is None:
-                return "?3"  # too few parameters
-            if cmd == "EG":
-                if not 200 <= value <= 51200 * 8:
-                    return "?5"
-                self.eg = int(value)
-                return "%"
-            if cmd == "VE":
-                if not 0 < value <= self.max_rps:
-                    return "?5"  # out of range
-                self.ve = value
-                return "%"
-            if cmd in ("AC", "DE"):
-                if not 0 < value <= self.max_acc:
-                    return "?5"
-                self.ac = value
-                return "%"
-            if cmd == "DI":
-                self._di = int(value)
-                return "%"
+            if cmd in ("EG", "VE", "AC", "DE", "DI"):
+                if value is None:
+                    return "?3"  # too few parameters
+                return self._set_parameter(cmd, value)
             if cmd == "ME":
                 if self.alarm_code:
                     return "?7"  # cannot process: alarm present
@@ -160,6 +144,28 @@ class SimSclDrive(PtyDevice):
                 self.alarm_code = 0
                 return "%"
         return "?3" if len(cmd) == 2 and cmd.isalpha() else "?1"
+
+    def _set_parameter(self, cmd: str, value: float) -> str:
+        """One of the commands that take a number (EG, VE, AC/DE, DI): its reply (lock held)."""
+        if cmd == "EG":
+            if not 200 <= value <= 51200 * 8:
+                return "?5"
+            self.eg = int(value)
+            return "%"
+        if cmd == "VE":
+            if not 0 < value <= self.max_rps:
+                return "?5"  # out of range
+            self.ve = value
+            return "%"
+        if cmd in ("AC", "DE"):
+            if not 0 < value <= self.max_acc:
+                return "?5"
+            self.ac = value
+            return "%"
+        if cmd == "DI":
+            self._di = int(value)
+            return "%"
+        return "?1"  # not reached: the caller passes only the commands above
 
     def _serve(self) -> None:
         buf = b""
