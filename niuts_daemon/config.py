@@ -20,6 +20,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import AfterValidator, BaseModel, Field, ValidationError, ValidationInfo, model_validator
+from pydantic_core import ErrorDetails
 
 from drivers import registry
 
@@ -198,10 +199,16 @@ class RobotConfig(Model):
 
 
 #: each device's backends, as the registry has them: one registration per backend (drivers.registry)
-FramesBackend = registry.config_union("frames")
-AxisBackend = registry.config_union("axis")
-PowerBackend = registry.config_union("power")
-FocusBackend = registry.config_union("focus")
+if typing.TYPE_CHECKING:  # the same unions spelled out for the type checker (the registry builds them at run time)
+    FramesBackend = SimFramesBackend | ReplayFramesBackend | V4l2FramesBackend | IgtlFramesBackend
+    AxisBackend = SimAxisBackend | Cia402AxisBackend | SclAxisBackend
+    PowerBackend = SimPowerBackend | ModbusPowerBackend
+    FocusBackend = SimFocusBackend | UartFocusBackend
+else:
+    FramesBackend = registry.config_union("frames")
+    AxisBackend = registry.config_union("axis")
+    PowerBackend = registry.config_union("power")
+    FocusBackend = registry.config_union("focus")
 
 
 class PlaneConfig(Model):
@@ -502,7 +509,7 @@ def _format_loc(loc: tuple) -> str:
     return out or "(top level)"
 
 
-def _describe(err: dict) -> str:
+def _describe(err: ErrorDetails) -> str:
     key = _format_loc(err["loc"])
     kind = err["type"]
     if kind == "extra_forbidden":

@@ -14,7 +14,7 @@ def configure(fmt: str = "auto", level: str = "info", stream=None) -> None:
     """Configure structlog for the process. ``fmt`` is auto, json or console."""
     stream = stream or sys.stderr
     console = fmt == "console" or (fmt == "auto" and hasattr(stream, "isatty") and stream.isatty())
-    processors = [
+    processors: list[structlog.typing.Processor] = [
         structlog.contextvars.merge_contextvars,
         structlog.processors.add_log_level,
         structlog.processors.TimeStamper(fmt="iso", utc=True),

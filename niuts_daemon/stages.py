@@ -55,6 +55,7 @@ class TargetEstimate:
 
     @property
     def error_norm(self) -> float | None:
+        """The length of the servo error (mm); None when the error is unknown."""
         return None if self.error_mm is None else float(np.linalg.norm(self.error_mm))
 
     @property
@@ -63,9 +64,10 @@ class TargetEstimate:
         of it where that is larger (planes that disagree count against power, not for it).
         None when any is unknown."""
         e = self.error_norm
-        if e is None or any(p is None for p in self.plane_errors_mm):
+        planes = [p for p in self.plane_errors_mm if p is not None]
+        if e is None or len(planes) != len(self.plane_errors_mm):
             return None
-        return max((e, *self.plane_errors_mm))
+        return max((e, *planes))
 
 
 def locate(
@@ -97,7 +99,7 @@ def locate(
             follow = focus + e if np.all(np.isfinite(e)) else None
         return TargetEstimate(False, None, None, focus, float("nan"), min_score, f"planes not trusted: {lost}", follow)
     e, projs, points = _solve(tracks, templates, geoms, base_from_ee, focus)
-    disagreement = float(sum(np.linalg.norm(P @ (p - focus - e)) for P, p in zip(projs, points)))
+    disagreement = float(sum(np.linalg.norm(P @ (p - focus - e)) for P, p in zip(projs, points, strict=True)))
     if not np.all(np.isfinite(e)):
         return TargetEstimate(False, None, None, focus, disagreement, min_score, "non-finite estimate")
     if disagreement > max_disagreement_mm:
@@ -136,7 +138,7 @@ def _solve(tracks, templates, geoms, base_from_ee, focus):
     a = np.zeros((3, 3))
     b = np.zeros(3)
     projs, points = [], []
-    for tr, tpl, g in zip(tracks, templates, geoms):
+    for tr, tpl, g in zip(tracks, templates, geoms, strict=True):  # one of each per plane
         u, v = tr.center(tpl)
         m = base_from_ee @ g.ee_from_image
         p = (m @ np.array([u * g.spacing[0], v * g.spacing[1], 0.0, 1.0]))[:3]

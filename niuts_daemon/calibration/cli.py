@@ -119,7 +119,7 @@ def _pair(text: str) -> tuple[float, float, float, float, float]:
         raise argparse.ArgumentTypeError(f"--pair {text!r}: expected X1,Y1,X2,Y2,MM (numbers)") from None
     if len(v) != 5:
         raise argparse.ArgumentTypeError(f"--pair {text!r}: expected five numbers X1,Y1,X2,Y2,MM, got {len(v)}")
-    return v  # type: ignore[return-value]
+    return v
 
 
 def _load_image(path: str, frame: int):

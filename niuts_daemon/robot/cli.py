@@ -42,7 +42,7 @@ def _ik(args) -> int:
     except Unreachable as exc:
         print(f"niuts: unreachable: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({n: float(v) for n, v in zip(kin.joint_names, q)}))
+    print(json.dumps({n: float(v) for n, v in zip(kin.joint_names, q, strict=True)}))
     return 0
 
 
@@ -54,10 +54,10 @@ def _fk(args) -> int:
         q = np.asarray(args.values, dtype=float)
         kin.check(q)
         if robot.model == "five_dof_parallel":
-            out = dict(zip(("theta", "x", "y", "z", "phi"), kin.pose(q)))
+            out = dict(zip(("theta", "x", "y", "z", "phi"), kin.pose(q), strict=True))
         else:
             focus = kin.forward(q) @ np.append(robot.focus_in_ee_mm, 1.0)
-            out = dict(zip("xyz", focus[:3]))
+            out = dict(zip("xyz", focus[:3], strict=True))
     except Unreachable as exc:
         print(f"niuts: unreachable: {exc}", file=sys.stderr)
         return 2
@@ -119,6 +119,7 @@ def _workspace(args) -> int:
 
 
 def add_parser(sub) -> None:
+    """Add ``niuts robot`` (ik, fk, workspace) to the CLI's subcommand parsers ``sub``."""
     rp = sub.add_parser("robot", help="kinematics: inverse, forward, workspace")
     rsub = rp.add_subparsers(dest="robot_command", required=True, metavar="ACTION")
 

@@ -77,7 +77,7 @@ class FiveDofParallel:
         vals = [float(v) for v in pose]
         if len(vals) != 5:
             raise Unreachable(f"a pose is 5 values (theta, x, y, z, phi), got {len(vals)}")
-        for name, v in zip(POSE, vals):
+        for name, v in zip(POSE, vals, strict=True):
             if not math.isfinite(v):
                 raise Unreachable(f"pose {name} is {v!r}")
         theta, x, y, z, phi = vals
@@ -107,11 +107,11 @@ class FiveDofParallel:
                 f"(l4 = {d.l4:g}), B_z = {bz:.3f} mm (l5 = {d.l5:g}) (eq. 1)"
             )
         # a Scott-Russell link lying on the rail or standing upright loses control of the height
-        for name, h, l in (("A-J4", az, d.l4), ("B-J5", bz, d.l5)):
-            if not self.min_sin <= h / l <= self.max_sin:
+        for name, h, length in (("A-J4", az, d.l4), ("B-J5", bz, d.l5)):
+            if not self.min_sin <= h / length <= self.max_sin:
                 raise Unreachable(
                     f"link {name} would be within {d.min_singularity_deg:g} deg of "
-                    f"{'the rail' if h / l < self.min_sin else 'upright'} (height {h:.3f} mm of {l:g}): singular"
+                    f"{'the rail' if h / length < self.min_sin else 'upright'} (height {h:.3f} mm of {length:g}): singular"
                 )
         s = ((cx - ax) * (bz - cz) - (cz - az) * (bx - cx)) / (d.l1 * d.l2)  # sin of the angle AC -> CB
         if s > -self.min_sin:
@@ -157,6 +157,9 @@ class FiveDofParallel:
 
     # -- the Kinematics interface ---------------------------------------------------------
     def forward(self, q) -> np.ndarray:
+        """4x4 pose of the end-effector in the base frame for joint values q (J1 deg, J2..J5 mm):
+        z along the beam (at theta in the x-z plane), y the base's y, origin at the pose's x, y, z
+        (mm), all turned by phi about the base's z."""
         theta, x, y, z, phi = self.pose(q)
         t, p = math.radians(theta), math.radians(phi)
         beam = np.array([math.cos(t), 0.0, math.sin(t)])
@@ -178,6 +181,7 @@ class FiveDofParallel:
         return self.inverse((theta, x, y, fb[2], phi))
 
     def check(self, q) -> None:
+        """Raise Unreachable when any joint value is non-finite or outside its range."""
         self.limits.check(q)
 
 

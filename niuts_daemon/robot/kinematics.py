@@ -10,6 +10,7 @@ robot is one new class registered in :data:`MODELS`. Lengths are mm, angles degr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -46,16 +47,20 @@ class XyzStage:
         self.focus_in_ee = np.asarray(robot.focus_in_ee_mm, dtype=float)
 
     def forward(self, q: np.ndarray) -> np.ndarray:
+        """4x4 pose of the end-effector in the base frame: the identity moved to q (X, Y, Z mm)."""
         m = np.eye(4)
         m[:3, 3] = q
         return m
 
     def solve_focus(self, focus_base: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+        """Joint values (mm) putting the HIFU focus at ``focus_base`` (mm); the stage does not
+        rotate, so q_ref is not needed. Raises Unreachable outside the joints' ranges."""
         q = np.asarray(focus_base, dtype=float) - self.focus_in_ee
         self.check(q)
         return q
 
     def check(self, q: np.ndarray) -> None:
+        """Raise Unreachable when any joint value is non-finite or outside its range."""
         self.limits.check(q)
 
 
@@ -65,7 +70,10 @@ def xyz_robot() -> RobotConfig:
     return RobotConfig(model="xyz_stage", joints=joints, home=[0.0, 0.0, 0.0], focus_in_ee_mm=[0.0, 0.0, 0.0])
 
 
-MODELS = {"xyz_stage": XyzStage, "five_dof_parallel": five_dof.FiveDofParallel}
+MODELS: dict[str, Callable[[RobotConfig], Kinematics]] = {
+    "xyz_stage": XyzStage,
+    "five_dof_parallel": five_dof.FiveDofParallel,
+}
 DEFAULT_ROBOTS = {"five_dof_parallel": five_dof.robot, "xyz_stage": xyz_robot}  # built-in robots, for the CLI
 
 
