@@ -60,7 +60,7 @@ def latencies(cfg, seconds: float) -> dict:
     frames = []
     orig = [s.next_frame for s in svc.sources]
 
-    for s, nf in zip(svc.sources, orig):
+    for s, nf in zip(svc.sources, orig, strict=True):
 
         async def wrapped(nf=nf):
             f = await nf()

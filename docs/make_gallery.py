@@ -48,7 +48,7 @@ def main() -> None:
         levels = NoiseConfig(**{"nf2": 0.0, **lv}) if name != "nf2" else NoiseConfig(**lv)
         disp = room.breathing.displacement(0.0)
         tiles = []
-        for i, (sc, pose) in enumerate(zip(room.scanners, room.plane_poses())):
+        for i, (sc, pose) in enumerate(zip(room.scanners, room.plane_poses(), strict=True)):
             img = sc.render(pose, disp, t, levels, room.target0)
             tile = label(img, f"{room.cfg.imaging.planes[i].name}: {title}")
             cv2.drawMarker(tile, (200, 200), (0, 0, 255), cv2.MARKER_CROSS, 12, 1)

@@ -54,17 +54,22 @@ class Connection:
         self.n = 0
 
     def send(self, cmd: str, **args) -> int:
+        """Send one request (``cmd`` and its arguments) without waiting; returns its id."""
         self.n += 1
         self.sock.sendall((json.dumps({"id": self.n, "cmd": cmd, **args}) + "\n").encode())
         return self.n
 
     def read(self) -> dict:
+        """The next line from the daemon (a reply or an event), decoded; CtlError when the daemon
+        has closed the connection."""
         line = self.f.readline()
         if not line:
             raise CtlError("the daemon closed the connection", EXIT_NO_DAEMON)
         return json.loads(line)
 
     def call(self, cmd: str, **args) -> dict:
+        """Send one request and wait for its reply (skipping other lines); the reply as it came,
+        ``ok`` true or false."""
         rid = self.send(cmd, **args)
         while True:
             r = self.read()
@@ -72,6 +77,7 @@ class Connection:
                 return r
 
     def close(self) -> None:
+        """Close the connection."""
         self.sock.close()
 
 
@@ -228,6 +234,7 @@ def _load_plan(path: str) -> dict:
 
 
 def build_parser(sub) -> None:
+    """Add ``niuts ctl`` and its commands to the CLI's subparsers ``sub``."""
     ctl = sub.add_parser(
         "ctl",
         help="drive a running daemon over its control socket",
@@ -263,6 +270,7 @@ def build_parser(sub) -> None:
 
 
 def run(args) -> int:
+    """Carry out one ``niuts ctl`` command; returns the exit status (see the module docstring)."""
     try:
         conn = Connection(_socket_path(args))
     except CtlError as exc:

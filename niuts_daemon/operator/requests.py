@@ -35,6 +35,8 @@ class _Req(BaseModel):
 
 
 class Status(_Req):
+    """The daemon's state now (mode, power, faults, planes, servo error), answered at once."""
+
     cmd: Literal["status"]
 
 
@@ -46,6 +48,8 @@ class Watch(_Req):
 
 
 class Unwatch(_Req):
+    """End this connection's ``watch`` stream."""
+
     cmd: Literal["unwatch"]
 
 
@@ -62,20 +66,29 @@ class Template(_Req):
 
 
 class Track(_Req):
+    """Start (``on``) or stop tracking the target; stopping it stops irradiation too."""
+
     cmd: Literal["track"]
     on: bool
 
 
 class Follow(_Req):
+    """Start (``on``, every drive enabled first) or stop following the target with the
+    robot; refused while armed or irradiating."""
+
     cmd: Literal["follow"]
     on: bool
 
 
 class Arm(_Req):
+    """DISARMED -> ARMED: the first of the two steps to irradiation (operators only)."""
+
     cmd: Literal["arm"]
 
 
 class Fire(_Req):
+    """ARMED -> IRRADIATING: the second step; the plan (if any) runs from its current spot."""
+
     cmd: Literal["fire"]
 
 
@@ -87,10 +100,14 @@ class Stop(_Req):
 
 
 class Acknowledge(_Req):
+    """Clear the latched faults (never re-energises) and bring faulted devices back."""
+
     cmd: Literal["acknowledge"]
 
 
 class Spot(BaseModel):
+    """One spot of a treatment plan: where (relative to the tracked target), how strong, how long."""
+
     model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
     offset_mm: Annotated[list[float], Field(min_length=3, max_length=3)] = Field(
         description="the spot relative to the tracked target, base frame, mm"
@@ -114,17 +131,24 @@ class Spot(BaseModel):
 
 
 class Plan(_Req):
+    """Load a treatment plan: its ``name`` and its spots, irradiated in order (refused unless
+    DISARMED)."""
+
     cmd: Literal["plan"]
     name: Annotated[str, Field(max_length=200)] = "plan"
     spots: Annotated[list[Spot], Field(min_length=1, max_length=1000)]
 
 
 class Record(_Req):
+    """Start (``on``) or stop the session recording (HDF5, written off the cycle)."""
+
     cmd: Literal["record"]
     on: bool
 
 
 class Shutdown(_Req):
+    """Stop the daemon (as a service stop: power off first)."""
+
     cmd: Literal["shutdown"]
 
 
@@ -207,14 +231,19 @@ def parse_request(line: bytes, max_bytes: int = 16384):
 
 
 def reply_ok(rid, result: dict | None = None) -> bytes:
+    """The reply line for a request ``rid`` that succeeded, with its ``result``."""
     return _line({"id": rid, "ok": True, "result": result or {}})
 
 
 def reply_error(rid, code: str, message: str) -> bytes:
+    """The reply line for a request ``rid`` that was refused or failed: ``code`` for scripts,
+    ``message`` for people."""
     return _line({"id": rid, "ok": False, "error": {"code": code, "message": message}})
 
 
 def event(rid, kind: str, data: dict) -> bytes:
+    """A line about request ``rid`` before (or instead of) its reply: ``kind`` is ``event``
+    (a watch), ``progress`` or ``done`` (a long operation)."""
     return _line({"id": rid, kind: data})
 
 

@@ -58,11 +58,15 @@ def default_socket_path() -> Path:
 
 
 def socket_path(cfg: ControlConfig) -> Path:
+    """The control socket's path: ``control.socket`` when the config names one, else
+    :func:`default_socket_path`."""
     return Path(cfg.socket) if cfg.socket else default_socket_path()
 
 
 @dataclass(frozen=True)
 class Peer:
+    """A connected client's credentials (SO_PEERCRED, and its supplementary groups from /proc)."""
+
     pid: int
     uid: int
     gid: int
@@ -70,16 +74,19 @@ class Peer:
 
     @property
     def user(self) -> str:
+        """The peer's user name (its uid as text when the user database has no name for it)."""
         try:
             return pwd.getpwuid(self.uid).pw_name
         except KeyError:
             return str(self.uid)
 
     def describe(self) -> dict:
+        """The peer as log fields: pid, uid, gid, user name and groups."""
         return {"pid": self.pid, "uid": self.uid, "gid": self.gid, "user": self.user, "groups": list(self.groups)}
 
 
 def peer_of(sock: socket.socket) -> Peer:
+    """The credentials of the process at the other end of a connected Unix socket."""
     pid, uid, gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))
     groups: tuple[int, ...] = ()
     try:
@@ -120,12 +127,16 @@ def is_operator(peer: Peer, cfg: ControlConfig, service_uid: int) -> tuple[bool,
 
 
 class Bucket:
+    """A token bucket rate limit: ``rate`` requests per second on average, bursts of up to
+    ``burst``."""
+
     def __init__(self, rate: float, burst: int):
         self.rate, self.burst = rate, float(burst)
         self.tokens = float(burst)
         self.t = time.monotonic()
 
     def take(self) -> bool:
+        """Take one token for a request: False (and nothing taken) when the bucket is empty."""
         now = time.monotonic()
         self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
         self.t = now
@@ -136,6 +147,9 @@ class Bucket:
 
 
 class Client:
+    """One connection's state: its writer, peer, whether it is an operator (and why not), its
+    watch task."""
+
     def __init__(self, writer: asyncio.StreamWriter, peer: Peer, operator: tuple[bool, str]):
         self.writer = writer
         self.peer = peer
@@ -145,6 +159,8 @@ class Client:
         self.who = f"{peer.user} (pid {peer.pid})"  # looked up once: a user-database lookup may block
 
     async def send(self, data: bytes) -> None:
+        """Write one or more reply lines; a client that does not read them within 2 s is
+        disconnected (it never holds the daemon up)."""
         if self.writer.is_closing():
             return
         async with self.lock:
@@ -157,6 +173,9 @@ class Client:
 
 
 class ControlServer:
+    """The control socket's server: accepts connections, answers status/watch/STOP at once and
+    runs the other commands one at a time from a queue (see the module docstring)."""
+
     def __init__(self, service, cfg: ControlConfig):
         self.svc = service
         self.ops = service.ops
@@ -170,6 +189,8 @@ class ControlServer:
         self.uid = os.getuid()
 
     async def start(self) -> None:
+        """Listen on the socket (refusing to replace a non-socket or a live daemon's socket), set
+        its mode and group, and start the command queue; OSError when any of it fails."""
         self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o750)
         if self.path.exists() or self.path.is_symlink():
             if not self.path.is_socket():
@@ -203,6 +224,7 @@ class ControlServer:
         log.info("control_socket", path=str(self.path), mode=oct(self.cfg.mode), group=self.cfg.group)
 
     async def close(self) -> None:
+        """Stop listening, close every connection, stop the queue and remove the socket file."""
         if self.server is not None:
             self.server.close()
         for c in list(self.clients):

@@ -14,6 +14,9 @@ import numpy as np
 
 
 def plot(session: str | Path, out: str | Path) -> dict:
+    """Plot a session recording to the PNG ``out``; returns a summary: cycles, seconds
+    recorded, irradiation time and time with the power unknown (s), the faults' kinds, and
+    the number of cycles whose frames were dropped. ValueError when no cycles were recorded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -30,7 +33,7 @@ def plot(session: str | Path, out: str | Path) -> dict:
     kind = cfg["target"]["kind"]
     limit = cfg["target"].get("error_limit_mm") or {"stone": 1.5, "tumour": 2.5}[kind]
     fig, ax = plt.subplots(4, 1, figsize=(11, 10), sharex=True, constrained_layout=True)
-    for k, (axis, col) in enumerate(zip("xyz", ("tab:red", "tab:green", "tab:blue"))):
+    for axis, col in zip("xyz", ("tab:red", "tab:green", "tab:blue"), strict=True):
         ax[0].plot(t, c[f"target_{axis}"], color=col, lw=1.2, label=f"target {axis}")
         ax[0].plot(t, c[f"focus_{axis}"], color=col, lw=0.8, ls="--", label=f"focus {axis}")
     ax[0].set_ylabel("position, base frame (mm)")
@@ -92,6 +95,7 @@ def plot(session: str | Path, out: str | Path) -> dict:
 
 
 def add_parser(sub) -> None:
+    """Add ``niuts report`` to the CLI's subparsers ``sub``."""
     p = sub.add_parser(
         "report", help="plot a session recording (trajectory, correlation, servo error, power, faults) as PNG"
     )
@@ -101,6 +105,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    """Carry out ``niuts report``: write the PNG, print the summary as JSON; 0 done, 1 failed."""
     out = args.out or str(Path(args.session).with_suffix(".png"))
     try:
         r = plot(args.session, out)

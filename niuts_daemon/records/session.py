@@ -46,6 +46,11 @@ def _state_code(s) -> int:
 
 
 class SessionRecorder:
+    """Records one session to an HDF5 file (layout in the module docstring): the cycle hands it
+    outcomes and events without ever blocking, a writer thread writes them. ``frames_every``:
+    keep the frames of every n-th cycle; ``queue_frames``: how many cycles' frames may wait
+    for the writer before they are dropped."""
+
     def __init__(self, path: str | Path, cfg, queue_frames: int = 256, frames_every: int = 1):
         import h5py
 
@@ -120,9 +125,13 @@ class SessionRecorder:
                 self.dropped.append(out.seq)
 
     def event(self, _event: str, **data) -> None:
+        """Record an event (a fault, a mode change, an operator command) with its data, stamped
+        with CLOCK_MONOTONIC now (s); never blocks."""
         self._events.append(json.dumps({"t": time.monotonic(), "event": _event, **data}, default=str))
 
     def status(self) -> dict:
+        """The recording so far: its file, cycles and frames written, frames dropped, and the
+        writer's error (None while it works)."""
         return {
             "file": str(self.path),
             "cycles": self.cycles,
@@ -132,6 +141,8 @@ class SessionRecorder:
         }
 
     def close(self) -> dict:
+        """Finish the recording: the writer writes what is queued and closes the file (waiting
+        up to 30 s for it); returns the final :meth:`status`."""
         self._stop.set()
         self._thread.join(timeout=30)
         return self.status()
@@ -151,7 +162,7 @@ class SessionRecorder:
                     if stopping:
                         break
                     continue
-                for name, img in zip(self.planes, images):
+                for name, img in zip(self.planes, images, strict=True):
                     self._append_frame(f, name, seq, t, img)
                 self.frames_written += 1
                 if stopping and self._frames.empty():

@@ -326,14 +326,16 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
     truth = [x for x in room.truth() if "target" in x and x["target"] is not None]
     t1 = done["clip_start_t"]
     at_t1 = min(truth, key=lambda x: abs(x["t"] - t1))
-    shift = [f - g for f, g in zip(at_t1["focus"], at_t1["target"])]  # tracked tissue minus the room's stone
+    shift = [
+        f - g for f, g in zip(at_t1["focus"], at_t1["target"], strict=True)
+    ]  # tracked tissue minus the room's stone
     on = [x for x in truth if x["enable"] and x["level"] > 0]
     assert len(on) > 60, "too little irradiation to judge"
     spots = SPOTS + [[0.0, 0.0, 0.0]]
 
     def off_target(x) -> float:
-        tissue = [a + b for a, b in zip(x["target"], shift)]
-        return min(math.dist(x["focus"], [a + b for a, b in zip(tissue, o)]) for o in spots)
+        tissue = [a + b for a, b in zip(x["target"], shift, strict=True)]
+        return min(math.dist(x["focus"], [a + b for a, b in zip(tissue, o, strict=True)]) for o in spots)
 
     errs = sorted(off_target(x) for x in on)
     worst = errs[-1]

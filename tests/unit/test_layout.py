@@ -39,8 +39,7 @@ FORBIDDEN = (
 #: Known breaks, each in another engineer's area at the time of writing: listed so the rule
 #: holds for everything else. An entry that no longer breaks the rule fails the test (the list
 #: only shrinks).
-KNOWN = {
-}
+KNOWN = {}
 
 
 @dataclass(frozen=True)

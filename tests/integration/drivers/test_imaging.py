@@ -144,7 +144,7 @@ def test_png_folder_and_video_file_recordings(tmp_path):
     got = list(rec.frames())
     assert rec.kind == "folder" and rec.length == 6
     assert [t for _, t, _ in got] == pytest.approx([i / 20 for i in range(6)])
-    for (_, _, img), f in zip(got, frames):
+    for (_, _, img), f in zip(got, frames, strict=True):
         np.testing.assert_array_equal(img, f)
 
     video = tmp_path / "v.avi"

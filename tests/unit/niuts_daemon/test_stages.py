@@ -160,7 +160,7 @@ def test_a_planes_own_view_of_the_error_is_its_in_plane_part_and_counts_for_powe
     assert stages.plane_error(lateral, TPL, GEOMS[1], FOCUS, np.array([-0.6, 0.0, 0.0])) == pytest.approx(0.2)
     est = stages.locate((centre, lateral), (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
     assert est.trusted and est.error_norm == pytest.approx(np.hypot(0.6, 0.1))  # depth averaged
-    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip((centre, lateral), GEOMS))
+    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip((centre, lateral), GEOMS, strict=True))
     est = dataclasses.replace(est, plane_errors_mm=errs)
     assert est.worst_error_mm == pytest.approx(np.hypot(0.6, 0.4)) and est.worst_error_mm > est.error_norm
     assert stages.power_request(0.5, est, 0.72) == 0.0  # the centre plane alone is past 0.72 mm
@@ -188,10 +188,10 @@ def test_an_early_off_by_one_plane_is_never_undone_by_the_cycles_verdict(e, dept
         _track(f0 + e[1] / 0.3, f0 + e[2] / 0.3, score),
     )
     est = stages.locate(tracks, (TPL, TPL), GEOMS, np.eye(4), FOCUS, 1.5)
-    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip(tracks, GEOMS))
+    errs = tuple(stages.plane_error(t, TPL, g, FOCUS) for t, g in zip(tracks, GEOMS, strict=True))
     if est.error_mm is not None:
         est = dataclasses.replace(est, plane_errors_mm=errs)
-    for tr, err in zip(tracks, errs):
+    for tr, err in zip(tracks, errs, strict=True):
         why = screen_plane(tr.trusted, tr.score, 0.5, err, limit)
         if why == "servo_error_over_limit":
             assert stages.power_request(0.5, est, limit) == 0.0
