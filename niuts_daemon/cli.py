@@ -59,7 +59,7 @@ def _output_section(path: str | None):
     path must not depend on the rest of the file being valid. Raises ConfigError."""
     import tomllib
 
-    from pydantic import ValidationError
+    from pydantic import BaseModel, ValidationError
 
     from niuts_daemon.config import ModbusPowerBackend, SimPowerBackend
 
@@ -68,17 +68,19 @@ def _output_section(path: str | None):
         with open(p, "rb") as f:
             d = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{p}: {exc}") from None
+        raise ConfigError(p, [str(exc)]) from None
     section = d.get("hifu", {}).get("output") if isinstance(d.get("hifu"), dict) else None
     if not isinstance(section, dict):
-        raise ConfigError(f"{p}: no [hifu.output] section")
-    model = {"modbus": ModbusPowerBackend, "sim": SimPowerBackend}.get(section.get("backend"))
+        raise ConfigError(p, ["no [hifu.output] section"])
+    models: dict[str, type[BaseModel]] = {"modbus": ModbusPowerBackend, "sim": SimPowerBackend}
+    backend = section.get("backend")
+    model = models.get(backend) if isinstance(backend, str) else None
     if model is None:
-        raise ConfigError(f"{p}: [hifu.output]: backend {section.get('backend')!r}: expected 'modbus' or 'sim'")
+        raise ConfigError(p, [f"[hifu.output]: backend {backend!r}: expected 'modbus' or 'sim'"])
     try:
         return model.model_validate(section)
     except ValidationError as exc:
-        raise ConfigError(f"{p}: [hifu.output]: {exc}") from None
+        raise ConfigError(p, [f"[hifu.output]: {exc}"]) from None
 
 
 def _safe_off(args: argparse.Namespace) -> int:

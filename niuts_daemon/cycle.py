@@ -526,7 +526,8 @@ class Cycle:
                     predicted = self.predictor.predict(horizon)
             goal_velocity = None
             if sv.feed_forward:  # the predicted target velocity at the horizon, else the measured one
-                ahead = self.predictor.predict(horizon + dt) if predicted is not None else None
+                pr = self.predictor  # a prediction only comes from the predictor
+                ahead = pr.predict(horizon + dt) if predicted is not None and pr is not None else None
                 goal_velocity = (ahead - predicted) / dt if ahead is not None else self.servo_state.velocity
             off = self.controls.aim_offset_mm
             est = aim(est, off)  # the predictor learns the target itself; the servo aims at the spot

@@ -150,6 +150,8 @@ class GuardLink:
         log.info("guard_connected", pid=self.proc.pid, sched=self.sched, guard_ms=c.guard_ms)
 
     def _on_status(self) -> None:
+        if self._st_r is None:  # the reader is removed before the pipe is closed
+            raise RuntimeError("guard status reader called after its pipe was closed")
         try:
             data = os.read(self._st_r, 65536)
         except BlockingIOError:

@@ -156,6 +156,8 @@ class LiveViews:
             self._spawn("web", cmd, env)
 
     def _spawn(self, name: str, args: list[str], env: dict) -> None:
+        if self.board is None:  # start creates the board before it spawns any view
+            raise RuntimeError("live view spawned before its board was created")
         # the view lowers its own priority (nice 10); stdin closed: it reads nothing from us
         proc = subprocess.Popen([sys.executable, *args], env=env, stdin=subprocess.DEVNULL)
         self.procs.append((name, proc))

@@ -78,6 +78,7 @@ def configure(fmt: str = "auto", level: str = "info", stream=None) -> None:
     structlog.configure(
         processors=processors,
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=SafeStream(stream)),
+        # structlog's stub asks for a TextIO, but PrintLogger only calls write and flush
+        logger_factory=structlog.PrintLoggerFactory(file=SafeStream(stream)),  # type: ignore[arg-type]
         cache_logger_on_first_use=False,
     )

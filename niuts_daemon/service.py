@@ -34,6 +34,8 @@ from safety.watchdog import CycleWatchdog
 
 if TYPE_CHECKING:  # imported where used: h5py and the record's files only when asked for
     from niuts_daemon.guard_link import GuardLink
+    from niuts_daemon.live import LiveViews
+    from niuts_daemon.operator.server import ControlServer
     from niuts_daemon.records.session import SessionRecorder
     from niuts_daemon.records.treatment import TreatmentRecord
 
@@ -53,8 +55,8 @@ class Service:
         cfg, self.chain_guard = guard_for(cfg)  # the measured chain, when configured, replaces the typed-in one
         self.cfg = cfg
         self.control_enabled = control  # the operator's control socket (``niuts run`` opens it)
-        self.control = None
-        self.live = None  # the operator's live views (Slicer, browser), when configured
+        self.control: ControlServer | None = None
+        self.live: LiveViews | None = None  # the operator's live views (Slicer, browser), when configured
         self.ctx = devices.device_context(cfg)
         self.kin = kinematics.build(cfg.robot)
         self.supervisor = Supervisor(fire_by_other_operator=cfg.control.fire_by_other_operator)
@@ -418,10 +420,10 @@ class Service:
             done, _ = await asyncio.wait(tasks, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
             for t in done:
                 if t is not stopper and not t.cancelled() and t.exception() is not None:
-                    exc = t.exception()
+                    crash = t.exception()
                     await _bounded(self.power.safe_off(), "power_off")  # off first, then talk
-                    log.critical("task_crashed", task=t.get_name(), error=repr(exc), exc_info=exc)
-                    self.stop_reason = f"crash in {t.get_name()}: {exc!r}"
+                    log.critical("task_crashed", task=t.get_name(), error=repr(crash), exc_info=crash)
+                    self.stop_reason = f"crash in {t.get_name()}: {crash!r}"
                     rc = 1
             if not done:
                 log.info("duration_elapsed", seconds=duration)

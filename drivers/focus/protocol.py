@@ -79,7 +79,7 @@ class Decoder:
     def feed(self, data: bytes) -> list[tuple[int, bytes]]:
         """Every whole frame in the bytes so far, as (command, payload)."""
         self.buf += data
-        out = []
+        out: list[tuple[int, bytes]] = []
         while True:
             i = self.buf.find(bytes([STX]))
             if i < 0:

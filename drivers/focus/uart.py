@@ -16,7 +16,7 @@ import math
 import serial
 
 from drivers.base import DeviceState, FocusSpec
-from drivers.errors import DeviceError, DeviceTimeout
+from drivers.errors import DeviceError, DeviceNotConnected, DeviceTimeout
 from drivers.focus import protocol as P
 from drivers.focus.config import UartFocusBackend
 from drivers.lifecycle import LifecycleMixin
@@ -28,7 +28,7 @@ class UartFocusDriver(LifecycleMixin):
     def __init__(self, cfg: UartFocusBackend, spec: FocusSpec | None = None, ctx: object = None):
         self.cfg = cfg
         self.name = f"focus:uart({self.cfg.port})"
-        self.ser = None
+        self.ser: serial.SerialBase | None = None
         self._dec = P.Decoder()
         self._waiter: asyncio.Future | None = None
         self._lock = asyncio.Lock()
@@ -36,9 +36,16 @@ class UartFocusDriver(LifecycleMixin):
         self._poll: asyncio.Task | None = None
         self.polls = 0
 
+    def _open_port(self) -> serial.SerialBase:
+        """The port; the reader and the requests only run between connect's open and close."""
+        if self.ser is None:
+            raise DeviceNotConnected(self.name, "serial port is not open")
+        return self.ser
+
     def _readable(self) -> None:
         try:
-            data = self.ser.read(self.ser.in_waiting or 1)
+            ser = self._open_port()
+            data = ser.read(ser.in_waiting or 1)
             if not data:
                 raise OSError("end of file (the port is gone)")
         except (serial.SerialException, OSError) as exc:
@@ -67,7 +74,7 @@ class UartFocusDriver(LifecycleMixin):
         async with self._lock:
             self._waiter = asyncio.get_running_loop().create_future()
             try:
-                self.ser.write(P.encode(cmd, payload))
+                self._open_port().write(P.encode(cmd, payload))
                 async with asyncio.timeout(self.cfg.reply_timeout_ms / 1000.0):
                     rc, rp = await self._waiter
             except TimeoutError as exc:
@@ -123,10 +130,12 @@ class UartFocusDriver(LifecycleMixin):
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         try:
-            self.ser = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baudrate, timeout=0, write_timeout=0)
+            ser = self.ser = serial.serial_for_url(
+                self.cfg.port, baudrate=self.cfg.baudrate, timeout=0, write_timeout=0
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(self.name, f"cannot open serial port {self.cfg.port}: {exc}") from exc
-        asyncio.get_running_loop().add_reader(self.ser.fileno(), self._readable)
+        asyncio.get_running_loop().add_reader(ser.fileno(), self._readable)
         try:
             rc, rp = await self._request(P.PING)
             if rc != P.PONG or len(rp) != 1:

@@ -37,7 +37,7 @@ class FrameHealth:
         self.p = params
         self._prev: Frame | None = None
         self._shape: tuple[int, ...] | None = None
-        self._dtype = None
+        self._dtype: np.dtype | None = None
         self.active: str | None = None  # the fault in force, if any
 
     def check(self, f: Frame) -> str | None:

@@ -28,7 +28,7 @@ from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from drivers.base import DeviceState, PowerSpec
-from drivers.errors import DeviceError, DeviceTimeout
+from drivers.errors import DeviceError, DeviceNotConnected, DeviceTimeout
 from drivers.lifecycle import LifecycleMixin
 from drivers.power.config import ModbusPowerBackend
 
@@ -99,6 +99,8 @@ class ModbusPowerOutput(LifecycleMixin):
             return
         c = self.cfg
         if c.transport == "rtu":
+            if c.serial_port is None:  # the config's validator refuses rtu without serial_port
+                raise DeviceError(self.name, "transport = rtu needs serial_port")
             self.client = AsyncModbusSerialClient(
                 c.serial_port,
                 framer=FramerType.RTU,
@@ -209,6 +211,8 @@ class ModbusPowerOutput(LifecycleMixin):
             return
         self._t_watchdog_check = now + c.watchdog_check_s
         cl = self.client
+        if cl is None:  # only called while connected
+            raise DeviceNotConnected(self.name, "no Modbus client to check the host watchdog with")
         try:
             back = (
                 await self._call(

@@ -248,6 +248,8 @@ class TripLine:
     def _check(self, pdu) -> None:
         with self._send_lock:
             due, self._inflight = self._inflight, None
+        if due is None:  # the reader only decodes while a request is in flight
+            raise DeviceProtocolError(self.name, "a reply with no request in flight")
         tid, what, fc, value = due
         if pdu.transaction_id != tid:
             raise DeviceError(self.name, f"{what}: a reply to transaction {pdu.transaction_id}, not {tid}")

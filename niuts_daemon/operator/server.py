@@ -221,6 +221,8 @@ class ControlServer:
     # -- connections ----------------------------------------------------------------------
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
+        if task is None:  # asyncio.start_server runs each connection's handler as a task
+            raise RuntimeError("connection handler running outside a task")
         self._handlers.add(task)
         try:
             await self._serve(reader, writer)

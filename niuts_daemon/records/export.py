@@ -74,7 +74,7 @@ def export_plus(session: str | Path, out: str | Path) -> dict:
             pixel_to_ee = image_to_ee(cfg, k) @ np.diag([sx, sy, 1.0, 1.0])
             fields: list[str] = []
             t0 = None
-            kept = []
+            kept: list[int] = []
             for i, seq in enumerate(seqs):
                 r = row_of.get(int(seq))
                 if r is None or not np.all(np.isfinite(poses[r])):

@@ -102,8 +102,8 @@ class SessionRecorder:
             row[f"setpoint_{k}"] = _f(sp[k] if sp is not None else None)
         pose = getattr(out, "base_from_ee", None)
         for r in range(4):
-            for c in range(4):
-                row[f"pose_{r}{c}"] = _f(pose[r, c] if pose is not None else None)
+            for j in range(4):
+                row[f"pose_{r}{j}"] = _f(pose[r, j] if pose is not None else None)
         for k, name in enumerate(self.planes):
             tr = out.planes[k] if k < len(out.planes) else None
             row[f"score_{name}"] = _f(tr.score if tr is not None else None)

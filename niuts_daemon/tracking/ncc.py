@@ -82,10 +82,12 @@ class PreparedTemplate:
             sum1 = (s1[h:, w:] - s1[:-h, w:] - s1[h:, :-w] + s1[:-h, :-w]).astype(np.float32)
             sum2 = (s2[h:, w:] - s2[:-h, w:] - s2[h:, :-w] + s2[:-h, :-w]).astype(np.float32)
         else:
-            pad2 = self._pad2
+            pad2, spec_m = self._pad2, self._spec_m
+            if spec_m is None:  # set in __init__ whenever the mask is not full
+                raise RuntimeError("PreparedTemplate with a partial mask has no mask spectrum")
             np.multiply(f, f, out=pad2[:H, :W])
-            sum1 = self._corr(spec_f, self._spec_m)
-            sum2 = self._corr(cv2.dft(pad2, nonzeroRows=H), self._spec_m)
+            sum1 = self._corr(spec_f, spec_m)
+            sum2 = self._corr(cv2.dft(pad2, nonzeroRows=H), spec_m)
         var = sum2 - sum1 * sum1 * np.float32(1.0 / self.n)
         bad = var <= np.float32(MIN_VARIANCE * self.n)
         np.maximum(var, np.float32(MIN_VARIANCE * self.n), out=var)

@@ -96,7 +96,8 @@ def match(image: np.ndarray, template: Template, window: tuple[int, int, int, in
     """
     w, h = template.size
     H, W = image.shape
-    box = clip_box(*(window or (0, 0, W - w, H - h)), image.shape, (h, w))
+    wx0, wy0, wx1, wy1 = window or (0, 0, W - w, H - h)
+    box = clip_box(wx0, wy0, wx1, wy1, image.shape, (h, w))
     if box is None:
         return None
     x0, y0, x1, y1 = box

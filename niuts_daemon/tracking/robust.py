@@ -87,6 +87,8 @@ class Predictor:
         if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < self.k + 2:
             v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
             return last + v * horizon_s
+        if self.fs is None:
+            raise ValueError("a breathing pattern needs its sample rate (pattern_fs)")
         # resample the recent history at the pattern's rate, as displacements from the newest point
         ts = hist_t[-1] - np.arange(self.k)[::-1] / self.fs
         if ts[0] < hist_t[0]:
@@ -155,10 +157,17 @@ class PlaneTracker:
         self.last: tuple[float, float] | None = None
         self._candidates: list[tuple[float, tuple[float, float]]] = []
 
+    @property
+    def bank(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """The phase bank; never None once __post_init__ has run."""
+        if self.entries is None:
+            raise RuntimeError("PlaneTracker.entries read before __post_init__ set it")
+        return self.entries
+
     def _prepared(self, k: int, shape) -> PreparedTemplate:
         p = self._prep.get((k, shape))
         if p is None:
-            img, m = self.entries[k]
+            img, m = self.bank[k]
             p = self._prep[(k, shape)] = PreparedTemplate(img, m, shape)
         return p
 
@@ -168,12 +177,14 @@ class PlaneTracker:
         look-alike rarely resembles the target at more than one breathing phase."""
         peaks = []
         best = None
-        for k in range(len(self.entries)):
+        for k in range(len(self.bank)):
             sc = prepared(k, region.shape).scores(region)
             px, py, s = peak(sc)
             peaks.append((px, py, s))
             if best is None or s > best[2]:
                 best = (px, py, s, sc, k)
+        if best is None:
+            raise RuntimeError("PlaneTracker has an empty phase bank")
         bx, by = best[0], best[1]
         p = self.params
         self.last_support = sum(
@@ -192,7 +203,7 @@ class PlaneTracker:
             return "rival peak"
         if self.last_drop < p.min_peak_drop:
             return "ridge"
-        if len(self.entries) >= 2 and self.last_support < min(p.min_bank_agreement, len(self.entries)):
+        if len(self.bank) >= 2 and self.last_support < min(p.min_bank_agreement, len(self.bank)):
             return "bank disagrees"
         return ""
 
@@ -225,7 +236,7 @@ class PlaneTracker:
     def _prepared_coarse(self, k: int, shape) -> PreparedTemplate:
         p = self._coarse.get((k, shape))
         if p is None:
-            img, m = self.entries[k]
+            img, m = self.bank[k]
             small_m = None if m is None else (cv2.pyrDown(m.astype(np.float32)) > 0.5).astype(np.uint8)
             p = self._coarse[(k, shape)] = PreparedTemplate(cv2.pyrDown(img), small_m, shape)
         return p
@@ -234,7 +245,7 @@ class PlaneTracker:
         """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
         small = cv2.pyrDown(img)
         best = None
-        for k in range(len(self.entries)):
+        for k in range(len(self.bank)):
             sc = self._prepared_coarse(k, small.shape).scores(small)
             if self.box is not None:  # only where the target can be: on its pre-operative path
                 lo, hi = self.box
@@ -247,6 +258,8 @@ class PlaneTracker:
             cx, cy, cs = peak(sc)
             if best is None or cs > best[2]:
                 best = (cx, cy, cs, sc)
+        if best is None:
+            raise RuntimeError("PlaneTracker has an empty phase bank")
         cx, cy, cs, sc = best
         margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
@@ -331,7 +344,7 @@ class PlaneTracker:
     def _on_path(self, x: float, y: float) -> bool:
         """Is (x, y) near the breathing path (the pre-operative ML trajectory, a curve, not
         its bounding box), within ``path_margin_px`` for baseline drift?"""
-        if self.box is None:
+        if self.box is None or self.pattern_xy is None:  # the box is only set from pattern_xy
             return True
         d2 = ((self.pattern_xy - (x, y)) ** 2).sum(axis=1).min()
         return bool(d2 <= self.params.path_margin_px**2)

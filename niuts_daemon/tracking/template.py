@@ -132,7 +132,7 @@ def build(
     if len(t) != len(frames):
         raise TemplateError(f"{len(frames)} frames but {len(t)} capture times")
     if p.method == "plain":  # the paper's conventional template: nothing to check, nothing to refuse
-        d = {"method": "plain", "frames": len(frames), "checks_skipped": ["all: the plain template is T_org"]}
+        d: dict[str, Any] = {"method": "plain", "frames": len(frames), "checks_skipped": ["all: the plain template is T_org"]}
         empty = np.zeros((0, 2))
         return BuiltTemplate(
             t_org, np.ones((h, w), np.uint8), roi, "plain", t[:0], empty, empty, {**asdict(p), "diagnostics": d}
@@ -141,7 +141,7 @@ def build(
         raise TemplateError(f"{len(frames)} frames: the robust template needs at least {p.min_frames}")
     fs = 1.0 / float(np.median(np.diff(t)))
     duration = float(t[-1] - t[0])
-    d: dict[str, Any] = {"method": "robust", "frames": len(frames), "fps": fs, "duration_s": duration}
+    d = {"method": "robust", "frames": len(frames), "fps": fs, "duration_s": duration}
     warnings: list[str] = []
     skipped: list[str] = []
     raw, xy, good = _trajectory(frames, t_org, roi, p, None)
@@ -260,6 +260,8 @@ def _masks(frames, ml, good, t_org: np.ndarray, part: np.ndarray, p: BuildParams
             continue
         shadow = cv2.blur(img, (7, 7)).astype(np.float32) < p.shadow_ratio * float(np.median(img))
         sp = tj.patch(shadow.astype(np.float32), mx, my, w, h)
+        if sp is None:  # same shape and position as ``cut``, which was inside the frame
+            raise RuntimeError(f"shadow patch at ({mx}, {my}) outside a frame its image patch is inside")
         shadow_count += sp > 0.5
         va += np.abs(cut - tf)
         used += 1
@@ -366,7 +368,7 @@ def phase_bank(
     images, masks = [t_org.copy()], [mask.copy()]
     for k in range(p.bank_size):
         sel = np.nonzero(good & (s >= edges[k]) & (s <= edges[k + 1]))[0]
-        patches = [q for q in (tj.patch(frames[i], *ml[i], w, h) for i in sel) if q is not None]
+        patches = [q for q in (tj.patch(frames[i], ml[i][0], ml[i][1], w, h) for i in sel) if q is not None]
         if len(patches) < 3:
             continue
         stack = np.stack(patches)
@@ -407,6 +409,12 @@ def save(tpl: BuiltTemplate, path: str | Path) -> None:
     )
 
 
+def _roi(v: np.ndarray) -> tuple[int, int, int, int]:
+    """A stored roi as (x, y, w, h); a wrong length is a ValueError."""
+    x, y, w, h = (int(q) for q in v)
+    return x, y, w, h
+
+
 def load(path: str | Path) -> BuiltTemplate:
     """Read a template file; a wrong or missing field is a TemplateError naming the file."""
     try:
@@ -417,7 +425,7 @@ def load(path: str | Path) -> BuiltTemplate:
             tpl = BuiltTemplate(
                 z["image"].astype(np.uint8),
                 z["mask"].astype(np.uint8),
-                tuple(int(v) for v in z["roi"]),
+                _roi(z["roi"]),
                 str(z["method"]),
                 z["t"],
                 z["raw_xy"],
