@@ -132,7 +132,11 @@ def build(
     if len(t) != len(frames):
         raise TemplateError(f"{len(frames)} frames but {len(t)} capture times")
     if p.method == "plain":  # the paper's conventional template: nothing to check, nothing to refuse
-        d: dict[str, Any] = {"method": "plain", "frames": len(frames), "checks_skipped": ["all: the plain template is T_org"]}
+        d: dict[str, Any] = {
+            "method": "plain",
+            "frames": len(frames),
+            "checks_skipped": ["all: the plain template is T_org"],
+        }
         empty = np.zeros((0, 2))
         return BuiltTemplate(
             t_org, np.ones((h, w), np.uint8), roi, "plain", t[:0], empty, empty, {**asdict(p), "diagnostics": d}
