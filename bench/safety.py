@@ -416,7 +416,7 @@ class Bench:
                         idle.append(await asyncio.open_unix_connection(sock))
                     await asyncio.sleep(0.05)
                 else:
-                    undo = _fill(records, svc.record, mounted)
+                    undo = _fill(records, svc.treatment_record, mounted)
                 r, w = await asyncio.open_unix_connection(sock)
                 t_inj = time.monotonic()
                 if not mlog.powered_at(t_inj):

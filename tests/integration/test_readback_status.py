@@ -35,7 +35,7 @@ async def module():
 
 
 async def test_the_status_is_what_the_module_read_back_and_unknown_once_it_is_silent(module):
-    out = ModbusPowerOutput(backend=ModbusPowerBackend(host="127.0.0.1", port=module.port))
+    out = ModbusPowerOutput(ModbusPowerBackend(host="127.0.0.1", port=module.port))
     await out.connect()
     try:
         await out.activate()
@@ -95,7 +95,7 @@ async def test_a_pulled_cable_shows_unknown_in_status_watch_and_the_recording(mo
         await asyncio.sleep(0.5)
         st = s.ops.status()["power"]
         seen["before"] = st
-        seen["cycles_before"] = s.recorder.cycles
+        seen["cycles_before"] = s.session_recorder.cycles
         proc.stdin.write("silent on\n")
         proc.stdin.flush()
         t_end = time.monotonic() + 5

@@ -35,7 +35,7 @@ async def test_stop_with_the_treatment_record_on_a_full_disk_answers_disarms_and
         c = await Client.open(sock)
         await _irradiating(c, svc)
         full = os.open("/dev/full", os.O_WRONLY)
-        os.dup2(full, svc.record._fd)  # the disk is full from now on
+        os.dup2(full, svc.treatment_record._fd)  # the disk is full from now on
         os.close(full)
         r = await c.call({"id": "s", "cmd": "stop"})
         assert r["ok"] and r["result"]["mode"] == "DISARMED"
