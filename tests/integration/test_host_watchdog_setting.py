@@ -43,7 +43,7 @@ def test_the_register_is_written_rounded_down():
 
 
 async def _active(sim, **kw) -> ModbusPowerOutput:
-    out = ModbusPowerOutput(backend=ModbusPowerBackend(host="127.0.0.1", port=sim.port, watchdog_check_s=0.05, **kw))
+    out = ModbusPowerOutput(ModbusPowerBackend(host="127.0.0.1", port=sim.port, watchdog_check_s=0.05, **kw))
     await out.connect()
     await out.activate()
     await out.set_output(0.5, True)

@@ -8,7 +8,7 @@ import struct
 
 import pytest
 
-from drivers.power.tripline import TripLine
+from drivers.power.tripline import TripLine, TripLineSettings
 from niuts_daemon.config import ModbusPowerBackend
 from niuts_daemon.errors import DeviceError
 
@@ -31,7 +31,7 @@ def test_an_empty_read_back_is_a_named_device_error():
         from structlog.testing import capture_logs
 
         server = await asyncio.start_server(handle, "127.0.0.1", 0)
-        line = TripLine(ModbusPowerBackend(host="127.0.0.1", port=server.sockets[0].getsockname()[1]))
+        line = TripLine(TripLineSettings.of(ModbusPowerBackend(host="127.0.0.1", port=server.sockets[0].getsockname()[1])))
         try:
             with capture_logs() as logs, pytest.raises(DeviceError, match="safe state could not be written"):
                 await asyncio.to_thread(line.connect)

@@ -72,9 +72,9 @@ async def test_each_fault_knob_is_a_fault_with_its_reason(sim, mode, reason):
 
 
 async def _connected_with_poll(sim) -> tuple[UartFocusDriver, list]:
-    drv = UartFocusDriver(ctx=None, backend=UartFocusBackend(port=sim.path, reply_timeout_ms=50.0, poll_ms=20.0))
+    drv = UartFocusDriver(UartFocusBackend(port=sim.path, reply_timeout_ms=50.0, poll_ms=20.0))
     faults = []
-    drv.on_fault = lambda dev, why: faults.append(why)
+    drv.set_fault_handler(lambda dev, why: faults.append(why))
     await drv.connect()
     await drv.activate()
     return drv, faults

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 
 from drivers.imaging.igtl import IgtlSource
+from niuts_daemon.devices import plane_spec
 from tests.integration.drivers.test_imaging import plane
 
 
@@ -20,7 +21,8 @@ async def test_a_server_that_accepts_and_closes_at_once_is_retried_with_a_backof
 
     server = await asyncio.start_server(slam, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
-    src = IgtlSource(ctx=None, plane=plane({"backend": "igtl", "port": port, "reconnect_s": 0.2}), index=0)
+    p = plane({"backend": "igtl", "port": port, "reconnect_s": 0.2})
+    src = IgtlSource(p.source, plane_spec(p, 0))
     try:
         await src.connect()
         await asyncio.sleep(1.5)
