@@ -51,7 +51,8 @@ def snapshot_of(svc, out) -> tuple[dict, list]:
     base_from_ee = out.base_from_ee if out.base_from_ee is not None else svc.kin.forward(np.asarray(out.q))
     focus = np.asarray(est.focus_mm, dtype=float) if est is not None else None
     planes, images = [], []
-    tpls = cyc.templates or ()
+    trk = cyc.tracking  # each plane's template as locate reads it, once there is one for every plane
+    tpls = tuple(trk.template(i) for i in range(len(cfg.imaging.planes))) if trk.ready else ()
     for i, p in enumerate(cfg.imaging.planes):
         tr = out.planes[i] if i < len(out.planes) else None
         f = out.frames[i] if i < len(out.frames) else None
