@@ -56,6 +56,6 @@ def test_every_fault_kind_turns_the_module_off(tmp_path):
 
 def test_sigkill_and_sigterm_of_a_whole_daemon_turn_the_module_off(tmp_path):
     # SIGKILL: the module's host watchdog; SIGTERM: the orderly stop, power off first
-    report = _run_bench(tmp_path, "--n", "1", "--kinds", "", "--kills", "2")
+    report = _run_bench(tmp_path, "--n", "1", "--kinds", "process_killed,sigterm", "--kills", "2")
     assert report["faults"]["process_killed"]["n"] == 2 and report["faults"]["process_killed"]["max_ms"] < 500
     assert report["faults"]["sigterm"]["n"] == 2 and report["faults"]["sigterm"]["max_ms"] < 500
