@@ -74,23 +74,40 @@ def test_a_pyigtl_client_during_a_treatment_gets_poses_that_match_the_rooms_grou
             snaps.append(cur | {"status": json.loads(rec["string"])})
             cur = {}
     assert len(snaps) > 10, len(snaps)
-    target_err, placed_err = [], []
+    # The room's truth is the stone it put at the focus; the daemon tracks the tissue under its
+    # ROI in the first frame it tracked, which was then at the focus with the robot still at home
+    # (as test_end_to_end defines it). That tissue is the stone shifted by (focus - stone) at
+    # that moment: a constant, since the phantom moves rigidly.
+    tracked, truth_p = [], []
     for sn in snaps:
         t_cap = sn["status"]["t_capture"]
         assert tt[0] <= t_cap <= tt[-1]
-        truth_p = truth_at(t_cap)
         if "TargetToReference" in sn:
-            target_err.append(np.linalg.norm(np.asarray(sn["TargetToReference"]["matrix"])[:3, 3] - truth_p))
+            tracked.append(np.asarray(sn["TargetToReference"]["matrix"])[:3, 3])
+            truth_p.append(truth_at(t_cap))
+    tracked, truth_p = np.asarray(tracked), np.asarray(truth_p)
+    shift = np.median(tracked - truth_p, axis=0)
+    home = np.asarray(truth[0]["focus"])
+    at_home = [
+        np.asarray(x["focus"]) - np.asarray(x["target"]) for x in truth if np.allclose(x["focus"], home, atol=1e-3)
+    ]
+    # the shift is the stone's offset from the focus at some moment before the robot moved
+    assert at_home and min(float(np.linalg.norm(shift - o)) for o in at_home) < 0.5, (shift, len(at_home))
+    target_err = np.linalg.norm(tracked - (truth_p + shift), axis=1)
+    placed_err = []
+    for sn in snaps:
+        tissue = truth_at(sn["status"]["t_capture"]) + shift
         for plane, match in sn["status"]["match_px"].items():
             if match is None:
                 continue
             m = np.asarray(sn[f"Image_{plane}"]["matrix"])
-            dv = (m @ [match[0], match[1], 0.0, 1.0])[:3] - truth_p
+            dv = (m @ [match[0], match[1], 0.0, 1.0])[:3] - tissue
             n = m[:3, 2] / np.linalg.norm(m[:3, 2])
             placed_err.append(np.linalg.norm(dv - n * (dv @ n)))
-    target_err, placed_err = np.asarray(target_err), np.asarray(placed_err)
+    placed_err = np.asarray(placed_err)
     print(
-        f"{len(snaps)} snapshots; TargetToReference vs truth: median {np.median(target_err):.3f} mm, "
+        f"{len(snaps)} snapshots; tracked tissue {np.round(shift, 2).tolist()} mm from the room's stone; "
+        f"TargetToReference vs truth: median {np.median(target_err):.3f} mm, "
         f"p90 {np.percentile(target_err, 90):.3f} mm; image placement of the tracked target: "
         f"median {np.median(placed_err):.3f} mm, p90 {np.percentile(placed_err, 90):.3f} mm"
     )
