@@ -31,7 +31,9 @@ def test_an_empty_read_back_is_a_named_device_error():
         from structlog.testing import capture_logs
 
         server = await asyncio.start_server(handle, "127.0.0.1", 0)
-        line = TripLine(TripLineSettings.of(ModbusPowerBackend(host="127.0.0.1", port=server.sockets[0].getsockname()[1])))
+        line = TripLine(
+            TripLineSettings.of(ModbusPowerBackend(host="127.0.0.1", port=server.sockets[0].getsockname()[1]))
+        )
         try:
             with capture_logs() as logs, pytest.raises(DeviceError, match="safe state could not be written"):
                 await asyncio.to_thread(line.connect)
