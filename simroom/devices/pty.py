@@ -3,6 +3,7 @@ interface) opens exactly like a USB-serial adapter, and the threads that serve i
 
 from __future__ import annotations
 
+import abc
 import os
 import select
 import threading
@@ -27,7 +28,7 @@ def close_fds(*fds: int) -> None:
             pass
 
 
-class PtyDevice:
+class PtyDevice(abc.ABC):
     """Base of a simulated device behind pseudo-terminals: its ptys, the daemon threads that
     serve them (:meth:`_workers`), ``start()`` and ``close()``. :attr:`path` is the first pty's
     device path, the one a driver opens."""
@@ -38,9 +39,9 @@ class PtyDevice:
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=fn, name=name, daemon=True) for name, fn in self._workers()]
 
+    @abc.abstractmethod
     def _workers(self) -> list[tuple[str, Callable[[], None]]]:
-        """(thread name, function) of every serving thread."""
-        raise NotImplementedError
+        """(thread name, function) of every serving thread: each device says its own."""
 
     def start(self) -> Self:
         """Start serving; returns the device."""
