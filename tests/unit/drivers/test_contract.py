@@ -102,3 +102,30 @@ def test_each_fake_has_every_member_its_protocol_declares(fake, proto):
     dev = getattr(fakes, fake)("fake")
     missing = sorted(m for m in _members(proto) if not hasattr(dev, m))
     assert not missing, f"{fake} lacks {missing} of {proto.__name__}"
+
+
+def test_the_type_checkers_backend_unions_are_the_registrys():
+    """niuts_daemon/config.py spells the backend unions out under TYPE_CHECKING for mypy, and
+    builds them from the registry at run time: a backend registered but not spelt out (or the
+    reverse) would be checked by mypy against the wrong type. Read the spelt-out unions from
+    the source and compare them with the registry, kind by kind."""
+    import ast
+    import inspect
+
+    from drivers import registry
+    from niuts_daemon import config
+
+    names = {"FramesBackend": "frames", "AxisBackend": "axis", "PowerBackend": "power", "FocusBackend": "focus"}
+    tree = ast.parse(inspect.getsource(config))
+    branch = next(
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.If) and isinstance(n.test, ast.Attribute) and n.test.attr == "TYPE_CHECKING"
+    )
+    spelt: dict[str, set[str]] = {}
+    for stmt in branch.body:
+        assert isinstance(stmt, ast.Assign) and isinstance(stmt.targets[0], ast.Name)
+        spelt[stmt.targets[0].id] = {n.id for n in ast.walk(stmt.value) if isinstance(n, ast.Name)}
+    assert set(spelt) == set(names)
+    for var, kind in names.items():
+        assert spelt[var] == {r.config.__name__ for r in registry.registrations(kind)}, var
