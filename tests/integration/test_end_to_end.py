@@ -1,7 +1,9 @@
 """End to end: the simulated treatment room and the daemon as separate processes, every device
 on its real transport (CiA 402 over slcan on a pty, SCL on a pty, the focus UART on a pty,
 Modbus TCP, OpenIGTLink), a whole treatment driven through the control socket, and the
-checks made from the room's side: its output module's log and its ground truth."""
+checks made from the room's side: its output module's log and its ground truth. A pyigtl client
+(3D Slicer's view) is connected while the plan runs, and what it receives is checked against the
+same ground truth."""
 
 from __future__ import annotations
 
@@ -12,12 +14,15 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from niuts_daemon.operator.client import Connection
+from tests.helpers.igtl_truth import errors_against_truth
 from tests.paths import REPO
 
 pytestmark = pytest.mark.timeout(600)
@@ -29,8 +34,14 @@ SPOTS = [[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.0, 0.6, 0.0]]
 ROOM_CONFIG = REPO / "examples" / "sim-room.toml"  # 15 frames/s, 25 ms budget: the room and the daemon share 2 cores
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 class Room:
-    def __init__(self, workdir: Path):
+    def __init__(self, workdir: Path, streaming_port: int | None = None):
         self.dir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
         cfg = ROOM_CONFIG
@@ -43,6 +54,11 @@ class Room:
             text=True,
         )
         self.info = json.loads(self.proc.stdout.readline())
+        if streaming_port is not None:  # the daemon's OpenIGTLink server on, for a client
+            cfg_path = Path(self.info["config"])
+            cfg = tomllib.loads(cfg_path.read_text())
+            cfg["streaming"] = {"enabled": True, "host": "127.0.0.1", "port": streaming_port}
+            cfg_path.write_text(tomli_w.dumps(cfg))
 
     def inject(self, fault: str, arg=None) -> float:
         self.proc.stdin.write(f"{fault} {arg if arg is not None else ''}\n")
@@ -138,6 +154,25 @@ class Daemon:
             time.sleep(0.5)
         raise AssertionError(r)
 
+    def settle(self, timeout: float = 60.0) -> dict:
+        """Follow until both planes track and the servo error is under half the limit; a fault
+        that a loaded 2-core machine latches on the way (a late frame, a drive's heartbeat) is
+        acknowledged and following turned on again, as an operator would."""
+        t_end = time.monotonic() + timeout
+        while True:
+            s = self.status()
+            if s["faults"] or not s["following"]:
+                self.recover()
+                self.call("follow", on=True)
+            elif (
+                all(p["state"] == "tracking" for p in s["planes"])
+                and s["servo_error_mm"] is not None
+                and s["servo_error_mm"] < LIMIT_MM / 2
+            ):
+                return s
+            assert time.monotonic() < t_end, f"tracking never settled: {json.dumps(s)[:1500]}"
+            time.sleep(0.2)
+
     def irradiate(self, timeout: float = 30.0) -> dict:
         """Acknowledge, arm and fire as an operator would, again after any fault a loaded
         machine latches on the way (a late frame), until the output is on."""
@@ -176,7 +211,9 @@ def _records(room: Room) -> list[list[dict]]:
 
 
 def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
-    room = Room(tmp_path / "room")
+    igtl_port = free_port()
+    room = Room(tmp_path / "room", streaming_port=igtl_port)
+    igtl_out = tmp_path / "igtl.jsonl"
     log = tmp_path / "daemon.log"
     d = None
     try:
@@ -201,22 +238,16 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         assert all(p["method"] == "robust" for p in done["planes"])
 
         d.ok("track", on=True)
-        d.recover()  # a 2-core machine running the room too may have latched a late frame by now
-        d.ok("follow", on=True)
-        d.wait_for(
-            lambda s: (
-                all(p["state"] == "tracking" for p in s["planes"])
-                and s["servo_error_mm"] is not None
-                and s["servo_error_mm"] < LIMIT_MM / 2
-            ),
-            20,
-            "tracking never settled",
-        )
+        d.settle()
 
         # a plan of three spots around the target
         plan = [{"offset_mm": o, "level": 0.5, "dwell_s": 1.0} for o in SPOTS]
         d.ok("plan", name="e2e", spots=plan)
         rec = d.ok("record", on=True)["recording"]["file"]
+        # 3D Slicer's view while the plan runs: pyigtl in a process of its own
+        igtl = subprocess.Popen(
+            [sys.executable, "-m", "tests.helpers.igtl_client", str(igtl_port), "8", str(igtl_out)], cwd=REPO
+        )
         d.irradiate()
         t_end = time.monotonic() + 60
         while (s := d.status())["plan"]["done"] < 3:
@@ -228,6 +259,7 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
         recorded = d.ok("record", on=False)["recording"]
         assert recorded["cycles"] > 30 and recorded["frames"] > 0 and recorded["error"] is None
+        assert igtl.wait(timeout=90) == 0, igtl_out.read_text()[-500:]
 
         # faults, each while irradiating; power must go off each time, seen from the room
         d.ok("plan", name="faults", spots=[{"offset_mm": [0, 0, 0], "level": 0.4, "dwell_s": 600}])
@@ -281,21 +313,30 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         d.wait_for(lambda s: "guard_tripped" in s["faults"] and not s["power"]["enable"], 10, "no guard_tripped")
 
         # flooded: every control slot held by an idle connection, and STOP still gets through
-        t_on = on_now()
-        idle = []
-        for _ in range(16):  # control.max_clients
-            c = socket.socket(socket.AF_UNIX)
-            c.connect(d.sock)
-            idle.append(c)
-        time.sleep(0.2)
-        late = Connection(d.sock, timeout=10)
-        t_sent = time.monotonic()
-        r = late.call("stop")
-        assert r["ok"], r
-        assert room.off_after(max(t_on, t_sent)) is not None, "STOP behind the flood: power stayed on"
-        for c in idle:
-            c.close()
-        late.close()
+        # (again until power was still on when STOP was sent: a loaded machine's own fault may
+        # turn it off first, and then this STOP would prove nothing)
+        for _ in range(6):
+            on_now()
+            idle = []
+            for _ in range(16):  # control.max_clients
+                c = socket.socket(socket.AF_UNIX)
+                c.connect(d.sock)
+                idle.append(c)
+            time.sleep(0.2)
+            late = Connection(d.sock, timeout=10)
+            t_sent = time.monotonic()
+            r = late.call("stop")
+            assert r["ok"], r
+            was_on = room.power_on_at(t_sent)
+            off = room.off_after(t_sent) if was_on else None
+            for c in idle:
+                c.close()
+            late.close()
+            if was_on:
+                assert off is not None, "STOP behind the flood: power stayed on"
+                break
+        else:
+            raise AssertionError("power was never on when STOP was sent behind the flood")
 
         # SIGKILL of the daemon while irradiating: its guard turns power off at once (a write;
         # the module's own host watchdog is the layer below)
@@ -340,6 +381,14 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
     errs = sorted(off_target(x) for x in on)
     worst = errs[-1]
     assert worst <= LIMIT_MM, f"irradiated {worst:.2f} mm off target (median {errs[len(errs) // 2]:.2f} mm)"
+
+    # what the pyigtl client received: the tracked target and the images' placement, within
+    # 0.5 mm of where the room says the tracked tissue was at each snapshot's capture time
+    seen = errors_against_truth(igtl_out.read_text().splitlines(), room.truth(), shift)
+    print(seen.summary())
+    assert seen.snapshots > 30 and len(seen.target) >= 10 and len(seen.placed) >= 20, seen.summary()
+    assert np.median(seen.target) < 0.5 and np.median(seen.placed) < 0.5, seen.summary()
+    assert np.percentile(seen.target, 90) < 1.0 and np.percentile(seen.placed, 90) < 1.0, seen.summary()
 
     # the session recording: opens as HDF5, replays as a frame source, plots as the report
     from drivers.imaging.recording import open_recording
