@@ -9,7 +9,9 @@ newest is processed), so a late cycle never causes a burst of catch-up cycles. E
 timed (:class:`~niuts_daemon.timing.StageClock`); a cycle longer than its budget is a deadline
 miss, counted and latched as a fault (a late cycle or a stale-frame wait within
 ``service.late_tolerance`` only withholds power: :mod:`niuts_daemon.lateness`). Each outcome
-is published (``latest``) for the watchdog and the status readers.
+is published (``latest``) for the watchdog and the status readers, with the verdict as it was
+*written*: a fault that latched between the verdict and the write forced the write off, and one
+after it was followed by an off (:mod:`niuts_daemon.write_gate`).
 
 **Early tracking.** With two planes, each plane's frame is tracked the moment it comes, while
 the other plane's may still be in transit (:class:`EarlyTracks`), and, while power may be on,
@@ -54,6 +56,7 @@ from niuts_daemon.stages import (
 from niuts_daemon.timing import STAGES, StageClock
 from niuts_daemon.tracking import plain
 from niuts_daemon.tracking.forecast import BreathingPredictor
+from niuts_daemon.write_gate import SinceVerdict, held, is_on
 from safety.interlocks import InterlockInputs, Verdict, evaluate, screen_plane
 from safety.supervisor import Supervisor
 from safety.watchdog import CycleWatchdog
@@ -78,7 +81,8 @@ class GuardReady(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class CycleOutcome:
-    """What one cycle saw, decided and wrote; published for the watchdog and for status."""
+    """What one cycle saw, decided and wrote; published for the watchdog and for status.
+    ``verdict`` is what the output module was left holding (the plan's dwell counts it)."""
 
     seq: int
     t_start: float  # CLOCK_MONOTONIC when the cycle's frames were all in
@@ -191,6 +195,7 @@ class Cycle:
         self.guard: GuardReady | None = None  # the guard process, once spawned: power only while it is ready
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self._last_power = (0.0, False)
+        self._cuts: list[str] = []  # the offs this cycle made since its verdict (niuts_daemon.write_gate)
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
@@ -270,6 +275,7 @@ class Cycle:
         """Latch a fault and turn power off now (shielded from cancellation)."""
         self.counters.faults += 1
         self._off_now(kind)
+        self._cut(kind)
         self.supervisor.fault(kind, detail)
         self.servo_state = ServoState()  # restart from the measured position
         await asyncio.shield(self.power.safe_off())
@@ -280,8 +286,13 @@ class Cycle:
     def _off_now(self, why: str) -> None:
         """While power may be on: the safe state out at once through the watchdog's trip line
         (one send from this thread), ahead of the cycle's own verified write."""
-        if self.watchdog is not None and self._power_may_be_on():
-            self.watchdog.off_now(why)
+        if self.watchdog is not None and self._power_may_be_on() and self.watchdog.off_now(why):
+            self._cut(why)
+
+    def _cut(self, why: str) -> None:
+        """Power was turned off after this cycle's verdict: what it writes and publishes is off."""
+        if why not in self._cuts:
+            self._cuts.append(why)
 
     def _check_budget(self, clock: StageClock) -> None:
         """At a stage's end: a cycle already past its budget will miss its deadline (the
@@ -338,6 +349,9 @@ class Cycle:
         except DeviceNotConnected as exc:
             await self._trip("frame_source_lost", str(exc))
             await asyncio.sleep(self.period)  # the source is gone: do not spin
+        except DeviceError as exc:  # any other device error of a source: a fault, never a dead cycle
+            await self._trip("frame_source_error", str(exc))
+            await asyncio.sleep(self.period)
         return None
 
     def _can_track(self) -> bool:
@@ -438,8 +452,8 @@ class Cycle:
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
         with clock.stage("write"):
-            await self._write(cmd, verdict, t_cap)
-        return await self._finish(clock, frames, est, cmd, verdict, joints)
+            written = await self._write(cmd, verdict, t_cap)
+        return await self._finish(clock, frames, est, cmd, written, joints)
 
     async def _check_frames(self, frames: list[Frame], t0: float) -> tuple[bool, float]:
         """The frames' own health: paired, fresh, in time order (each failure latches a fault).
@@ -615,20 +629,25 @@ class Cycle:
                 latched_faults=tuple(self.supervisor.faults),
             )
         )
+        self._cuts = []  # from here to the publication: what forces this cycle's write off
         if not verdict.enable and self._power_may_be_on():
             self._off_now(",".join(verdict.reasons))  # before the motion commands and the verified write
         return verdict
 
-    async def _write(self, cmd: MotionCommand, verdict: Verdict, t_cap: float) -> None:
+    async def _write(self, cmd: MotionCommand, verdict: Verdict, t_cap: float) -> Verdict:
         """The motion setpoints, the verified power write (timed for the predicted power law,
-        from the capture ``t_cap`` of this cycle's frames), then the end-of-cycle hooks."""
+        from the capture ``t_cap`` of this cycle's frames), then the end-of-cycle hooks.
+        Returns the verdict as written (off when a fault latched on the way)."""
         if cmd.setpoint is not None:
-            try:
-                for axis, value in zip(self.axes, cmd.setpoint, strict=True):
+            for axis, value in zip(self.axes, cmd.setpoint, strict=True):
+                try:
                     axis.command(float(value))
-            except DeviceError as exc:
-                await self._trip("drive_fault", str(exc))
-        await self._write_power(verdict)
+                except Exception as exc:  # any error of a driver is a drive fault, never a dead cycle
+                    await self._trip(
+                        "drive_fault", str(exc) if isinstance(exc, DeviceError) else f"{axis.name}: {exc!r}"
+                    )
+                    break
+        written = await self._write_power(verdict)
         if self.power_law is not None:
             self.power_law.wrote(time.monotonic(), t_cap)
         for hook in self.cycle_hooks:  # e.g. the CAN master's SYNC and heartbeat: only from a live cycle
@@ -636,6 +655,30 @@ class Cycle:
                 hook()
             except Exception as exc:
                 await self._trip("drive_fault", f"end of cycle: {exc}")
+        return self._published(written)
+
+    def _since_verdict(self) -> SinceVerdict:
+        wd = self.watchdog
+        return SinceVerdict(
+            cuts=tuple(self._cuts),
+            watchdog_tripped=wd is not None and wd.tripped.is_set(),
+            off_pending=wd is not None and wd.off_pending,
+            guard_ready=self.guard is None or self.guard.ready,
+            irradiating=self.supervisor.irradiating,
+            faults=tuple(self.supervisor.faults),
+            devices_active=all(a.state is DeviceState.ACTIVE for a in self.axes)
+            and (self.focus is None or self.focus.state is DeviceState.ACTIVE),
+        )
+
+    def _published(self, written: Verdict) -> Verdict:
+        """After the write: an off the cycle made since (a hook's trip, a deadline miss) is what
+        the module holds now, so that is what is published, and the audit hears it."""
+        if not is_on(written) or not self._cuts:
+            return written
+        off = Verdict(0.0, False, tuple(self._cuts))
+        if self.on_power is not None:
+            self.on_power(off.level, off.enable, off.reasons)
+        return off
 
     async def _finish(
         self,
@@ -656,6 +699,7 @@ class Cycle:
                 "deadline_miss", f"cycle took {cycle_s * 1e3:.2f} ms > {self.budget * 1e3:.1f} ms", gap=False
             )
         self.last_deadline_met = met
+        verdict = self._published(verdict)  # a miss turned it off: published as off
         truth = next((f.truth_mm for f in frames if f.truth_mm is not None), None)
         true_err = float(np.linalg.norm(np.asarray(truth) - est.focus_mm)) if truth is not None else None
         out = CycleOutcome(
@@ -681,15 +725,11 @@ class Cycle:
             self.on_outcome(out)
         return out
 
-    async def _write_power(self, verdict: Verdict) -> None:
-        wd = self.watchdog
-        if wd is not None and wd.tripped.is_set() and (verdict.level > 0 or verdict.enable):
-            verdict = Verdict(0.0, False, ("cycle_watchdog",))  # the watchdog turned power off: it stays off
-        if wd is not None and wd.off_pending and (verdict.level > 0 or verdict.enable):
-            # a driver asked for off; its fault is on its way to the loop
-            verdict = Verdict(0.0, False, ("fast_off_pending",))
-        if self.guard is not None and not self.guard.ready and (verdict.level > 0 or verdict.enable):
-            verdict = Verdict(0.0, False, ("guard_not_ready",))  # the guard tripped: no write may undo its off
+    async def _write_power(self, verdict: Verdict) -> Verdict:
+        """The verified write of ``verdict``, unless something since forbids it (the watchdog
+        or the guard tripped, a driver's off on its way, a fault latched: write_gate.held);
+        returns what the module holds after it."""
+        verdict = held(verdict, self._since_verdict())
         if (verdict.level, verdict.enable) != self._last_power:  # the audit line: every change, with why
             self._last_power = (verdict.level, verdict.enable)
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))
@@ -698,8 +738,19 @@ class Cycle:
                 await self.power.set_output(verdict.level, verdict.enable)
         except (TimeoutError, DeviceError) as exc:
             await self._trip("power_output", str(exc) or "write timed out")
+            off = held(verdict, self._since_verdict())  # the trip's safe off is what the module holds
+            if self.on_power is not None:
+                self.on_power(off.level, off.enable, off.reasons)
+            return off
         if self.on_power is not None:
             self.on_power(verdict.level, verdict.enable, verdict.reasons)
+        after = held(verdict, self._since_verdict())
+        if after is not verdict:  # a fault latched while the write was in flight (a handler ran): off again
+            self._off_now(",".join(after.reasons))
+            await asyncio.shield(self.power.safe_off())
+            if self.on_power is not None:
+                self.on_power(after.level, after.enable, after.reasons)
+        return after
 
     async def run(self, stop: asyncio.Event) -> None:
         """Cycle until ``stop`` is set or the task is cancelled."""
