@@ -7,6 +7,15 @@ name are used; others are skipped. When the server goes away the source keeps re
 with a backoff (10 ms, doubling up to ``reconnect_s``, back to 10 ms after a frame), and logs
 the loss and the recovery: a server that accepts and closes at once (a cable pulled on the
 scanner's side) is tried a few times a second, not 1,600 times on the real-time loop.
+
+**Malformed messages fault the device.** A header that does not parse, a body beyond what the
+plane's image can need, an IMAGE that does not unpack, or one of a type or size the plane
+cannot use (:mod:`drivers.imaging.igtl_image`) is a named :class:`DeviceProtocolError`: the
+source faults (its handler hears it) and the cycle's next ``next_frame`` raises it, so the
+cycle latches it. A message that broke the framing drops the connection (reconnected with the
+backoff); an unusable image in a sound stream is skipped and the stream goes on. Any other
+error ends the reader with the stream lost and its reason (``next_frame`` raises it), never a
+reader task that died unseen.
 """
 
 from __future__ import annotations
@@ -14,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import time
 
-import cv2
 import numpy as np
 import pyigtl
 import structlog
@@ -22,6 +30,7 @@ import structlog
 from drivers.base import DeviceState, PlaneSpec
 from drivers.errors import DeviceNotConnected, DeviceProtocolError
 from drivers.imaging.config import IgtlFramesBackend
+from drivers.imaging.igtl_image import grey_image, image_to_grey, max_image_body
 from drivers.imaging.source import FrameSourceBase
 from drivers.lifecycle import stop_task
 
@@ -35,42 +44,46 @@ MAX_BODY = 64 * 1024 * 1024
 BACKOFF_MIN_S = 0.01
 
 
-def image_to_grey(img: np.ndarray) -> np.ndarray:
-    """A 2-D uint8 image from an IMAGE message's (k, j, i[, c]) array."""
-    if img.ndim == 4:
-        img = img[0]
-        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY) if img.shape[-1] == 3 else img[..., 0]
-    elif img.ndim == 3:
-        img = img[0]
-    if img.dtype != np.uint8:
-        lo, hi = float(img.min()), float(img.max())
-        img = np.zeros(img.shape, np.uint8) if hi <= lo else ((img - lo) * (255.0 / (hi - lo))).astype(np.uint8)
-    return np.ascontiguousarray(img)
+class BadImage(DeviceProtocolError):
+    """An IMAGE in a sound stream that this plane cannot use (the framing is intact)."""
 
 
-async def read_image(reader: asyncio.StreamReader, device: str | None, with_time: bool = False):
-    """Read messages until an IMAGE (of ``device``, when given) arrives; return (name, image)
-    (and the message's own timestamp, with ``with_time``)."""
+async def read_message(
+    reader: asyncio.StreamReader, device: str | None, max_image: int = MAX_BODY, name: str = "igtl"
+) -> tuple[str, np.ndarray, float]:
+    """Read messages until an IMAGE (of ``device``, when given) arrives; return (its device
+    name, pyigtl's pixel array, the message's timestamp). An IMAGE body beyond ``max_image``
+    bytes, any body beyond :data:`MAX_BODY`, a bad header or an IMAGE that does not unpack is
+    a DeviceProtocolError of ``name`` (the framing may be lost: drop the connection)."""
     while True:
         header = await reader.readexactly(HEADER)
         try:
             fields = pyigtl.MessageBase.parse_header(header)
         except (UnicodeDecodeError, ValueError) as exc:
-            raise DeviceProtocolError("igtl", f"bad OpenIGTLink header: {exc}") from exc
+            raise DeviceProtocolError(name, f"bad OpenIGTLink header: {exc}") from exc
         size = fields["body_size"]
-        if size > MAX_BODY:
-            raise DeviceProtocolError("igtl", f"message body of {size} bytes is beyond {MAX_BODY}")
+        ours = fields["message_type"] == "IMAGE" and (not device or fields["device_name"] == device)
+        limit = min(max_image, MAX_BODY) if ours else MAX_BODY
+        if size > limit:
+            what = f"IMAGE from {fields['device_name']!r}" if ours else f"{fields['message_type']!r} message"
+            raise DeviceProtocolError(name, f"{what} with a body of {size} bytes, beyond {limit}")
         body = await reader.readexactly(size)
-        if fields["message_type"] != "IMAGE" or (device and fields["device_name"] != device):
+        if not ours:
             continue
         msg = pyigtl.ImageMessage()
         try:
             msg.unpack(fields, body)
         except Exception as exc:  # pyigtl raises struct.error, ValueError, and its own error for sub-volume images
-            raise DeviceProtocolError("igtl", f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from exc
-        if with_time:
-            return fields["device_name"], image_to_grey(msg.image), float(fields["timestamp"])
-        return fields["device_name"], image_to_grey(msg.image)
+            raise DeviceProtocolError(name, f"bad IMAGE message from {fields['device_name']!r}: {exc!r}") from exc
+        return fields["device_name"], np.asarray(msg.image), float(fields["timestamp"])
+
+
+async def read_image(reader: asyncio.StreamReader, device: str | None, with_time: bool = False):
+    """Read messages until an IMAGE (of ``device``, when given) arrives; return (name, image)
+    (and the message's own timestamp, with ``with_time``); the image made grey, unchecked."""
+    sender, pixels, t = await read_message(reader, device)
+    img = image_to_grey(pixels)
+    return (sender, img, t) if with_time else (sender, img)
 
 
 class IgtlSource(FrameSourceBase):
@@ -102,7 +115,18 @@ class IgtlSource(FrameSourceBase):
         self._set_state(DeviceState.INACTIVE, server=f"{self._o.host}:{self._o.port}")
 
     async def _run(self, reader: asyncio.StreamReader | None) -> None:
+        try:
+            await self._read(reader)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a bug or a foreign error: the stream is lost, with why, not a silent end
+            log.error("igtl_reader_failed", plane=self._plane.name, error=repr(exc))
+            self._lose(f"OpenIGTLink reader failed: {exc!r}")
+
+    async def _read(self, reader: asyncio.StreamReader | None) -> None:
         lost = False
+        refused = False  # a malformed message was refused since the last good frame (logged once)
+        max_image = max_image_body(self._plane)
         backoff = BACKOFF_MIN_S
         self.reconnects = 0
         while True:
@@ -117,8 +141,17 @@ class IgtlSource(FrameSourceBase):
                 log.warning("igtl_recovered", plane=self._plane.name)
                 lost = False
             try:
-                _, img, t_sent = await read_image(reader, self._o.device_name, with_time=True)
-            except (asyncio.IncompleteReadError, ConnectionError, OSError, DeviceProtocolError) as exc:
+                sender, pixels, t_sent = await read_message(reader, self._o.device_name, max_image, self.name)
+                img = self._grey(pixels, sender)
+            except BadImage as exc:  # the stream is sound: skip this image
+                refused = self._refused(exc, refused)
+                continue
+            except DeviceProtocolError as exc:  # the framing may be lost: reconnect (with the backoff)
+                refused = self._refused(exc, refused)
+                self._close_writer()
+                reader = None
+                continue
+            except (asyncio.IncompleteReadError, ConnectionError, OSError) as exc:
                 if not lost:
                     log.error("igtl_lost", plane=self._plane.name, error=str(exc) or type(exc).__name__)
                     lost = True
@@ -126,6 +159,7 @@ class IgtlSource(FrameSourceBase):
                 reader = None
                 continue
             backoff = BACKOFF_MIN_S
+            refused = False
             now = time.monotonic()
             if self._o.clock == "sender":
                 # the sender stamps the acquisition with this host's CLOCK_MONOTONIC (the same
@@ -146,6 +180,19 @@ class IgtlSource(FrameSourceBase):
             else:
                 t_cap = now - self._o.latency_ms / 1000.0
             self._push(self._frame(img, t_cap))
+
+    def _grey(self, pixels: np.ndarray, sender: str) -> np.ndarray:
+        try:
+            return grey_image(pixels, self._plane, self.name, sender)
+        except DeviceProtocolError as exc:
+            raise BadImage(exc.device, str(exc).removeprefix(f"{exc.device}: ")) from exc
+
+    def _refused(self, exc: DeviceProtocolError, logged: bool) -> bool:
+        """Fault the source with ``exc`` (next_frame raises it); log it once until a good frame."""
+        if not logged:
+            log.error("igtl_malformed", plane=self._plane.name, error=str(exc))
+        self._refuse(exc)
+        return True
 
     def _close_writer(self) -> None:
         if self._writer is not None:

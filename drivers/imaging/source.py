@@ -2,7 +2,9 @@
 
 A source pushes frames with :meth:`FrameSourceBase._push`; :meth:`next_frame` hands out the
 newest unread one (older unread frames are dropped and counted: a late cycle never gets a
-burst of stale frames). :meth:`_lose` makes every waiting and later ``next_frame`` raise.
+burst of stale frames). :meth:`_lose` makes every waiting and later ``next_frame`` raise;
+:meth:`_refuse` faults the device and makes the next ``next_frame`` raise its named error once
+(a malformed message: the stream itself goes on).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import time
 import numpy as np
 
 from drivers.base import DeviceState, Frame, PlaneSpec
-from drivers.errors import DeviceNotConnected
+from drivers.errors import DeviceError, DeviceNotConnected
 from drivers.lifecycle import LifecycleMixin
 
 
@@ -31,6 +33,8 @@ class FrameSourceBase(LifecycleMixin):
         self._dropped = 0
         self._seq = 0
         self._lost: str | None = None
+        self._error: DeviceError | None = None  # raised by the next next_frame (_refuse)
+        self._before_fault: DeviceState | None = None  # the state reset_fault returns to
 
     @property
     def dropped(self) -> int:
@@ -58,11 +62,31 @@ class FrameSourceBase(LifecycleMixin):
         self._fault(why)
         self._event.set()
 
+    def _refuse(self, error: DeviceError) -> None:
+        """A message this source cannot use (``error`` names why): the device faults (its handler
+        hears it), the unread frame is dropped, and the next ``next_frame`` raises ``error``."""
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            self._before_fault = self._state
+        self._fault(str(error))
+        self._latest = None
+        self._error = error
+        self._event.set()
+
+    async def reset_fault(self) -> None:
+        """After :meth:`_refuse` (the operator acknowledged): the state it had before, if the
+        stream is still there (a lost one stays FAULT until it is connected again)."""
+        if self._state is DeviceState.FAULT and self._lost is None and self._before_fault is not None:
+            self.fault_reason, self._error = None, None
+            self._set_state(self._before_fault, why="fault reset")
+
     async def next_frame(self) -> Frame:
         """The newest unread frame, waiting for one; DeviceNotConnected once the stream is lost."""
         while True:
             if self._lost is not None or self._state in (DeviceState.UNCONFIGURED, DeviceState.CLOSED):
                 raise DeviceNotConnected(self.name, self._lost or f"is {self._state.value}")
+            if self._error is not None:
+                err, self._error = self._error, None
+                raise err
             if self._latest is not None:
                 f, self._latest = self._latest, None
                 self._event.clear()

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from drivers.base import Device
-from drivers.errors import DeviceError
+from drivers.errors import DeviceError, DeviceProtocolError
 from niuts_daemon.cycle import CycleOutcome
 from niuts_daemon.operations import Operations
 from niuts_daemon.records.session import SessionRecorder, read_session
@@ -230,3 +230,16 @@ async def test_a_deadline_missed_after_the_write_is_published_as_off():
         assert not rig.power.powered and not out.verdict.enable
         assert "deadline_miss" in out.verdict.reasons, out.verdict
         assert not audit.last_on
+
+
+async def test_a_sources_device_error_latches_and_the_cycle_goes_on():
+    async with Rig() as rig:
+        await rig.powered()
+        err = DeviceProtocolError("frames:center", "IMAGE from 'Image': 64x48 px, but plane 'center' is 400x300 px")
+        rig.sources[0].push_error(err)
+        rig.sources[1].push(rig.image)
+        assert await rig.cycle.once() is None  # no outcome from this cycle, and no exception out of it
+        assert rig.supervisor.faults["frame_source_error"] == str(err)
+        assert not rig.power.powered
+        out = await rig.step()  # the next cycle runs, power off while the fault is latched
+        assert not out.verdict.enable and "fault_latched" in out.verdict.reasons
