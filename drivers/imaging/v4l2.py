@@ -8,7 +8,11 @@ into another port still finds the right probe's grabber.
 Capture runs on one thread per grabber that spends its time inside OpenCV (which releases the
 GIL), handing frames to the event loop with ``call_soon_threadsafe``. When the device goes away
 the thread reports it, keeps retrying every ``reconnect_s``, and reports recovery; unplugging
-never raises into the daemon.
+never raises into the daemon. A grabbed frame the plane cannot use (``clip_px`` outside the
+capture, or a size other than the plane's configured one after the clip) faults the source with
+a named :class:`DeviceProtocolError`, raised by the next ``next_frame`` (the capture goes on);
+any other error ends the thread with the stream lost and its reason, never a thread that died
+unseen.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 import structlog
 
 from drivers.base import DeviceState, PlaneSpec
-from drivers.errors import DeviceNotConnected
+from drivers.errors import DeviceNotConnected, DeviceProtocolError
 from drivers.imaging.config import V4l2FramesBackend
 from drivers.imaging.source import FrameSourceBase
 
@@ -124,12 +128,24 @@ class V4l2Source(FrameSourceBase):
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, args=(cap,), name=f"v4l2-{self._plane.name}", daemon=True)
         self._thread.start()
-        self._set_state(DeviceState.INACTIVE, device=self.path)
+        self._set_state(DeviceState.INACTIVE, path=self.path)  # "device" is the log line's own key
 
     def _run(self, cap: cv2.VideoCapture | None) -> None:
         loop = self._loop
         assert loop is not None, "connect() sets the loop before it starts this thread"
+        try:
+            self._capture(loop, cap)
+        except Exception as exc:  # a bug or a foreign error: the stream is lost, with why, not a silent end
+            log.error("grabber_thread_failed", device=self.path, error=repr(exc))
+            try:
+                loop.call_soon_threadsafe(self._lose, f"V4L2 capture thread failed: {exc!r}")
+            except RuntimeError:
+                pass  # the loop is closed: the daemon is gone
+
+    def _capture(self, loop: asyncio.AbstractEventLoop, cap: cv2.VideoCapture | None) -> None:
         lost = False
+        refused = False  # a frame was refused since the last good one (logged once)
+        want = (self._plane.height_px, self._plane.width_px)
         while not self._stop.is_set():
             if cap is None:
                 try:
@@ -151,9 +167,18 @@ class V4l2Source(FrameSourceBase):
                 continue
             try:
                 frame = process(img, self._clip, self._lut)
+                if frame.shape != want:
+                    raise ValueError(
+                        f"grabbed frame {frame.shape[1]}x{frame.shape[0]} px (after clip_px), but plane "
+                        f"{self._plane.name!r} is configured as {want[1]}x{want[0]} px"
+                    )
             except ValueError as exc:
-                log.error("grabber_bad_frame", device=self.path, error=str(exc))
+                if not refused:
+                    log.error("grabber_bad_frame", device=self.path, error=str(exc))
+                    refused = True
+                loop.call_soon_threadsafe(self._refuse, DeviceProtocolError(self.name, str(exc)))
                 continue
+            refused = False
             frame.flags.writeable = False
             loop.call_soon_threadsafe(self._deliver, frame, t)
         if cap is not None:
