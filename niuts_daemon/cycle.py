@@ -736,8 +736,9 @@ class Cycle:
         try:
             async with asyncio.timeout(self.cfg.hifu.write_timeout_ms / 1000.0):
                 await self.power.set_output(verdict.level, verdict.enable)
-        except (TimeoutError, DeviceError) as exc:
-            await self._trip("power_output", str(exc) or "write timed out")
+        except Exception as exc:  # TimeoutError, a DeviceError, or a driver's bug: a fault, never a dead cycle
+            why = str(exc) if isinstance(exc, (DeviceError, TimeoutError)) else f"{self.power.name}: {exc!r}"
+            await self._trip("power_output", why or "write timed out")
             off = held(verdict, self._since_verdict())  # the trip's safe off is what the module holds
             if self.on_power is not None:
                 self.on_power(off.level, off.enable, off.reasons)

@@ -28,7 +28,7 @@ from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from drivers.base import DeviceState, PowerSpec
-from drivers.errors import DeviceError, DeviceNotConnected, DeviceTimeout
+from drivers.errors import DeviceError, DeviceNotConnected, DeviceProtocolError, DeviceTimeout
 from drivers.lifecycle import LifecycleMixin
 from drivers.power.config import ModbusPowerBackend
 
@@ -93,6 +93,16 @@ class ModbusPowerOutput(LifecycleMixin):
             raise DeviceError(self.name, f"{what}: Modbus exception {getattr(r, 'exception_code', '?')}")
         return r
 
+    async def _read_one(self, what: str, request, kind: str):
+        """The one value a read of count 1 returns (its ``registers`` or ``bits``): a reply that
+        carries none (byte count 0) is a named DeviceProtocolError, not an IndexError that ends
+        the caller (the cycle's write, the start-up) unnamed."""
+        values = getattr(await self._call(what, request), kind)
+        if not values:
+            self._read_back = None  # the module's outputs are unknown now
+            raise DeviceProtocolError(self.name, f"{what}: the reply carries no value")
+        return values[0]
+
     async def connect(self) -> None:
         """Connect, write the safe state and set the host watchdog (read back)."""
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -123,12 +133,11 @@ class ModbusPowerOutput(LifecycleMixin):
                     "write host watchdog",
                     lambda: self.client.write_register(c.watchdog_register, raw, device_id=c.device_id),
                 )
-                back = (
-                    await self._call(
-                        "read host watchdog",
-                        lambda: self.client.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
-                    )
-                ).registers[0]
+                back = await self._read_one(
+                    "read host watchdog",
+                    lambda: self.client.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
+                    "registers",
+                )
                 self.watchdog_confirmed = back == raw
                 if not self.watchdog_confirmed:
                     log.error("host_watchdog_unconfirmed", device=self.name, wrote=raw, read=back)
@@ -164,18 +173,15 @@ class ModbusPowerOutput(LifecycleMixin):
             ]
             for what, request in steps if not enable else steps[::-1]:
                 await self._call(what, request)
-            lvl = (
-                await self._call(
-                    "read back level",
-                    lambda: cl.read_holding_registers(c.level_register, count=1, device_id=c.device_id),
-                )
-            ).registers[0]
+            lvl = await self._read_one(
+                "read back level",
+                lambda: cl.read_holding_registers(c.level_register, count=1, device_id=c.device_id),
+                "registers",
+            )
             en = bool(
-                (
-                    await self._call(
-                        "read back enable", lambda: cl.read_coils(c.enable_coil, count=1, device_id=c.device_id)
-                    )
-                ).bits[0]
+                await self._read_one(
+                    "read back enable", lambda: cl.read_coils(c.enable_coil, count=1, device_id=c.device_id), "bits"
+                )
             )
         self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
         if lvl != raw or en != enable:
@@ -214,18 +220,16 @@ class ModbusPowerOutput(LifecycleMixin):
         if cl is None:  # only called while connected
             raise DeviceNotConnected(self.name, "no Modbus client to check the host watchdog with")
         try:
-            back = (
-                await self._call(
-                    "read host watchdog",
-                    lambda: cl.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
-                )
-            ).registers[0]
-            tripped = (
-                await self._call(
-                    "read watchdog tripped",
-                    lambda: cl.read_discrete_inputs(c.watchdog_tripped_input, count=1, device_id=c.device_id),
-                )
-            ).bits[0]
+            back = await self._read_one(
+                "read host watchdog",
+                lambda: cl.read_holding_registers(c.watchdog_register, count=1, device_id=c.device_id),
+                "registers",
+            )
+            tripped = await self._read_one(
+                "read watchdog tripped",
+                lambda: cl.read_discrete_inputs(c.watchdog_tripped_input, count=1, device_id=c.device_id),
+                "bits",
+            )
         except DeviceError:
             self._t_watchdog_check = 0.0  # a link that fails is the write's to name (it follows); check again next time
             return

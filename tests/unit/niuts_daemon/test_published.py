@@ -243,3 +243,18 @@ async def test_a_sources_device_error_latches_and_the_cycle_goes_on():
         assert not rig.power.powered
         out = await rig.step()  # the next cycle runs, power off while the fault is latched
         assert not out.verdict.enable and "fault_latched" in out.verdict.reasons
+
+
+async def test_a_power_write_that_raises_anything_latches_and_leaves_the_output_off():
+    async with Rig() as rig:
+        audit = Audit()
+        rig.cycle.on_power = audit
+        await rig.powered()
+
+        async def broken(level: float, enable: bool) -> None:  # a driver's bug: an empty reply indexed
+            raise IndexError("list index out of range")
+
+        rig.power.set_output = broken  # type: ignore[method-assign]
+        out = await rig.step()  # no exception out of the cycle
+        assert rig.supervisor.faults["power_output"] == "power:fake: IndexError('list index out of range')"
+        _assert_published_off(rig, out, audit)
