@@ -35,7 +35,7 @@ class ReplaySource(FrameSourceBase):
         self._rec: Recording | None = None
         self._it: Iterator[tuple[int, float, np.ndarray]] | None = None
         self._task: asyncio.Task | None = None
-        self._error: Exception | None = None
+        self._pace_error: FrameError | None = None  # raised by the next next_frame
 
     async def connect(self) -> None:
         """Open the recording."""
@@ -74,7 +74,7 @@ class ReplaySource(FrameSourceBase):
             try:
                 item = self._next_raw()
             except FrameError as exc:
-                self._error = exc
+                self._pace_error = exc
                 self._event.set()
                 return
             if item is None:
@@ -103,8 +103,8 @@ class ReplaySource(FrameSourceBase):
                 await _forever()  # the recording is over: no more frames, ever
             return self._frame(item[1], time.monotonic())
         while True:
-            if self._error is not None:
-                err, self._error = self._error, None
+            if self._pace_error is not None:
+                err, self._pace_error = self._pace_error, None
                 raise err
             if self._latest is not None:
                 return await super().next_frame()
