@@ -292,7 +292,58 @@ def build_parser() -> argparse.ArgumentParser:
     room.add_argument("--dir", default="niuts-room", help="where daemon.toml, room.json, truth.jsonl and the logs go")
     room.add_argument("--faults", metavar="FILE", help="timed faults: a JSON list of {at_s, fault, arg}")
     room.set_defaults(func=_sim_room)
+    nw = ssub.add_parser(
+        "nwire-scan",
+        help="the room's calibration session: tracked N-wire scans per plane and hand-eye poses (PLUS files)",
+    )
+    nw.add_argument("--config", metavar="FILE", help="room configuration (its [sim.chain_error] is the true chain)")
+    nw.add_argument("--out", required=True, metavar="DIR", help="where the scans, phantoms and hand-eye poses go")
+    nw.add_argument("--frames", type=int, default=40, help="calibration frames per plane")
+    nw.add_argument("--validation-frames", type=int, default=20, help="validation frames per plane")
+    nw.add_argument("--hand-eye-poses", type=int, default=20)
+    nw.add_argument("--noise-mm", type=float, default=0.05, help="tracker noise per axis, mm (sd)")
+    nw.add_argument("--noise-deg", type=float, default=0.05, help="tracker rotation noise, deg (sd)")
+    nw.add_argument("--seed", type=int, default=0)
+    nw.set_defaults(func=_sim_nwire_scan)
     return ap
+
+
+def _sim_nwire_scan(args: argparse.Namespace) -> int:
+    from simroom.nwire import NWireScan, ScanSettings
+
+    cfg = load_or_report(args.config)
+    if cfg is None:
+        return 2
+    counts = {"--frames": args.frames, "--validation-frames": args.validation_frames}
+    counts["--hand-eye-poses"] = args.hand_eye_poses
+    for flag, n in counts.items():
+        if n < 3:
+            print(f"niuts: sim nwire-scan: {flag} {n}: at least 3 are needed", file=sys.stderr)
+            return 2
+    if args.noise_mm < 0 or args.noise_deg < 0:
+        print("niuts: sim nwire-scan: --noise-mm and --noise-deg must not be negative", file=sys.stderr)
+        return 2
+    settings = ScanSettings(
+        args.frames, args.validation_frames, args.hand_eye_poses, args.noise_mm, args.noise_deg, args.seed
+    )
+    try:
+        paths = NWireScan(cfg, settings).write(args.out)
+    except ValueError as exc:
+        print(f"niuts: sim nwire-scan: {exc}", file=sys.stderr)
+        return 1
+    out = args.out
+    planes = [p.name for p in cfg.imaging.planes]
+    print(f"{out}: N-wire scans of planes {planes}, hand-eye poses, the room's true chain in {paths['truth']}")
+    print("calibrate with:")
+    for p in planes:
+        print(
+            f"  niuts calibrate probe --calibration {out}/{p}-calibration.igs.mha "
+            f"--validation {out}/{p}-validation.igs.mha --phantom {out}/phantom-{p}.xml --json {out}/probe-{p}.json"
+        )
+    print(f"  niuts calibrate hand-eye --poses {out}/hand-eye.json --json {out}/hand-eye-report.json")
+    probes = " ".join(f"--probe {p}={out}/probe-{p}.json" for p in planes)
+    print(f"  niuts calibrate chain {probes} --hand-eye {out}/hand-eye-report.json --out {out}/chain.json")
+    return 0
 
 
 def _sim_room(args: argparse.Namespace) -> int:

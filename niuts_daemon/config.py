@@ -381,6 +381,31 @@ class NoiseEvent(Model):
     level: float = Field(ge=0, le=1)
 
 
+class ChainErrorConfig(Model):
+    """How far the simulated room's TRUE calibration chain is from the typed-in one (``imaging``).
+
+    The room renders with the true chain; the daemon maps with the typed-in one unless it is
+    given a calibrated chain file. Each error is a rigid offset in the frame it corrects: the
+    true ``probe_to_ee`` is the typed-in one times the offset (in the probe frame), each plane's
+    true ``image_to_probe`` the typed-in one times its offset (in the image frame, about the
+    top-left pixel). Rotations are rotation vectors (axis times angle), deg. All zero: the
+    typed-in chain is exact (the default room, which runs on the typed-in configuration).
+    """
+
+    probe_to_ee_mm: list[Annotated[float, Field(ge=-20, le=20)]] = Field(
+        [0.0, 0.0, 0.0], min_length=3, max_length=3, description="translation of the true probe_to_ee's offset, mm"
+    )
+    probe_to_ee_deg: list[Annotated[float, Field(ge=-10, le=10)]] = Field(
+        [0.0, 0.0, 0.0], min_length=3, max_length=3, description="rotation vector of that offset, deg"
+    )
+    image_to_probe_mm: list[Annotated[float, Field(ge=-20, le=20)]] = Field(
+        [0.0, 0.0, 0.0], min_length=3, max_length=3, description="every plane's image_to_probe offset, mm"
+    )
+    image_to_probe_deg: list[Annotated[float, Field(ge=-10, le=10)]] = Field(
+        [0.0, 0.0, 0.0], min_length=3, max_length=3, description="rotation vector of that offset, deg"
+    )
+
+
 class SimConfig(Model):
     """The simulated patient and treatment room (used by every ``sim`` backend)."""
 
@@ -404,6 +429,10 @@ class SimConfig(Model):
     rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
     noise: NoiseConfig = Field(default_factory=lambda: NoiseConfig())
     events: list[NoiseEvent] = Field(default_factory=list, description="timed noise-factor changes")
+    chain_error: ChainErrorConfig = Field(
+        default_factory=lambda: ChainErrorConfig(),
+        description="the room's true calibration chain against the typed-in one (0: exact)",
+    )
 
 
 class ControlConfig(Model):

@@ -14,7 +14,7 @@
 It writes ``DIR/daemon.toml`` (a daemon configuration that uses exactly these devices) and
 ``DIR/room.json`` (the device paths and ports), prints the latter as one JSON line, and keeps
 ``DIR/truth.jsonl``: per frame, the target's and the focus's true positions and the output's
-state, so that a test can check from the room's side that nothing was irradiated off target.
+state and the joints, so that a test can check from the room's side that nothing was irradiated off target.
 
 Faults, on demand (one per line on stdin) or from a timed list (``--faults FILE``: JSON, a
 list of ``{"at_s": T, "fault": NAME, "arg": ..}``; times from the room's start)::
@@ -271,6 +271,7 @@ class HardwareRoom:
                         "t": now,
                         "target": None if target is None else [round(x, 4) for x in target],
                         "focus": [round(float(x), 4) for x in focus],
+                        "q": [round(float(x), 5) for x in q],  # the joints: the planes' true poses follow from them
                         "level": m.level,
                         "enable": m.enable,
                         "override": self.override or None,

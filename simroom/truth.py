@@ -163,8 +163,37 @@ class TruthRobot:
         return (self.ee_pose(q) @ self.focus_in_ee)[:3]
 
 
+def offset(mm, deg) -> np.ndarray:
+    """4x4 rigid offset: a rotation vector ``deg`` (axis times angle, deg; Rodrigues' formula) then ``mm``."""
+    v = np.radians(np.asarray(deg, dtype=float))
+    angle = float(np.linalg.norm(v))
+    m = np.eye(4)
+    if angle > 0:
+        k = v / angle
+        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        m[:3, :3] = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+    m[:3, 3] = np.asarray(mm, dtype=float)
+    return m
+
+
+def true_probe_to_ee(cfg: Config) -> np.ndarray:
+    """Where the probe really sits on the end-effector: the typed-in pose times ``[sim.chain_error]``'s offset."""
+    e = cfg.sim.chain_error
+    return np.array(cfg.imaging.probe_to_ee, dtype=float) @ offset(e.probe_to_ee_mm, e.probe_to_ee_deg)
+
+
+def true_image_to_probe(cfg: Config, plane: int) -> np.ndarray:
+    """Where plane ``plane``'s image really is in the probe frame (typed-in pose times its offset)."""
+    e = cfg.sim.chain_error
+    nominal = np.array(cfg.imaging.planes[plane].image_to_probe, dtype=float)
+    return nominal @ offset(e.image_to_probe_mm, e.image_to_probe_deg)
+
+
 def image_to_ee(cfg: Config, plane: int) -> np.ndarray:
-    """The pose of plane ``plane``'s image frame in the end-effector frame: probe_to_ee . image_to_probe."""
-    probe_to_ee = np.array(cfg.imaging.probe_to_ee, dtype=float)
-    image_to_probe = np.array(cfg.imaging.planes[plane].image_to_probe, dtype=float)
-    return np.einsum("ij,jk->ik", probe_to_ee, image_to_probe)
+    """The TRUE pose of plane ``plane``'s image frame in the end-effector frame: probe_to_ee . image_to_probe.
+
+    The typed-in matrices with ``[sim.chain_error]`` applied: the room renders with the true
+    chain while the daemon maps with the typed-in one (or a calibrated file), so a chain error
+    shows in the room's ground truth. With the error at zero (the default) the two agree.
+    """
+    return np.einsum("ij,jk->ik", true_probe_to_ee(cfg), true_image_to_probe(cfg, plane))

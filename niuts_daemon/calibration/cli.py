@@ -50,6 +50,7 @@ def _hand_eye(args: argparse.Namespace) -> int:
     from niuts_daemon.calibration.phantom import CalibrationError
 
     truth = None
+    registered = None
     inputs: dict = {}
     try:
         if args.poses:
@@ -62,6 +63,7 @@ def _hand_eye(args: argparse.Namespace) -> int:
             try:
                 data = json.loads(Path(args.poses).read_text())
                 b_e, t_p = np.asarray(data["ee_to_base"], float), np.asarray(data["marker_to_tracker"], float)
+                registered = np.asarray(data["tracker_to_base"], float) if "tracker_to_base" in data else None
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 raise CalibrationError(
                     f"{args.poses}: expected JSON with ee_to_base and marker_to_tracker (lists of 4x4): {exc}"
@@ -81,8 +83,12 @@ def _hand_eye(args: argparse.Namespace) -> int:
                 "noise_mm": args.noise_mm,
                 "noise_deg": args.noise_deg,
             }
-        results = handeye.solve_all(b_e, t_p) if args.method == "all" else {}
-        if args.method != "all":
+        if registered is not None:  # the tracker registered to the base: X per pose, no AX = XB needed
+            results = {"registered": handeye.solve_registered(b_e, t_p, registered)}
+        elif args.method == "all":
+            results = handeye.solve_all(b_e, t_p)
+        else:
+            results = {}
             r = handeye.solve(b_e, t_p, "daniilidis" if args.method == "refined" else args.method)
             results[args.method] = handeye.refine(r, b_e, t_p) if args.method == "refined" else r
     except CalibrationError as exc:

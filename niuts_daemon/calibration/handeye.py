@@ -181,6 +181,32 @@ def refine(start: HandEye, ee_to_base: np.ndarray, marker_to_tracker: np.ndarray
     return _result(f"{start.method}+refined", x, b_t, b_e, t_p)
 
 
+def solve_registered(ee_to_base: np.ndarray, marker_to_tracker: np.ndarray, tracker_to_base: np.ndarray) -> HandEye:
+    """X with the tracker registered to the base (``B_xi_T`` known): X_i = inv(B_xi_E,i) . B_xi_T . T_xi_P,i per
+    pose, averaged (the rotation as the nearest rotation to the mean matrix).
+
+    AX = XB needs rotations about two axes; a Cartesian stage has none, and then only X's
+    rotation follows from the poses. With the tracker's pose in the base known (registered by
+    touching the base's fiducials) every pose gives X directly, translations alone suffice.
+    """
+    if len(ee_to_base) != len(marker_to_tracker):
+        raise CalibrationError(
+            f"hand-eye: {len(ee_to_base)} robot poses but {len(marker_to_tracker)} tracker poses; they must pair up"
+        )
+    if len(ee_to_base) < MIN_POSES:
+        raise CalibrationError(f"hand-eye: {len(ee_to_base)} poses; at least {MIN_POSES} (better 15+) are needed")
+    b_e = np.asarray([_rigid(m, "robot", i) for i, m in enumerate(ee_to_base)])
+    t_p = np.asarray([_rigid(m, "tracker", i) for i, m in enumerate(marker_to_tracker)])
+    b_t = _rigid(tracker_to_base, "tracker_to_base", 0)
+    per_pose = np.linalg.inv(b_e) @ b_t @ t_p
+    mean = per_pose.mean(axis=0)
+    u, _, vt = np.linalg.svd(mean[:3, :3])
+    x = np.eye(4)
+    x[:3, :3] = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    x[:3, 3] = mean[:3, 3]
+    return _result("registered tracker", x, b_t, b_e, t_p)
+
+
 def solve_all(ee_to_base: np.ndarray, marker_to_tracker: np.ndarray) -> dict[str, HandEye]:
     """Every OpenCV method on the same data, and the joint least-squares refinement of Daniilidis's result."""
     out = {m: solve(ee_to_base, marker_to_tracker, m) for m in METHODS}
