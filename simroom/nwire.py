@@ -48,7 +48,7 @@ FCAL_12_WIRES = (
     ((50.0, 0.0, 0.0), (50.0, 40.0, 0.0)),
 )
 WIRES = np.array(FCAL_12_WIRES) * SCALE  # (9, 2, 3)
-CENTRE = np.array([35.0, 20.0, 5.0]) * SCALE  # the middle of the wires: placed at the focus
+CENTRE = np.array([35.0, 20.0, 5.0]) * SCALE  # the middle of the wires: placed under the ROI centre
 FLOOR_Z_MM = -15.0 * SCALE  # the tank's floor below the wires (a long echo the segmentation must reject)
 PHANTOM_TO_REFERENCE = offset([-30.0, 10.0, 55.0], [90.0, 0.0, 0.0])  # the reference marker on the phantom
 TRACKER_TO_BASE = offset([800.0, -400.0, -1200.0], [60.0, 25.0, -40.0])  # the camera over the couch
@@ -69,7 +69,7 @@ class ScanSettings:
 
 def phantom_to_base(cfg: Config, plane: int, rng: np.random.Generator) -> np.ndarray:
     """The phantom's pose: wires along the typed-in plane's normal, N's stacked in depth, its middle
-    at the robot's home focus, placed by hand (off by up to 2 deg)."""
+    where the typed-in chain shows the ROI centre at home, placed by hand (off by up to 2 deg)."""
     robot = TruthRobot(cfg.robot)
     home = np.asarray(cfg.robot.home, dtype=float)
     nominal = robot.ee_pose(home) @ (
@@ -80,7 +80,10 @@ def phantom_to_base(cfg: Config, plane: int, rng: np.random.Generator) -> np.nda
     m[:3, :3] = np.column_stack([u, n, -v])  # phantom x across, y along the wires, z up toward the probe
     axis = rng.normal(size=3)
     m = m @ offset([0, 0, 0], axis / np.linalg.norm(axis) * rng.uniform(0.5, 2.0))
-    m[:3, 3] = robot.focus(home) - m[:3, :3] @ CENTRE
+    roi = cfg.imaging.planes[plane].roi_px
+    sp = cfg.imaging.planes[plane].spacing_mm
+    centre = nominal @ [(roi[0] + (roi[2] - 1) / 2) * sp[0], (roi[1] + (roi[3] - 1) / 2) * sp[1], 0.0, 1.0]
+    m[:3, 3] = centre[:3] - m[:3, :3] @ CENTRE
     return m
 
 
@@ -143,9 +146,26 @@ class NWireScan:
         self.probe_to_ee = true_probe_to_ee(cfg)
 
     def _joint_span(self, mm: float, deg: float) -> np.ndarray:
-        span = np.full(len(self.home), mm)
+        """Per joint, the travel that moves no corner of any image more than ``mm`` (numerically, at
+        home): 1:1 on a Cartesian stage; the 5-DOF mechanism's sliders tilt the beam and move the
+        focus by many times their own travel. A rotation with nothing in reach of it is capped at ``deg``."""
+        i2e = [image_to_ee(self.cfg, i) for i in range(len(self.cfg.imaging.planes))]
+        corners = [
+            m @ [u * p.spacing_mm[0], v * p.spacing_mm[1], 0.0, 1.0]
+            for m, p in zip(i2e, self.cfg.imaging.planes, strict=True)
+            for u in (0, p.width_px)
+            for v in (0, p.height_px)
+        ]
+        base = self.robot.ee_pose(self.home)
+        span = np.zeros(len(self.home))
+        for j in range(len(self.home)):
+            dq = np.zeros(len(self.home))
+            dq[j] = 1e-3
+            moved = self.robot.ee_pose(self.home + dq)
+            rate = max(float(np.linalg.norm((moved - base) @ c)) for c in corners) / 1e-3  # mm per unit
+            span[j] = min(mm / rate, mm) if rate > 1e-6 else mm
         if self.cfg.robot.model == "five_dof_parallel":
-            span[0] = deg  # J1 turns the mechanism about z
+            span[0] = min(span[0], deg)  # J1 turns the mechanism about z, deg
         return span
 
     def _random_joints(self, span: np.ndarray) -> np.ndarray:
@@ -193,7 +213,7 @@ class NWireScan:
                 }
             )
         if len(frames) < n:
-            raise ValueError(f"plane {p.name}: only {len(frames)} of {n} poses show every wire; the image is too small")
+            raise ValueError(f"plane {p.name}: only {len(frames)} of {n} poses of the sweep show every wire")
         return np.stack(frames), fields
 
     def hand_eye(self) -> dict:

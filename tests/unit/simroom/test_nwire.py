@@ -102,3 +102,25 @@ def test_the_session_calibrates_to_the_rooms_true_chain_through_the_command_line
 def test_a_bad_scan_request_is_refused_by_name(tmp_path, capsys):
     assert main(["sim", "nwire-scan", "--out", str(tmp_path / "s"), "--frames", "2"]) == 2
     assert "--frames 2" in capsys.readouterr().err
+
+
+def test_a_five_dof_room_calibrates_too_and_its_rotations_let_ax_xb_find_the_probe(tmp_path):
+    from niuts_daemon.calibration import handeye
+    from niuts_daemon.calibration.fcal import calibrate_probe
+    from niuts_daemon.robot import five_dof
+
+    d = load_config(None).model_dump()
+    d["robot"] = five_dof.robot().model_dump()
+    d["motion"]["axes"] = [dict(d["motion"]["axes"][0], joint=j["name"]) for j in d["robot"]["joints"]]
+    d["sim"]["chain_error"] = ERROR
+    cfg = Config.model_validate(d)
+    scan = nwire.NWireScan(cfg, nwire.ScanSettings(frames=15, validation_frames=8))
+    paths = scan.write(tmp_path)
+    res = calibrate_probe(paths["center.calibration"], paths["center.validation"], paths["center.phantom"])
+    poses = json.loads((tmp_path / "hand-eye.json").read_text())
+    true_px = truth.true_image_to_probe(cfg, 0) @ np.diag([0.3, 0.3, 1.0, 1.0])
+    roi = np.array([199.5, 199.5, 0.0, 1.0])
+    assert np.linalg.norm((res.image_to_probe - true_px) @ roi) < 0.3
+    b_e, t_p = np.array(poses["ee_to_base"]), np.array(poses["marker_to_tracker"])
+    rot, tr = handeye.pose_error(handeye.solve(b_e, t_p, "daniilidis").marker_to_ee, truth.true_probe_to_ee(cfg))
+    assert rot < 0.3 and tr < 0.5  # no registration needed: the mechanism turns the probe
