@@ -10,8 +10,7 @@ joints in truth.jsonl and its own true chain), so the tracked target is the poin
 planes' true lines through it (the daemon's own stereo rule, with the true geometry), and it
 moves with the room's breathing target from there. Tracking is switched on in the breathing's
 end-exhale pause, so which frame became the template hardly matters (the tissue then moves
-under 1 mm/s); when a loaded machine's faults lose the target, tracking starts again from a new
-template and each irradiation is judged against its own."""
+under 1 mm/s)."""
 
 from __future__ import annotations
 
@@ -109,21 +108,21 @@ def _in_exhale_pause(room: Room, timeout: float = 15.0) -> None:
     raise AssertionError("the room's target never paused")
 
 
-def _treat(room: Room, config: Path, log: Path) -> tuple[list[float], float]:
+def _treat(room: Room, config: Path, log: Path) -> tuple[float, float]:
     """One daemon on ``config``: track from the exhale pause, follow, one spot at the target.
 
     A loaded machine latches faults (late frames, a drive's late reply) that stop the robot
-    while the target breathes on, and tracking may then lose it: the operator stops and starts
-    tracking again from a new template (at most three times). Returns every track-on time and
-    the session's end, so each irradiation is judged against its own template."""
+    while the target breathes on, and tracking may lose it for a while: the operator then stops,
+    acknowledges and tries again (at most three times). The daemon cuts its template once, from
+    the first frame after `track on`, so the tracked tissue stays the same throughout. Returns
+    the track-on time and the session's end."""
     d = Daemon(SimpleNamespace(info={**room.info, "config": str(config)}), log)
-    starts: list[float] = []
     try:
+        d.recover()
+        _in_exhale_pause(room)
+        t_track = time.monotonic()
+        d.ok("track", on=True)
         for attempt in range(3):
-            d.recover()
-            _in_exhale_pause(room)
-            starts.append(time.monotonic())
-            d.ok("track", on=True)
             try:
                 for _ in range(10):  # a late frame or a drive's report latched on the way
                     d.recover()
@@ -146,11 +145,10 @@ def _treat(room: Room, config: Path, log: Path) -> tuple[list[float], float]:
                 if attempt == 2:
                     raise
                 d.call("stop")
-                d.ok("track", on=False)
         d.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
         d.ok("shutdown")
         d.proc.wait(timeout=30)
-        return starts, time.monotonic()
+        return t_track, time.monotonic()
     finally:
         d.close()
 
@@ -172,19 +170,15 @@ def _tracked_target(cfg, roi_px: list[list[int]], q: list[float]) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
-def _errors(room: Room, cfg, starts: list[float], t_end: float) -> np.ndarray:
-    """Focus-to-tracked-target distances (mm) of every frame with power on, each against the
-    template of the track-on before it."""
-    truth = [x for x in room.truth() if x.get("target") is not None and starts[0] - 1 <= x["t"] <= t_end]
-    out = []
-    for t_track, t_next in zip(starts, [*starts[1:], t_end], strict=True):
-        at = min(truth, key=lambda x: abs(x["t"] - t_track))
-        start = _tracked_target(cfg, [p.roi_px for p in cfg.imaging.planes], at["q"])
-        shift = start - np.asarray(at["target"])  # tracked tissue minus the room's target, which it moves with
-        on = [x for x in truth if t_track < x["t"] <= t_next and x["enable"] and x["level"] > 0]
-        out += [math.dist(x["focus"], np.asarray(x["target"]) + shift) for x in on]
-    assert len(out) > 20, f"too little irradiation to judge: {len(out)} frames"
-    return np.array(out)
+def _errors(room: Room, cfg, t_track: float, t_end: float) -> np.ndarray:
+    """Focus-to-tracked-target distances (mm) of every frame with power on between the two times."""
+    truth = [x for x in room.truth() if x.get("target") is not None and t_track - 1 <= x["t"] <= t_end]
+    at = min(truth, key=lambda x: abs(x["t"] - t_track))
+    start = _tracked_target(cfg, [p.roi_px for p in cfg.imaging.planes], at["q"])
+    shift = start - np.asarray(at["target"])  # tracked tissue minus the room's target, which it moves with
+    on = [x for x in truth if x["t"] > t_track and x["enable"] and x["level"] > 0]
+    assert len(on) > 20, f"too little irradiation to judge: {len(on)} frames"
+    return np.array([math.dist(x["focus"], np.asarray(x["target"]) + shift) for x in on])
 
 
 def test_a_treatment_on_the_rooms_own_calibration_lands_on_target_and_the_typed_in_chain_does_not(tmp_path):
@@ -199,10 +193,10 @@ def test_a_treatment_on_the_rooms_own_calibration_lands_on_target_and_the_typed_
         calibrated = tmp_path / "daemon-calibrated.toml"
         calibrated.write_text(tomli_w.dumps(d))
 
-        starts, t_end = _treat(room, calibrated, tmp_path / "daemon-calibrated.log")
-        on_chain = _errors(room, cfg, starts, t_end)
-        starts, t_end = _treat(room, daemon_toml, tmp_path / "daemon-typed-in.log")
-        typed_in = _errors(room, cfg, starts, t_end)
+        t_track, t_end = _treat(room, calibrated, tmp_path / "daemon-calibrated.log")
+        on_chain = _errors(room, cfg, t_track, t_end)
+        t_track, t_end = _treat(room, daemon_toml, tmp_path / "daemon-typed-in.log")
+        typed_in = _errors(room, cfg, t_track, t_end)
     finally:
         room.stop()
     summary = (
