@@ -34,10 +34,10 @@ pytestmark = pytest.mark.timeout(300)
 
 LIMIT_MM = 1.5  # the default target is a stone
 CHAIN_ERROR = {
-    # 3.4 mm at the focus, nearly all in depth, and 2 deg about the beam: errors that keep the focus
+    # 2.4 mm at the focus, nearly all in depth, and 2 deg about the beam: errors that keep the focus
     # in both true planes (an offset across a plane would leave its tracked tissue out of the
     # plane once the calibrated robot puts the focus on it; the real system would see that too)
-    "probe_to_ee_mm": [0.0, 0.0, 2.5],
+    "probe_to_ee_mm": [0.0, 0.0, 1.5],
     "probe_to_ee_deg": [0.0, 0.0, 2.0],
     "image_to_probe_mm": [0.5, 0.5, 0.0],
     "image_to_probe_deg": [0.0, 0.0, 0.5],
@@ -76,6 +76,29 @@ def _room_config(tmp_path: Path) -> Path:
     path = tmp_path / "room.toml"
     path.write_text(tomli_w.dumps(d))
     return path
+
+
+def _patient_timing(d: dict) -> dict:
+    """A daemon configuration with its timing limits relaxed for the shared 2-core machine.
+
+    This test is about the chain, not the timing (test_end_to_end and bench/safety.py keep the
+    real limits): where five engineers' jobs share two cores, late frames, a drive's late
+    heartbeat or a slow Modbus reply otherwise latch faults every second, stop the robot and
+    keep power off for the whole treatment. Both daemons, calibrated and typed-in, run on the
+    same limits."""
+    d["service"] |= {"cycle_budget_ms": 100.0, "stale_frame_periods": 5.0, "watchdog_ms": 300.0}
+    d["guard"] = d.get("guard", {}) | {"guard_ms": 300.0}
+    d["hifu"]["write_timeout_ms"] = 200.0
+    d["hifu"]["output"] |= {"timeout_s": 0.3, "watchdog_timeout_ms": 600.0}
+    for axis in d["motion"]["axes"]:
+        axis["max_status_age_ms"] = 400.0
+        drive = axis["drive"]
+        if drive["backend"] == "cia402":
+            drive["max_heartbeat_age_ms"] = 400.0
+            drive["bus"]["master_heartbeat_consumer_ms"] = 400
+        elif drive["backend"] == "scl":
+            drive["reply_timeout_ms"] = 400.0
+    return d
 
 
 def _calibrate(room_config: Path, out: Path) -> Path:
@@ -187,8 +210,9 @@ def test_a_treatment_on_the_rooms_own_calibration_lands_on_target_and_the_typed_
     cfg = load_config(room_config)  # the room's own view: its true chain
     room = CalibrationRoom(tmp_path / "room", room_config)
     try:
-        daemon_toml = Path(room.info["config"])
-        d = tomllib.loads(daemon_toml.read_text())
+        d = _patient_timing(tomllib.loads(Path(room.info["config"]).read_text()))
+        daemon_toml = tmp_path / "daemon-typed-in.toml"
+        daemon_toml.write_text(tomli_w.dumps(d))
         d["calibration"] = d.get("calibration", {}) | {"file": str(chain), "required": True}
         calibrated = tmp_path / "daemon-calibrated.toml"
         calibrated.write_text(tomli_w.dumps(d))

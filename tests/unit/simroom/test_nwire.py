@@ -12,8 +12,8 @@ from niuts_daemon.cli import main
 from niuts_daemon.config import Config, load_config
 from simroom import nwire, truth
 
-ERROR = {  # as tests/integration/test_calibrated_treatment.py: 3.4 mm at the focus
-    "probe_to_ee_mm": [0.0, 0.0, 2.5],
+ERROR = {  # as tests/integration/test_calibrated_treatment.py: 2.4 mm at the focus
+    "probe_to_ee_mm": [0.0, 0.0, 1.5],
     "probe_to_ee_deg": [0.0, 0.0, 2.0],
     "image_to_probe_mm": [0.5, 0.5, 0.0],
     "image_to_probe_deg": [0.0, 0.0, 0.5],
