@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -29,6 +31,7 @@ from niuts_daemon.cli import main
 from niuts_daemon.config import load_config
 from simroom.truth import TruthRobot, image_to_ee
 from tests.integration.test_end_to_end import ROOM_CONFIG, Daemon, Room
+from tests.paths import REPO
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -48,11 +51,6 @@ class CalibrationRoom(Room):
     """The end-to-end test's room on a configuration of our own."""
 
     def __init__(self, workdir: Path, config: Path):
-        import subprocess
-        import sys
-
-        from tests.paths import REPO
-
         self.dir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
