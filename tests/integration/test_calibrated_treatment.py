@@ -10,7 +10,7 @@ joints in truth.jsonl and its own true chain), so the tracked target is the poin
 planes' true lines through it (the daemon's own stereo rule, with the true geometry), and it
 moves with the room's breathing target from there. Tracking is switched on in the breathing's
 end-exhale pause, so which frame became the template hardly matters (the tissue then moves
-under 1 mm/s)."""
+under 1 mm/s). Each daemon gets a room of its own, with the same true chain."""
 
 from __future__ import annotations
 
@@ -150,6 +150,8 @@ def _treat(room: Room, config: Path, log: Path) -> tuple[float, float]:
                     if d.call("follow", on=True)["ok"]:
                         break
                     time.sleep(0.5)
+                else:
+                    raise AssertionError("follow refused ten times")
                 d.wait_for(lambda s: all(p["state"] == "tracking" for p in s["planes"]), 20, "not tracking")
                 time.sleep(3.0)  # the robot has caught up with the breathing
                 spot = {"offset_mm": [0.0, 0.0, 0.0], "level": 0.5, "dwell_s": 3.0}
@@ -202,25 +204,28 @@ def _errors(room: Room, cfg, t_track: float, t_end: float) -> np.ndarray:
     return np.array([math.dist(x["focus"], np.asarray(x["target"]) + shift) for x in on])
 
 
+def _session(tmp_path: Path, room_config: Path, chain: Path | None) -> tuple[np.ndarray, Path]:
+    """A fresh room (the drives a stopped daemon left faulted would hold the next one up) and one
+    daemon on the calibrated chain, or on the typed-in one; the errors with power on and the room's dir."""
+    kind = "calibrated" if chain is not None else "typed-in"
+    room = CalibrationRoom(tmp_path / f"room-{kind}", room_config)
+    try:
+        d = _patient_timing(tomllib.loads(Path(room.info["config"]).read_text()))
+        if chain is not None:
+            d["calibration"] = d.get("calibration", {}) | {"file": str(chain), "required": True}
+        config = tmp_path / f"daemon-{kind}.toml"
+        config.write_text(tomli_w.dumps(d))
+        t_track, t_end = _treat(room, config, tmp_path / f"daemon-{kind}.log")
+        return _errors(room, load_config(room_config), t_track, t_end), room.dir
+    finally:
+        room.stop()
+
+
 def test_a_treatment_on_the_rooms_own_calibration_lands_on_target_and_the_typed_in_chain_does_not(tmp_path):
     room_config = _room_config(tmp_path)
     chain = _calibrate(room_config, tmp_path / "calibration")
-    cfg = load_config(room_config)  # the room's own view: its true chain
-    room = CalibrationRoom(tmp_path / "room", room_config)
-    try:
-        d = _patient_timing(tomllib.loads(Path(room.info["config"]).read_text()))
-        daemon_toml = tmp_path / "daemon-typed-in.toml"
-        daemon_toml.write_text(tomli_w.dumps(d))
-        d["calibration"] = d.get("calibration", {}) | {"file": str(chain), "required": True}
-        calibrated = tmp_path / "daemon-calibrated.toml"
-        calibrated.write_text(tomli_w.dumps(d))
-
-        t_track, t_end = _treat(room, calibrated, tmp_path / "daemon-calibrated.log")
-        on_chain = _errors(room, cfg, t_track, t_end)
-        t_track, t_end = _treat(room, daemon_toml, tmp_path / "daemon-typed-in.log")
-        typed_in = _errors(room, cfg, t_track, t_end)
-    finally:
-        room.stop()
+    on_chain, room_dir = _session(tmp_path, room_config, chain)
+    typed_in, _ = _session(tmp_path, room_config, None)
     summary = (
         f"calibrated: max {on_chain.max():.2f} median {np.median(on_chain):.2f} mm over {len(on_chain)} frames; "
         f"typed-in: max {typed_in.max():.2f} median {np.median(typed_in):.2f} mm over {len(typed_in)} frames"
@@ -228,7 +233,7 @@ def test_a_treatment_on_the_rooms_own_calibration_lands_on_target_and_the_typed_
     assert on_chain.max() <= LIMIT_MM, summary  # issue 15's goal: the bound of the true chain
     assert np.median(typed_in) > LIMIT_MM and np.median(typed_in) > np.median(on_chain) + 1.0, summary
     # the treatment record names the chain it used
-    records = sorted((room.dir / "records").glob("treatment-*.jsonl"))
+    records = sorted((room_dir / "records").glob("treatment-*.jsonl"))
     first = [json.loads(x) for x in records[0].read_text().splitlines() if x.strip()]
     cal = [e for e in first if e.get("event") == "calibration"]
     assert cal and cal[0]["file"] == str(chain) and cal[0]["sha256"] and not cal[0]["refusals"], first[:3]
