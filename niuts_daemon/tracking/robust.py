@@ -35,7 +35,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from niuts_daemon.tracking import reacquire
 from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
+from niuts_daemon.tracking.reacquire import Chain
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,9 @@ class TrackerParams:
     forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
     min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
     agree_px: float = 2.0  # ... within this distance of each other, each at min_correlation or better
+    chain_misses: int = 4  # a lost target is followed frame to frame until this many frames in a row have no match
+    plausible_speed_factor: float = 1.5  # after a long loss, a match is plausible within max_jump_px + this x
+    min_plausible_speed_px_s: float = 10.0  # ... the fastest measured speed (at least this) x the loss's length
 
 
 @dataclass
@@ -156,6 +161,7 @@ class PlaneTracker:
         self.consistent = 0
         self.last: tuple[float, float] | None = None
         self._candidates: list[tuple[float, tuple[float, float]]] = []
+        self._chain = Chain()
 
     @property
     def bank(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
@@ -241,12 +247,21 @@ class PlaneTracker:
             p = self._coarse[(k, shape)] = PreparedTemplate(cv2.pyrDown(img), small_m, shape)
         return p
 
-    def search_frame(self, img: np.ndarray):
-        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
+    def search_frame(self, img: np.ndarray, reach: tuple[float, float, float] | None = None):
+        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution.
+
+        ``reach`` (x, y, r: top-left px) is where the measured motion can have carried the
+        target since it was last seen: a match or a rival further away cannot be the target."""
         small = cv2.pyrDown(img)
+        near = None
+        if reach is not None:
+            yy, xx = np.mgrid[0 : small.shape[0] - self.h // 2 + 1, 0 : small.shape[1] - self.w // 2 + 1]
+            near = (2 * xx - reach[0]) ** 2 + (2 * yy - reach[1]) ** 2 <= reach[2] ** 2
         best = None
         for k in range(len(self.bank)):
-            sc = self._prepared_coarse(k, small.shape).scores(small)
+            sc = raw = self._prepared_coarse(k, small.shape).scores(small)
+            if near is not None and near.shape == raw.shape:
+                sc = raw = np.where(near, raw, -1.0).astype(np.float32)
             if self.box is not None:  # only where the target can be: on its pre-operative path
                 lo, hi = self.box
                 keep = np.zeros_like(sc, dtype=bool)
@@ -257,11 +272,14 @@ class PlaneTracker:
                 sc = np.where(keep, sc, -1.0).astype(np.float32)
             cx, cy, cs = peak(sc)
             if best is None or cs > best[2]:
-                best = (cx, cy, cs, sc)
+                best = (cx, cy, cs, raw)
         if best is None:
             raise RuntimeError("PlaneTracker has an empty phase bank")
-        cx, cy, cs, sc = best
-        margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
+        cx, cy, cs, raw = best
+        # rivals anywhere the target can be, not only on the path: a look-alike of the target on
+        # the path and the target itself off it (the probe moved) are two candidates, and the
+        # one that correlates best cannot be told from the other by this search alone
+        margin = _peak_margin(raw, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
         self.last_margin = margin
         return x, y, s
@@ -288,14 +306,26 @@ class PlaneTracker:
                 why = "off the breathing path"
             if why:
                 self.state, self.consistent = "lost", 0
+                # follow the lost target frame to frame from here: re-acquisition then searches
+                # where it went, not the whole image, where a look-alike may win
+                self._chain.start(self.last, reacquire.velocity(self.hist_t, self.hist_xy), self.hist_t[-1])
+                self._chain.follow((x, y), t, self._chains_to(x, y, s, pred), p.chain_misses)
                 return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), why)
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         pred = self._forecast(t)
-        if pred is not None:
+        chained = self._chain.predict(t)
+        if chained is not None:
+            step_len = float(np.hypot(*(chained - self._chain.pos))) if self._chain.pos is not None else 0.0
+            r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
+            x, y, s = self.match_window(img, chained[0], chained[1], r, rivals_px=2 * p.max_jump_px)
+            if not self._chain.follow((x, y), t, self._chains_to(x, y, s, chained), p.chain_misses):
+                self.state, self.consistent = "lost", 0
+                return TrackOutput("lost", None, s, (float(chained[0]), float(chained[1])), "off the chain")
+        elif pred is not None:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
-            x, y, s = self.search_frame(img)
+            x, y, s = self.search_frame(img, self._reach(t))
         why = self._doubt(s) or ("" if self._on_path(x, y) else "off the breathing path")
         if why:
             self.state, self.consistent = "lost", 0
@@ -305,6 +335,22 @@ class PlaneTracker:
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
             return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
+        if self.hist_t:
+            # from the last trusted position and from the last place the chain followed it to:
+            # further than the measured motion can carry the target from either, it is not it
+            speed = reacquire.measured_speed(self.hist_t, self.hist_xy)
+            for ref, t_ref in self._refs():
+                if not reacquire.plausible(
+                    (x, y),
+                    ref,
+                    t - t_ref,
+                    speed,
+                    p.max_jump_px,
+                    p.plausible_speed_factor,
+                    p.min_plausible_speed_px_s,
+                ):
+                    self.state, self.consistent = "lost", 0
+                    return TrackOutput("lost", None, s, why="implausible jump")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
             p.max_jump_px, p.r_max_px / 2
         )
@@ -323,10 +369,36 @@ class PlaneTracker:
                 self.hist_t.append(tc)
                 self.hist_xy.append(xy)
             self._accept(x, y, t)
+            self._chain.stop()
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
         pr = None if pred is None else (float(pred[0]), float(pred[1]))
         return TrackOutput("reacquiring", None, s, pr, "re-acquiring")
+
+    def _refs(self) -> list[tuple[tuple[float, float], float]]:
+        """Where the target was last known, (top-left px, t): the last trusted position, and the
+        last match the chain carried on to after it (when newer)."""
+        refs = [(self.hist_xy[-1], self.hist_t[-1])] if self.hist_t else []
+        if refs and self._chain.seen is not None and self._chain.seen[1] > self.hist_t[-1]:
+            refs.append(((float(self._chain.seen[0][0]), float(self._chain.seen[0][1])), self._chain.seen[1]))
+        return refs
+
+    def _reach(self, t: float) -> tuple[float, float, float] | None:
+        """The disc (x, y, r) the measured motion can have carried the target to by t, from where
+        it was last known (None without a trusted history: a lost start searches everywhere)."""
+        refs = self._refs()
+        if not refs:
+            return None
+        (x, y), t_ref = refs[-1]
+        p = self.params
+        speed = max(reacquire.measured_speed(self.hist_t, self.hist_xy), p.min_plausible_speed_px_s)
+        return x, y, p.max_jump_px + p.plausible_speed_factor * speed * max(t - t_ref, 0.0)
+
+    def _chains_to(self, x: float, y: float, s: float, expected) -> bool:
+        """Does the match (x, y, s) carry the lost target's chain on from ``expected``?"""
+        return (
+            s >= self.params.min_correlation and np.hypot(x - expected[0], y - expected[1]) <= self.params.max_jump_px
+        )
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
@@ -355,6 +427,7 @@ class PlaneTracker:
         self.hist_t.clear()
         self.hist_xy.clear()
         self._candidates.clear()
+        self._chain.stop()
         self._accept(x, y, t)
 
     def _accept(self, x: float, y: float, t: float) -> None:

@@ -1,0 +1,128 @@
+"""Re-acquisition after a loss must not trust a look-alike: the chain, the plausible reach, and
+rivals anywhere in the frame (niuts_daemon/tracking/reacquire.py and its use in robust.py)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from niuts_daemon.tracking import reacquire
+from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+
+
+def speckle(rng: np.random.Generator, h: int, w: int, blur: float = 1.5) -> np.ndarray:
+    img = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), blur)
+    return ((img - img.min()) / np.ptp(img) * 200 + 20).astype(np.uint8)
+
+
+class Scene:
+    """A speckle background with the target (a 32 px patch) and an identical look-alike."""
+
+    def __init__(self, seed: int = 3):
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        self.bg = speckle(rng, 240, 320, 1.0) // 3 + 40  # low contrast: nothing resembles the patch
+        self.patch = speckle(rng, 32, 32)
+
+    def frame(self, target: tuple[int, int] | None, look_alike: tuple[int, int] | None) -> np.ndarray:
+        img = self.bg.copy()
+        for p in (target, look_alike):
+            if p is not None:
+                img[p[1] : p[1] + 32, p[0] : p[0] + 32] = self.patch
+        noise = self.rng.integers(-4, 5, img.shape)
+        return np.clip(img.astype(int) + noise, 0, 255).astype(np.uint8)
+
+
+def test_a_look_alike_is_not_trusted_after_a_loss_and_the_target_is_when_it_returns():
+    """The fCal case: the target is lost (here: it vanishes), an identical structure 90 px away
+    is the best match in the frame, and the measured motion cannot carry the target there."""
+    sc = Scene()
+    tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False))
+    tr.start_at(100, 100, 0.0)
+    t, dt = 0.0, 1 / 15
+    for k in range(10):  # slow, trusted motion: 1 px a frame
+        t += dt
+        out = tr.step(sc.frame((100 + k, 100), (200, 100)), t)
+        assert out.state == "tracking", k
+    for _ in range(30):  # 2 s without the target; the look-alike stays
+        t += dt
+        out = tr.step(sc.frame(None, (200, 100)), t)
+        assert out.pos is None and out.state == "lost", "a look-alike was trusted or became a candidate"
+    states = []
+    for _ in range(4):
+        t += dt
+        out = tr.step(sc.frame((112, 100), (200, 100)), t)
+        states.append(out.state)
+    assert states[-1] == "tracking" and out.pos == pytest.approx((112, 100), abs=0.5)
+
+
+def test_the_chain_follows_a_doubted_target_and_re_acquires_it_not_the_look_alike():
+    """While a rival makes every match doubtful the lost target is still followed frame to
+    frame, and once the rival is gone it is re-acquired where it moved to."""
+    sc = Scene(5)
+    tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False, min_peak_margin=0.3))
+    tr.start_at(60, 100, 0.0)
+    t, dt, x = 0.0, 1 / 15, 60
+    for _ in range(5):
+        t, x = t + dt, x + 2
+        assert tr.step(sc.frame((x, 100), (230, 100)), t).state == "tracking"
+    for _ in range(15):  # a copy of the target 10 px beside it: a rival peak in every frame
+        t, x = t + dt, x + 2
+        img = sc.frame((x, 100), (230, 100)).astype(float)
+        ghost = sc.frame((x + 10, 100), (230, 100)).astype(float)  # a weaker echo of it, 10 px on
+        out = tr.step((0.6 * img + 0.4 * ghost).astype(np.uint8), t)
+        assert out.pos is None, "a doubted match was trusted"
+        assert out.why in ("rival peak", "jump off the prediction", "re-acquiring"), out.why
+    assert tr._chain.alive and tr._chain.pos == pytest.approx((x, 100), abs=1.0)
+    for _ in range(4):
+        t, x = t + dt, x + 2
+        out = tr.step(sc.frame((x, 100), (230, 100)), t)
+    assert out.state == "tracking" and out.pos == pytest.approx((x, 100), abs=0.5)
+
+
+def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_off_the_path():
+    """Restricting the search to the breathing path does not remove the ambiguity: a twin of the
+    match anywhere in the frame is a rival."""
+    sc = Scene(7)
+    path = np.array([[196.0, 96.0], [204.0, 104.0]])  # the path covers the look-alike only
+    tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False), pattern_xy=path, pattern_fs=None)
+    out = tr.step(sc.frame((40, 40), (200, 100)), 0.0)
+    assert out.pos is None and out.why == "rival peak"
+    alone = PlaneTracker(sc.patch, None, TrackerParams(predict=False), pattern_xy=path, pattern_fs=None)
+    out = alone.step(sc.frame(None, (200, 100)), 0.0)
+    assert out.why == "re-acquiring"  # without the twin the same match is a candidate
+
+
+def test_chain_follows_matches_slows_on_misses_and_breaks():
+    c = reacquire.Chain()
+    assert not c.alive and c.predict(1.0) is None
+    c.start((10.0, 20.0), np.array([10.0, 0.0]), 0.0)
+    assert c.predict(0.5) == pytest.approx((15.0, 20.0))
+    assert c.follow((11.0, 20.0), 0.1, True, 2)
+    assert c.pos == pytest.approx((11.0, 20.0)) and c.vel[0] == pytest.approx(10.0)
+    v = c.vel.copy()
+    assert not c.follow((50.0, 50.0), 0.2, False, 2)
+    assert c.alive and c.pos == pytest.approx((11.0, 20.0)) and c.vel == pytest.approx(v / 2)
+    c.follow((0, 0), 0.3, False, 2)
+    c.follow((0, 0), 0.4, False, 2)
+    assert not c.alive and c.seen is not None and c.seen[0] == pytest.approx((11.0, 20.0))
+
+
+def test_measured_speed_ignores_frame_to_frame_jitter():
+    rng = np.random.default_rng(1)
+    t = list(np.arange(30) / 15)
+    xy = [(5.0 * ti + rng.normal(0, 0.5), 3.0 + rng.normal(0, 0.5)) for ti in t]
+    frame_to_frame = max(np.hypot(*np.subtract(b, a)) * 15 for a, b in zip(xy, xy[1:], strict=False))
+    assert frame_to_frame > 15.0  # the jitter, read as speed
+    assert 4.0 <= reacquire.measured_speed(t, xy) < 10.0  # the true 5 px/s, plus a little of it
+    assert reacquire.measured_speed([0.0], [(1.0, 1.0)]) == 0.0
+
+
+def test_plausible_reach_grows_with_the_loss_and_the_speed():
+    # reach = max_jump (6) + factor (1.5) x speed x loss
+    assert reacquire.plausible((12, 0), (0, 0), 1.0, 5.0, 6.0, 1.5, 1.0)  # 12 <= 13.5
+    assert not reacquire.plausible((16, 0), (0, 0), 1.0, 5.0, 6.0, 1.5, 1.0)  # 16 > 13.5
+    assert reacquire.plausible((16, 0), (0, 0), 2.0, 5.0, 6.0, 1.5, 1.0)  # 16 <= 21
+    assert reacquire.plausible((16, 0), (0, 0), 1.0, 0.0, 6.0, 1.5, 10.0)  # the floor on the speed: 21
+    assert not reacquire.plausible((16, 0), (0, 0), 1.0, 0.0, 6.0, 1.5, 1.0)
