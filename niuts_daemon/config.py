@@ -304,6 +304,9 @@ class TrackingConfig(Model):
     bank_agreement: int = Field(
         2, ge=1, le=16, description="robust: bank entries that must agree on the target's place before it is trusted"
     )
+    max_forecast_disagreement_mm: float = Field(
+        2.0, gt=0, description="a target further from the servo's breathing forecast is not trusted, mm"
+    )
 
 
 class ServoConfig(Model):

@@ -36,7 +36,7 @@ from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
 from niuts_daemon.lateness import LateTolerance
-from niuts_daemon.plane_tracking import PlaneTracking, roi
+from niuts_daemon.plane_tracking import PlaneTracking, forecast_check, roi
 from niuts_daemon.power_law import PredictedErrorLaw
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
@@ -519,6 +519,7 @@ class Cycle:
             sv = self.cfg.servo
             horizon = age_s + sv.lead_s if sv.prediction != "none" else 0.0  # frame age + command-to-motion
             predicted = None
+            est = forecast_check(self.predictor, t_cap, est, self.cfg.tracking.max_forecast_disagreement_mm)
             if self.predictor is not None:
                 if est.trusted and est.target_mm is not None:  # a trusted estimate has its target
                     self.predictor.add(t_cap, est.target_mm)

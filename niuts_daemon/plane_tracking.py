@@ -9,6 +9,11 @@ Two ways, per ``tracking.method``:
   :class:`~niuts_daemon.tracking.robust.PlaneTracker` per plane.
 
 Pure: frames in, tracks out; the cycle does the waiting and the timing.
+
+:func:`forecast_check` is the base-frame evidence the image alone lacks: a target the planes
+agree on, but far from where the servo's breathing predictor forecast it, is distrusted (a
+look-alike the trackers locked onto moves the target by a structure's spacing in one frame,
+breathing does not).
 """
 
 from __future__ import annotations
@@ -17,9 +22,13 @@ import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from drivers.base import Frame
 from niuts_daemon.config import Config, PlaneConfig
+from niuts_daemon.stages import TargetEstimate
 from niuts_daemon.tracking import plain
+from niuts_daemon.tracking.forecast import BreathingPredictor
 
 
 def roi(plane: PlaneConfig) -> tuple[int, int, int, int]:
@@ -120,3 +129,31 @@ class PlaneTracking:
         (ValueError when a ROI does not fit its frame)."""
         self.templates = tuple(plain.Template.from_roi(f.image, roi) for f, roi in zip(frames, self.rois, strict=True))
         self.tracks = tuple(plain.start(t) for t in self.templates)
+
+
+def forecast_check(
+    predictor: BreathingPredictor | None, t: float, est: TargetEstimate, limit_mm: float
+) -> TargetEstimate:
+    """``est``, distrusted when its target lies more than ``limit_mm`` from where the breathing
+    predictor forecast it at t (capture time, s); unchanged without a ready, fresh forecast.
+
+    Only a forecast from a recent trusted sample (within the predictor's ``max_gap_s``) judges:
+    after a longer loss the pattern starts again from the re-acquired target, so a real change
+    of the breathing pauses power for at most that gap, never for good."""
+    if predictor is None or not est.trusted or est.target_mm is None or not predictor.ready or not predictor.t:
+        return est
+    gap = t - predictor.t[-1]
+    if gap <= 0 or gap > predictor.max_gap_s:
+        return est
+    forecast = predictor.predict(gap)
+    if forecast is None:
+        return est
+    d = float(np.linalg.norm(np.asarray(est.target_mm, dtype=float) - forecast))
+    if d <= limit_mm:
+        return est
+    return dataclasses.replace(
+        est,
+        trusted=False,
+        error_mm=None,
+        why=f"target {d:.1f} mm from the breathing forecast (limit {limit_mm:g} mm)",
+    )
