@@ -58,7 +58,8 @@ class TrackerParams:
     forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
     forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
     min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
-    agree_px: float = 2.0  # ... within this distance of each other, each at min_correlation or better
+    agree_px: float = 2.0  # ... within this distance of each other, the best at min_correlation or better ...
+    support_min_correlation: float = 0.2  # ... and each supporting entry's own peak at least this high
     chain_misses: int = 4  # a lost target is followed frame to frame until this many frames in a row have no match
     plausible_speed_factor: float = 1.5  # after a long loss, a match is plausible within max_jump_px + this x
     min_plausible_speed_px_s: float = 10.0  # ... the fastest measured speed (at least this) x the loss's length
@@ -193,8 +194,13 @@ class PlaneTracker:
             raise RuntimeError("PlaneTracker has an empty phase bank")
         bx, by = best[0], best[1]
         p = self.params
+        # an entry supports the best one when its own peak lies at the same place: an entry cut at
+        # another breathing phase correlates less with the tissue now (deformed, out of plane),
+        # but a look-alike of one entry does not put the others' peaks on it
         self.last_support = sum(
-            1 for px, py, s in peaks if s >= p.min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
+            1
+            for px, py, s in peaks
+            if s >= p.support_min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
         )
         return best
 
