@@ -278,13 +278,14 @@ class PlaneTracker:
                 sc = np.where(keep, sc, -1.0).astype(np.float32)
             cx, cy, cs = peak(sc)
             if best is None or cs > best[2]:
-                best = (cx, cy, cs, raw)
+                best = (cx, cy, cs, raw if near is not None else sc)
         if best is None:
             raise RuntimeError("PlaneTracker has an empty phase bank")
         cx, cy, cs, raw = best
-        # rivals anywhere the target can be, not only on the path: a look-alike of the target on
-        # the path and the target itself off it (the probe moved) are two candidates, and the
-        # one that correlates best cannot be told from the other by this search alone
+        # after a loss, rivals anywhere the target can have moved to, not only on the path: a
+        # look-alike of the target on the path and the target itself off it (the probe moved)
+        # are two candidates, and the one that correlates best cannot be told from the other
+        # by this search alone (a lost start, with no motion to bound it, looks on the path)
         margin = _peak_margin(raw, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
         self.last_margin = margin

@@ -81,17 +81,20 @@ def test_the_chain_follows_a_doubted_target_and_re_acquires_it_not_the_look_alik
     assert out.state == "tracking" and out.pos == pytest.approx((x, 100), abs=0.5)
 
 
-def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_off_the_path():
-    """Restricting the search to the breathing path does not remove the ambiguity: a twin of the
-    match anywhere in the frame is a rival."""
+def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_within_reach_off_the_path():
+    """After a loss, restricting the search to the breathing path does not remove the ambiguity:
+    a twin of the match anywhere the target can have moved to is a rival."""
     sc = Scene(7)
     path = np.array([[196.0, 96.0], [204.0, 104.0]])  # the path covers the look-alike only
     tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False), pattern_xy=path, pattern_fs=None)
-    out = tr.step(sc.frame((40, 40), (200, 100)), 0.0)
-    assert out.pos is None and out.why == "rival peak"
-    alone = PlaneTracker(sc.patch, None, TrackerParams(predict=False), pattern_xy=path, pattern_fs=None)
-    out = alone.step(sc.frame(None, (200, 100)), 0.0)
-    assert out.why == "re-acquiring"  # without the twin the same match is a candidate
+    img = sc.frame((40, 40), (200, 100))
+    x, y, s = tr.search_frame(img, reach=(60.0, 60.0, 250.0))  # the target was last seen near (60, 60)
+    assert (x, y) == pytest.approx((200, 100), abs=0.5) and s > 0.9  # the best match on the path ...
+    assert tr._doubt(s) == "rival peak"  # ... has a twin off it, within reach
+    tr.search_frame(img, reach=(200.0, 100.0, 60.0))  # the twin is out of reach
+    assert tr._doubt(s) == ""
+    tr.search_frame(img)  # a lost start, with no motion to bound the search: on the path alone
+    assert tr._doubt(s) == ""
 
 
 def test_chain_follows_matches_slows_on_misses_and_breaks():
