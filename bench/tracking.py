@@ -61,6 +61,7 @@ def evaluate(s: scoring.ScoringSet, n_small: int, n_large: int) -> dict:
     for size_class, n, sizes in (("small", n_small, scoring.SMALL), ("large", n_large, scoring.LARGE)):
         errs: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}
         refused = {m: 0 for m in METHODS}
+        gates: dict[str, collections.Counter] = {m: collections.Counter() for m in METHODS}
         for roi in scoring.draw_rois(s, n, sizes):
             truth = s.truth(roi)
             for m in METHODS:
@@ -80,6 +81,7 @@ def evaluate(s: scoring.ScoringSet, n_small: int, n_large: int) -> dict:
                 errs[m].append(e)
                 fin = e[np.isfinite(e)]
                 why = collections.Counter(o.why for o in outs if o.why)
+                gates[m].update(why)
                 res["per_roi"].append(
                     {
                         "roi": list(roi),
@@ -99,6 +101,8 @@ def evaluate(s: scoring.ScoringSet, n_small: int, n_large: int) -> dict:
                     }
         for m in METHODS:
             res.setdefault(m, {})[size_class] = scoring.score(errs[m], refused[m], len(s.live))
+            # which gate distrusted how many frames (of built ROIs): what the miss rate is made of
+            res[m][size_class]["untrusted_why"] = dict(gates[m].most_common())
     return res
 
 
@@ -188,6 +192,10 @@ def main() -> int:
                     f"  {m:<13}{size_class:<7}{v['rois']:>5}{v['refused']:>8}{v['miss_rate_pct']:>8.2f}{f(v['mean_mm']):>9}"
                     f"{f(v['p95_mm']):>8}{f(v['largest_trusted_error_mm']):>8}{v['trusted_over_2_5mm']:>8}"
                 )
+                if v.get("untrusted_why"):
+                    print(
+                        "    untrusted frames by gate: " + ", ".join(f"{k} {n}" for k, n in v["untrusted_why"].items())
+                    )
     if not args.no_wires:
         res["wires"] = plus_wires.evaluate_all()
         for name, w in res["wires"].items():

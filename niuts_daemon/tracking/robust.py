@@ -328,7 +328,8 @@ class PlaneTracker:
             x, y, s = self.match_window(img, chained[0], chained[1], r, rivals_px=2 * p.max_jump_px)
             if not self._chain.follow((x, y), t, self._chains_to(x, y, s, chained), p.chain_misses):
                 self.state, self.consistent = "lost", 0
-                return TrackOutput("lost", None, s, (float(chained[0]), float(chained[1])), "off the chain")
+                why = "correlation" if s < p.min_correlation else "off the chain"
+                return TrackOutput("lost", None, s, (float(chained[0]), float(chained[1])), why)
         elif pred is not None:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
