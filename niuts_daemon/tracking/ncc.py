@@ -147,10 +147,13 @@ def subpixel(scores: np.ndarray, bx: int, by: int, best: float) -> tuple[float, 
             a, c = (cols[0] + cols[2] - 2.0 * cols[1]) / 6.0, (rows[0] + rows[2] - 2.0 * rows[1]) / 6.0
             b = (z[2, 2] + z[0, 0] - z[0, 2] - z[2, 0]) / 4.0
             det = 4.0 * a * c - b * b
-            if a < 0 and det > 0:  # a maximum; the integer peak is the best sample, so within half a pixel
+            if a < 0 and det > 0:  # a maximum
+                # the integer peak is the best sample: the position stays in its pixel, so that
+                # rounding it gives that sample back (whose score is the one reported)
+                lim = 0.5 - 1e-6
                 dx = (b * gy - 2.0 * c * gx) / det
                 dy = (b * gx - 2.0 * a * gy) / det
-                return bx + float(np.clip(dx, -0.5, 0.5)), by + float(np.clip(dy, -0.5, 0.5))
+                return bx + float(np.clip(dx, -lim, lim)), by + float(np.clip(dy, -lim, lim))
     dx = _parabola(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < W - 1 else 0.0
     dy = _parabola(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < H - 1 else 0.0
     return bx + dx, by + dy
