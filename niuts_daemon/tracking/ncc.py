@@ -130,32 +130,9 @@ def _parabola(cm: float, c0: float, cp: float) -> float:
 
 
 def subpixel(scores: np.ndarray, bx: int, by: int, best: float) -> tuple[float, float]:
-    """Sub-pixel refinement of the integer peak (bx, by): the vertex of the 2-D quadratic fitted
-    (least squares) to its 3x3 neighbourhood, or a parabola in x and in y where that has none.
-
-    Two separate parabolas through the peak's row and column see a peak elongated along a
-    diagonal (an echo of an oblique wire, a tilted speckle grain) as shifted towards the axes;
-    the 2-D fit's cross term removes that bias (on the USTC stepper recording, the residual RMS
-    above a brightness centroid's fell from 0.046 to 0.017 mm)."""
-    H, W = scores.shape
-    if 0 < bx < W - 1 and 0 < by < H - 1:
-        z = scores[by - 1 : by + 2, bx - 1 : bx + 2].astype(np.float64)
-        if np.isfinite(z).all():
-            cols, rows = z.sum(axis=0), z.sum(axis=1)
-            # closed-form least squares on the 3x3 grid: z = c0 + gx x + gy y + a x^2 + b xy + c y^2
-            gx, gy = (cols[2] - cols[0]) / 6.0, (rows[2] - rows[0]) / 6.0
-            a, c = (cols[0] + cols[2] - 2.0 * cols[1]) / 6.0, (rows[0] + rows[2] - 2.0 * rows[1]) / 6.0
-            b = (z[2, 2] + z[0, 0] - z[0, 2] - z[2, 0]) / 4.0
-            det = 4.0 * a * c - b * b
-            if a < 0 and det > 0:  # a maximum
-                # the integer peak is the best sample: the position stays in its pixel, so that
-                # rounding it gives that sample back (whose score is the one reported)
-                lim = 0.5 - 1e-6
-                dx = (b * gy - 2.0 * c * gx) / det
-                dy = (b * gx - 2.0 * a * gy) / det
-                return bx + float(np.clip(dx, -lim, lim)), by + float(np.clip(dy, -lim, lim))
-    dx = _parabola(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < W - 1 else 0.0
-    dy = _parabola(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < H - 1 else 0.0
+    """Parabolic sub-pixel refinement of the integer peak (bx, by) in x and in y."""
+    dx = _parabola(scores[by, bx - 1], best, scores[by, bx + 1]) if 0 < bx < scores.shape[1] - 1 else 0.0
+    dy = _parabola(scores[by - 1, bx], best, scores[by + 1, bx]) if 0 < by < scores.shape[0] - 1 else 0.0
     return bx + dx, by + dy
 
 
