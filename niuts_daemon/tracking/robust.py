@@ -257,7 +257,8 @@ class PlaneTracker:
         """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution.
 
         ``reach`` (x, y, r: top-left px) is where the measured motion can have carried the
-        target since it was last seen: a match or a rival further away cannot be the target."""
+        target since it was last seen: a match further away is not taken, but it still counts
+        as a rival of the one that is."""
         small = cv2.pyrDown(img)
         near = None
         if reach is not None:
@@ -267,7 +268,7 @@ class PlaneTracker:
         for k in range(len(self.bank)):
             sc = raw = self._prepared_coarse(k, small.shape).scores(small)
             if near is not None and near.shape == raw.shape:
-                sc = raw = np.where(near, raw, -1.0).astype(np.float32)
+                sc = np.where(near, raw, -1.0).astype(np.float32)
             if self.box is not None:  # only where the target can be: on its pre-operative path
                 lo, hi = self.box
                 keep = np.zeros_like(sc, dtype=bool)
@@ -282,10 +283,10 @@ class PlaneTracker:
         if best is None:
             raise RuntimeError("PlaneTracker has an empty phase bank")
         cx, cy, cs, raw = best
-        # after a loss, rivals anywhere the target can have moved to, not only on the path: a
-        # look-alike of the target on the path and the target itself off it (the probe moved)
-        # are two candidates, and the one that correlates best cannot be told from the other
-        # by this search alone (a lost start, with no motion to bound it, looks on the path)
+        # after a loss the match is sought within reach, but its rivals anywhere in the frame: a
+        # look-alike of the target within reach (or on the path) and the target itself beyond
+        # it (faster than measured, or carried off the path by the probe) are two candidates,
+        # and this search alone cannot tell which is which (a lost start looks on the path)
         margin = _peak_margin(raw, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
         self.last_margin = margin

@@ -49,12 +49,14 @@ def test_a_look_alike_is_not_trusted_after_a_loss_and_the_target_is_when_it_retu
         t += dt
         out = tr.step(sc.frame(None, (200, 100)), t)
         assert out.pos is None and out.state == "lost", "a look-alike was trusted or became a candidate"
-    states = []
-    for _ in range(4):
+    for _ in range(4):  # the target is back, its twin still there: a whole-frame search cannot tell them apart
         t += dt
         out = tr.step(sc.frame((112, 100), (200, 100)), t)
-        states.append(out.state)
-    assert states[-1] == "tracking" and out.pos == pytest.approx((112, 100), abs=0.5)
+        assert out.pos is None and out.why == "rival peak"
+    for _ in range(4):  # the twin gone, the target is re-acquired where it is
+        t += dt
+        out = tr.step(sc.frame((112, 100), None), t)
+    assert out.state == "tracking" and out.pos == pytest.approx((112, 100), abs=0.5)
 
 
 def test_the_chain_follows_a_doubted_target_and_re_acquires_it_not_the_look_alike():
@@ -81,9 +83,9 @@ def test_the_chain_follows_a_doubted_target_and_re_acquires_it_not_the_look_alik
     assert out.state == "tracking" and out.pos == pytest.approx((x, 100), abs=0.5)
 
 
-def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_within_reach_off_the_path():
-    """After a loss, restricting the search to the breathing path does not remove the ambiguity:
-    a twin of the match anywhere the target can have moved to is a rival."""
+def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_off_the_path():
+    """After a loss, restricting the search to the breathing path (or the reach) does not remove
+    the ambiguity: a twin of the match anywhere in the frame is a rival."""
     sc = Scene(7)
     path = np.array([[196.0, 96.0], [204.0, 104.0]])  # the path covers the look-alike only
     tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False), pattern_xy=path, pattern_fs=None)
@@ -91,8 +93,9 @@ def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_within_re
     x, y, s = tr.search_frame(img, reach=(60.0, 60.0, 250.0))  # the target was last seen near (60, 60)
     assert (x, y) == pytest.approx((200, 100), abs=0.5) and s > 0.9  # the best match on the path ...
     assert tr._doubt(s) == "rival peak"  # ... has a twin off it, within reach
-    tr.search_frame(img, reach=(200.0, 100.0, 60.0))  # the twin is out of reach
-    assert tr._doubt(s) == ""
+    x, y, s = tr.search_frame(img, reach=(200.0, 100.0, 60.0))  # the twin is beyond the reach ...
+    assert (x, y) == pytest.approx((200, 100), abs=0.5)
+    assert tr._doubt(s) == "rival peak"  # ... but may be the target, faster than measured
     tr.search_frame(img)  # a lost start, with no motion to bound the search: on the path alone
     assert tr._doubt(s) == ""
 
