@@ -37,7 +37,6 @@ import numpy as np
 
 from niuts_daemon.tracking import reacquire
 from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
-from niuts_daemon.tracking.reacquire import Chain
 
 
 @dataclass(frozen=True)
@@ -60,7 +59,6 @@ class TrackerParams:
     min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
     agree_px: float = 2.0  # ... within this distance of each other, the best at min_correlation or better ...
     support_min_correlation: float = 0.2  # ... and each supporting entry's own peak at least this high
-    chain_misses: int = 4  # a lost target is followed frame to frame until this many frames in a row have no match
     plausible_speed_factor: float = 1.5  # after a long loss, a match is plausible within max_jump_px + this x
     min_plausible_speed_px_s: float = 10.0  # ... the fastest measured speed (at least this) x the loss's length
 
@@ -162,7 +160,6 @@ class PlaneTracker:
         self.consistent = 0
         self.last: tuple[float, float] | None = None
         self._candidates: list[tuple[float, tuple[float, float]]] = []
-        self._chain = Chain()
 
     @property
     def bank(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
@@ -314,24 +311,11 @@ class PlaneTracker:
                 why = "off the breathing path"
             if why:
                 self.state, self.consistent = "lost", 0
-                # follow the lost target frame to frame from here: re-acquisition then searches
-                # where it went, not the whole image, where a look-alike may win
-                self._chain.start(self.last, reacquire.velocity(self.hist_t, self.hist_xy), self.hist_t[-1])
-                self._chain.follow((x, y), t, self._chains_to(x, y, s, pred), p.chain_misses)
                 return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), why)
             self._accept(x, y, t)
             return TrackOutput("tracking", (x, y), s, (float(pred[0]), float(pred[1])))
         pred = self._forecast(t)
-        chained = self._chain.predict(t)
-        if chained is not None:
-            step_len = float(np.hypot(*(chained - self._chain.pos))) if self._chain.pos is not None else 0.0
-            r = int(np.clip(p.r_min_px + p.k_step * step_len, p.r_min_px, p.r_max_px))
-            x, y, s = self.match_window(img, chained[0], chained[1], r, rivals_px=2 * p.max_jump_px)
-            if not self._chain.follow((x, y), t, self._chains_to(x, y, s, chained), p.chain_misses):
-                self.state, self.consistent = "lost", 0
-                why = "correlation" if s < p.min_correlation else "off the chain"
-                return TrackOutput("lost", None, s, (float(chained[0]), float(chained[1])), why)
-        elif pred is not None:
+        if pred is not None:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
             x, y, s = self.search_frame(img, self._reach(t))
@@ -344,22 +328,17 @@ class PlaneTracker:
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
             return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
-        if self.hist_t:
-            # from the last trusted position and from the last place the chain followed it to:
-            # further than the measured motion can carry the target from either, it is not it
-            speed = reacquire.measured_speed(self.hist_t, self.hist_xy)
-            for ref, t_ref in self._refs():
-                if not reacquire.plausible(
-                    (x, y),
-                    ref,
-                    t - t_ref,
-                    speed,
-                    p.max_jump_px,
-                    p.plausible_speed_factor,
-                    p.min_plausible_speed_px_s,
-                ):
-                    self.state, self.consistent = "lost", 0
-                    return TrackOutput("lost", None, s, why="implausible jump")
+        if self.hist_t and not reacquire.plausible(
+            (x, y),
+            self.hist_xy[-1],
+            t - self.hist_t[-1],
+            reacquire.measured_speed(self.hist_t, self.hist_xy),
+            p.max_jump_px,
+            p.plausible_speed_factor,
+            p.min_plausible_speed_px_s,
+        ):
+            self.state, self.consistent = "lost", 0  # further than the measured motion can carry it
+            return TrackOutput("lost", None, s, why="implausible jump")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
             p.max_jump_px, p.r_max_px / 2
         )
@@ -378,36 +357,20 @@ class PlaneTracker:
                 self.hist_t.append(tc)
                 self.hist_xy.append(xy)
             self._accept(x, y, t)
-            self._chain.stop()
             return TrackOutput("tracking", (x, y), s)
         self.state = "reacquiring"
         pr = None if pred is None else (float(pred[0]), float(pred[1]))
         return TrackOutput("reacquiring", None, s, pr, "re-acquiring")
 
-    def _refs(self) -> list[tuple[tuple[float, float], float]]:
-        """Where the target was last known, (top-left px, t): the last trusted position, and the
-        last match the chain carried on to after it (when newer)."""
-        refs = [(self.hist_xy[-1], self.hist_t[-1])] if self.hist_t else []
-        if refs and self._chain.seen is not None and self._chain.seen[1] > self.hist_t[-1]:
-            refs.append(((float(self._chain.seen[0][0]), float(self._chain.seen[0][1])), self._chain.seen[1]))
-        return refs
-
     def _reach(self, t: float) -> tuple[float, float, float] | None:
-        """The disc (x, y, r) the measured motion can have carried the target to by t, from where
-        it was last known (None without a trusted history: a lost start searches everywhere)."""
-        refs = self._refs()
-        if not refs:
+        """The disc (x, y, r) the measured motion can have carried the target to by t from its last
+        trusted position (None without a trusted history: a lost start searches everywhere)."""
+        if not self.hist_t:
             return None
-        (x, y), t_ref = refs[-1]
+        (x, y), t_ref = self.hist_xy[-1], self.hist_t[-1]
         p = self.params
         speed = max(reacquire.measured_speed(self.hist_t, self.hist_xy), p.min_plausible_speed_px_s)
         return x, y, p.max_jump_px + p.plausible_speed_factor * speed * max(t - t_ref, 0.0)
-
-    def _chains_to(self, x: float, y: float, s: float, expected) -> bool:
-        """Does the match (x, y, s) carry the lost target's chain on from ``expected``?"""
-        return (
-            s >= self.params.min_correlation and np.hypot(x - expected[0], y - expected[1]) <= self.params.max_jump_px
-        )
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
@@ -436,7 +399,6 @@ class PlaneTracker:
         self.hist_t.clear()
         self.hist_xy.clear()
         self._candidates.clear()
-        self._chain.stop()
         self._accept(x, y, t)
 
     def _accept(self, x: float, y: float, t: float) -> None:

@@ -1,5 +1,5 @@
-"""Re-acquisition after a loss must not trust a look-alike: the chain, the plausible reach, and
-rivals anywhere in the frame (niuts_daemon/tracking/reacquire.py and its use in robust.py)."""
+"""Re-acquisition after a loss must not trust a look-alike: the plausible reach, and rivals
+anywhere in the frame (niuts_daemon/tracking/reacquire.py and its use in robust.py)."""
 
 from __future__ import annotations
 
@@ -59,30 +59,6 @@ def test_a_look_alike_is_not_trusted_after_a_loss_and_the_target_is_when_it_retu
     assert out.state == "tracking" and out.pos == pytest.approx((112, 100), abs=0.5)
 
 
-def test_the_chain_follows_a_doubted_target_and_re_acquires_it_not_the_look_alike():
-    """While a rival makes every match doubtful the lost target is still followed frame to
-    frame, and once the rival is gone it is re-acquired where it moved to."""
-    sc = Scene(5)
-    tr = PlaneTracker(sc.patch, None, TrackerParams(predict=False, min_peak_margin=0.3))
-    tr.start_at(60, 100, 0.0)
-    t, dt, x = 0.0, 1 / 15, 60
-    for _ in range(5):
-        t, x = t + dt, x + 2
-        assert tr.step(sc.frame((x, 100), (230, 100)), t).state == "tracking"
-    for _ in range(15):  # a copy of the target 10 px beside it: a rival peak in every frame
-        t, x = t + dt, x + 2
-        img = sc.frame((x, 100), (230, 100)).astype(float)
-        ghost = sc.frame((x + 10, 100), (230, 100)).astype(float)  # a weaker echo of it, 10 px on
-        out = tr.step((0.6 * img + 0.4 * ghost).astype(np.uint8), t)
-        assert out.pos is None, "a doubted match was trusted"
-        assert out.why in ("rival peak", "jump off the prediction", "re-acquiring"), out.why
-    assert tr._chain.alive and tr._chain.pos == pytest.approx((x, 100), abs=1.0)
-    for _ in range(4):
-        t, x = t + dt, x + 2
-        out = tr.step(sc.frame((x, 100), (230, 100)), t)
-    assert out.state == "tracking" and out.pos == pytest.approx((x, 100), abs=0.5)
-
-
 def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_off_the_path():
     """After a loss, restricting the search to the breathing path (or the reach) does not remove
     the ambiguity: a twin of the match anywhere in the frame is a rival."""
@@ -98,21 +74,6 @@ def test_a_whole_frame_match_on_the_path_is_doubted_when_its_twin_lies_off_the_p
     assert tr._doubt(s) == "rival peak"  # ... but may be the target, faster than measured
     tr.search_frame(img)  # a lost start, with no motion to bound the search: on the path alone
     assert tr._doubt(s) == ""
-
-
-def test_chain_follows_matches_slows_on_misses_and_breaks():
-    c = reacquire.Chain()
-    assert not c.alive and c.predict(1.0) is None
-    c.start((10.0, 20.0), np.array([10.0, 0.0]), 0.0)
-    assert c.predict(0.5) == pytest.approx((15.0, 20.0))
-    assert c.follow((11.0, 20.0), 0.1, True, 2)
-    assert c.pos == pytest.approx((11.0, 20.0)) and c.vel[0] == pytest.approx(10.0)
-    v = c.vel.copy()
-    assert not c.follow((50.0, 50.0), 0.2, False, 2)
-    assert c.alive and c.pos == pytest.approx((11.0, 20.0)) and c.vel == pytest.approx(v / 2)
-    c.follow((0, 0), 0.3, False, 2)
-    c.follow((0, 0), 0.4, False, 2)
-    assert not c.alive and c.seen is not None and c.seen[0] == pytest.approx((11.0, 20.0))
 
 
 def test_measured_speed_ignores_frame_to_frame_jitter():
