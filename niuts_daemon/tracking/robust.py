@@ -24,8 +24,11 @@
   that forecast is searched, and a match is a candidate only within ``max_jump_px`` plus
   ``forecast_slack_px_s`` per second of loss of the forecast, so a look-alike elsewhere on the
   path cannot capture the tracker;
-  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame. Either
-  way a match is trusted only after ``reacquire_frames`` consecutive consistent matches.
+  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame, taking
+  a match only within the reach the measured motion allows since the last trusted position
+  (:mod:`niuts_daemon.tracking.reacquire`) and counting as its rivals every comparable match
+  in the frame, within reach or not. Either way a match is trusted only after
+  ``reacquire_frames`` consecutive consistent matches.
 """
 
 from __future__ import annotations
