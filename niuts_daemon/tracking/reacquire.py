@@ -2,7 +2,7 @@
 
 A lost target is re-acquired by searching for it again, and the best match somewhere else in
 the image can be an identical structure (the next wire dot of an N-wire phantom, another
-vessel of the same calibre). :func:`plausible` is the evidence from the motion itself: the
+vessel of the same calibre). :func:`reach` (and :func:`plausible`) is the evidence from the motion itself: the
 largest displacement from the last trusted position that the measured motion allows over the
 loss (the fastest speed measured while trusted, over spans long enough that a match's jitter
 does not read as speed, times a factor, times the loss's length, plus the jump allowed in one
@@ -54,3 +54,18 @@ def plausible(
     """Can the target have moved from ``last`` to ``xy`` in ``loss_s`` at the measured speed?"""
     reach = max_jump_px + factor * max(speed_px_s, min_speed_px_s) * max(loss_s, 0.0)
     return bool(np.hypot(xy[0] - last[0], xy[1] - last[1]) <= reach)
+
+
+def reach(
+    hist_t: list[float],
+    hist_xy: list[tuple[float, float]],
+    t: float,
+    max_jump_px: float,
+    factor: float,
+    min_speed_px_s: float,
+) -> tuple[float, float, float]:
+    """The disc (x, y, r) around the last trusted position that the target can have reached by t
+    at the speed measured over the trusted history (``hist_t`` must not be empty)."""
+    x, y = hist_xy[-1]
+    speed = max(measured_speed(hist_t, hist_xy), min_speed_px_s)
+    return float(x), float(y), max_jump_px + factor * speed * max(t - hist_t[-1], 0.0)

@@ -331,15 +331,8 @@ class PlaneTracker:
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
             return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
-        if self.hist_t and not reacquire.plausible(
-            (x, y),
-            self.hist_xy[-1],
-            t - self.hist_t[-1],
-            reacquire.measured_speed(self.hist_t, self.hist_xy),
-            p.max_jump_px,
-            p.plausible_speed_factor,
-            p.min_plausible_speed_px_s,
-        ):
+        disc = self._reach(t)
+        if disc is not None and np.hypot(x - disc[0], y - disc[1]) > disc[2]:
             self.state, self.consistent = "lost", 0  # further than the measured motion can carry it
             return TrackOutput("lost", None, s, why="implausible jump")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
@@ -370,10 +363,10 @@ class PlaneTracker:
         trusted position (None without a trusted history: a lost start searches everywhere)."""
         if not self.hist_t:
             return None
-        (x, y), t_ref = self.hist_xy[-1], self.hist_t[-1]
         p = self.params
-        speed = max(reacquire.measured_speed(self.hist_t, self.hist_xy), p.min_plausible_speed_px_s)
-        return x, y, p.max_jump_px + p.plausible_speed_factor * speed * max(t - t_ref, 0.0)
+        return reacquire.reach(
+            self.hist_t, self.hist_xy, t, p.max_jump_px, p.plausible_speed_factor, p.min_plausible_speed_px_s
+        )
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
