@@ -24,8 +24,11 @@
   that forecast is searched, and a match is a candidate only within ``max_jump_px`` plus
   ``forecast_slack_px_s`` per second of loss of the forecast, so a look-alike elsewhere on the
   path cannot capture the tracker;
-  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame. Either
-  way a match is trusted only after ``reacquire_frames`` consecutive consistent matches.
+  after a longer loss, or without a pattern, a coarse-to-fine search of the whole frame, taking
+  a match only within the reach the measured motion allows since the last trusted position
+  (:mod:`niuts_daemon.tracking.reacquire`) and counting as its rivals every comparable match
+  in the frame, within reach or not. Either way a match is trusted only after
+  ``reacquire_frames`` consecutive consistent matches.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from niuts_daemon.tracking import reacquire
 from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
 
 
@@ -56,7 +60,10 @@ class TrackerParams:
     forecast_s: float = 2.0  # re-acquire around the pattern forecast for losses up to this long
     forecast_slack_px_s: float = 4.0  # ... accepting a match within max_jump_px + this x the loss's length
     min_bank_agreement: int = 2  # with a bank, this many entries must put the target at one place ...
-    agree_px: float = 2.0  # ... within this distance of each other, each at min_correlation or better
+    agree_px: float = 2.0  # ... within this distance of each other, the best at min_correlation or better ...
+    support_min_correlation: float = 0.2  # ... and each supporting entry's own peak at least this high
+    plausible_speed_factor: float = 1.5  # after a long loss, a match is plausible within max_jump_px + this x
+    min_plausible_speed_px_s: float = 10.0  # ... the fastest measured speed (at least this) x the loss's length
 
 
 @dataclass
@@ -187,8 +194,13 @@ class PlaneTracker:
             raise RuntimeError("PlaneTracker has an empty phase bank")
         bx, by = best[0], best[1]
         p = self.params
+        # an entry supports the best one when its own peak lies at the same place: an entry cut at
+        # another breathing phase correlates less with the tissue now (deformed, out of plane),
+        # but a look-alike of one entry does not put the others' peaks on it
         self.last_support = sum(
-            1 for px, py, s in peaks if s >= p.min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
+            1
+            for px, py, s in peaks
+            if s >= p.support_min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
         )
         return best
 
@@ -241,12 +253,22 @@ class PlaneTracker:
             p = self._coarse[(k, shape)] = PreparedTemplate(cv2.pyrDown(img), small_m, shape)
         return p
 
-    def search_frame(self, img: np.ndarray):
-        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution."""
+    def search_frame(self, img: np.ndarray, reach: tuple[float, float, float] | None = None):
+        """Coarse-to-fine whole-frame search: half resolution, then +-3 px at full resolution.
+
+        ``reach`` (x, y, r: top-left px) is where the measured motion can have carried the
+        target since it was last seen: a match further away is not taken, but it still counts
+        as a rival of the one that is."""
         small = cv2.pyrDown(img)
+        near = None
+        if reach is not None:
+            yy, xx = np.mgrid[0 : small.shape[0] - self.h // 2 + 1, 0 : small.shape[1] - self.w // 2 + 1]
+            near = (2 * xx - reach[0]) ** 2 + (2 * yy - reach[1]) ** 2 <= reach[2] ** 2
         best = None
         for k in range(len(self.bank)):
-            sc = self._prepared_coarse(k, small.shape).scores(small)
+            sc = raw = self._prepared_coarse(k, small.shape).scores(small)
+            if near is not None and near.shape == raw.shape:
+                sc = np.where(near, raw, -1.0).astype(np.float32)
             if self.box is not None:  # only where the target can be: on its pre-operative path
                 lo, hi = self.box
                 keep = np.zeros_like(sc, dtype=bool)
@@ -257,11 +279,15 @@ class PlaneTracker:
                 sc = np.where(keep, sc, -1.0).astype(np.float32)
             cx, cy, cs = peak(sc)
             if best is None or cs > best[2]:
-                best = (cx, cy, cs, sc)
+                best = (cx, cy, cs, raw if near is not None else sc)
         if best is None:
             raise RuntimeError("PlaneTracker has an empty phase bank")
-        cx, cy, cs, sc = best
-        margin = _peak_margin(sc, cx, cy, cs, max(2, min(self.w, self.h) // 8))
+        cx, cy, cs, raw = best
+        # after a loss the match is sought within reach, but its rivals anywhere in the frame: a
+        # look-alike of the target within reach (or on the path) and the target itself beyond
+        # it (faster than measured, or carried off the path by the probe) are two candidates,
+        # and this search alone cannot tell which is which (a lost start looks on the path)
+        margin = _peak_margin(raw, cx, cy, cs, max(2, min(self.w, self.h) // 8))
         x, y, s = self.match_window(img, 2 * cx, 2 * cy, 3)
         self.last_margin = margin
         return x, y, s
@@ -295,7 +321,7 @@ class PlaneTracker:
         if pred is not None:
             x, y, s = self.match_window(img, pred[0], pred[1], p.r_max_px, rivals_px=p.r_max_px / 2)
         else:
-            x, y, s = self.search_frame(img)
+            x, y, s = self.search_frame(img, self._reach(t))
         why = self._doubt(s) or ("" if self._on_path(x, y) else "off the breathing path")
         if why:
             self.state, self.consistent = "lost", 0
@@ -305,6 +331,10 @@ class PlaneTracker:
         ):
             self.state, self.consistent = "lost", 0  # too far from where the breathing puts it
             return TrackOutput("lost", None, s, (float(pred[0]), float(pred[1])), "off the forecast")
+        disc = self._reach(t)
+        if disc is not None and np.hypot(x - disc[0], y - disc[1]) > disc[2]:
+            self.state, self.consistent = "lost", 0  # further than the measured motion can carry it
+            return TrackOutput("lost", None, s, why="implausible jump")
         near = self.last is not None and np.hypot(x - self.last[0], y - self.last[1]) <= max(
             p.max_jump_px, p.r_max_px / 2
         )
@@ -327,6 +357,16 @@ class PlaneTracker:
         self.state = "reacquiring"
         pr = None if pred is None else (float(pred[0]), float(pred[1]))
         return TrackOutput("reacquiring", None, s, pr, "re-acquiring")
+
+    def _reach(self, t: float) -> tuple[float, float, float] | None:
+        """The disc (x, y, r) the measured motion can have carried the target to by t from its last
+        trusted position (None without a trusted history: a lost start searches everywhere)."""
+        if not self.hist_t:
+            return None
+        p = self.params
+        return reacquire.reach(
+            self.hist_t, self.hist_xy, t, p.max_jump_px, p.plausible_speed_factor, p.min_plausible_speed_px_s
+        )
 
     def _forecast(self, t: float) -> np.ndarray | None:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
