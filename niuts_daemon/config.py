@@ -402,6 +402,11 @@ class SimConfig(Model):
     drift_period_s: float = Field(120.0, ge=10, le=3600, description="period of that drift, s")
     stone: bool = Field(False, description="a 3 mm kidney stone at the focus, casting an acoustic shadow")
     rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
+    renderer: Literal["scatterers", "speckle-field"] = Field(
+        "speckle-field",
+        description="how the room forms its frames: 'speckle-field' warps the tissue's echo, computed once, by the"
+        " motion (a few ms a frame); 'scatterers' splats every scatterer every frame (10-20 ms a frame)",
+    )
     noise: NoiseConfig = Field(default_factory=lambda: NoiseConfig())
     events: list[NoiseEvent] = Field(default_factory=list, description="timed noise-factor changes")
 

@@ -28,6 +28,7 @@ from niuts_daemon.config import Config, NoiseConfig
 from simroom.patient import Breathing, BreathingParams
 from simroom.phantom import Phantom, PhantomParams
 from simroom.scanner import PlaneScanner
+from simroom.speckle import SpeckleFieldScanner
 from simroom.truth import TruthRobot, image_to_ee
 
 
@@ -71,6 +72,29 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
                 bhi = bhi.copy()
                 bhi[axis] = ahi[axis]
     return [(lo, hi) for lo, hi in out if np.all(hi > lo)]
+
+
+START_LAYERS = 6  # speckle-field layers each side of home built before the room reports ready
+FOLLOW_MARGIN_MM = 3.0  # how far the robot's following may lag or overshoot the target, beyond the breathing
+
+
+def field_reach(cfg: Config, home_pose: np.ndarray) -> tuple[float, float, float]:
+    """How far (mm) tissue that a plane sees can lie from its home image, along the home
+    image's u, v and normal: the largest breathing excursion (a breath's amplitude varies up
+    to 1.5 times the configured one) and drift, with the plane following the target or not."""
+    pp = 1.5 * np.abs(np.asarray(cfg.sim.breathing_pp_mm, dtype=float))
+    r = np.abs(home_pose[:3, :3].T) @ pp + cfg.sim.drift_mm + FOLLOW_MARGIN_MM
+    return (float(r[0]), float(r[1]), float(r[2]))
+
+
+def make_scanner(cfg: Config, phantom: Phantom, i: int, home_pose: np.ndarray) -> PlaneScanner:
+    """The renderer of plane ``i`` that ``[sim] renderer`` names."""
+    p = cfg.imaging.planes[i]
+    seed = cfg.sim.seed * 100 + i
+    if cfg.sim.renderer == "speckle-field":
+        reach = field_reach(cfg, home_pose)
+        return SpeckleFieldScanner(phantom, p.width_px, p.height_px, _vec2(p.spacing_mm), home_pose, reach, seed=seed)
+    return PlaneScanner(phantom, p.width_px, p.height_px, _vec2(p.spacing_mm), home_pose, seed=seed)
 
 
 def _vec3(v: Sequence[float]) -> tuple[float, float, float]:
@@ -123,10 +147,7 @@ class Room:
             return
         params = PhantomParams(stone=s.stone, rib=s.rib, stone_center=tuple(self.target0), seed=s.seed)
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
-        self.scanners = [
-            PlaneScanner(self.phantom, p.width_px, p.height_px, _vec2(p.spacing_mm), pose, seed=s.seed * 100 + i)
-            for i, (p, pose) in enumerate(zip(cfg.imaging.planes, poses, strict=True))
-        ]
+        self.scanners = [make_scanner(cfg, self.phantom, i, pose) for i, pose in enumerate(poses)]
 
     def world_phantom(self) -> Phantom:
         """The phantom; only a room made with ``world=True`` has one (the device process's has none)."""
@@ -205,9 +226,16 @@ def render_worker(cfg_json: str, conn) -> None:
     its own it can never delay the room's answers to the daemon (a power write's read-back).
     """
     room = Room(Config.model_validate_json(cfg_json))
+    fields = [sc for sc in room.scanners if isinstance(sc, SpeckleFieldScanner)]
+    for sc in fields:  # the layers the first breaths need; the rest fill in while the room waits
+        for k in range(sc.kc - START_LAYERS, sc.kc + START_LAYERS + 1):
+            sc.build_layer(min(max(k, 0), sc.n_layers - 1))
     conn.send(("ready",))
     while True:
         try:
+            while fields and not conn.poll(0):  # one layer at a time: a request waits one layer at most
+                if not fields[0].build_next():
+                    fields.pop(0)
             req = conn.recv()
         except (EOFError, OSError):
             return

@@ -104,9 +104,27 @@ class PlaneScanner:
         self, image_to_base: np.ndarray, d: np.ndarray, t: float, nl: NoiseConfig, focus_base: np.ndarray | None = None
     ) -> np.ndarray:
         """The 8-bit frame for the plane at pose ``image_to_base`` and displacement d (mm)."""
+        d32 = np.asarray(d, dtype=np.float32)
+        grid_re, grid_im = self.scatter_echo(image_to_base, d32, t, nl)
+        if nl.nf4 > 0 and focus_base is not None:
+            self._bubbles(grid_re, grid_im, image_to_base, focus_base, t, nl.nf4)
+        return self.finish(self._psf(grid_re), self._psf(grid_im), image_to_base, d32, nl)
+
+    def scatter_echo(
+        self,
+        image_to_base: np.ndarray,
+        d32: np.ndarray,
+        t: float,
+        nl: NoiseConfig,
+        shape: tuple[int, int] | None = None,
+        row0: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The complex echo (real, imaginary) of the scatterers near the plane, before the
+        point-spread function, on a grid of ``shape`` (rows, columns; default the image's) whose
+        row ``row0`` is the image's top (depth 0)."""
+        h, w = shape or (self.H, self.W)
         o = image_to_base[:3, 3].astype(np.float32)
         uh, vh, nh = (image_to_base[:3, i].astype(np.float32) for i in range(3))
-        d32 = np.asarray(d, dtype=np.float32)
         ranges = self.select(float(o @ self.normal0), float(d32 @ self.normal0))
         pos = self._gather(ranges, self.pos)
         f = self._gather(ranges, self.f)
@@ -118,11 +136,11 @@ class PlaneScanner:
         v += f * np.float32(d32 @ a_v) - np.float32(o @ a_v)
         e = pos @ nh
         e += f * np.float32(d32 @ nh) - np.float32(o @ nh)
-        inside = (u >= 0) & (u < self.W - 1) & (v >= 0) & (v < self.H - 1)
+        inside = (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
         u, v, e = u[inside], v[inside], e[inside]
         amp0 = self._gather(ranges, self.amp)[inside]
         ph0 = self._gather(ranges, self.phase0)[inside]
-        depth = v * self.sv
+        depth = (v - np.float32(row0)) * self.sv
         se = self.ELEV_SIGMA0_MM * np.sqrt(1 + ((depth - self.ELEV_FOCUS_MM) / self.ELEV_RAYLEIGH_MM) ** 2)
         amp = amp0 * np.exp(-0.5 * (e / se) ** 2)
         phase = ph0 + np.float32(4 * np.pi / WAVELENGTH_MM) * depth
@@ -130,11 +148,13 @@ class PlaneScanner:
             phase = phase + np.float32(nl.nf3 * np.pi) * np.sin(np.float32(2 * np.pi * 0.35 * t) + ph0)
         re = amp * np.cos(phase)
         im = amp * np.sin(phase)
-        grid_re, grid_im = self._splat(u, v, re, im)
-        if nl.nf4 > 0 and focus_base is not None:
-            self._bubbles(grid_re, grid_im, image_to_base, focus_base, t, nl.nf4)
-        grid_re = self._psf(grid_re)
-        grid_im = self._psf(grid_im)
+        return self._splat(u, v, re, im, (h, w))
+
+    def finish(
+        self, grid_re: np.ndarray, grid_im: np.ndarray, image_to_base: np.ndarray, d32: np.ndarray, nl: NoiseConfig
+    ) -> np.ndarray:
+        """The 8-bit frame from the complex echo after the point-spread function: shadows and
+        contact loss, thermal noise, envelope, depth gain, blur, log compression (in place)."""
         trans = self._transmission(image_to_base, d32, nl)
         if trans is not None:
             grid_re *= trans
@@ -161,19 +181,20 @@ class PlaneScanner:
         """``grid`` convolved with the point-spread function (lateral and axial kernels)."""
         return cv2.sepFilter2D(grid, -1, self.k_lat, self.k_ax)
 
-    def _splat(self, u, v, re, im):
+    def _splat(self, u, v, re, im, shape: tuple[int, int]):
+        h, w = shape
         iu = u.astype(np.int32)
         iv = v.astype(np.int32)
         fu = u - iu
         fv = v - iv
-        n = self.W * self.H
-        base = iv * self.W + iu
+        n = w * h
+        base = iv * w + iu
         gre = np.zeros(n, np.float64)
         gim = np.zeros(n, np.float64)
-        for off, w in ((0, (1 - fu) * (1 - fv)), (1, fu * (1 - fv)), (self.W, (1 - fu) * fv), (self.W + 1, fu * fv)):
-            gre += np.bincount(base + off, weights=re * w, minlength=n)[:n]
-            gim += np.bincount(base + off, weights=im * w, minlength=n)[:n]
-        return gre.astype(np.float32).reshape(self.H, self.W), gim.astype(np.float32).reshape(self.H, self.W)
+        for off, wt in ((0, (1 - fu) * (1 - fv)), (1, fu * (1 - fv)), (w, (1 - fu) * fv), (w + 1, fu * fv)):
+            gre += np.bincount(base + off, weights=re * wt, minlength=n)[:n]
+            gim += np.bincount(base + off, weights=im * wt, minlength=n)[:n]
+        return gre.astype(np.float32).reshape(h, w), gim.astype(np.float32).reshape(h, w)
 
     def _column_shadow(self, image_to_base, center_base, radius, trans, strength):
         """Shadow below a sphere/cylinder cross-section: columns whose beam passes within
