@@ -100,6 +100,8 @@ class Service:
         return [self.power, *self.axes, self.focus, *self.sources]
 
     def _outcome(self, out: CycleOutcome) -> None:
+        if not out.deadline_met:  # which stage overran (or whether the cycle was only descheduled)
+            log.warning("late_cycle", seq=out.seq, cycle_ms=round(out.cycle_ms, 3), stage_ms=out.stage_ms)
         if self.live is not None:  # first: before the plan may move its aim on to the next spot
             self.live.publish(out)
         self._window.append(out)

@@ -75,6 +75,7 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
 
 
 START_LAYERS = 6  # speckle-field layers each side of home built before the room reports ready
+IDLE_BUILD_S = 0.02  # the renderer builds another layer after this long without a request, s
 FOLLOW_MARGIN_MM = 3.0  # how far the robot's following may lag or overshoot the target, beyond the breathing
 
 
@@ -233,9 +234,13 @@ def render_worker(cfg_json: str, conn) -> None:
     conn.send(("ready",))
     while True:
         try:
-            while fields and not conn.poll(0):  # one layer at a time: a request waits one layer at most
+            # one layer at a time, and only after a pause with no request: building holds no
+            # request for more than one layer, and takes at most about half a core from the
+            # daemon and the room's devices while they start
+            if fields and not conn.poll(IDLE_BUILD_S):
                 if not fields[0].build_next():
                     fields.pop(0)
+                continue
             req = conn.recv()
         except (EOFError, OSError):
             return

@@ -3,6 +3,9 @@ that moves as the room's ground truth says, the noise factors, and the choice by
 
 from __future__ import annotations
 
+import multiprocessing
+import threading
+import time
 import tomllib
 
 import numpy as np
@@ -11,7 +14,7 @@ import pytest
 from niuts_daemon.config import NoiseConfig, parse_config
 from niuts_daemon.errors import ConfigError
 from niuts_daemon.tracking import plain
-from simroom.room import Room
+from simroom.room import Room, render_worker
 from simroom.scanner import PlaneScanner
 from simroom.speckle import SpeckleFieldScanner
 from tests.paths import DEFAULT_CONFIG
@@ -172,3 +175,31 @@ def test_layers_built_in_any_order_give_the_same_frame():
     d = np.array([12.0, 1.0, 4.0])
     np.testing.assert_array_equal(lazy.render(pose, d, 0.0, QUIET), eager.render(pose, d, 0.0, QUIET))
     assert not eager.build_next()
+
+
+def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
+    """The renderer's process loop (run here in a thread): it answers a request with the frames
+    the room renders for it, before and after the idle time in which it builds the other layers."""
+    cfg = cfg_with(noise={"nf1": 0.0})
+    mine, theirs = multiprocessing.Pipe()
+    worker = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
+    worker.start()
+    try:
+        assert mine.poll(60) and mine.recv() == ("ready",)
+        ref = Room(cfg)
+        for t in (0.3, 2.1):  # before and after a second of idle building
+            q = list(ref.home + [1.0, -0.5, 0.5])
+            mine.send(("render", t, 123.0, q))
+            assert mine.poll(30)
+            kind, t_cap, target, frames = mine.recv()
+            ref.actual = np.asarray(q)
+            want_target, want = ref.render(t)
+            assert kind == "frames" and t_cap == 123.0
+            assert target == pytest.approx(tuple(want_target))
+            for a, b in zip(frames, want, strict=True):
+                np.testing.assert_array_equal(a, b)
+            time.sleep(1.0)
+    finally:
+        mine.send(None)
+        worker.join(timeout=30)
+    assert not worker.is_alive()
