@@ -163,6 +163,12 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=300, help="repetitions of the speed measurement")
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-wires", action="store_true")
+    ap.add_argument(
+        "--renderer",
+        choices=("scatterers", "speckle-field"),
+        default=None,
+        help="the project's simulator's [sim] renderer for its sets (default: config.toml's)",
+    )
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     rng = np.random.default_rng(2026)
@@ -170,11 +176,12 @@ def main() -> int:
     for name in [n for n in args.sets.split(",") if n]:
         if name not in SETS:
             ap.error(f"--sets: unknown set {name!r} (one of {', '.join(SETS)})")
-        make = sim_sets.own_set if name in sim_sets.OWN else sim_sets.psf_set
         t0 = time.perf_counter()
-        r = res["sets"][name] = evaluate(
-            make(name, args.fps, args.seconds, args.live_seconds), args.templates, args.large
-        )
+        if name in sim_sets.OWN:
+            world = sim_sets.own_set(name, args.fps, args.seconds, args.live_seconds, args.renderer)
+        else:
+            world = sim_sets.psf_set(name, args.fps, args.seconds, args.live_seconds)
+        r = res["sets"][name] = evaluate(world, args.templates, args.large)
         print(f"set {name} ({time.perf_counter() - t0:.0f} s): {r['what']}")
         print(
             f"  {'method':<13}{'size':<7}{'ROIs':>5}{'refused':>8}{'miss %':>8}{'mean mm':>9}{'p95 mm':>8}{'max mm':>8}{'>2.5mm':>8}"

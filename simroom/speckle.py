@@ -154,9 +154,22 @@ class SpeckleFieldScanner(PlaneScanner):
             + self.cv[..., None] * image_to_base[:3, 1]
         ).reshape(-1, 3)
         d64 = np.asarray(d, dtype=float)
-        p = x - self.ph.motion_weight(x)[:, None] * d64
-        for _ in range(3):  # p = x - f(p) d: a contraction (|grad f . d| < 0.5), three steps reach 1e-3 mm
-            p = x - self.ph.motion_weight(p)[:, None] * d64
+        # p = x - s d with s = f(p): one scalar equation per point, h(s) = s - f(x - s d) = 0, whose
+        # slope 1 + grad f . d stays in (0.3, 2): the plain iteration s <- f(x - s d) converges
+        # only as (grad f . d)^n (0.6 per step across the abdominal wall at deep inhale), secant
+        # steps superlinearly: five evaluations of f leave < 1e-4 mm
+        f = self.ph.motion_weight
+        s_prev = f(x)
+        s = f(x - s_prev[:, None] * d64)
+        h_prev = s_prev - s
+        for _ in range(3):
+            h = s - f(x - s[:, None] * d64)
+            denom = h - h_prev
+            ok = np.abs(denom) > 1e-15
+            step = np.where(ok, h * (s - s_prev) / np.where(ok, denom, 1.0), 0.0)
+            s_prev, h_prev = s, h
+            s = s - step
+        p = x - s[:, None] * d64
         q = (p - self.org0) @ self.rot0  # tissue in the home image's (u, v, n), mm
         m = np.empty((len(q), 3), np.float32)
         m[:, 0] = q[:, 0] / self.su + self.mu

@@ -76,18 +76,22 @@ def _frames(key: str, render: Callable[[float], np.ndarray], ts: np.ndarray) -> 
     return frames
 
 
-def own_set(name: str, fps: float, pre_s: float, live_s: float) -> ScoringSet:
-    """A set from the project's simulator (centre plane, static probe, 0.3 mm/px)."""
+def own_set(name: str, fps: float, pre_s: float, live_s: float, renderer: str | None = None) -> ScoringSet:
+    """A set from the project's simulator (centre plane, static probe, 0.3 mm/px); ``renderer``:
+    the room's ``[sim] renderer`` (default: config.toml's)."""
     what, scenario = OWN[name]
     d = tomllib.loads((REPO / "config.toml").read_text())
     sim = d["sim"]
+    if renderer is not None:
+        sim["renderer"] = renderer
     sim.update({k: v for k, v in scenario.items() if k != "noise"})
     sim["noise"].update(scenario.get("noise", {}))
     sim["seed"] = 11 + list(OWN).index(name)
     room = Room(parse_config(d))
     t_pre = np.arange(int(pre_s * fps)) / fps
     t_live = pre_s + np.arange(int(live_s * fps)) / fps
-    frames = _frames(name, lambda t: room.render(t)[1][0], np.concatenate([t_pre, t_live]))
+    key = f"{name}-{room.cfg.sim.renderer}"
+    frames = _frames(key, lambda t: room.render(t)[1][0], np.concatenate([t_pre, t_live]))
     pre, live = frames[: len(t_pre)], frames[len(t_pre) :]
     pose = room.plane_poses()[0]
     pose_inv = np.linalg.inv(pose)

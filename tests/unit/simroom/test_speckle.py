@@ -91,6 +91,26 @@ def test_the_tissue_at_the_stone_follows_the_ground_truth(rooms, follow):
             room.actual = room.home.copy()
 
 
+def test_every_pixel_shows_the_tissue_the_motion_model_puts_there(rooms):
+    """Across the whole image, wall and kidney alike (where the motion weight changes fastest
+    the inverse motion is hardest): the tissue point each pixel samples, moved by the
+    phantom's own model, lands on that pixel: to a fifth of a pixel where the motion bends
+    fastest (the coarse map's bilinear interpolation, 2.4 mm apart), 0.005 mm typically."""
+    room = rooms[0]
+    sc, pose = room.scanners[0], room.plane_poses()[0]
+    d = np.array([22.0, 4.5, 9.0])  # the deepest inhale the breathing allows (1.5 x its amplitude)
+    mu, mv, layer = sc.pixel_map(pose, d, 0.0, QUIET)
+    ys, xs = np.mgrid[0 : sc.H : 7, 0 : sc.W : 7]
+    fc = np.stack([mu[ys, xs], mv[ys, xs], layer[ys, xs]], axis=-1).reshape(-1, 3).astype(float)
+    q = np.stack([(fc[:, 0] - sc.mu) * sc.su, (fc[:, 1] - sc.mv) * sc.sv, (fc[:, 2] - sc.kc) * sc.ELEV_STEP_MM], 1)
+    p = q @ sc.rot0.T + sc.org0  # the material points, base frame at t = 0
+    x = (pose @ np.stack([xs.ravel() * sc.su, ys.ravel() * sc.sv, 0 * xs.ravel(), 1 + 0 * xs.ravel()]))[:3].T
+    inside = (fc[:, 0] > 0) & (fc[:, 0] < sc.tile_w - 1.01) & (fc[:, 1] > 0) & (fc[:, 1] < sc.tile_h - 1.01)
+    assert inside.mean() > 0.99
+    err = np.linalg.norm(room.phantom.position(p, d) - x, axis=1)[inside]
+    assert err.max() < 0.06 and np.median(err) < 0.01
+
+
 def test_a_template_at_the_stone_is_found_where_the_truth_says(rooms):
     """End to end in the image: the stone's template from the first frame, matched in later
     frames with the robot following a little behind, moves as the ground truth's projection
