@@ -1,7 +1,7 @@
 """B-mode frames from precomputed speckle fields warped by the motion: the room's cheap renderer.
 
 The scatterer renderer (:class:`~simroom.scanner.PlaneScanner`) splats a million scatterers per
-frame and plane (10-20 ms on this machine's cores). The image model does not need that: the
+frame and plane (about 9 ms on one of this machine's cores). The image model does not need that: the
 echo of a tissue point depends only on the tissue around it, which moves rigidly over the
 point-spread function's few tenths of a millimetre. So the complex echo (after the
 point-spread function, before the envelope) is computed once, in **tissue coordinates**, on
