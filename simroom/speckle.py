@@ -87,17 +87,19 @@ class SpeckleFieldScanner(PlaneScanner):
         self.kc = int(math.ceil((reach_mm[2] + self.NF3_ELEV_MM) / self.ELEV_STEP_MM)) + 1
         self.n_layers = 2 * self.kc + 1
         self.tile_w, self.tile_h = width + 2 * self.mu, height + 2 * self.mv
-        cols = max(1, min(self.n_layers, _MAX_ATLAS_PX // self.tile_w))
-        rows = -(-self.n_layers // cols)
+        # the atlas: rows of tiles, each row's last tile repeating the next row's first, so that
+        # layer k + 1 is always the tile right of layer k's: one lookup per pixel, not two
+        self.per_row = max(1, min(self.n_layers - 1, _MAX_ATLAS_PX // self.tile_w - 1))
+        rows = (self.n_layers - 2) // self.per_row + 1
         if rows * self.tile_h > _MAX_ATLAS_PX:
             raise ValueError(
                 f"reach_mm {reach_mm} needs {self.n_layers} layers of {self.tile_w}x{self.tile_h} px: "
                 f"more than one {_MAX_ATLAS_PX}-px atlas holds"
             )
-        self.atlas = np.zeros((rows * self.tile_h, cols * self.tile_w, 2), np.float32)
-        ks = np.arange(self.n_layers + 1).clip(max=self.n_layers - 1)  # k0 + 1 of the top layer: itself
-        self.tile_x = ((ks % cols) * self.tile_w).astype(np.float32)
-        self.tile_y = ((ks // cols) * self.tile_h).astype(np.float32)
+        self.atlas = np.zeros((rows * self.tile_h, (self.per_row + 1) * self.tile_w, 2), np.float32)
+        ks = np.arange(self.n_layers)
+        self.tile_x = ((ks % self.per_row) * self.tile_w).astype(np.float32)
+        self.tile_y = ((ks // self.per_row) * self.tile_h).astype(np.float32)
         self.home = home
         self.built = np.zeros(self.n_layers, bool)
         # the coarse grid as cv2.resize's bilinear upscaling by COARSE_PX sees it (pixel centres:
@@ -120,9 +122,14 @@ class SpeckleFieldScanner(PlaneScanner):
         shift = _translation(-self.mu * self.su * self.rot0[:, 0] - self.mv * self.sv * self.rot0[:, 1])
         pose = _translation((k - self.kc) * self.ELEV_STEP_MM * self.rot0[:, 2]) @ shift @ self.home
         re, im = self.scatter_echo(pose, np.zeros(3, np.float32), 0.0, NO_NOISE, (self.tile_h, self.tile_w), self.mv)
-        y, x = int(self.tile_y[k]), int(self.tile_x[k])
-        self.atlas[y : y + self.tile_h, x : x + self.tile_w, 0] = self._psf(re)
-        self.atlas[y : y + self.tile_h, x : x + self.tile_w, 1] = self._psf(im)
+        row, col = divmod(k, self.per_row)
+        slots = [(row, col)] if row * self.tile_h < self.atlas.shape[0] else []
+        if col == 0 and row > 0:  # also the last tile of the row above
+            slots.append((row - 1, self.per_row))
+        field = np.dstack([self._psf(re), self._psf(im)])
+        for r, c in slots:
+            y, x = r * self.tile_h, c * self.tile_w
+            self.atlas[y : y + self.tile_h, x : x + self.tile_w] = field
         self.built[k] = True
 
     def build_next(self) -> bool:
@@ -181,7 +188,7 @@ class SpeckleFieldScanner(PlaneScanner):
             m[..., 2] += np.float32(amp) * np.sin(np.float32(2 * np.pi * self.NF3_HZ * t) + self.nf3_phase)
         np.clip(m[..., 0], 0, self.tile_w - 1.001, out=m[..., 0])
         np.clip(m[..., 1], 0, self.tile_h - 1.001, out=m[..., 1])
-        np.clip(m[..., 2], 0, self.n_layers - 1, out=m[..., 2])
+        np.clip(m[..., 2], 0, self.n_layers - 1.001, out=m[..., 2])  # the floor is at most the last but one
         return m
 
     def _upscale(self, coarse: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -214,11 +221,13 @@ class SpeckleFieldScanner(PlaneScanner):
         for k in range(lo, hi + 1):  # bilinear interpolation stays within the grid's range
             self.build_layer(k)
         mu, mv, layer = self._upscale(coarse)
-        k0 = layer.astype(np.int32)  # >= 0: the floor
+        k0 = layer.astype(np.intp)  # >= 0: the floor; intp, so that indexing converts nothing
         w1 = layer - k0.astype(np.float32)
-        c0 = cv2.remap(self.atlas, mu + np.take(self.tile_x, k0), mv + np.take(self.tile_y, k0), cv2.INTER_LINEAR)
-        k0 += 1
-        c1 = cv2.remap(self.atlas, mu + np.take(self.tile_x, k0), mv + np.take(self.tile_y, k0), cv2.INTER_LINEAR)
+        mx = mu + self.tile_x[k0]
+        my = mv + self.tile_y[k0]
+        c0 = cv2.remap(self.atlas, mx, my, cv2.INTER_LINEAR)
+        mx += np.float32(self.tile_w)  # layer k0 + 1: the next tile to the right
+        c1 = cv2.remap(self.atlas, mx, my, cv2.INTER_LINEAR)
         # complex, not the envelope: the echo is band-limited by the point-spread function, its
         # envelope is not (interpolating that smoothed the speckle's dark spots: 10 % less contrast)
         re0: np.ndarray = np.ascontiguousarray(c0[..., 0])
