@@ -405,7 +405,7 @@ class SimConfig(Model):
     renderer: Literal["scatterers", "speckle-field"] = Field(
         "speckle-field",
         description="how the room forms its frames: 'speckle-field' warps the tissue's echo, computed once, by the"
-        " motion (about 5 ms a plane); 'scatterers' splats every scatterer every frame (about 9 ms a plane)",
+        " motion (about 4 ms a plane); 'scatterers' splats every scatterer every frame (about 9 ms a plane)",
     )
     noise: NoiseConfig = Field(default_factory=lambda: NoiseConfig())
     events: list[NoiseEvent] = Field(default_factory=list, description="timed noise-factor changes")
