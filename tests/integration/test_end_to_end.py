@@ -222,17 +222,24 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         assert s["mode"] == "DISARMED" and not s["power"]["enable"]
         assert {x["name"].split("(")[0] for x in s["devices"]} >= {"power:modbus", "axis:X", "axis:Y", "axis:Z"}
 
-        # the pre-operative clip and the robust template (5 breaths: the build needs 3 whole ones)
-        rid = d.c.send("template", seconds=20)
-        progress, done = [], None
-        while done is None:
-            r = d.c.read()
-            if r.get("id") != rid:
-                continue
-            if "ok" in r:
-                assert r["ok"], r
-            progress += [r["progress"]] if "progress" in r else []
-            done = r.get("done")
+        # the pre-operative clip and the robust template (5 breaths: the build needs 3 whole ones).
+        # At inhale the target leaves the lateral plane (the breathing runs along its normal and
+        # the robot stays at home during the clip), so a clip that starts at an unlucky phase can
+        # be refused as "lost in most frames": the operator records another, up to three times.
+        for attempt in range(3):
+            rid = d.c.send("template", seconds=20)
+            progress, done, refused = [], None, None
+            while done is None and refused is None:
+                r = d.c.read()
+                if r.get("id") != rid:
+                    continue
+                if "ok" in r and not r["ok"]:
+                    assert r["error"]["code"] == "refused" and attempt < 2, r
+                    refused = r
+                progress += [r["progress"]] if "progress" in r else []
+                done = r.get("done")
+            if done is not None:
+                break
         assert progress and progress[-1]["phase"] == "building"
         assert [p["plane"] for p in done["planes"]] == ["center", "lateral"]
         assert all(p["method"] == "robust" for p in done["planes"])
