@@ -173,14 +173,17 @@ class Daemon:
             assert time.monotonic() < t_end, f"tracking never settled: {json.dumps(s)[:1500]}"
             time.sleep(0.2)
 
-    def irradiate(self, timeout: float = 30.0) -> dict:
+    def irradiate(self, timeout: float = 30.0, until_plan_done: bool = False) -> dict:
         """Acknowledge, arm and fire as an operator would, again after any fault a loaded
-        machine latches on the way (a late frame), until the output is on."""
+        machine latches on the way (a late frame), until the output is on (or, with
+        ``until_plan_done``, the plan completed on the way: there is nothing left to fire)."""
         t_end = time.monotonic() + timeout
         last = None
         while time.monotonic() < t_end:
             s = self.status()
             if s["power"]["enable"] and s["power"]["level"] > 0:
+                return s
+            if until_plan_done and s["plan"] is not None and s["plan"]["done"] >= s["plan"]["spots"]:
                 return s
             if s["mode"] == "DISARMED":
                 if s["faults"]:
@@ -260,7 +263,7 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         while (s := d.status())["plan"]["done"] < 3:
             assert time.monotonic() < t_end, f"plan not completed: {json.dumps(s)[:1500]}"
             if s["mode"] == "DISARMED":  # a fault interrupted it: the operator acknowledges and fires again
-                d.irradiate()
+                d.irradiate(until_plan_done=True)
             time.sleep(0.1)
         s = d.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
         assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
