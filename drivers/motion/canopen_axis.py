@@ -17,7 +17,8 @@ awaited with a timeout (a fault is never reset automatically); :meth:`command` s
 setpoint by RPDO (the drive takes it at the cycle's SYNC); :meth:`actual` is the last TPDO's
 position and its arrival time. The driver itself watches each drive's heartbeat age and NMT
 state, TPDO age, statusword (state, following error) and EMCY; any of them faults the axis,
-with the reason.
+with the reason. An EMCY that is not 8 bytes is an :class:`EmcyFormatError`, which faults the
+axis too (the canopen library would log it and drop it).
 """
 
 from __future__ import annotations
@@ -29,9 +30,10 @@ from typing import TYPE_CHECKING
 
 import canopen
 import structlog
+from canopen.emcy import EmcyConsumer
 
 from drivers.base import AxisSpec, DeviceState
-from drivers.errors import DeviceError, DeviceTimeout
+from drivers.errors import DeviceError, DeviceProtocolError, DeviceTimeout
 from drivers.lifecycle import stop_task
 from drivers.motion import cia402
 from drivers.motion.axis import AxisBase
@@ -46,6 +48,13 @@ log = structlog.get_logger("cia402")
 
 EDS = cia402.EDS_PATH
 PROFILE_402 = 402
+#: CiA 301: an EMCY carries the error code (2 bytes), the error register (1) and 5 bytes of the maker's
+EMCY_BYTES = 8
+
+
+class EmcyFormatError(DeviceProtocolError):
+    """An EMCY frame that is not the 8 bytes CiA 301 defines: the drive reports an emergency
+    that cannot be read, which is a fault of the drive, not a message to drop."""
 
 
 class Cia402Axis(AxisBase):
@@ -130,6 +139,28 @@ class Cia402Axis(AxisBase):
             else None
         )
 
+    def _on_emcy_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """Every frame on this drive's EMCY COB-ID, before the canopen library parses it: the
+        library's parser raises on a short frame, and its listener logs that and drops the frame,
+        so a drive's emergency would be lost. A malformed one faults the axis (power off first,
+        from this thread); a well-formed one goes to the library's consumer and to :meth:`_on_emcy`."""
+        if len(data) != EMCY_BYTES:
+            err = EmcyFormatError(
+                self.name, f"EMCY of {len(data)} bytes ({bytes(data).hex() or 'empty'}): CiA 301 EMCY has {EMCY_BYTES}"
+            )
+            off = self._fast_off
+            if off is not None and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+                off(str(err))
+            if self._loop is not None:
+                self._loop.call_soon_threadsafe(self._malformed_in_loop, err)
+            return
+        EmcyConsumer.on_emcy(self.node.emcy, can_id, data, timestamp)
+
+    def _malformed_in_loop(self, err: DeviceProtocolError) -> None:
+        log.error("malformed_frame", device=self.name, error=str(err))
+        if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
+            self._fault(str(err).removeprefix(f"{self.name}: "))
+
     def _on_emcy(self, err) -> None:
         off = self._fast_off
         if off is not None and int(err.code) != 0 and self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
@@ -169,8 +200,9 @@ class Cia402Axis(AxisBase):
             node = canopen.RemoteNode(self.cfg.node_id, canopen.import_od(str(EDS), self.cfg.node_id))
             node.sdo.RESPONSE_TIMEOUT = self.cfg.sdo_timeout_s
             node.sdo.MAX_RETRIES = 1
+            self.node = node  # before add_node: it subscribes the EMCY check below by this name
+            node.emcy.on_emcy = self._on_emcy_frame  # type: ignore[method-assign]
             net.add_node(node)
-            self.node = node
             hb = 0x700 + self.cfg.node_id
             net.subscribe(hb, self._on_heartbeat)
             self._subs.append((hb, self._on_heartbeat))

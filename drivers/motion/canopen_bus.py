@@ -5,7 +5,10 @@ heartbeat and SYNC, sent once per control cycle by the cycle itself.
 The heartbeat (0x700 + master node id, state OPERATIONAL) is produced by :meth:`end_cycle`,
 which the control cycle calls after writing its setpoints, never by a timer: when the cycle
 hangs the heartbeat stops, and every drive's heartbeat consumer (0x1016) stops its axis on its
-own (0x6007) within ``master_heartbeat_consumer_ms``.
+own (0x6007) within ``master_heartbeat_consumer_ms``. While the cycle waits for frames,
+:meth:`alive` sends the heartbeat alone every ``master_heartbeat_ms`` (10 ms by default, with
+the drives' consumer time at 30 ms: three periods, so the cycle's own work between two
+heartbeats is not a loss, and a stopped master is found within 30 ms).
 """
 
 from __future__ import annotations
@@ -76,10 +79,12 @@ class CanBus:
         self.cycles += 1
 
     def alive(self) -> None:
-        """While the cycle is alive but waiting (for frames): the master's heartbeat only, at
-        most every 20 ms. A hung process sends neither, and the drives fault on their own."""
+        """While the cycle is alive but waiting (for frames): the master's heartbeat only, every
+        ``master_heartbeat_ms``. A hung process sends neither, and the drives fault on their own."""
         now = time.monotonic()
-        if not self.connected or now - self._t_alive < 0.02:
+        # the cycle calls this every 10 ms of its wait: a call a little early (timer rounding)
+        # must not skip a heartbeat, which would double the gap the drives' consumer sees
+        if not self.connected or now - self._t_alive < 0.8 * self.cfg.master_heartbeat_ms / 1000.0:
             return
         self._t_alive = now
         self.network.send_message(0x700 + self.cfg.master_node_id, bytes([NMT_OPERATIONAL]))

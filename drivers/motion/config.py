@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from drivers.settings import Model
 
@@ -26,12 +26,26 @@ class CanBusConfig(Model):
     )
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="bit/s")
     master_node_id: int = Field(127, ge=1, le=127, description="node id of this master's heartbeat (0x700 + id)")
+    master_heartbeat_ms: float = Field(
+        10.0, ge=1.0, le=100.0, description="the master's heartbeat period while the cycle waits for frames, ms"
+    )
     master_heartbeat_consumer_ms: int = Field(
-        100, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms"
+        30, ge=10, le=65535, description="drives fault when the master's heartbeat is missing this long, ms"
     )
     options: dict[str, str | int | float | bool] = Field(
         default_factory=dict, description="further python-can Bus arguments, e.g. {sleep_after_open = 0} for slcan"
     )
+
+    @model_validator(mode="after")
+    def _consumer_outlasts_a_late_heartbeat(self) -> CanBusConfig:
+        # the master's heartbeat comes from the cycle (a cycle's work lies between two of them):
+        # a consumer time under two periods would stop the drives on one late heartbeat
+        if self.master_heartbeat_consumer_ms < 2 * self.master_heartbeat_ms:
+            raise ValueError(
+                f"master_heartbeat_consumer_ms = {self.master_heartbeat_consumer_ms} is less than two "
+                f"master_heartbeat_ms periods ({self.master_heartbeat_ms:g} ms): one late heartbeat would stop the drives"
+            )
+        return self
 
 
 class Cia402AxisBackend(Model):
@@ -43,8 +57,10 @@ class Cia402AxisBackend(Model):
     counts_per_unit: float = Field(
         gt=0, description="encoder counts per mm (linear) or per degree (rotary); Table 2: 1500.83/mm, 100/deg"
     )
-    heartbeat_ms: int = Field(20, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
-    max_heartbeat_age_ms: float = Field(100.0, gt=0, description="a drive heartbeat older than this is a fault, ms")
+    heartbeat_ms: int = Field(10, ge=5, le=1000, description="the drive's own heartbeat period (0x1017), ms")
+    max_heartbeat_age_ms: float = Field(
+        25.0, gt=0, description="a drive heartbeat older than this is a fault (the master's consumer time), ms"
+    )
     tpdo_period_ms: int = Field(10, ge=1, le=1000, description="TPDO1 (statusword, actual position) event timer, ms")
     following_error_window: float = Field(2.0, gt=0, description="following error window (0x6065), mm or deg")
     following_error_time_ms: int = Field(50, ge=0, le=65535, description="following error time out (0x6066), ms")
@@ -64,6 +80,17 @@ class Cia402AxisBackend(Model):
     sdo_timeout_s: float = Field(0.5, gt=0, le=10)
     enable_timeout_s: float = Field(1.0, gt=0, le=30, description="time allowed to reach Operation Enabled, s")
 
+    @model_validator(mode="after")
+    def _age_limit_outlasts_a_late_heartbeat(self) -> Cia402AxisBackend:
+        # CiA 301 practice: a consumer time of 2-3 producer periods, so that one heartbeat lost
+        # or late on a loaded bus is not a fault and two in a row are
+        if self.max_heartbeat_age_ms < 2 * self.heartbeat_ms:
+            raise ValueError(
+                f"max_heartbeat_age_ms = {self.max_heartbeat_age_ms:g} is less than two heartbeat_ms periods "
+                f"({self.heartbeat_ms} ms): one late heartbeat would fault the drive"
+            )
+        return self
+
 
 class SclAxisBackend(Model):
     """A servo drive speaking Applied Motion's SCL over RS-232 (the beam-rotation axis J1)."""
@@ -76,5 +103,13 @@ class SclAxisBackend(Model):
     )
     steps_per_unit: float = Field(100.0, gt=0, description="steps per degree (rotary) or mm (linear)")
     max_accel: float = Field(3600.0, gt=0, description="acceleration and deceleration, units/s^2")
-    reply_timeout_ms: float = Field(100.0, gt=0, le=5000, description="every reply must come within this, ms")
-    poll_ms: float = Field(20.0, gt=0, le=1000, description="position/status poll period, ms")
+    reply_timeout_ms: float | None = Field(
+        None,
+        gt=0,
+        le=5000,
+        description="every reply must come within this, ms; default: from the baud rate and each command's "
+        "longest reply (drivers.motion.scl.reply_timeout_s)",
+    )
+    poll_ms: float = Field(
+        5.0, gt=0, le=1000, description="idle time of the line between two position/status polls, ms"
+    )

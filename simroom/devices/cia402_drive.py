@@ -19,7 +19,8 @@ It speaks CANopen on whatever python-can bus its network is connected to: python
   time, EMCY 0x8130 and the reaction of 0x6007 (1 fault, 2 disable voltage, 3 quick stop).
 * Fault reaction (0x605E) and quick stop (0x605A): the axis decelerates to a stop.
 
-Knobs: :meth:`inject_fault`, :attr:`tpdo_muted`, :meth:`mute_heartbeat`, :meth:`unplug`.
+Knobs: :meth:`inject_fault`, :attr:`tpdo_muted`, :meth:`mute_heartbeat`, :meth:`send_raw_emcy`,
+:meth:`unplug`.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from canopen.sdo import SdoVariable
 
 from drivers.motion import cia402
 from drivers.motion.cia402 import Command, State
+from simroom.devices.realtime import raise_threads
 
 EDS = cia402.EDS_PATH
 
@@ -69,8 +71,10 @@ class SimCia402Drive:
         max_speed: int = 0,
         max_accel: int = 0,
         name: str | None = None,
+        fifo: int = 0,
     ):
         self.name = name or f"drive {node_id}"
+        self.fifo = fifo  # SCHED_FIFO priority of its threads (0: as they are): simroom.devices.realtime
         self.node = canopen.LocalNode(node_id, canopen.import_od(str(EDS), node_id))
         self.network = network
         network.add_node(self.node)
@@ -101,6 +105,14 @@ class SimCia402Drive:
         if max_accel:
             self.node.sdo[0x6083].raw = max_accel
         self.node.add_read_callback(self._on_read)
+        nmt = self.node.nmt
+        start_heartbeat = nmt.start_heartbeat
+
+        def start_heartbeat_rt(ms: int) -> None:  # every (re)start makes a new sender thread: raise each one
+            start_heartbeat(ms)
+            raise_threads(self.fifo, (f"Cyclic send task for 0x{0x700 + node_id:X}",))
+
+        nmt.start_heartbeat = start_heartbeat_rt  # type: ignore[method-assign]
         self.node.add_write_callback(self._on_write)
         network.subscribe(0x80, self._on_sync)
         network.subscribe(0, self._on_nmt)
@@ -125,6 +137,7 @@ class SimCia402Drive:
         """Power on: boot-up message, pre-operational, then the dynamics thread."""
         self._boot()
         self._thread.start()
+        raise_threads(self.fifo, (self._thread.name,))
         return self
 
     def _boot(self) -> None:
@@ -173,6 +186,11 @@ class SimCia402Drive:
             self.node.nmt.stop_heartbeat()
         else:
             self.node.nmt.start_heartbeat(self._sdo(0x1017))
+
+    def send_raw_emcy(self, data: bytes) -> None:
+        """Put ``data`` on the bus as this drive's EMCY frame, as it is (a broken drive's short
+        or garbled emergency message: CiA 301 EMCY is 8 bytes)."""
+        self.network.send_message(0x80 + self.node.id, data)
 
     def unplug(self) -> None:
         """The cable is pulled: the drive sends nothing more and hears nothing."""

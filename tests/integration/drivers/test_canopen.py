@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import os
+import threading
 import time
 import tomllib
 
@@ -19,6 +21,7 @@ from niuts_daemon.devices import axis_spec
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.robot import five_dof
 from simroom.devices.cia402_drive import SimCia402Drive
+from simroom.devices.realtime import raise_threads
 from tests.paths import DEFAULT_CONFIG
 
 
@@ -31,15 +34,28 @@ K = 1500.83  # counts/mm (Table 2: 666.3 nm per pulse)
 _chan = itertools.count()
 
 
-def _config(channel: str, joints=("J2", "J3")):
+#: heartbeat timings for the tests of other behaviours, which run at normal scheduling on a loaded
+#: machine: 20 ms heartbeats, 100 ms consumer times (the defaults, 10 ms and 25/30 ms, are what
+#: test_heartbeats_at_10_ms_... runs, at real-time scheduling)
+RELAXED = {"heartbeat_ms": 20, "max_heartbeat_age_ms": 100.0}
+RELAXED_BUS = {"master_heartbeat_consumer_ms": 100}
+
+
+def _config(channel: str, tight: bool = False, **bus_kw):
     d = tomllib.loads(DEFAULT_CONFIG.read_text())
     d["robot"] = five_dof.robot().model_dump()
-    bus = {"interface": "virtual", "channel": channel}
+    bus = {"interface": "virtual", "channel": channel, **({} if tight else RELAXED_BUS), **bus_kw}
     d["motion"]["axes"] = [
         {
             "joint": j,
             "max_status_age_ms": 60.0,
-            "drive": {"backend": "cia402", "bus": bus, "node_id": 2 + i, "counts_per_unit": K},
+            "drive": {
+                "backend": "cia402",
+                "bus": bus,
+                "node_id": 2 + i,
+                "counts_per_unit": K,
+                **({} if tight else RELAXED),
+            },
         }
         for i, j in enumerate(["J1", "J2", "J3", "J4", "J5"])
     ]
@@ -73,8 +89,8 @@ def room():
     r.close()
 
 
-async def _axis(room, joint="J2", node_id=3, **drive_kw):
-    cfg = _config(room.channel)
+async def _axis(room, joint="J2", node_id=3, tight: bool = False, **drive_kw):
+    cfg = _config(room.channel, tight)
     room.add(node_id, **drive_kw)
     ctx = DeviceContext()
     ax = _build(Cia402Axis, cfg, next(a for a in cfg.motion.axes if a.joint == joint), ctx)
@@ -82,8 +98,20 @@ async def _axis(room, joint="J2", node_id=3, **drive_kw):
     return ctx, ax
 
 
+async def _beating(ctx, aw):
+    """``aw`` while the master's heartbeat goes on every 10 ms, as the running cycle's does (the
+    drives' consumer time is 30 ms: a walk of the state machine takes longer than that)."""
+    task = asyncio.ensure_future(aw)
+    while not task.done():
+        for h in ctx.alive_hooks:
+            h()
+        await asyncio.wait({task}, timeout=0.01)
+    return task.result()
+
+
 async def _cycles(ctx, seconds: float, period: float = 1 / 30, each=None):
-    """The control cycle's part: setpoints, then SYNC and heartbeat, every period."""
+    """The control cycle's part: setpoints, then SYNC and heartbeat, every period, and the
+    master's heartbeat alone every 10 ms in between (the cycle's alive hooks while it waits)."""
     t0 = time.monotonic()
     k = 0
     while time.monotonic() - t0 < seconds:
@@ -92,7 +120,10 @@ async def _cycles(ctx, seconds: float, period: float = 1 / 30, each=None):
         for h in ctx.cycle_hooks:
             h()
         k += 1
-        await asyncio.sleep(max(0.0, t0 + k * period - time.monotonic()))
+        while (left := t0 + k * period - time.monotonic()) > 0:
+            await asyncio.sleep(min(0.01, left))
+            for h in ctx.alive_hooks:
+                h()
 
 
 async def test_start_up_verifies_the_configuration_and_reaches_operation_enabled(room):
@@ -105,11 +136,12 @@ async def test_start_up_verifies_the_configuration_and_reaches_operation_enabled
         assert sim.node.sdo[0x607D][2].raw == int(100 * K) + 1 or sim.node.sdo[0x607D][2].raw == pytest.approx(
             100 * K, abs=1
         )
-        assert sim.node.sdo[0x1016][1].raw == (127 << 16) | 100
+        assert sim.node.sdo[0x1016][1].raw == (127 << 16) | 100  # the master (127) within 100 ms
+        assert sim.node.sdo[0x1017].raw == 20  # its own heartbeat every 20 ms
         assert sim.node.sdo[0x6007].raw == 1 and sim.node.sdo[0x605A].raw == 2
         assert sim.node.sdo[0x1800][5].raw == 10  # TPDO event timer
         assert cia402.decode_status(ax.statusword) is cia402.State.SWITCH_ON_DISABLED
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         assert ax.state.value == "active"
         assert sim.state is cia402.State.OPERATION_ENABLED
         ok, why = ax.healthy
@@ -123,7 +155,7 @@ async def test_follows_a_trajectory_by_pdo_within_its_speed_limit(room):
     ctx, ax = await _axis(room)
     try:
         await _cycles(ctx, 0.1)
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         path = lambda t: 10.0 * min(t, 1.0)  # 10 mm in 1 s: inside 45.2 mm/s  # noqa: E731
         errs = []
 
@@ -153,7 +185,7 @@ async def test_drive_fault_and_emcy_fault_the_axis_until_reset(room):
     ctx, ax = await _axis(room)
     try:
         await _cycles(ctx, 0.05)
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         room.drives[3].inject_fault(cia402.EMCY_OVERCURRENT)
         await _cycles(ctx, 0.1)
         assert ax.state.value == "fault"
@@ -161,11 +193,78 @@ async def test_drive_fault_and_emcy_fault_the_axis_until_reset(room):
         assert not ok and "0x2310" in why
         with pytest.raises(DeviceError):
             ax.command(1.0)
-        await ax.reset_fault()
+        await _beating(ctx, ax.reset_fault())
         assert ax.state.value == "inactive"  # acknowledged: not moving, not enabled
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         assert ax.healthy[0]
     finally:
+        await ax.close()
+
+
+class _realtime:
+    """The 10 ms heartbeats at real-time scheduling, as on the treatment PC: the CAN listeners
+    (both buses') at SCHED_FIFO 20 and the loop, which sends the master's heartbeat, at 10 (FIFO 50
+    under systemd); the simulated drive, standing for firmware, is made with ``fifo=20``. On a
+    loaded 2-core machine a 10 ms Python thread at normal scheduling sees gaps of 30-60 ms, which the
+    30 ms consumer times would (rightly) call lost. Where it is not allowed, nothing changes."""
+
+    def __init__(self):
+        raise_threads(20, ("Notifier for bus",))
+        self.main = threading.main_thread().native_id
+        try:
+            os.sched_setscheduler(self.main, os.SCHED_FIFO, os.sched_param(10))
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        os.sched_setscheduler(self.main, os.SCHED_OTHER, os.sched_param(0))
+
+
+@pytest.mark.parametrize("data", [b"", b"\x10\x81", bytes(7)])
+async def test_a_short_emcy_is_a_named_fault_that_turns_power_off(room, data):
+    # the canopen library's parser raises on it and its listener drops it: the driver checks the frame first
+    ctx, ax = await _axis(room, fifo=20)
+    rt = _realtime()
+    offs: list[str] = []
+    faults: list[str] = []
+    ax.set_fast_off(offs.append)
+    ax.set_fault_handler(lambda dev, why: faults.append(why))
+    try:
+        await _cycles(ctx, 0.05)
+        await _beating(ctx, ax.activate())
+        room.drives[3].send_raw_emcy(data)
+        await _cycles(ctx, 0.1)
+        assert ax.state.value == "fault"
+        assert f"EMCY of {len(data)} bytes" in ax.fault_reason and "CiA 301 EMCY has 8" in ax.fault_reason
+        assert len(offs) == 1 and "EMCY of" in offs[0]  # off from the listener's thread, before the loop saw it
+        assert faults and "EMCY of" in faults[0]
+        room.drives[3].inject_fault(cia402.EMCY_OVERCURRENT)  # the bus is still heard: a real EMCY still parses
+        await _cycles(ctx, 0.1)
+        assert any(code == cia402.EMCY_OVERCURRENT for code, _ in ax.emcy)
+    finally:
+        rt.close()
+        await ax.close()
+
+
+async def test_heartbeats_at_10_ms_with_a_30_ms_consumer_do_not_fault_a_running_axis(room):
+    # the defaults: drive heartbeat 10 ms (the master's limit 25 ms), master heartbeat 10 ms (the drive's 30 ms).
+    # The drive stands for firmware and the CAN listeners for real-time threads: at SCHED_FIFO where allowed
+    # (on a loaded 2-core machine a 10 ms Python thread at normal scheduling sees gaps of 30-60 ms)
+    ctx, ax = await _axis(room, tight=True, fifo=20)
+    rt = _realtime()
+    bus = _config(room.channel, tight=True).motion.axes[1].drive.bus
+    assert room.drives[3].node.sdo[0x1016][1].raw == (127 << 16) | 30  # written: the master (127) within 30 ms
+    assert room.drives[3].node.sdo[0x1017].raw == 10  # its own heartbeat every 10 ms
+    assert (bus.master_heartbeat_ms, bus.master_heartbeat_consumer_ms) == (10.0, 30)
+    assert (ax.cfg.heartbeat_ms, ax.cfg.max_heartbeat_age_ms) == (10, 25.0)
+    try:
+        await _cycles(ctx, 0.05)
+        await _beating(ctx, ax.activate())
+        await _cycles(ctx, 1.5, each=lambda t: ax.command(min(1.0, t)))
+        assert ax.state.value == "active", ax.fault_reason
+        assert cia402.EMCY_HEARTBEAT not in room.drives[3].emcy_sent
+    finally:
+        rt.close()
         await ax.close()
 
 
@@ -174,7 +273,7 @@ async def test_a_hung_cycle_stops_the_heartbeat_and_the_drive_stops_itself(room)
     sim = room.drives[3]
     try:
         await _cycles(ctx, 0.1)
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         await _cycles(ctx, 0.1, each=lambda t: ax.command(min(1.0, 10 * t)))
         t_hang = time.monotonic()
         await asyncio.sleep(0.3)  # no end_cycle: no master heartbeat
@@ -191,7 +290,7 @@ async def test_lost_drive_heartbeat_and_silent_tpdos_are_seen_by_the_driver(room
     sim = room.drives[3]
     try:
         await _cycles(ctx, 0.05)
-        await ax.activate()
+        await _beating(ctx, ax.activate())
         sim.tpdo_muted = True
         await _cycles(ctx, 0.15)
         ok, why = ax.healthy
@@ -199,8 +298,8 @@ async def test_lost_drive_heartbeat_and_silent_tpdos_are_seen_by_the_driver(room
         assert ax.state.value == "fault" and "TPDO" in ax.fault_reason  # latched by the driver's own watch
         sim.tpdo_muted = False
         await _cycles(ctx, 0.05)
-        await ax.reset_fault()
-        await ax.activate()
+        await _beating(ctx, ax.reset_fault())
+        await _beating(ctx, ax.activate())
         assert ax.healthy[0]
         sim.mute_heartbeat()
         await _cycles(ctx, 0.2)
@@ -266,9 +365,12 @@ async def test_across_processes_through_an_slcan_adapter_on_a_pty():
         info = json.loads(proc.stdout.readline())
         d = tomllib.loads(DEFAULT_CONFIG.read_text())
         d["robot"] = five_dof.robot().model_dump()
-        bus = {"interface": "slcan", "channel": info["slcan"], "options": {"sleep_after_open": 0}}
+        bus = {"interface": "slcan", "channel": info["slcan"], "options": {"sleep_after_open": 0}, **RELAXED_BUS}
         d["motion"]["axes"] = [
-            {"joint": j, "drive": {"backend": "cia402", "bus": bus, "node_id": 2 + i, "counts_per_unit": K}}
+            {
+                "joint": j,
+                "drive": {"backend": "cia402", "bus": bus, "node_id": 2 + i, "counts_per_unit": K, **RELAXED},
+            }
             for i, j in enumerate(["J1", "J2", "J3", "J4", "J5"])
         ]
         cfg = parse_config(d)
@@ -277,7 +379,7 @@ async def test_across_processes_through_an_slcan_adapter_on_a_pty():
         await ax.connect()
         try:
             await _cycles(ctx, 0.1)
-            await ax.activate()
+            await _beating(ctx, ax.activate())
             await _cycles(ctx, 1.0, each=lambda t: ax.command(min(5.0, 10.0 * t)))
             await _cycles(ctx, 0.3, each=lambda t: ax.command(5.0))
             pos, _ = ax.actual()
