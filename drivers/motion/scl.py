@@ -15,10 +15,21 @@ Used: ``RV`` (revision: is an SCL drive there), ``EG`` (steps per revolution), `
 steps), ``SC`` (status code), ``AL`` (alarm code).
 
 The serial port is non-blocking on the event loop (``add_reader``); one command is in flight
-at a time and every reply is awaited with ``reply_timeout_ms``. A poll task reads position and
-status every ``poll_ms`` and sends the newest setpoint as a move when it changed. Silence, a
-malformed or truncated reply, a late reply, a refused command, a drive fault or alarm: the axis
-faults, with the reason.
+at a time and every reply is awaited with its own timeout, :func:`reply_timeout_s`: the time the
+command and the longest reply it allows take on the line at the configured baud rate, plus
+:data:`TURNAROUND_S` (or ``reply_timeout_ms`` where it is set). A poll task reads position and
+status with ``poll_ms`` of idle line between two polls and sends the newest setpoint as a move
+when it changed. Silence, a malformed or truncated reply, a late reply, a refused command, a
+drive fault or alarm: the axis faults, with the reason (:class:`SclError` for a reply of the
+wrong form, :class:`~drivers.errors.DeviceTimeout` for silence); so does anything else that
+ends the poll task, and a read error of the port removes its reader (no busy loop).
+
+The poll's exchanges have exactly these timeouts; the commands outside it (connect, enable,
+disable, reset) at least :data:`COMMAND_FLOOR_S`. Timing at 9600 baud (8N1: 10 bits, 1.04 ms a character): ``IE`` + CR and the longest reply
+``IE=-2147483648`` + CR are 18 characters, 18.8 ms, so its timeout is 21.8 ms; ``SC`` (11
+characters) 14.5 ms. Silence is seen at most ``poll_ms`` (5 ms) + 21.8 ms after it begins: 26.8
+ms; at 115200 baud 10.1 ms. A longer poll gap would only add to that: the drive answers within
+its own command loop, so the line, not the drive, sets the pace.
 """
 
 from __future__ import annotations
@@ -40,8 +51,26 @@ log = structlog.get_logger("scl")
 
 # status code (SC) bits, host command reference: enabled, drive fault, in position, moving, alarm
 SC_ENABLED, SC_FAULT, SC_IN_POSITION, SC_MOVING, SC_ALARM = 0x0001, 0x0004, 0x0008, 0x0010, 0x0200
-_INT = re.compile(r"^-?\d{1,10}$")
-_HEX4 = re.compile(r"^[0-9A-F]{4}$")
+_INT = re.compile(r"-?[0-9]{1,10}")
+_HEX4 = re.compile(r"[0-9A-F]{4}")
+#: 8N1 framing: start bit, 8 data bits, stop bit
+BITS_PER_CHAR = 10
+#: allowance beyond the bytes' own time on the line: the drive's parsing and answering (within
+#: its command loop, about a millisecond) and the host's scheduling of the reader. An assumption
+#: to check on the real drive (set ``reply_timeout_ms`` where it answers slower)
+TURNAROUND_S = 0.003
+#: the longest reply of each kind, CR included: an acknowledgement (``%``, ``*``, ``?NN``), a
+#: query of a signed 32-bit integer (``XX=-2147483648``), of a hex word (``XX=FFFF``)
+REPLY_ACK, REPLY_INT, REPLY_HEX4 = 4, 15, 8
+#: the shortest timeout of the commands outside the poll (connect, enable, disable, reset): they
+#: are not what watches the drive, and a start-up on a loaded machine must not fail for 20 ms
+COMMAND_FLOOR_S = 0.1
+
+
+def reply_timeout_s(baudrate: int, cmd: str, reply_chars: int) -> float:
+    """How long the reply to ``cmd`` may take: ``cmd`` + CR and a reply of ``reply_chars``
+    characters on the line at ``baudrate``, plus :data:`TURNAROUND_S`."""
+    return (len(cmd) + 1 + reply_chars) * BITS_PER_CHAR / baudrate + TURNAROUND_S
 
 
 class SclError(DeviceProtocolError):
@@ -49,11 +78,14 @@ class SclError(DeviceProtocolError):
 
 
 class SerialLine:
-    """CR-terminated request/reply over a pyserial port on the event loop."""
+    """CR-terminated request/reply over a pyserial port on the event loop. ``timeout_s`` fixes
+    every reply's timeout; None: each request's own, from the baud rate (:func:`reply_timeout_s`)."""
 
-    def __init__(self, name: str, port: str, baudrate: int, timeout_s: float):
+    def __init__(self, name: str, port: str, baudrate: int, timeout_s: float | None):
         self.name = name
+        self.baudrate = baudrate
         self.timeout_s = timeout_s
+        self.read_error: DeviceError | None = None
         try:
             self.ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0, write_timeout=0)
         except (serial.SerialException, OSError, ValueError) as exc:
@@ -68,8 +100,12 @@ class SerialLine:
         try:
             self._buf += self.ser.read(self.ser.in_waiting or 1)
         except (serial.SerialException, OSError) as exc:
+            # a port that fails once (the adapter unplugged) stays readable: drop the reader, or
+            # the loop would call this again at once, for ever
+            self.read_error = DeviceError(self.name, f"serial read failed: {exc}")
+            self._remove_reader()
             if self._waiter is not None and not self._waiter.done():
-                self._waiter.set_exception(DeviceError(self.name, f"serial read failed: {exc}"))
+                self._waiter.set_exception(self.read_error)
             return
         while b"\r" in self._buf:
             line, _, rest = bytes(self._buf).partition(b"\r")
@@ -78,37 +114,47 @@ class SerialLine:
                 self._waiter.set_result(line)
             # a reply nobody waits for (after a timeout) is dropped
 
-    async def request(self, cmd: str) -> str:
-        """Send one command and return its reply line (DeviceTimeout when none comes in time)."""
+    async def request(self, cmd: str, reply_chars: int = REPLY_INT, floor_s: float = 0.0) -> str:
+        """Send one command and return its reply line (DeviceTimeout when none comes in time;
+        ``reply_chars``: the longest reply it allows, CR included, which sets its timeout, never
+        shorter than ``floor_s``)."""
+        timeout = self.timeout_s if self.timeout_s is not None else reply_timeout_s(self.baudrate, cmd, reply_chars)
+        timeout = max(timeout, floor_s)
         async with self._lock:
+            if self.read_error is not None:
+                raise self.read_error
             self._buf.clear()
-            self._waiter = self._loop.create_future()
+            waiter = self._waiter = self._loop.create_future()
             try:
-                self.ser.write(cmd.encode("ascii") + b"\r")
-            except (serial.SerialException, OSError) as exc:
-                raise DeviceError(self.name, f"serial write of {cmd!r} failed: {exc}") from exc
-            try:
-                async with asyncio.timeout(self.timeout_s):
-                    line = await self._waiter
-            except TimeoutError as exc:
-                partial = bytes(self._buf)
-                what = f" (got {partial!r} without CR)" if partial else ""
-                raise DeviceTimeout(
-                    self.name, f"no reply to {cmd!r} within {self.timeout_s * 1e3:.0f} ms{what}"
-                ) from exc
+                try:
+                    self.ser.write(cmd.encode("ascii") + b"\r")
+                except (serial.SerialException, OSError) as exc:
+                    raise DeviceError(self.name, f"serial write of {cmd!r} failed: {exc}") from exc
+                # asyncio.wait, not asyncio.timeout: a reply the reader took in the same loop turn
+                # as the timer (a loop that was late) is a reply, not a silence
+                await asyncio.wait({waiter}, timeout=timeout)
             finally:
                 self._waiter = None
+            if not waiter.done():
+                waiter.cancel()
+                partial = bytes(self._buf)
+                what = f" (got {partial!r} without CR)" if partial else ""
+                raise DeviceTimeout(self.name, f"no reply to {cmd!r} within {timeout * 1e3:.1f} ms{what}")
+            line = waiter.result()
         try:
             return line.decode("ascii")
         except UnicodeDecodeError as exc:
             raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from exc
 
-    def close(self) -> None:
-        """Stop reading and close the port."""
+    def _remove_reader(self) -> None:
         try:
             self._loop.remove_reader(self.ser.fileno())
-        except (ValueError, OSError):
+        except (ValueError, OSError, serial.SerialException):
             pass
+
+    def close(self) -> None:
+        """Stop reading and close the port."""
+        self._remove_reader()
         self.ser.close()
 
 
@@ -143,28 +189,28 @@ class SclAxis(AxisBase):
             raise DeviceError(self.name, "no position read from the drive yet")
         return self.position, self.t_status
 
-    async def _expect(self, cmd: str, ok: tuple[str, ...] = ("%", "*")) -> str:
-        reply = await self._line().request(cmd)
+    async def _expect(self, cmd: str, ok: tuple[str, ...] = ("%", "*"), floor_s: float = COMMAND_FLOOR_S) -> str:
+        reply = await self._line().request(cmd, REPLY_ACK, floor_s)
         if reply in ok:
             return reply
         if reply.startswith("?"):
             raise SclError(self.name, f"drive refused {cmd!r} ({reply})")
         raise SclError(self.name, f"reply {reply!r} to {cmd!r} is not one of {', '.join(ok)}")
 
-    async def _query(self, cmd: str, form: re.Pattern) -> str:
-        reply = await self._line().request(cmd)
+    async def _query(self, cmd: str, form: re.Pattern, floor_s: float = COMMAND_FLOOR_S) -> str:
+        reply = await self._line().request(cmd, REPLY_INT if form is _INT else REPLY_HEX4, floor_s)
         head = f"{cmd}="
         if reply.startswith("?"):
             raise SclError(self.name, f"drive refused {cmd!r} ({reply})")
-        if not reply.startswith(head) or not form.match(reply[len(head) :]):
+        if not reply.startswith(head) or not form.fullmatch(reply[len(head) :]):
             raise SclError(
                 self.name, f"reply {reply!r} to {cmd!r} is not {head}<{'integer' if form is _INT else 'hex word'}>"
             )
         return reply[len(head) :]
 
-    async def _read_state(self) -> None:
-        pos = int(await self._query("IE", _INT))
-        sc = int(await self._query("SC", _HEX4), 16)
+    async def _read_state(self, floor_s: float = COMMAND_FLOOR_S) -> None:
+        pos = int(await self._query("IE", _INT, floor_s))
+        sc = int(await self._query("SC", _HEX4, floor_s), 16)
         self.position, self.status, self.t_status = pos / self.k, sc, time.monotonic()
         if sc & (SC_FAULT | SC_ALARM):
             al = await self._query("AL", _HEX4)
@@ -177,7 +223,8 @@ class SclAxis(AxisBase):
         if self._state in (DeviceState.INACTIVE, DeviceState.ACTIVE):
             return
         c = self.cfg
-        self.line = SerialLine(self.name, c.port, c.baudrate, c.reply_timeout_ms / 1000.0)
+        fixed = c.reply_timeout_ms / 1000.0 if c.reply_timeout_ms is not None else None
+        self.line = SerialLine(self.name, c.port, c.baudrate, fixed)
         try:
             await self._query("RV", _INT)
             await self._expect("MD")
@@ -200,17 +247,20 @@ class SclAxis(AxisBase):
             while True:
                 if self._state is DeviceState.ACTIVE and self._setpoint is not None and self._setpoint != self._sent:
                     target = self._setpoint
-                    await self._expect(f"DI{target}")
-                    await self._expect("FP")
+                    await self._expect(f"DI{target}", floor_s=0.0)
+                    await self._expect("FP", floor_s=0.0)
                     self._sent = target
-                await self._read_state()
+                await self._read_state(floor_s=0.0)
                 await asyncio.sleep(period)
         except DeviceError as exc:
             self._fault(str(exc))
-            try:  # best effort: stop the axis (it may be the line that failed)
-                await self._line().request("MD")
-            except DeviceError:
-                pass
+        except Exception as exc:  # whatever ends the poll faults the axis: never a silent end
+            log.error("poll_failed", device=self.name, error=repr(exc))
+            self._fault(f"poll task failed: {exc!r}")
+        try:  # best effort: stop the axis (it may be the line that failed)
+            await self._line().request("MD", REPLY_ACK)
+        except DeviceError:
+            pass
 
     async def activate(self) -> None:
         """Enable the motor holding its present position."""

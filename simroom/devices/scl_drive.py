@@ -9,7 +9,8 @@ digits), ``AL`` (alarm code, 4 hex digits), ``AR`` (alarm reset). Replies end in
 
 Axis dynamics: trapezoidal moves at ``VE``/``AC`` within the drive's own limits. Fault knobs
 (:attr:`mode`): ``"ok"``, ``"silent"`` (no replies), ``"garbage"`` (random bytes),
-``"truncated"`` (half a reply, no CR), ``"slow"`` (each reply ``slow_s`` late); and
+``"truncated"`` (half a reply, no CR), ``"slow"`` (each reply ``slow_s`` late),
+``"wrong_form"`` (ASCII replies of the wrong form: ``IE=12.5E3``, ``#`` for an acknowledgement); and
 :meth:`alarm` (a drive fault: disabled, status bit 0x0004, alarm code set).
 """
 
@@ -183,6 +184,8 @@ class SimSclDrive(PtyDevice):
                     time.sleep(self.slow_s)
                 if mode == "garbage":
                     out = bytes(random.randrange(256) for _ in range(6)) + b"\r"
+                elif mode == "wrong_form":  # well-framed ASCII that is not what the command allows
+                    out = (f"{reply[:2]}=12.5E3" if "=" in reply else "#").encode() + b"\r"
                 elif mode == "truncated":
                     out = reply[: max(1, len(reply) // 2)].encode()
                 else:

@@ -8,7 +8,7 @@ import tomllib
 
 import pytest
 
-from drivers.motion.scl import SclAxis
+from drivers.motion.scl import _INT, REPLY_HEX4, REPLY_INT, SclAxis, SclError, reply_timeout_s
 from drivers.registry import DeviceContext
 from niuts_daemon.config import parse_config
 from niuts_daemon.devices import axis_spec
@@ -37,7 +37,7 @@ def _axis(path: str) -> SclAxis:
         {
             "joint": "J1",
             "max_status_age_ms": 100.0,
-            "drive": {"backend": "scl", "port": path, "reply_timeout_ms": 100.0},
+            "drive": {"backend": "scl", "port": path},
         }
     ] + [{"joint": j, "drive": {"backend": "sim"}} for j in ("J2", "J3", "J4", "J5")]
     cfg = parse_config(d)
@@ -70,6 +70,7 @@ async def test_connect_configures_enables_moves_and_reports_position(drive):
         ("silent", "no reply to"),
         ("garbage", "not ASCII|is not"),
         ("truncated", "without CR"),
+        ("wrong_form", "is not"),
         ("slow", "no reply to"),
     ],
 )
@@ -88,6 +89,69 @@ async def test_each_fault_knob_faults_the_axis_with_the_reason(drive, mode, reas
     finally:
         drive.mode = "ok"
         await ax.close()
+
+
+@pytest.mark.parametrize("mode", ["garbage", "wrong_form"])
+async def test_a_reply_of_the_wrong_form_is_a_named_error_that_faults_the_axis_at_once(drive, mode):
+    # the fault handler is what turns power off in the service (the trip line, then the verified write)
+    ax = _axis(drive.path)
+    faults: list[tuple[str, str]] = []
+    ax.set_fault_handler(lambda dev, why: faults.append((dev.name, why)))
+    await ax.connect()
+    try:
+        await ax.activate()
+        with pytest.raises(SclError, match="is not|not ASCII"):  # the error the poll task faults the axis with
+            drive.mode = mode
+            await ax._query("IE", _INT)
+        await asyncio.sleep(0.1)
+        assert ax.state.value == "fault" and len(faults) == 1
+        assert faults[0][0] == ax.name and ("is not" in faults[0][1] or "not ASCII" in faults[0][1]), faults
+        assert ax._poll.done() and ax._poll.exception() is None  # ended by the fault, not by an escaped error
+    finally:
+        drive.mode = "ok"
+        await ax.close()
+
+
+async def test_an_unexpected_error_in_the_poll_faults_the_axis_rather_than_ending_it_silently(drive, monkeypatch):
+    ax = _axis(drive.path)
+    await ax.connect()
+    try:
+        await ax.activate()
+
+        async def broken(floor_s: float = 0.0) -> None:
+            raise ValueError("not a DeviceError")
+
+        monkeypatch.setattr(ax, "_read_state", broken)
+        await asyncio.sleep(0.1)
+        assert ax.state.value == "fault" and "poll task failed: ValueError('not a DeviceError')" in ax.fault_reason
+    finally:
+        await ax.close()
+
+
+async def test_the_port_gone_faults_the_axis_and_drops_its_reader(drive):
+    ax = _axis(drive.path)
+    await ax.connect()
+    try:
+        await ax.activate()
+        line = ax.line
+        drive.close()  # the USB-serial adapter unplugged: the port reports an error on every read
+        await asyncio.sleep(0.15)
+        assert ax.state.value == "fault", ax.state
+        assert "serial read failed" in str(line.read_error)  # the reader saw it, and went
+        assert "serial read failed" in ax.fault_reason or "serial write of" in ax.fault_reason, ax.fault_reason
+        loop = asyncio.get_running_loop()
+        assert not loop.remove_reader(line.ser.fileno())  # already removed (or never re-added): no busy loop
+    finally:
+        await ax.close()
+
+
+def test_reply_timeouts_follow_the_baud_rate_and_the_reply_length():
+    # 18 characters of 10 bits at 9600 baud and 3 ms of turnaround; at 115200 the line is 12 times faster
+    assert reply_timeout_s(9600, "IE", REPLY_INT) == pytest.approx(18 * 10 / 9600 + 0.003)
+    assert reply_timeout_s(9600, "SC", REPLY_HEX4) == pytest.approx(11 * 10 / 9600 + 0.003)
+    assert reply_timeout_s(115200, "IE", REPLY_INT) * 1e3 == pytest.approx(4.56, abs=0.01)
+    # silence is seen within the poll gap and the longest poll reply's timeout: 26.8 ms at 9600 baud
+    assert 5.0 + reply_timeout_s(9600, "IE", REPLY_INT) * 1e3 < 30.0
 
 
 async def test_a_drive_alarm_faults_the_axis_and_reset_brings_it_back_disabled(drive):
