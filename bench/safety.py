@@ -13,15 +13,20 @@ daemon to the module's logged power-off:
 * correlation_drop: the first frame whose texture is gone (contact loss) is handed to the daemon
 * servo_error: the first frame with the target shifted by 3 mm is handed to the daemon
 * frozen_stream: the first repeated (identical) frame is handed to the daemon
-* stale_frames: the last frame before the stream stops (so this includes the limit: the cycle
-  watchdog's 1.8 frame periods, 60 ms at 30 fps, by design)
+* stale_frames: the stream stops (no frame is handed to the daemon from then on; the moment
+  falls anywhere between two frames, as a pulled imaging cable's does). The limit is
+  ``service.stale_frame_periods`` (1.5 periods, 50 ms at 30 fps) from the last frames' arrival,
+  so the time from the fault is at most 1.5 periods. A pulled imaging cable is this kind: the
+  OpenIGTLink source reconnects in the background and hands the cycle no frame, the same path
 * deadline_miss: the end of the stage that overran the cycle budget
 * drive_fault: the simulated CiA 402 drive faults (its EMCY goes on the bus)
 * heartbeat_lost: the drive stops sending its heartbeat (so this includes the age limit,
-  ``max_heartbeat_age_ms``: timed from the fault itself, not from when the daemon could know)
-* serial_silent: the SCL drive goes silent (so this includes the 100 ms reply timeout)
-* modbus_failure: the module starts refusing writes (the daemon then goes silent and the
-  module's own host watchdog, 100 ms, turns it off)
+  ``max_heartbeat_age_ms``, 25 ms, less the time since the last heartbeat, 0-10 ms: timed from
+  the fault itself, not from when the daemon could know)
+* serial_silent: the SCL drive goes silent (so this includes the poll gap, 5 ms, and the reply
+  timeout, 21.8 ms for IE at 9600 baud, less what of it had passed)
+* modbus_failure: the module starts refusing writes, timed from the module's own time of it
+  (the daemon then goes silent and the module's own host watchdog, 100 ms, turns it off)
 * readback_mismatch: the module's level stops following its register
 * cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
 * process_killed: SIGKILL of a whole daemon process (its guard process sees the end of its pipe)
@@ -37,7 +42,12 @@ daemon to the module's logged power-off:
 The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
 it stands for dedicated hardware, which answers within a fraction of a millisecond. At normal
 scheduling it is a Python process that waits for a CPU behind the room's renderer on a 2-core
-machine, and that wait (up to 4 ms, measured) would be counted as the daemon's. The daemon
+machine, and that wait (up to 4 ms, measured) would be counted as the daemon's. The simulated
+drives' threads (the CiA 402 drive's loop and heartbeat sender, the SCL drive's server) and the
+python-can listeners run at SCHED_FIFO 60 likewise (``--devices-fifo``): they stand for
+firmware, and as Python threads at normal scheduling on a loaded 2-core machine a 10 ms
+heartbeat showed gaps of 30-60 ms, which the 25 ms limit would rightly call lost (the daemon's
+own CAN listener is among them: the threads are told apart by name only). The daemon's loop
 runs at normal scheduling here, without the real-time slot its systemd unit gives it.
 
     python bench/safety.py --json bench/results/safety.json
@@ -69,6 +79,7 @@ from niuts_daemon.config import parse_config  # noqa: E402
 from niuts_daemon.service import Service  # noqa: E402
 from niuts_daemon.stats import summarize, write_json  # noqa: E402
 from simroom.devices.cia402_drive import SimCia402Drive  # noqa: E402
+from simroom.devices.realtime import raise_threads  # noqa: E402
 from simroom.devices.scl_drive import SimSclDrive  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -149,9 +160,11 @@ def config(module_port: int, can_channel: str, scl_port: str):
 
 
 class Bench:
-    def __init__(self, n: int, module_fifo: int = 60):
+    def __init__(self, n: int, module_fifo: int = 60, devices_fifo: int = 60):
         self.n = n
         self.module_fifo = module_fifo
+        self.devices_fifo = devices_fifo
+        self.devices_sched: set[str] = set()
         self.module_sched: set[str] = set()
         self.tmp = Path(tempfile.mkdtemp(prefix="niuts-safety-"))
         self.results: dict[str, list[float]] = {}
@@ -173,6 +186,12 @@ class Bench:
         ready = json.loads(proc.stdout.readline())
         self.module_sched.add(ready["sched"])
         return proc, ready["port"], ModuleLog(log)
+
+    def raise_devices(self) -> None:
+        """The simulated drives' threads and the CAN listeners at ``devices_fifo`` (once the
+        daemon's bus is open: its listener is a thread of the same name)."""
+        got = raise_threads(self.devices_fifo, ("sim-cia402", "sim-scl", "Cyclic send task", "Notifier for bus"))
+        self.devices_sched.update(got.values() or ["other"])
 
     async def knob(self, proc, cmd: str) -> float:
         """A knob of the module (its reply is read in a thread: the daemon's loop runs on)."""
@@ -233,7 +252,7 @@ class Bench:
         chan = f"bench-safety-{os.getpid()}"
         net = canopen.Network()
         net.connect(interface="virtual", channel=chan)
-        drive = SimCia402Drive(net, 2).start()
+        drive = SimCia402Drive(net, 2, fifo=self.devices_fifo).start()
         scl = SimSclDrive().start()
         cfg = config(port, chan, scl.path)
         svc = Service(cfg)
@@ -242,6 +261,7 @@ class Bench:
             if task.done():
                 raise SystemExit(f"service did not start: {task.result()}")
             await asyncio.sleep(0.05)
+        self.raise_devices()
         injectors = []
         for s in svc.sources:
             s.inner = Injector(s.inner)
@@ -293,15 +313,9 @@ class Bench:
                             j.set(None)
                         await asyncio.sleep(0.2)  # re-acquisition
                     elif kind == "stale_frames":
+                        t_inj = time.monotonic()  # from the fault itself: no frame is handed over from now on
                         for j in injectors:
                             j.set("withhold")
-                        oks = [j.t_last_ok for j in injectors if j.t_last_ok is not None]
-                        if not oks:  # no frame has come through the injectors yet: nothing to measure from
-                            for j in injectors:
-                                j.set(None)
-                            self.skipped[kind] = self.skipped.get(kind, 0) + 1
-                            continue
-                        t_inj = max(oks)
                         t_off = await mlog.off_after(t_inj)
                         for j in injectors:
                             j.set(None)
@@ -383,7 +397,7 @@ class Bench:
         chan = f"bench-safety-{os.getpid()}"
         net = canopen.Network()
         net.connect(interface="virtual", channel=chan)
-        drive = SimCia402Drive(net, 2).start()
+        drive = SimCia402Drive(net, 2, fifo=self.devices_fifo).start()
         scl = SimSclDrive().start()
         records = self.tmp / f"records-{kind}"
         records.mkdir()
@@ -398,6 +412,7 @@ class Bench:
             if task.done():
                 raise SystemExit(f"service did not start: {task.result()}")
             await asyncio.sleep(0.05)
+        self.raise_devices()
         self.notes[kind] = "tmpfs filled" if mounted else ("/dev/full under the record" if kind == "disk_full" else "")
         sock = cfg.control.socket
         try:
@@ -619,10 +634,18 @@ def main() -> int:
         help="SCHED_FIFO priority of the simulated output module, which stands for dedicated "
         "hardware (0: normal scheduling, a Python process waiting for a CPU)",
     )
+    ap.add_argument(
+        "--devices-fifo",
+        type=int,
+        default=60,
+        metavar="PRIO",
+        help="SCHED_FIFO priority of the simulated drives' threads and the CAN listeners, which stand for "
+        "firmware (0: normal scheduling)",
+    )
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     logs.configure("json", "error")
-    b = Bench(args.n, args.module_fifo)
+    b = Bench(args.n, args.module_fifo, args.devices_fifo)
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
     asyncio.run(b.run_kinds([k for k in kinds if k in KINDS]))
@@ -640,7 +663,7 @@ def main() -> int:
         print(
             f"{k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p99_ms']:>9.2f}{v['max_ms']:>9.2f}{b.failures.get(k, 0):>8}"
         )
-    sched = {"daemon": _sched_name(), "module": sorted(b.module_sched)}
+    sched = {"daemon": _sched_name(), "module": sorted(b.module_sched), "devices": sorted(b.devices_sched)}
     print(
         f"total {time.monotonic() - t0:.0f} s; scheduling: daemon {sched['daemon']}, simulated module {', '.join(sched['module'])}"
     )

@@ -68,7 +68,9 @@ class ServiceConfig(Model):
 
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
-    stale_frame_periods: float = Field(2.0, ge=1.0, le=10.0, description="no frame for this many periods is a fault")
+    stale_frame_periods: float = Field(
+        1.5, ge=1.0, le=10.0, description="no frame within this many periods of the last frames is a fault"
+    )
     late_tolerance: int = Field(
         0,
         ge=0,

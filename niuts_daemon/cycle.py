@@ -307,7 +307,11 @@ class Cycle:
     async def _acquire(self) -> list[Frame] | None:
         """Every plane's next frame, paired by capture time; None (and a fault) when none came."""
         try:
-            deadline = time.monotonic() + self.stale_after
+            deadline = (  # stale_after from the last frames' arrival, not this wait's start (after a stale wait: now)
+                self.latest.t_start + self.stale_after
+                if self.latest is not None and self.latest.t_start + self.stale_after > time.monotonic()
+                else time.monotonic() + self.stale_after
+            )
             self._early = EarlyTracks(len(self.sources)) if self._can_track() else None
             frames = list(
                 await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline)

@@ -3,7 +3,7 @@
 It runs in a thread of its own (no event loop) with **its own connection** to the power
 output, an :class:`~safety.off_line.OffLine` (the Modbus trip line), and reads only what the cycle publishes: its
 last sign of life. That is the end of a cycle, and every 10 ms while it waits for frames,
-since a wait is not a hang (stale frames are the cycle's own fault, at 2 frame periods).
+since a wait is not a hang (stale frames are the cycle's own fault, at 1.5 frame periods).
 When the cycle has shown none for ``deadline_s`` (a blocked event loop, a stage that never
 returns, a crashed task), it:
 

@@ -101,7 +101,7 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
 
     assert await run_service(svc, 2.0, freeze) == 0
     limit = cfg.service.stale_frame_periods * cfg.service.frame_period_s
-    # the stall limit is exactly 2 frame periods ...
+    # the stall limit is stale_frame_periods frame periods, from the last frames the daemon saw ...
     assert svc.supervisor.faults["stale_frames"] == f"no frame within {limit * 1e3:.0f} ms"
     # ... and it trips within scheduling slack of it after the last frame the daemon saw (the
     # precise fault-to-power-off timing is measured by a benchmark, not asserted here)
