@@ -25,11 +25,13 @@ wrong form, :class:`~drivers.errors.DeviceTimeout` for silence); so does anythin
 ends the poll task, and a read error of the port removes its reader (no busy loop).
 
 The poll's exchanges have exactly these timeouts; the commands outside it (connect, enable,
-disable, reset) at least :data:`COMMAND_FLOOR_S`. Timing at 9600 baud (8N1: 10 bits, 1.04 ms a character): ``IE`` + CR and the longest reply
-``IE=-2147483648`` + CR are 18 characters, 18.8 ms, so its timeout is 21.8 ms; ``SC`` (11
-characters) 14.5 ms. Silence is seen at most ``poll_ms`` (5 ms) + 21.8 ms after it begins: 26.8
-ms; at 115200 baud 10.1 ms. A longer poll gap would only add to that: the drive answers within
-its own command loop, so the line, not the drive, sets the pace.
+disable, reset) at least :data:`COMMAND_FLOOR_S`. Timing at 9600 baud (8N1: 10 bits, 1.04 ms a
+character): ``IE`` + CR and the longest reply ``IE=-2147483648`` + CR are 18 characters, 18.8
+ms, so its timeout is 21.8 ms; ``SC`` (11 characters) 14.5 ms. Silence is seen at most
+``poll_ms`` + 21.8 ms after it begins: 26.8 ms with the default 5 ms gap (at 115200 baud, 9.6
+ms). Why 5 ms: the gap adds to that time in full, against issue 14's 30 ms; at 9600 baud a poll
+(IE and SC, 29 characters, 30 ms of line) then keeps the line busy about 86% of the time, and a
+move (DI and FP, up to 25 characters more) stretches one poll, never the timeouts.
 """
 
 from __future__ import annotations
@@ -55,9 +57,9 @@ _INT = re.compile(r"-?[0-9]{1,10}")
 _HEX4 = re.compile(r"[0-9A-F]{4}")
 #: 8N1 framing: start bit, 8 data bits, stop bit
 BITS_PER_CHAR = 10
-#: allowance beyond the bytes' own time on the line: the drive's parsing and answering (within
-#: its command loop, about a millisecond) and the host's scheduling of the reader. An assumption
-#: to check on the real drive (set ``reply_timeout_ms`` where it answers slower)
+#: allowance beyond the bytes' own time on the line: the drive's parsing and answering and the
+#: host's scheduling of the reader. An assumption, not a datasheet figure: check it on the real
+#: drive (set ``reply_timeout_ms`` where it answers slower)
 TURNAROUND_S = 0.003
 #: the longest reply of each kind, CR included: an acknowledgement (``%``, ``*``, ``?NN``), a
 #: query of a signed 32-bit integer (``XX=-2147483648``), of a hex word (``XX=FFFF``)
