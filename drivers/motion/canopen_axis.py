@@ -154,7 +154,9 @@ class Cia402Axis(AxisBase):
             if self._loop is not None:
                 self._loop.call_soon_threadsafe(self._malformed_in_loop, err)
             return
-        EmcyConsumer.on_emcy(self.node.emcy, can_id, data, timestamp)
+        node = self.node
+        if node is not None:  # None once closed: a frame still in the listener's hands
+            EmcyConsumer.on_emcy(node.emcy, can_id, data, timestamp)
 
     def _malformed_in_loop(self, err: DeviceProtocolError) -> None:
         log.error("malformed_frame", device=self.name, error=str(err))
@@ -200,7 +202,9 @@ class Cia402Axis(AxisBase):
             node = canopen.RemoteNode(self.cfg.node_id, canopen.import_od(str(EDS), self.cfg.node_id))
             node.sdo.RESPONSE_TIMEOUT = self.cfg.sdo_timeout_s
             node.sdo.MAX_RETRIES = 1
-            self.node = node  # before add_node: it subscribes the EMCY check below by this name
+            self.node = node
+            # add_node subscribes node.emcy.on_emcy to the EMCY COB-ID (and remove_network
+            # unsubscribes it by name): the frame's check goes in its place
             node.emcy.on_emcy = self._on_emcy_frame  # type: ignore[method-assign]
             net.add_node(node)
             hb = 0x700 + self.cfg.node_id
