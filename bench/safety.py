@@ -27,6 +27,9 @@ daemon to the module's logged power-off:
   timeout, 21.8 ms for IE at 9600 baud, less what of it had passed)
 * modbus_failure: the module starts refusing writes, timed from the module's own time of it
   (the daemon then goes silent and the module's own host watchdog, 100 ms, turns it off)
+* modbus_silent: the module answers nothing and hears nothing (its cable pulled), timed from the
+  module's own time of it: only its host watchdog (100 ms) can turn it off, within 100 ms of the
+  daemon's last request before the fault, so at most the watchdog and one tick (2 ms) after it
 * readback_mismatch: the module's level stops following its register
 * cycle_hung: the event loop blocks (the watchdog thread, own connection, turns it off)
 * process_killed: SIGKILL of a whole daemon process (its guard process sees the end of its pipe)
@@ -93,6 +96,7 @@ KINDS = (
     "heartbeat_lost",
     "serial_silent",
     "modbus_failure",
+    "modbus_silent",
     "readback_mismatch",
     "cycle_hung",
 )
@@ -347,6 +351,10 @@ class Bench:
                         t_inj = await self.knob(proc, "fail on")
                         t_off = await mlog.off_after(t_inj)
                         await self.knob(proc, "fail off")
+                    elif kind == "modbus_silent":
+                        t_inj = await self.knob(proc, "silent on")
+                        t_off = await mlog.off_after(t_inj)
+                        await self.knob(proc, "silent off")
                     elif kind == "readback_mismatch":
                         t_inj = await self.knob(proc, "stuck on")
                         t_off = await mlog.off_after(t_inj)

@@ -44,6 +44,7 @@ def test_every_fault_kind_turns_the_module_off(tmp_path):
         "heartbeat_lost",
         "serial_silent",
         "modbus_failure",
+        "modbus_silent",
         "readback_mismatch",
         "cycle_hung",
     )
