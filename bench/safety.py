@@ -51,7 +51,13 @@ python-can listeners run at SCHED_FIFO 60 likewise (``--devices-fifo``): they st
 firmware, and as Python threads at normal scheduling on a loaded 2-core machine a 10 ms
 heartbeat showed gaps of 30-60 ms, which the 25 ms limit would rightly call lost (the daemon's
 own CAN listener is among them: the threads are told apart by name only). The daemon's loop
-runs at normal scheduling here, without the real-time slot its systemd unit gives it.
+runs at normal scheduling here, without the real-time slot its systemd unit gives it, unless
+``--daemon-fifo PRIO`` gives it one (SCHED_FIFO with reset-on-fork, as the unit's
+``CPUSchedulingResetOnFork=yes`` does: its spawned workers and threads start at normal scheduling,
+and the service raises its watchdog above the loop). On a loaded machine a loop at normal
+scheduling stalls past the drives' 30 ms consumer time of the master's heartbeat, and "power not
+on" failures follow; the figures of the kinds that are measured are not affected by the choice
+beyond that.
 
     python bench/safety.py --json bench/results/safety.json
 """
@@ -625,8 +631,9 @@ def _fill(records: Path, record, mounted: bool):
 
 
 def _sched_name() -> str:
-    pol = os.sched_getscheduler(0)
-    return {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(pol, str(pol))
+    pol = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    name = {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(pol, str(pol))
+    return name if name == "other" else f"{name} {os.sched_getparam(0).sched_priority}"
 
 
 def main() -> int:
@@ -650,9 +657,23 @@ def main() -> int:
         help="SCHED_FIFO priority of the simulated drives' threads and the CAN listeners, which stand for "
         "firmware (0: normal scheduling)",
     )
+    ap.add_argument(
+        "--daemon-fifo",
+        type=int,
+        default=0,
+        metavar="PRIO",
+        help="SCHED_FIFO priority (with reset-on-fork) of the in-process daemon's loop, as its systemd unit gives "
+        "it (0: normal scheduling)",
+    )
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     logs.configure("json", "error")
+    if args.daemon_fifo:
+        try:
+            flags = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+            os.sched_setscheduler(0, flags, os.sched_param(args.daemon_fifo))
+        except OSError as exc:
+            print(f"--daemon-fifo {args.daemon_fifo} refused ({exc}): the daemon runs at normal scheduling", flush=True)
     b = Bench(args.n, args.module_fifo, args.devices_fifo)
     t0 = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
