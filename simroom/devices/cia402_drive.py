@@ -74,6 +74,7 @@ class SimCia402Drive:
         fifo: int = 0,
     ):
         self.name = name or f"drive {node_id}"
+        self._node_id = node_id
         self.fifo = fifo  # SCHED_FIFO priority of its threads (0: as they are): simroom.devices.realtime
         self.node = canopen.LocalNode(node_id, canopen.import_od(str(EDS), node_id))
         self.network = network
@@ -112,7 +113,7 @@ class SimCia402Drive:
             start_heartbeat(ms)
             raise_threads(self.fifo, (f"Cyclic send task for 0x{0x700 + node_id:X}",))
 
-        nmt.start_heartbeat = start_heartbeat_rt  # type: ignore[method-assign]
+        nmt.start_heartbeat = start_heartbeat_rt  # type: ignore[method-assign, assignment]
         self.node.add_write_callback(self._on_write)
         network.subscribe(0x80, self._on_sync)
         network.subscribe(0, self._on_nmt)
@@ -190,7 +191,7 @@ class SimCia402Drive:
     def send_raw_emcy(self, data: bytes) -> None:
         """Put ``data`` on the bus as this drive's EMCY frame, as it is (a broken drive's short
         or garbled emergency message: CiA 301 EMCY is 8 bytes)."""
-        self.network.send_message(0x80 + self.node.id, data)
+        self.network.send_message(0x80 + self._node_id, data)
 
     def unplug(self) -> None:
         """The cable is pulled: the drive sends nothing more and hears nothing."""
