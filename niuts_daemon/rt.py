@@ -18,8 +18,9 @@ import structlog
 
 log = structlog.get_logger("rt")
 
-#: the threads that guard the loop: the cycle watchdog, the CAN listener (python-can's notifier)
-GUARD_THREADS = ("cycle-watchdog", "can.notifier")
+#: the threads that guard the loop: the cycle watchdog, the CAN listener (python-can's notifier,
+#: whose thread python-can 4 names 'Notifier for bus "CHANNEL"'; "can.notifier" before that)
+GUARD_THREADS = ("cycle-watchdog", "Notifier for bus", "can.notifier")
 
 
 def policy_of(tid: int) -> tuple[str, int]:

@@ -13,14 +13,21 @@ from tests.paths import REPO
 
 CODE = """
 import threading, time, json
+import can
 from niuts_daemon import rt
 stop = threading.Event()
-ts = [threading.Thread(target=stop.wait, name=n) for n in ("cycle-watchdog", "can.notifier for bus 'x'", "session-recorder")]
+ts = [threading.Thread(target=stop.wait, name=n) for n in ("cycle-watchdog", "session-recorder")]
 for t in ts: t.start()
+# python-can's own notifier thread, named as the installed python-can names it
+bus = can.Bus(interface="virtual", channel="rt-test")
+notifier = can.Notifier(bus, [])
+ts += [t for t in threading.enumerate() if t not in ts and t is not threading.main_thread()]
 before = {t.name: rt.policy_of(t.native_id)[0] for t in ts}
 got = rt.raise_threads()
 after = {t.name: list(rt.policy_of(t.native_id)) for t in ts}
 stop.set()
+notifier.stop()
+bus.shutdown()
 print(json.dumps({"before": before, "got": got, "after": after, "loop": list(rt.policy_of(0))}))
 """
 
@@ -42,7 +49,9 @@ def test_the_watchdog_and_can_listener_threads_run_above_the_loop():
     assert r["loop"] == ["fifo", 20]
     assert r["before"]["cycle-watchdog"] == "other"  # what reset-on-fork does to a thread: below the loop
     assert r["after"]["cycle-watchdog"] == ["fifo", 25]
-    assert r["after"]["can.notifier for bus 'x'"] == ["fifo", 25]
+    listener = [n for n in r["after"] if n not in ("cycle-watchdog", "session-recorder")]
+    assert len(listener) == 1, r  # the notifier's one thread
+    assert r["after"][listener[0]] == ["fifo", 25], r
     assert r["after"]["session-recorder"][0] == "other"  # not a guard: stays out of the real-time slot
 
 
