@@ -69,7 +69,14 @@ class ServiceConfig(Model):
     frame_rate_hz: float = Field(30.0, gt=0, le=200, description="expected frame rate of every plane, Hz")
     cycle_budget_ms: float = Field(10.0, gt=0, le=100, description="deadline from frame arrival to device writes, ms")
     stale_frame_periods: float = Field(
-        1.5, ge=1.0, le=10.0, description="no frame within this many periods of the last frames is a fault"
+        2.0, ge=1.0, le=10.0, description="no frame within this many periods of the last frames latches a fault"
+    )
+    stale_off_periods: float = Field(
+        1.5,
+        ge=1.0,
+        le=10.0,
+        description="no frame within this many periods of the last frames turns power off at once (withheld until "
+        "fresh frames come; stale_frame_periods, at least this, latches the fault)",
     )
     late_tolerance: int = Field(
         0,
@@ -100,6 +107,15 @@ class ServiceConfig(Model):
     def frame_period_s(self) -> float:
         """The frame period, s."""
         return 1.0 / self.frame_rate_hz
+
+    @model_validator(mode="after")
+    def _stale_limits(self) -> ServiceConfig:
+        if self.stale_off_periods > self.stale_frame_periods:
+            raise ValueError(
+                f"stale_off_periods ({self.stale_off_periods:g}) is over stale_frame_periods "
+                f"({self.stale_frame_periods:g}): power must go off no later than the fault latches"
+            )
+        return self
 
 
 class LogConfig(Model):
@@ -433,7 +449,7 @@ class SimConfig(Model):
     stone: bool = Field(False, description="a 3 mm kidney stone at the focus, casting an acoustic shadow")
     rib: bool = Field(False, description="a rib under the skin casting an acoustic shadow")
     renderer: Literal["scatterers", "speckle-field"] = Field(
-        "speckle-field",
+        "scatterers",
         description="how the room forms its frames: 'speckle-field' warps the tissue's echo, computed once, by the"
         " motion (about 4 ms a plane); 'scatterers' splats every scatterer every frame (about 9 ms a plane)",
     )

@@ -199,7 +199,8 @@ class Cycle:
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
-        self.stale_after = s.stale_frame_periods * self.period
+        self.stale_after = s.stale_frame_periods * self.period  # latches stale_frames
+        self.stale_off_after = min(s.stale_off_periods * self.period, self.stale_after)  # power off, withheld
         self.pair_tol = s.pair_tolerance_ms / 1000.0
         self.geoms = tuple(
             PlaneGeom(image_to_ee(cfg, i), (p.spacing_mm[0], p.spacing_mm[1])) for i, p in enumerate(cfg.imaging.planes)
@@ -324,8 +325,17 @@ class Cycle:
                 else time.monotonic() + self.stale_after
             )
             self._early = EarlyTracks(len(self.sources)) if self._can_track() else None
+            # power goes off at stale_off_after from the last frames (withheld: fresh frames bring it
+            # back), the fault latches at stale_after: a late frame pauses the beam, a lost stream stops it
+            off_at = (
+                self.latest.t_start + self.stale_off_after
+                if self.latest is not None and self.stale_off_after < self.stale_after
+                else None
+            )
             frames = list(
-                await self._alive_wait(asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline)
+                await self._alive_wait(
+                    asyncio.gather(*(self._take(i) for i in range(len(self.sources)))), deadline, off_at
+                )
             )
             # pair the planes: a frame older than its partner by more than the tolerance (one
             # source dropped a frame, the loop was late) is dropped and that source's next
@@ -404,17 +414,25 @@ class Cycle:
         off = self.controls.aim_offset_mm
         return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
-    async def _alive_wait(self, aw: Awaitable[T], deadline: float) -> T:
+    async def _alive_wait(self, aw: Awaitable[T], deadline: float, off_at: float | None = None) -> T:
         """Await ``aw`` until ``deadline`` (TimeoutError after), publishing :attr:`alive_t`
         every 10 ms meanwhile: waiting for a frame is not a hang, and the cycle watchdog, which
-        reads alive_t, can then use a deadline much shorter than the stale-frame limit."""
+        reads alive_t, can then use a deadline much shorter than the stale-frame limit. At
+        ``off_at`` (still waiting) power goes off through the trip line: frames are late."""
         fut = asyncio.ensure_future(aw)
         try:
             while True:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0:
                     raise TimeoutError
-                done, _ = await asyncio.wait({fut}, timeout=min(0.01, left))
+                if off_at is not None and now >= off_at:
+                    off_at = None
+                    if self._power_may_be_on():
+                        self._off_now("frames_stale")
+                        log.warning("frames_late_power_off", limit_ms=round(self.stale_off_after * 1e3, 1))
+                step = min(0.01, left) if off_at is None else max(min(0.01, left, off_at - now), 0.0005)
+                done, _ = await asyncio.wait({fut}, timeout=step)
                 self.alive_t = time.monotonic()
                 for hook in self.alive_hooks:
                     try:
@@ -469,6 +487,8 @@ class Cycle:
             fresh = False
         if t0 - min(caps) > self.stale_after:
             await self._late("stale_frames", f"frame {(t0 - min(caps)) * 1e3:.0f} ms old on arrival", gap=True)
+            fresh = False
+        elif t0 - min(caps) > self.stale_off_after:  # late, not lost: this cycle's verdict is off, nothing latches
             fresh = False
         if self._last_capture is not None and min(caps) < self._last_capture:
             await self._trip("frame_error", "capture timestamps went backwards")

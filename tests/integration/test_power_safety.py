@@ -337,7 +337,8 @@ async def _fire(s: Service, timeout: float = 15.0):
         assert time.monotonic() - t0 < timeout, (
             f"power never came on: {seen} {s.supervisor.mode} {last.verdict.reasons if last else None} {last.estimate.error_norm if last and last.estimate else None}"
         )
-        s.supervisor.acknowledge()
+        if s.supervisor.faults:  # only then: acknowledging while IRRADIATING would disarm a fire on its way
+            s.supervisor.acknowledge()
         if s.supervisor.mode.value == "DISARMED":
             s.supervisor.arm(time.monotonic())
         if s.supervisor.mode.value == "ARMED":

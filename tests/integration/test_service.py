@@ -50,7 +50,8 @@ async def test_power_goes_on_only_with_every_condition_met(cfg):
         await s.power.activate()
         t_end = time.monotonic() + 2.0
         while not s.power.output[1] and time.monotonic() < t_end:
-            s.supervisor.acknowledge()  # a warm-up deadline miss or a late frame may have latched
+            if s.supervisor.faults:  # a warm-up deadline miss or a late frame may have latched
+                s.supervisor.acknowledge()  # (only then: in IRRADIATING it would disarm the fire on its way)
             if s.supervisor.mode.value == "DISARMED":
                 s.supervisor.arm(time.monotonic())
             if s.supervisor.mode.value == "ARMED":

@@ -43,9 +43,9 @@ def bilinear(img: np.ndarray, x: float, y: float) -> float:
 
 
 def test_the_configuration_picks_the_renderer():
-    assert isinstance(Room(cfg_with(renderer="scatterers")).scanners[0], PlaneScanner)
-    assert not isinstance(Room(cfg_with(renderer="scatterers")).scanners[0], SpeckleFieldScanner)
-    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with()).scanners)  # the default
+    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with(renderer="speckle-field")).scanners)
+    default = Room(cfg_with()).scanners[0]  # the default: the scatterers (the field loses the target, config.toml)
+    assert isinstance(default, PlaneScanner) and not isinstance(default, SpeckleFieldScanner)
     with pytest.raises(ConfigError, match="sim.renderer"):
         cfg_with(renderer="raytrace")
 
@@ -187,7 +187,7 @@ def test_nf3_changes_the_texture_but_not_the_anatomy(rooms):
 
 
 def test_layers_built_in_any_order_give_the_same_frame():
-    cfg = cfg_with(breathing_pp_mm=[15.0, 3.0, 6.0])
+    cfg = cfg_with(breathing_pp_mm=[15.0, 3.0, 6.0], renderer="speckle-field")
     lazy, eager = Room(cfg).scanners[1], Room(cfg).scanners[1]
     eager.build_all()
     assert eager.built.all() and not lazy.built.all()
@@ -200,7 +200,7 @@ def test_layers_built_in_any_order_give_the_same_frame():
 def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
     """The renderer's process loop (run here in a thread): it answers a request with the frames
     the room renders for it, before and after the idle time in which it builds the other layers."""
-    cfg = cfg_with(noise={"nf1": 0.0})
+    cfg = cfg_with(noise={"nf1": 0.0}, renderer="speckle-field")
     mine, theirs = multiprocessing.Pipe()
     worker = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
     worker.start()
