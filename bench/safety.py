@@ -14,9 +14,10 @@ daemon to the module's logged power-off:
 * servo_error: the first frame with the target shifted by 3 mm is handed to the daemon
 * frozen_stream: the first repeated (identical) frame is handed to the daemon
 * stale_frames: the stream stops (no frame is handed to the daemon from then on; the moment
-  falls anywhere between two frames, as a pulled imaging cable's does). The limit is
-  ``service.stale_frame_periods`` (1.5 periods, 50 ms at 30 fps) from the last frames' arrival,
-  so the time from the fault is at most 1.5 periods. A pulled imaging cable is this kind: the
+  falls anywhere between two frames, as a pulled imaging cable's does). Power goes off at
+  ``service.stale_off_periods`` (1.4 periods, 46.7 ms at 30 fps) from the last frames' arrival,
+  so the time from the fault is at most 1.4 periods plus the write (the fault latches at
+  ``stale_frame_periods``, 2). A pulled imaging cable is this kind: the
   OpenIGTLink source reconnects in the background and hands the cycle no frame, the same path
 * deadline_miss: the end of the stage that overran the cycle budget
 * drive_fault: the simulated CiA 402 drive faults (its EMCY goes on the bus)

@@ -72,7 +72,7 @@ class ServiceConfig(Model):
         2.0, ge=1.0, le=10.0, description="no frame within this many periods of the last frames latches a fault"
     )
     stale_off_periods: float = Field(
-        1.5,
+        1.4,
         ge=1.0,
         le=10.0,
         description="no frame within this many periods of the last frames turns power off at once (withheld until "

@@ -111,5 +111,5 @@ class SclAxisBackend(Model):
         "longest reply (drivers.motion.scl.reply_timeout_s)",
     )
     poll_ms: float = Field(
-        5.0, gt=0, le=1000, description="idle time of the line between two position/status polls, ms"
+        2.0, gt=0, le=1000, description="idle time of the line between two position/status polls, ms"
     )

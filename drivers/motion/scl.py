@@ -28,10 +28,11 @@ The poll's exchanges have exactly these timeouts; the commands outside it (conne
 disable, reset) at least :data:`COMMAND_FLOOR_S`. Timing at 9600 baud (8N1: 10 bits, 1.04 ms a
 character): ``IE`` + CR and the longest reply ``IE=-2147483648`` + CR are 18 characters, 18.8
 ms, so its timeout is 21.8 ms; ``SC`` (11 characters) 14.5 ms. Silence is seen at most
-``poll_ms`` + 21.8 ms after it begins: 26.8 ms with the default 5 ms gap (at 115200 baud, 9.6
-ms). Why 5 ms: the gap adds to that time in full, against issue 14's 30 ms; at 9600 baud a poll
-(IE and SC, 29 characters, 30 ms of line) then keeps the line busy about 86% of the time, and a
-move (DI and FP, up to 25 characters more) stretches one poll, never the timeouts.
+``poll_ms`` + 21.8 ms after it begins: 23.8 ms with the default 2 ms gap (at 115200 baud, 6.6
+ms). Why 2 ms: the gap adds to that time in full, against issue 14's 30 ms, and with 5 ms the
+bench's p99 from the fault to power off was 30.4 ms (the cycle's off write comes on top); at
+9600 baud a poll (IE and SC, 29 characters, 30 ms of line) then keeps the line busy about 94% of
+the time, and a move (DI and FP, up to 25 characters more) stretches one poll, never the timeouts.
 """
 
 from __future__ import annotations
