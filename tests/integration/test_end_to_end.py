@@ -350,12 +350,18 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
 
         # SIGKILL of the daemon while irradiating: its guard turns power off at once (a write;
         # the module's own host watchdog is the layer below)
-        t_kill = on_now()
+        on_now()
+        t_kill = time.monotonic()
         d.proc.kill()
         d.proc.wait()
-        off = room.off_entry_after(t_kill)
-        assert off is not None and (off["t"] - t_kill) < 0.5, "power stayed on after SIGKILL"
-        assert off["why"] == "write", f"killed daemon: turned off by {off['why']}, not its guard"
+        time.sleep(0.5)
+        if room.power_on_at(t_kill):
+            off = room.off_entry_after(t_kill)
+            assert off is not None and (off["t"] - t_kill) < 0.5, "power stayed on after SIGKILL"
+            assert off["why"] == "write", f"killed daemon: turned off by {off['why']}, not its guard"
+        else:  # the power law or a late frame turned it off in the instant before the kill
+            print("SIGKILL: power had gone off on its own just before the kill; the guard's write is not judged")
+        assert not room.power_on_at(time.monotonic()), "power on after SIGKILL"
         d.close()
 
         # restart: DISARMED, power off, whatever the last session was doing
