@@ -69,6 +69,10 @@ class BuildParams:
     max_internal_px: float = 3.0  # parts moving apart by more than this over a breath: a shear
     min_part: float = 0.5  # ... built on the part moving with the ROI's centre when it is this much of the ROI
     max_edge_fraction: float = 0.5  # refuse a target out of the image in more of the frames than this
+    # refuse a target T_org matches in fewer of the frames than this; under half, it is built on
+    # the frames it matches, with a warning (a plane the breathing crosses: the target is in it
+    # only part of each breath while the robot stays at home)
+    min_matched_fraction: float = 0.2
     max_reference_px: float = 0.5  # an entry must register to T_org at the operator's frame this well
 
 
@@ -148,7 +152,7 @@ def build(
     d = {"method": "robust", "frames": len(frames), "fps": fs, "duration_s": duration}
     warnings: list[str] = []
     skipped: list[str] = []
-    raw, xy, good = _trajectory(frames, t_org, roi, p, None)
+    raw, xy, good = _trajectory(frames, t_org, roi, p, None, warnings)
     ml, b = _ml(xy, fs, duration, p, warnings, skipped)
     part = np.ones((h, w), bool)
     internal, from_centre = tj.block_motion(frames, ml, good, w, h, p.shadow_ratio)
@@ -172,7 +176,7 @@ def build(
             f"centre ({int(part.sum())} of {w * h} pixels)"
         )
         if not part.all():  # step 1 again on that part alone: the whole followed the other tissue
-            raw, xy, good = _trajectory(frames, t_org, roi, p, part.astype(np.uint8))
+            raw, xy, good = _trajectory(frames, t_org, roi, p, part.astype(np.uint8), [])
             ml, b = _ml(xy, fs, duration, p, [], [])
     d["shear_masked_pixels"] = int((~part).sum())
     d["period"] = {"found": b.found, "hz": _finite(b.hz), "periods": b.periods, "why_not": b.why_not}
@@ -210,9 +214,12 @@ def build(
     return BuiltTemplate(t_org, mask, roi, "robust", t - t[0], xy, ml, params, bank, bank_masks)
 
 
-def _trajectory(frames, t_org, roi, p: BuildParams, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _trajectory(
+    frames, t_org, roi, p: BuildParams, mask, warnings: list[str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step 1's raw rows, the cleaned positions and the good frames; refuses a target that
-    leaves the image, or cannot be matched, in most frames."""
+    leaves the image in most frames, or that T_org matches in under ``min_matched_fraction``
+    of them, and warns when it matches under half."""
     raw = tj.track_org(frames, t_org, roi[:2], p.search_radius_px, mask)
     edge = float(np.mean(raw[:, 2] == 0.0))
     if edge > p.max_edge_fraction:
@@ -220,11 +227,17 @@ def _trajectory(frames, t_org, roi, p: BuildParams, mask) -> tuple[np.ndarray, n
             f"the target leaves the image in {edge * 100:.0f} % of the pre-operative frames "
             f"(limit {p.max_edge_fraction * 100:.0f} %): move the probe or the ROI"
         )
-    cleaned = tj.clean_trajectory(raw)
+    cleaned = tj.clean_trajectory(raw, min_fraction=p.min_matched_fraction)
+    lost = int((raw[:, 2] < 0.35).sum())
     if cleaned is None:
-        lost = int((raw[:, 2] < 0.35).sum())
         raise TemplateError(
-            f"the original template is lost in {lost} of {len(raw)} pre-operative frames: choose a more distinctive ROI"
+            f"the original template is lost in {lost} of {len(raw)} pre-operative frames (it must match in "
+            f"{p.min_matched_fraction * 100:.0f} %): choose a more distinctive ROI"
+        )
+    if lost > len(raw) / 2:
+        warnings.append(
+            f"the original template is lost in {lost} of {len(raw)} pre-operative frames (out of the plane, "
+            f"shadowed or decorrelated there): built on the {len(raw) - lost} it matches"
         )
     return raw, *cleaned
 

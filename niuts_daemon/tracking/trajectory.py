@@ -201,11 +201,13 @@ def track_org(
     return out
 
 
-def clean_trajectory(raw: np.ndarray, min_score: float = 0.35) -> tuple[np.ndarray, np.ndarray] | None:
+def clean_trajectory(
+    raw: np.ndarray, min_score: float = 0.35, min_fraction: float = 0.5
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(positions with outliers interpolated, boolean good) from track_org's rows, or None when
-    fewer than half of the frames (or 10) were matched: then there is no trajectory."""
+    fewer than ``min_fraction`` of the frames (or 10) were matched: then there is no trajectory."""
     good = raw[:, 2] >= min_score
-    if good.sum() < max(10, 0.5 * len(raw)):
+    if good.sum() < max(10, min_fraction * len(raw)):
         return None
     idx = np.arange(len(raw))
     xy = np.column_stack([np.interp(idx, idx[good], raw[good, j]) for j in range(2)])

@@ -323,7 +323,7 @@ def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
     frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
     t = tm.build(frames, ts, (255, 100, 40, 40))  # out of the image in about 40 % of the frames: built
     assert 0.2 < t.diagnostics["edge_frames"] / len(frames) < 0.5
-    with pytest.raises(tm.TemplateError, match="the original template is lost|leaves the image"):
+    with pytest.raises(tm.TemplateError, match="the original template is lost|leaves the image|inside the frame in only"):
         tm.build(frames, ts, (259, 100, 40, 40))  # in about 70 %
 
 
@@ -348,3 +348,37 @@ def test_a_look_alike_of_one_bank_entry_is_not_trusted_the_target_is():
     other[82:114, 93:125] = stranger  # the target is gone; the stranger entry matches perfectly nearby
     out = tr.step(other, 0.1)
     assert out.state == "lost" and out.pos is None and out.why == "bank disagrees"
+
+
+def _crossing_plane(start_phase_s: float, depth_mm: float = 5.5, n: int = 300, fs: float = 15.0, period: float = 4.0):
+    """A plane the breathing crosses (the second probe's plane while the robot stays at home):
+    the tissue moves along the plane's normal by up to ``depth_mm`` (the cos^4 breath of the
+    room), so the slice under the ROI at the first frame is in the plane only part of each breath."""
+    rng = np.random.default_rng(5)
+    step = 0.25  # mm between the volume's slices; speckle correlates over about a mm in elevation
+    vol = rng.normal(0, 1, (int(depth_mm / step) + 9, 120, 160)).astype(np.float32)
+    vol = cv2.GaussianBlur(vol.reshape(vol.shape[0], -1), (1, 0), sigmaX=0.1, sigmaY=1.0).reshape(vol.shape)
+    frames, ts = [], []
+    for k in range(n):
+        t = start_phase_s + k / fs
+        z = depth_mm * np.sin(np.pi * t / period) ** 4 / step + 4
+        i = int(z)
+        s = (1 - (z - i)) * vol[i] + (z - i) * vol[i + 1]
+        s = cv2.GaussianBlur(s, (0, 0), 1.5)
+        frames.append(np.clip(128 + 40 * s / s.std(), 0, 255).astype(np.uint8))
+        ts.append(k / fs)
+    return frames, np.array(ts)
+
+
+def test_a_target_in_the_plane_for_part_of_each_breath_is_built_with_a_warning():
+    """Started at end-inhale, T_org is the inhale slice: out of the plane for most of each breath.
+    Built on the frames it matches, saying so; a target that is hardly ever there is refused."""
+    frames, ts = _crossing_plane(start_phase_s=2.0)
+    t = tm.build(frames, ts, (60, 40, 40, 40))
+    lost = [w for w in t.diagnostics["warnings"] if "the original template is lost in" in w]
+    assert lost and "built on the" in lost[0], t.diagnostics["warnings"]
+    assert t.diagnostics["outlier_frames"] > len(frames) / 2
+    at_exhale = tm.build(*_crossing_plane(start_phase_s=0.0), (60, 40, 40, 40))  # in the plane most of the time
+    assert not [w for w in at_exhale.diagnostics["warnings"] if "the original template is lost in" in w]
+    with pytest.raises(tm.TemplateError, match=r"lost in \d+ of 300 pre-operative frames \(it must match in 90 %\)"):
+        tm.build(frames, ts, (60, 40, 40, 40), tm.BuildParams(min_matched_fraction=0.9))
