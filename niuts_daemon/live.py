@@ -159,8 +159,10 @@ class LiveViews:
     def _spawn(self, name: str, args: list[str], env: dict) -> None:
         if self.board is None:  # start creates the board before it spawns any view
             raise RuntimeError("live view spawned before its board was created")
-        # the view lowers its own priority (nice 10); stdin closed: it reads nothing from us
-        proc = subprocess.Popen([sys.executable, *args], env=env, stdin=subprocess.DEVNULL)
+        # the view lowers its own priority (nice 10); its stdin is a pipe only this process holds
+        # the write end of: it reads end of file, and stops, when this process ends however it
+        # ends (SIGKILL too: niuts_daemon.parent_watch)
+        proc = subprocess.Popen([sys.executable, *args, "--exit-with-parent"], env=env, stdin=subprocess.PIPE)
         self.procs.append((name, proc))
         log.info("live_view_started", view=name, pid=proc.pid, board=str(self.board.path))
 
@@ -181,6 +183,8 @@ class LiveViews:
         for _, proc in self.procs:
             if proc.poll() is None:
                 proc.terminate()
+            if proc.stdin is not None:
+                proc.stdin.close()
         t_end = time.monotonic() + 2.0
         for name, proc in self.procs:
             try:

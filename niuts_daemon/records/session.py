@@ -148,27 +148,30 @@ class SessionRecorder:
         return self.status()
 
     # -- the writer thread ----------------------------------------------------------------
+    #: how often the writer writes what has queued, s. h5py holds the interpreter lock through
+    #: each call: a row's ~60 columns written every cycle (two calls each, plus the lookups)
+    #: kept this thread busy three quarters of the time at 15 frames/s and took the cycle's
+    #: thread from it (py-spy on the end-to-end test's daemon); in blocks, a few calls a second.
+    flush_s = 0.5
+
     def _run(self) -> None:
         f = self._f
         tables: dict[str, object] = {}
         try:
             while True:
                 stopping = self._stop.is_set()
-                self._write_rows(f, tables)
-                self._write_events(f)
-                try:
-                    seq, t, images = self._frames.get(timeout=0.05)
-                except queue.Empty:
-                    if stopping:
+                self._stop.wait(self.flush_s)
+                batch = []
+                while True:
+                    try:
+                        batch.append(self._frames.get_nowait())
+                    except queue.Empty:
                         break
-                    continue
-                for name, img in zip(self.planes, images, strict=True):
-                    self._append_frame(f, name, seq, t, img)
-                self.frames_written += 1
-                if stopping and self._frames.empty():
+                self._write_rows(f, tables)
+                self._write_events(f, tables)
+                self._write_frames(f, tables, batch)
+                if stopping and self._frames.empty() and not self._rows and not self._events:
                     break
-            self._write_rows(f, tables)
-            self._write_events(f)
             d = f.create_dataset("frames_dropped", data=np.asarray(self.dropped, dtype=np.int64))
             d.attrs["why"] = "the writer could not keep up; the cycle is never held up for the recording"
         except Exception as exc:  # a full disk, an I/O error: the recording stops, the treatment does not
@@ -180,58 +183,66 @@ class SessionRecorder:
             except Exception:
                 pass
 
-    def _write_rows(self, f, tables) -> None:
+    @staticmethod
+    def _extend(d, values) -> None:
+        """Append ``values`` (along the first axis) to dataset ``d``: one resize, one write."""
+        n = d.shape[0]
+        d.resize((n + len(values),) + d.shape[1:])
+        d[n:] = values
+
+    def _write_rows(self, f, tables: dict) -> None:
         rows = []
         while self._rows:
             rows.append(self._rows.popleft())
         if not rows:
             return
         keys = list(rows[0][0].keys())
-        if "cycles" not in f:
+        if "cycles" not in tables:
             g = f.create_group("cycles")
             for k in keys:
-                g.create_dataset(k, shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
-            f.create_dataset("verdicts", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(1024,))
-        g = f["cycles"]
-        n0 = g[keys[0]].shape[0]
+                tables[f"cycles/{k}"] = g.create_dataset(k, shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+            tables["cycles"] = g
+            tables["verdicts"] = f.create_dataset(
+                "verdicts", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(1024,)
+            )
         for k in keys:
-            d = g[k]
-            d.resize((n0 + len(rows),))
-            d[n0:] = np.asarray([float(r[0][k]) for r in rows])
-        v = f["verdicts"]
-        v.resize((n0 + len(rows),))
-        v[n0:] = [r[1] for r in rows]
+            self._extend(tables[f"cycles/{k}"], np.asarray([float(r[0][k]) for r in rows]))
+        self._extend(tables["verdicts"], [r[1] for r in rows])
 
-    def _write_events(self, f) -> None:
+    def _write_events(self, f, tables: dict) -> None:
         ev = []
         while self._events:
             ev.append(self._events.popleft())
         if not ev:
             return
-        if "events" not in f:
-            f.create_dataset("events", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(256,))
-        d = f["events"]
-        n0 = d.shape[0]
-        d.resize((n0 + len(ev),))
-        d[n0:] = ev
-
-    def _append_frame(self, f, name, seq, t, img) -> None:
-        g = f.require_group("frames")
-        if name not in g:
-            h, w = img.shape
-            g.create_dataset(
-                name, shape=(0, h, w), maxshape=(None, h, w), dtype="u1", chunks=(1, h, w), compression="lzf"
+        if "events" not in tables:
+            tables["events"] = f.create_dataset(
+                "events", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(256,)
             )
-            g.create_dataset(f"{name}_seq", shape=(0,), maxshape=(None,), dtype="i8", chunks=(1024,))
-            g.create_dataset(f"{name}_t", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
-        d, ds, dt = g[name], g[f"{name}_seq"], g[f"{name}_t"]
-        n = d.shape[0]
-        d.resize((n + 1,) + d.shape[1:])
-        d[n] = img
-        ds.resize((n + 1,))
-        ds[n] = seq
-        dt.resize((n + 1,))
-        dt[n] = t
+        self._extend(tables["events"], ev)
+
+    def _write_frames(self, f, tables: dict, batch: list) -> None:
+        """The queued cycles' frames, one block per plane."""
+        if not batch:
+            return
+        for k, name in enumerate(self.planes):
+            imgs = np.stack([images[k] for _, _, images in batch])
+            if f"frames/{name}" not in tables:
+                g = f.require_group("frames")
+                h, w = imgs.shape[1:]
+                tables[f"frames/{name}"] = g.create_dataset(
+                    name, shape=(0, h, w), maxshape=(None, h, w), dtype="u1", chunks=(1, h, w), compression="lzf"
+                )
+                tables[f"frames/{name}_seq"] = g.create_dataset(
+                    f"{name}_seq", shape=(0,), maxshape=(None,), dtype="i8", chunks=(1024,)
+                )
+                tables[f"frames/{name}_t"] = g.create_dataset(
+                    f"{name}_t", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,)
+                )
+            self._extend(tables[f"frames/{name}"], imgs)
+            self._extend(tables[f"frames/{name}_seq"], np.asarray([seq for seq, _, _ in batch], dtype=np.int64))
+            self._extend(tables[f"frames/{name}_t"], np.asarray([t for _, t, _ in batch], dtype=float))
+        self.frames_written += len(batch)
 
 
 def _str_dtype():

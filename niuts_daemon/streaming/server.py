@@ -17,6 +17,7 @@ import sys
 
 import structlog
 
+from niuts_daemon.parent_watch import stop_at_end_of_stdin
 from niuts_daemon.snapshot import Board
 from niuts_daemon.streaming.messages import messages_of, pack
 
@@ -129,11 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--board", required=True, help="the live board file the service publishes")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=18944)
+    ap.add_argument("--exit-with-parent", action="store_true", help="stop when stdin closes (the service is gone)")
     args = ap.parse_args(argv)
     os.nice(10)  # a view takes what the cycle leaves (here, not in a preexec_fn: the daemon has threads)
     from niuts_daemon import logs
 
     logs.configure("json", "warning")
+    if args.exit_with_parent:
+        stop_at_end_of_stdin()
     return asyncio.run(serve(args.board, args.host, args.port))
 
 

@@ -29,6 +29,7 @@ from importlib import resources
 
 import cv2
 
+from niuts_daemon.parent_watch import stop_at_end_of_stdin
 from niuts_daemon.snapshot import Board
 
 HISTORY_S = 30.0
@@ -189,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=8944)
     ap.add_argument("--socket", default=None)
     ap.add_argument("--group", default=None)
+    ap.add_argument("--exit-with-parent", action="store_true", help="stop when stdin closes (the service is gone)")
     args = ap.parse_args(argv)
     os.nice(10)  # a view takes what the cycle leaves (here, not in a preexec_fn: the daemon has threads)
     cv2.setNumThreads(1)  # a PNG now and then: one core at most, never both
@@ -202,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     where = args.socket or "http://{}:{}/".format(*srv.server_address[:2])
     print(json.dumps({"event": "live_page", "url": where, "t": time.time()}), flush=True)
     signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=srv.shutdown, daemon=True).start())
+    if args.exit_with_parent:
+        stop_at_end_of_stdin()
     try:
         srv.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:

@@ -323,7 +323,9 @@ def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
     frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
     t = tm.build(frames, ts, (255, 100, 40, 40))  # out of the image in about 40 % of the frames: built
     assert 0.2 < t.diagnostics["edge_frames"] / len(frames) < 0.5
-    with pytest.raises(tm.TemplateError, match="the original template is lost|leaves the image|inside the frame in only"):
+    with pytest.raises(
+        tm.TemplateError, match="the original template is lost|leaves the image|inside the frame in only"
+    ):
         tm.build(frames, ts, (259, 100, 40, 40))  # in about 70 %
 
 
