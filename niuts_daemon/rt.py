@@ -50,17 +50,3 @@ def raise_threads(prefixes: tuple[str, ...] = GUARD_THREADS, above: int = 5) -> 
             log.error("rt_thread_refused", thread=t.name, priority=prio, error=str(exc))
     log.info("rt_threads", loop=f"{main_pol} {main_prio}", threads=got)
     return got
-
-
-def numerics_on_the_loop() -> int:
-    """OpenCV's own worker threads off: the cycle's template matching runs on the loop's thread.
-
-    Under reset-on-fork the threads OpenCV's parallel_for starts are SCHED_OTHER, so a match
-    split across them waits behind whatever else runs (a loaded 2-core machine made the track
-    stage 14 ms); the searches are small (a window around the prediction) and one real-time
-    core does them in time. Returns the thread count OpenCV had before."""
-    import cv2
-
-    before = int(cv2.getNumThreads())
-    cv2.setNumThreads(1)
-    return before

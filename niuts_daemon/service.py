@@ -144,7 +144,6 @@ class Service:
         from niuts_daemon import rt
 
         self.rt_threads = rt.raise_threads()  # the watchdog and CAN listener above the loop, not below it
-        # log.info("opencv_threads", before=rt.numerics_on_the_loop(), now=1)
         await self._start_guard()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.set_fault_handler(self._device_fault)

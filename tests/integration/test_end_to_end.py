@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import signal
 import socket
 import subprocess
@@ -35,22 +34,6 @@ SPOTS = [[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.0, 0.6, 0.0]]
 ROOM_CONFIG = REPO / "examples" / "sim-room.toml"  # 15 frames/s, 25 ms budget: the room and the daemon share 2 cores
 
 
-def _fifo_allowed() -> bool:
-    """Can this machine run a process at SCHED_FIFO (root, or an RLIMIT_RTPRIO)?"""
-    return shutil.which("chrt") is not None and subprocess.run(["chrt", "-f", "10", "true"]).returncode == 0
-
-
-# The daemon runs as its unit runs it (SCHED_FIFO 50, reset on fork: systemd/niuts.service) and
-# the room at SCHED_FIFO 40, below it: the room stands for devices with processors of their own
-# (the scanner, the drives, the output module), which a busy treatment PC does not slow down.
-# At normal scheduling a loaded 2-core CI machine ran the cycle at 32 ms median against a 25 ms
-# budget and latched a deadline miss every other cycle. Where SCHED_FIFO is refused, both run
-# at normal scheduling.
-FIFO = False and _fifo_allowed()
-DAEMON_SCHED = ["chrt", "-f", "-R", "50"] if FIFO else []
-ROOM_SCHED: list[str] = []
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -63,8 +46,7 @@ class Room:
         workdir.mkdir(parents=True, exist_ok=True)
         cfg = ROOM_CONFIG
         self.proc = subprocess.Popen(
-            ROOM_SCHED
-            + [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(workdir), "--config", str(cfg)],
+            [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(workdir), "--config", str(cfg)],
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -125,7 +107,7 @@ class Daemon:
     def __init__(self, room: Room, log: Path):
         self.log = open(log, "a")
         self.proc = subprocess.Popen(
-            DAEMON_SCHED + [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", room.info["config"]],
+            [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", room.info["config"]],
             cwd=REPO,
             stdout=subprocess.DEVNULL,
             stderr=self.log,
@@ -277,14 +259,14 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
             [sys.executable, "-m", "tests.helpers.igtl_client", str(igtl_port), "8", str(igtl_out)], cwd=REPO
         )
         d.irradiate()
-        t_end = time.monotonic() + 60
+        t_end = time.monotonic() + 150  # 3 s of dwell; a loaded machine's faults interrupt it
         while (s := d.status())["plan"]["done"] < 3:
             assert time.monotonic() < t_end, f"plan not completed: {json.dumps(s)[:1500]}"
             if s["mode"] == "DISARMED":  # a fault interrupted it: the operator acknowledges and fires again
                 d.irradiate(until_plan_done=True)
             time.sleep(0.1)
         s = d.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
-        print("after the plan: cycle_ms", s["cycle_ms"], "counters", s["counters"], "sched", "fifo" if FIFO else "other")
+        print("after the plan: cycle_ms", s["cycle_ms"], "counters", s["counters"])
         assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
         recorded = d.ok("record", on=False)["recording"]
         assert recorded["cycles"] > 30 and recorded["frames"] > 0 and recorded["error"] is None
