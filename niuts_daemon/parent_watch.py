@@ -22,7 +22,7 @@ def stop_at_end_of_stdin() -> threading.Thread:
 
     def run() -> None:
         try:
-            while sys.stdin.buffer.read1(4096):  # the parent writes nothing: this returns at EOF
+            while os.read(sys.stdin.fileno(), 4096):  # the parent writes nothing: this returns at EOF
                 pass
         except (OSError, ValueError):  # stdin closed or not readable: as good as EOF
             pass
