@@ -30,6 +30,7 @@ import tomli_w
 from niuts_daemon.cli import main
 from niuts_daemon.config import load_config
 from simroom.truth import TruthRobot, image_to_ee
+from tests.helpers.timing import patient_timing
 from tests.integration.test_end_to_end import ROOM_CONFIG, Daemon, Room
 from tests.paths import REPO
 
@@ -74,29 +75,6 @@ def _room_config(tmp_path: Path) -> Path:
     path = tmp_path / "room.toml"
     path.write_text(tomli_w.dumps(d))
     return path
-
-
-def _patient_timing(d: dict) -> dict:
-    """A daemon configuration with its timing limits relaxed for the shared 2-core machine.
-
-    This test is about the chain, not the timing (test_end_to_end and bench/safety.py keep the
-    real limits): where five engineers' jobs share two cores, late frames, a drive's late
-    heartbeat or a slow Modbus reply otherwise latch faults every second, stop the robot and
-    keep power off for the whole treatment. Both daemons, calibrated and typed-in, run on the
-    same limits."""
-    d["service"] |= {"cycle_budget_ms": 100.0, "stale_frame_periods": 5.0, "watchdog_ms": 300.0}
-    d["guard"] = d.get("guard", {}) | {"guard_ms": 300.0}
-    d["hifu"]["write_timeout_ms"] = 200.0
-    d["hifu"]["output"] |= {"timeout_s": 0.3, "watchdog_timeout_ms": 600.0}
-    for axis in d["motion"]["axes"]:
-        axis["max_status_age_ms"] = 400.0
-        drive = axis["drive"]
-        if drive["backend"] == "cia402":
-            drive["max_heartbeat_age_ms"] = 400.0
-            drive["bus"]["master_heartbeat_consumer_ms"] = 400
-        elif drive["backend"] == "scl":
-            drive["reply_timeout_ms"] = 400.0
-    return d
 
 
 def _calibrate(room_config: Path, out: Path) -> Path:
@@ -210,7 +188,7 @@ def _session(tmp_path: Path, room_config: Path, chain: Path | None) -> tuple[np.
     kind = "calibrated" if chain is not None else "typed-in"
     room = CalibrationRoom(tmp_path / f"room-{kind}", room_config)
     try:
-        d = _patient_timing(tomllib.loads(Path(room.info["config"]).read_text()))
+        d = patient_timing(tomllib.loads(Path(room.info["config"]).read_text()))
         if chain is not None:
             d["calibration"] = d.get("calibration", {}) | {"file": str(chain), "required": True}
         config = tmp_path / f"daemon-{kind}.toml"

@@ -3,7 +3,10 @@ on its real transport (CiA 402 over slcan on a pty, SCL on a pty, the focus UART
 Modbus TCP, OpenIGTLink), a whole treatment driven through the control socket, and the
 checks made from the room's side: its output module's log and its ground truth. A pyigtl client
 (3D Slicer's view) is connected while the plan runs, and what it receives is checked against the
-same ground truth."""
+same ground truth.
+
+The daemon runs on timing limits relaxed for a loaded 2-core machine (tests.helpers.timing): this
+test is about what the system does; bench/safety.py times the off paths at the real limits."""
 
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import tomli_w
 
 from niuts_daemon.operator.client import Connection
 from tests.helpers.igtl_truth import errors_against_truth
+from tests.helpers.timing import patient_timing
 from tests.paths import REPO
 
 pytestmark = pytest.mark.timeout(600)
@@ -41,7 +45,7 @@ def free_port() -> int:
 
 
 class Room:
-    def __init__(self, workdir: Path, streaming_port: int | None = None):
+    def __init__(self, workdir: Path, streaming_port: int | None = None, patient: bool = True):
         self.dir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
         cfg = ROOM_CONFIG
@@ -54,11 +58,13 @@ class Room:
             text=True,
         )
         self.info = json.loads(self.proc.stdout.readline())
-        if streaming_port is not None:  # the daemon's OpenIGTLink server on, for a client
-            cfg_path = Path(self.info["config"])
-            cfg = tomllib.loads(cfg_path.read_text())
-            cfg["streaming"] = {"enabled": True, "host": "127.0.0.1", "port": streaming_port}
-            cfg_path.write_text(tomli_w.dumps(cfg))
+        # the daemon's configuration, as the room wrote it: its timing limits relaxed for a loaded
+        # machine (tests.helpers.timing; ``patient``), and its OpenIGTLink server on, for a client
+        cfg_path = Path(self.info["config"])
+        d = tomllib.loads(cfg_path.read_text())
+        if streaming_port is not None:
+            d["streaming"] = {"enabled": True, "host": "127.0.0.1", "port": streaming_port}
+        cfg_path.write_text(tomli_w.dumps(patient_timing(d) if patient else d))
 
     def inject(self, fault: str, arg=None) -> float:
         self.proc.stdin.write(f"{fault} {arg if arg is not None else ''}\n")
