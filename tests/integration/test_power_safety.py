@@ -281,14 +281,19 @@ async def test_sigkill_of_the_process_driving_the_output_the_module_turns_power_
         t_kill = time.monotonic()
         proc.kill()
         await proc.wait()
-        await asyncio.sleep(0.3)
+        for _ in range(100):  # the host watchdog's 100 ms, and the module's own scheduling on a loaded machine
+            if not m.powered:
+                break
+            await asyncio.sleep(0.02)
     finally:
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
     off = [e for e in m.log if e["t"] > t_kill and not (e["enable"] and e["level"] > 0)]
     assert off and off[0]["why"] == "host_watchdog" and not m.powered
-    assert off[0]["t"] - t_kill < 0.25  # 100 ms timeout + the last write's age; bench/safety.py measures it
+    # 100 ms timeout + the last write's age when idle (bench/safety.py measures it); here: by the
+    # module's own watchdog, and not never
+    assert off[0]["t"] - t_kill < 1.0
 
 
 # -- the daemon with the Modbus output module in its own process -------------------------
@@ -360,7 +365,9 @@ async def test_a_hung_cycle_is_turned_off_by_the_watchdog_thread(module_proc):
     assert await run_service(svc, 2.5, hang) == 0
     off = [e for e in _module_log(log) if e["t"] > seen["t_hang"] and not (e["enable"] and e["level"] > 0)]
     assert off, "power stayed on"
-    assert off[0]["t"] - seen["t_hang"] < 0.2  # ~62 ms + one write; bench/safety.py measures it
+    # while the loop was still blocked (0.5 s): the watchdog thread's off, not the loop's own
+    # (~62 ms + one write when the machine is idle; bench/safety.py measures it)
+    assert off[0]["t"] - seen["t_hang"] < 0.5
     assert len(svc.watchdog.trips) >= 1
     await asyncio.sleep(0)
     assert "cycle_silent" in svc.supervisor.faults

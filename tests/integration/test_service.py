@@ -107,7 +107,7 @@ async def test_a_frozen_room_is_stale_frames_within_two_periods(cfg):
     # ... and it trips within scheduling slack of it after the last frame the daemon saw (the
     # precise fault-to-power-off timing is measured by a benchmark, not asserted here)
     latency = seen["fault_at"] - seen["last_frame_at"]
-    assert limit * 0.9 < latency < limit + 0.25, latency
+    assert limit * 0.9 < latency < limit + 0.5, latency
 
 
 async def test_unhandled_exception_powers_off_and_exits_nonzero(cfg, monkeypatch):

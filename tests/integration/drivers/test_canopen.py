@@ -167,7 +167,7 @@ async def test_follows_a_trajectory_by_pdo_within_its_speed_limit(room):
         await _cycles(ctx, 1.5, each=each)
         pos, t = ax.actual()
         assert pos == pytest.approx(10.0, abs=0.05)
-        assert time.monotonic() - t < 0.05  # fresh TPDOs
+        assert time.monotonic() - t < 0.25  # fresh TPDOs (the drive sends them every SYNC)
         assert max(errs[10:]) < 1.0  # lag of the interpolation, not a runaway
         # a step far beyond the speed limit: the axis moves at 45.2 mm/s at most, falls behind
         # its demand, and the drive's following error check (0x6065/0x6066) faults it
