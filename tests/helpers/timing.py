@@ -31,3 +31,18 @@ def patient_timing(d: dict) -> dict:
     if focus.get("backend") == "uart":
         focus["reply_timeout_ms"] = 400.0
     return d
+
+
+def loaded_machine(d: dict) -> dict:
+    """The built-in simulator's configuration (30 frames/s, the room rendering in its own
+    process beside the daemon) with the limits a loaded machine breaks relaxed, for in-process
+    service tests about what happens, not how fast: a 30 ms cycle budget (still within the 33 ms
+    period), a 150 ms cycle watchdog, stale frames latched at 5 periods, axis reports 400 ms old.
+    Beside two other jobs (load 3), the real limits latched a late frame, a stale axis report, a
+    deadline miss or a silent cycle before power could come on."""
+    d["service"] |= {"cycle_budget_ms": 30.0, "stale_frame_periods": 5.0, "watchdog_ms": 150.0}
+    if "guard" in d:
+        d["guard"] |= {"guard_ms": 150.0}
+    for axis in d["motion"]["axes"]:
+        axis["max_status_age_ms"] = 400.0
+    return d

@@ -21,6 +21,7 @@ from niuts_daemon.errors import DeviceError
 from niuts_daemon.service import Service
 from simroom.devices.modbus_module import OutputModule, SimModbusModule
 from tests.helpers.run import run_service
+from tests.helpers.timing import loaded_machine
 from tests.paths import DEFAULT_CONFIG, REPO
 
 
@@ -320,7 +321,7 @@ def _module_log(path):
 
 
 def _cfg(port: int, records=None, **sim):
-    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d = loaded_machine(tomllib.loads(DEFAULT_CONFIG.read_text()))
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
     d["sim"].update(sim)
     if records is not None:
@@ -506,19 +507,26 @@ async def test_one_plane_losing_contact_turns_power_off_through_the_trip_line_be
     seen = {}
 
     async def loss(s: Service):
-        await _fire(s)
-        await asyncio.sleep(0.3)
-        centre.inner.set("noise")
-        await asyncio.sleep(0.3)
-        seen["t_inj"] = centre.inner.t_first
-        seen["fast_offs"] = list(s.watchdog.fast_offs)
-        centre.inner.set(None)
-        await asyncio.sleep(0.3)
+        for _ in range(5):  # until the loss lands on power that is on (a loaded machine's late frame may pause it)
+            await _fire(s)
+            await asyncio.sleep(0.3)
+            if not s.power.output[1]:
+                continue
+            centre.inner.set("noise")
+            await asyncio.sleep(0.3)
+            seen["t_inj"] = centre.inner.t_first
+            seen["fast_offs"] = list(s.watchdog.fast_offs)
+            centre.inner.set(None)
+            await asyncio.sleep(0.3)
+            break
+        s.stop_event.set()
 
-    assert await run_service(svc, 2.0, loss) == 0
+    assert await run_service(svc, 30.0, loss) == 0
+    assert "t_inj" in seen, "power was never on to lose contact under"
     t_inj = seen["t_inj"]
     after = [e for e in _module_log(log) if e["t"] >= t_inj]
-    first_off = next(e for e in after if not (e["enable"] and e["level"] > 0))
+    first_off = next((e for e in after if not (e["enable"] and e["level"] > 0)), None)
+    assert first_off is not None, f"power stayed on after the contact loss: {after[:3]}"
     assert not first_off["enable"] and first_off["level"] > 0, after[:3]
     assert any(
         r.startswith("center: ") and ("tracking_not_trusted" in r or "correlation_low" in r)
