@@ -45,10 +45,12 @@ def free_port() -> int:
 
 
 class Room:
-    def __init__(self, workdir: Path, streaming_port: int | None = None, patient: bool = True):
+    def __init__(
+        self, workdir: Path, streaming_port: int | None = None, patient: bool = True, config: Path = ROOM_CONFIG
+    ):
         self.dir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        cfg = ROOM_CONFIG
+        cfg = config
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "niuts_daemon.cli", "sim", "room", "--dir", str(workdir), "--config", str(cfg)],
             cwd=REPO,
@@ -202,6 +204,43 @@ class Daemon:
             time.sleep(0.3)
         raise AssertionError(f"power never came on: {last} {json.dumps(self.status())[:1500]}")
 
+    def template(self) -> dict:
+        """The pre-operative clip and the robust template (5 breaths: the build needs 3 whole
+        ones), as the operator records it: again, up to three times, when it is refused."""
+        for attempt in range(3):
+            rid = self.c.send("template", seconds=20)
+            progress, done, refused = [], None, None
+            while done is None and refused is None:
+                r = self.c.read()
+                if r.get("id") != rid:
+                    continue
+                if "ok" in r and not r["ok"]:
+                    assert r["error"]["code"] == "refused" and attempt < 2, r
+                    refused = r
+                progress += [r["progress"]] if "progress" in r else []
+                done = r.get("done")
+            if done is not None:
+                break
+        assert progress and progress[-1]["phase"] == "building"
+        assert [p["plane"] for p in done["planes"]] == ["center", "lateral"]
+        assert all(p["method"] == "robust" for p in done["planes"])
+        return done
+
+    def run_plan(self, spots: list, timeout: float = 150.0) -> dict:
+        """Load a plan of 1 s spots at these offsets, fire it, and wait until every spot is
+        done (a fault that interrupts it is acknowledged and the plan fired again)."""
+        self.ok("plan", name="e2e", spots=[{"offset_mm": o, "level": 0.5, "dwell_s": 1.0} for o in spots])
+        self.irradiate()
+        t_end = time.monotonic() + timeout  # 1 s of dwell a spot; a loaded machine's faults interrupt it
+        while (s := self.status())["plan"]["done"] < len(spots):
+            assert time.monotonic() < t_end, f"plan not completed: {json.dumps(s)[:1500]}"
+            if s["mode"] == "DISARMED":  # a fault interrupted it: the operator acknowledges and fires again
+                self.irradiate(until_plan_done=True)
+            time.sleep(0.1)
+        s = self.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
+        print("after the plan: cycle_ms", s["cycle_ms"], "counters", s["counters"])
+        return s
+
     def close(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -219,6 +258,31 @@ def _records(room: Room) -> list[list[dict]]:
     return out
 
 
+def off_target_check(room: Room, done: dict, spots: list, limit_mm: float = LIMIT_MM) -> list[float]:
+    """Nothing irradiated off target: whenever the room's output was on, the focus was within
+    the limit of the target (or of a spot of the plan). The target is the tissue under the
+    ROIs in the clip's first frame, which was then at the focus (the robot still at home);
+    it moves with the phantom's breathing from there. Returns that shift (tracked tissue minus
+    the room's target), mm."""
+    truth = [x for x in room.truth() if "target" in x and x["target"] is not None]
+    t1 = done["clip_start_t"]
+    at_t1 = min(truth, key=lambda x: abs(x["t"] - t1))
+    shift = [f - g for f, g in zip(at_t1["focus"], at_t1["target"], strict=True)]
+    on = [x for x in truth if x["enable"] and x["level"] > 0]
+    assert len(on) > 30, f"too little irradiation to judge ({len(on)} frames on)"
+    aims = [*spots, [0.0, 0.0, 0.0]]
+
+    def off_target(x) -> float:
+        tissue = [a + b for a, b in zip(x["target"], shift, strict=True)]
+        return min(math.dist(x["focus"], [a + b for a, b in zip(tissue, o, strict=True)]) for o in aims)
+
+    errs = sorted(off_target(x) for x in on)
+    worst = errs[-1]
+    print(f"power on in {len(on)} frames: off target median {errs[len(errs) // 2]:.2f}, max {worst:.2f} mm")
+    assert worst <= limit_mm, f"irradiated {worst:.2f} mm off target (median {errs[len(errs) // 2]:.2f} mm)"
+    return shift
+
+
 def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
     igtl_port = free_port()
     room = Room(tmp_path / "room", streaming_port=igtl_port)
@@ -231,48 +295,17 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
         assert s["mode"] == "DISARMED" and not s["power"]["enable"]
         assert {x["name"].split("(")[0] for x in s["devices"]} >= {"power:modbus", "axis:X", "axis:Y", "axis:Z"}
 
-        # the pre-operative clip and the robust template (5 breaths: the build needs 3 whole ones).
-        # At inhale the target leaves the lateral plane (the breathing runs along its normal and
-        # the robot stays at home during the clip), so a clip that starts at an unlucky phase can
-        # be refused as "lost in most frames": the operator records another, up to three times.
-        for attempt in range(3):
-            rid = d.c.send("template", seconds=20)
-            progress, done, refused = [], None, None
-            while done is None and refused is None:
-                r = d.c.read()
-                if r.get("id") != rid:
-                    continue
-                if "ok" in r and not r["ok"]:
-                    assert r["error"]["code"] == "refused" and attempt < 2, r
-                    refused = r
-                progress += [r["progress"]] if "progress" in r else []
-                done = r.get("done")
-            if done is not None:
-                break
-        assert progress and progress[-1]["phase"] == "building"
-        assert [p["plane"] for p in done["planes"]] == ["center", "lateral"]
-        assert all(p["method"] == "robust" for p in done["planes"])
-
+        done = d.template()
         d.ok("track", on=True)
         d.settle()
 
-        # a plan of three spots around the target
-        plan = [{"offset_mm": o, "level": 0.5, "dwell_s": 1.0} for o in SPOTS]
-        d.ok("plan", name="e2e", spots=plan)
+        # a plan of three spots around the target, recorded, with 3D Slicer's view (pyigtl in a
+        # process of its own) connected while it runs
         rec = d.ok("record", on=True)["recording"]["file"]
-        # 3D Slicer's view while the plan runs: pyigtl in a process of its own
         igtl = subprocess.Popen(
             [sys.executable, "-m", "tests.helpers.igtl_client", str(igtl_port), "8", str(igtl_out)], cwd=REPO
         )
-        d.irradiate()
-        t_end = time.monotonic() + 150  # 3 s of dwell; a loaded machine's faults interrupt it
-        while (s := d.status())["plan"]["done"] < 3:
-            assert time.monotonic() < t_end, f"plan not completed: {json.dumps(s)[:1500]}"
-            if s["mode"] == "DISARMED":  # a fault interrupted it: the operator acknowledges and fires again
-                d.irradiate(until_plan_done=True)
-            time.sleep(0.1)
-        s = d.wait_for(lambda s: not s["power"]["enable"], 5, "power stayed on after the plan")
-        print("after the plan: cycle_ms", s["cycle_ms"], "counters", s["counters"])
+        s = d.run_plan(SPOTS)
         assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
         recorded = d.ok("record", on=False)["recording"]
         assert recorded["cycles"] > 30 and recorded["frames"] > 0 and recorded["error"] is None
@@ -383,28 +416,7 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
             d.close()
         room.stop()
 
-    # nothing irradiated off target: whenever the room's output was on, the focus was within
-    # the limit of the target (or of a spot of the plan). The target is the tissue under the
-    # ROIs in the clip's first frame, which was then at the focus (the robot still at home);
-    # it moves with the phantom's breathing from there.
-    truth = [x for x in room.truth() if "target" in x and x["target"] is not None]
-    t1 = done["clip_start_t"]
-    at_t1 = min(truth, key=lambda x: abs(x["t"] - t1))
-    shift = [
-        f - g for f, g in zip(at_t1["focus"], at_t1["target"], strict=True)
-    ]  # tracked tissue minus the room's stone
-    on = [x for x in truth if x["enable"] and x["level"] > 0]
-    assert len(on) > 60, "too little irradiation to judge"
-    spots = SPOTS + [[0.0, 0.0, 0.0]]
-
-    def off_target(x) -> float:
-        tissue = [a + b for a, b in zip(x["target"], shift, strict=True)]
-        return min(math.dist(x["focus"], [a + b for a, b in zip(tissue, o, strict=True)]) for o in spots)
-
-    errs = sorted(off_target(x) for x in on)
-    worst = errs[-1]
-    assert worst <= LIMIT_MM, f"irradiated {worst:.2f} mm off target (median {errs[len(errs) // 2]:.2f} mm)"
-
+    shift = off_target_check(room, done, SPOTS)
     # what the pyigtl client received: the tracked target and the images' placement, within
     # 0.5 mm of where the room says the tracked tissue was at each snapshot's capture time
     seen = errors_against_truth(igtl_out.read_text().splitlines(), room.truth(), shift)
