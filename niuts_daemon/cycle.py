@@ -42,6 +42,7 @@ from niuts_daemon.plane_tracking import PlaneTracking, forecast_check, roi
 from niuts_daemon.power_law import PredictedErrorLaw
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
+from niuts_daemon.robot.motion import Motion
 from niuts_daemon.stages import (
     MotionCommand,
     PlaneGeom,
@@ -120,6 +121,7 @@ class Controls:
     following: bool = False
     planned_level: float = 0.0
     aim_offset_mm: tuple[float, float, float] | None = None  # the current treatment spot, from the target
+    motion: Motion | None = None  # a motion outside tracking (home, jog, move, ...): stepped instead of the servo
 
 
 class EarlyTracks:
@@ -552,6 +554,9 @@ class Cycle:
     ) -> tuple[TargetEstimate, MotionCommand]:
         """Aim at the treatment spot, predict across the latency, and step the servo. Returns the
         aimed estimate (with each plane's own view of the error) and the motion command."""
+        motion = self.controls.motion
+        if motion is not None and not motion.finished:  # the operator's motion, through the servo's setpoint path
+            return est, await self._motion(motion, joints, t_cap + age_s)
         following = self.controls.following and joints.ok and all(a.state is DeviceState.ACTIVE for a in self.axes)
         try:
             sv = self.cfg.servo
@@ -603,6 +608,28 @@ class Cycle:
             await self._trip("unreachable", str(exc))
             cmd = MotionCommand(None)
         return est, cmd
+
+    async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
+        """One step of an operator's motion: its setpoints for now, checked like the servo's. A
+        latched fault, a drive not fit to move, a setpoint out of range or a timeout ends it (the
+        axes hold where they are: nothing more is sent); the last two latch a fault."""
+        if self.supervisor.faults:
+            motion.end("failed", f"fault latched: {', '.join(sorted(self.supervisor.faults))}")
+            return MotionCommand(None)
+        if not joints.ok or not all(a.state is DeviceState.ACTIVE for a in self.axes):
+            motion.end("failed", joints.why or "a drive is not enabled")
+            return MotionCommand(None)
+        try:
+            setpoint, timeout = motion.step(now, joints.q)
+            if setpoint is not None:
+                self.kin.check(setpoint)
+        except Unreachable as exc:
+            motion.end("failed", str(exc))
+            await self._trip("unreachable", f"{motion.kind}: {exc}")
+            return MotionCommand(None)
+        if timeout is not None:
+            await self._trip("motion_timeout", timeout)
+        return MotionCommand(setpoint)
 
     async def _power_level(self, est: TargetEstimate, t_cap: float) -> float:
         """The power law's level for this cycle (0 for a bad plan, which latches): the margin

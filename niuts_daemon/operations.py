@@ -267,6 +267,9 @@ class Operations:
         self._last_t_end: float | None = None
         self._on_s = 0.0  # without a plan: power on without a break, s
         self.unplanned_energy_level_s = 0.0  # without a plan: the session's energy, level x s
+        from niuts_daemon.moves import MoveCommands
+
+        self.moves = MoveCommands(cfg, supervisor, controls, service, Refused)  # home, jog, move, rotate, scan
 
     # -- called by the service with every cycle outcome ---------------------------------
     def on_outcome(self, out: CycleOutcome) -> None:
@@ -380,6 +383,7 @@ class Operations:
             if self.template_job is not None
             else ({"phase": "ready", "planes": self.template_info} if self.template_info else None),
             "plan": self._plan_status(),
+            "motion": self.moves.status(),
             "recording": svc.recording_status(),
             "watchdog_ready": svc.off_path_ready(),
             "guard": svc.guard_state(),
@@ -411,6 +415,8 @@ class Operations:
             raise Refused("calibration: " + "; ".join(bad))
         if self.template_job is not None:
             raise Refused("a template acquisition is running: the target may change under it")
+        if (moving := self.moves.busy()) is not None:
+            raise Refused(moving)
         stuck = await self.svc.activate_power_output()  # refuses when the module's host watchdog is unconfirmed
         if stuck is not None:
             raise Refused(f"the HIFU output is {stuck.value}: acknowledge to reconnect it")
@@ -434,6 +440,8 @@ class Operations:
             raise Refused("a template acquisition is running: the target may change under it")
         if self.plan is not None and self.plan.finished:
             raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
+        if (moving := self.moves.busy()) is not None:
+            raise Refused(moving)
         ok, why = self.supervisor.fire(time.monotonic(), who=who, operator=operator)
         if not ok:
             raise Refused(why)
@@ -448,6 +456,7 @@ class Operations:
         (synchronously: nothing queued runs before it). Never raises."""
         self.svc.off_first(f"stop by {who}")
         self.supervisor.stop(who=who, reason="operator stop")
+        self.moves.stop(who)  # the robot's motion ends: no more setpoints, the axes hold
         self.controls.planned_level = 0.0
         if self.plan is not None:
             self.plan.running = False
@@ -467,6 +476,8 @@ class Operations:
         or irradiating: stop first)."""
         if not on and self.supervisor.mode.value != "DISARMED":
             raise Refused(f"following off while {self.supervisor.mode.value}: stop first")
+        if on and (moving := self.moves.busy()) is not None:
+            raise Refused(moving)
         if on:
             stuck = await self.svc.activate_axes()
             if stuck is not None:

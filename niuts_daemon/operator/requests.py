@@ -146,6 +146,58 @@ class Record(_Req):
     on: bool
 
 
+Speed = Annotated[float, Field(gt=0.0, le=10000.0)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Motion(_Req):
+    speed: Speed | None = Field(
+        None, description="a lower path speed: mm/s of the focus, deg/s of a turn, or the joint's units/s"
+    )
+
+
+class Home(_Motion):
+    """Every joint to the configured home (a straight line in joint space); DISARMED, not following."""
+
+    cmd: Literal["home"]
+
+
+class Jog(_Motion):
+    """One joint (by name) by ``distance`` (mm or deg), or the focus by ``distance`` mm along
+    the base axis x, y or z with the beam's orientation kept."""
+
+    cmd: Literal["jog"]
+    axis: Annotated[str, Field(min_length=1, max_length=16)]
+    distance: Annotated[Finite, Field(ge=-500.0, le=500.0)]
+
+
+class Move(_Motion):
+    """To a pose: (theta, x, y, z, phi) for the 5-DOF robot (deg, mm, mm, mm, deg), the focus
+    (x, y, z) mm for the xyz stage."""
+
+    cmd: Literal["move"]
+    pose: Annotated[list[Annotated[Finite, Field(ge=-1000.0, le=1000.0)]], Field(min_length=3, max_length=5)]
+
+
+class Rotate(_Motion):
+    """Turn the beam about the fixed focus by ``angle_deg``: about ``phi`` (J1) or ``theta``
+    (5-DOF only)."""
+
+    cmd: Literal["rotate"]
+    angle_deg: Annotated[Finite, Field(ge=-360.0, le=360.0)]
+    about: Literal["phi", "theta"] = "phi"
+
+
+class Scan(_Motion):
+    """A linear scan: the focus along the base axis x, y or z for ``length_mm`` at
+    ``speed_mm_s``, recorded (frames and joints) into a session recording."""
+
+    cmd: Literal["scan"]
+    axis: Literal["x", "y", "z"]
+    length_mm: Annotated[Finite, Field(ge=-500.0, le=500.0)]
+    speed_mm_s: Speed
+
+
 class Shutdown(_Req):
     """Stop the daemon (as a service stop: power off first)."""
 
@@ -153,7 +205,24 @@ class Shutdown(_Req):
 
 
 Request = Annotated[
-    Status | Watch | Unwatch | Template | Track | Follow | Arm | Fire | Stop | Acknowledge | Plan | Record | Shutdown,
+    Status
+    | Watch
+    | Unwatch
+    | Template
+    | Track
+    | Follow
+    | Arm
+    | Fire
+    | Stop
+    | Acknowledge
+    | Plan
+    | Record
+    | Shutdown
+    | Home
+    | Jog
+    | Move
+    | Rotate
+    | Scan,
     Field(discriminator="cmd"),
 ]
 COMMANDS = (
@@ -170,8 +239,17 @@ COMMANDS = (
     "plan",
     "record",
     "shutdown",
+    "home",
+    "jog",
+    "move",
+    "rotate",
+    "scan",
 )
-OPERATOR_ONLY = frozenset({"template", "track", "follow", "arm", "fire", "acknowledge", "plan", "record", "shutdown"})
+MOTIONS = frozenset({"home", "jog", "move", "rotate", "scan"})
+"""The robot's motions outside tracking: answered at once (started), then progress and done."""
+OPERATOR_ONLY = frozenset(
+    {"template", "track", "follow", "arm", "fire", "acknowledge", "plan", "record", "shutdown", *MOTIONS}
+)
 """Commands that change what the robot or the HIFU does: only for the configured operators.
 Anyone who may connect may ask for status, watch, and STOP."""
 

@@ -186,6 +186,7 @@ class ControlServer:
         self.queue: asyncio.Queue = asyncio.Queue()
         self._worker: asyncio.Task | None = None
         self._handlers: set[asyncio.Task] = set()
+        self._motions: set[asyncio.Task] = set()  # the robot motions' watchers (home, jog, ...)
         self.uid = os.getuid()
 
     async def start(self) -> None:
@@ -224,9 +225,13 @@ class ControlServer:
         log.info("control_socket", path=str(self.path), mode=oct(self.cfg.mode), group=self.cfg.group)
 
     async def close(self) -> None:
-        """Stop listening, close every connection, stop the queue and remove the socket file."""
+        """Stop listening, end any robot motion, close every connection, stop the queue and
+        remove the socket file."""
         if self.server is not None:
             self.server.close()
+        self.ops.moves.stop("daemon shutdown")
+        if self._motions:
+            await asyncio.wait(set(self._motions), timeout=2.0)
         for c in list(self.clients):
             if c.watch is not None:
                 c.watch.cancel()
@@ -426,11 +431,57 @@ class ControlServer:
             # the clip takes its time: run it beside the queue, so STOP and the rest are not held up
             asyncio.create_task(self._long(client, req, o.template(req.seconds, req.rois, progress)), name="template")
             return {"started": True, "seconds": req.seconds}
+        if req.cmd in P.MOTIONS:
+            return await self._motion(client, req)
         if req.cmd == "shutdown":
             self.svc.stop_reason = f"shutdown by {who}"
             self.svc.stop_event.set()
             return {"stopping": True}
         raise Refused(f"unknown command {req.cmd!r}")
+
+    async def _motion(self, client: Client, req) -> dict:
+        """Start a robot motion (refused at once, nothing moved, when it may not), answer
+        ``started``, and stream its progress and its end beside the queue, as ``template`` does:
+        STOP and the rest are not held up while the robot moves. A scan records a session
+        around its motion."""
+        moves = self.ops.moves
+        args = {k: v for k, v in req.model_dump().items() if k not in ("id", "cmd", "speed")}
+        recording = None
+        if req.cmd == "scan":
+            args = {"axis": req.axis, "distance": req.length_mm}
+            if self.svc.session_recorder is not None:
+                raise Refused("a session recording is running: record off first (a scan records its own)")
+
+            async def record() -> None:  # after every check, before the first setpoint: the whole scan recorded
+                nonlocal recording
+                recording = (await self.svc.set_recording(True))["recording"]
+
+            try:
+                m = await moves.start("scan", speed=req.speed_mm_s, prepare=record, **args)
+            except Exception:
+                if recording is not None:
+                    await self.svc.set_recording(False)
+                raise
+        else:
+            m = await moves.start(req.cmd, speed=req.speed, **args)
+
+        async def progress(st: dict) -> None:
+            await client.send(P.event(req.id, "progress", P.clean(st)))
+
+        async def run() -> dict:
+            try:
+                st = await moves.wait(m, progress)
+            finally:
+                if recording is not None:
+                    closed = (await self.svc.set_recording(False))["recording"]
+            if recording is not None:
+                st = {**st, "recording": closed}
+            return st
+
+        task = asyncio.create_task(self._long(client, req, run()), name=f"motion {req.cmd}")
+        self._motions.add(task)
+        task.add_done_callback(self._motions.discard)
+        return {"started": True, **P.clean(m.status()), **({"recording": recording} if recording else {})}
 
     async def _long(self, client: Client, req, coro) -> None:
         try:
