@@ -7,6 +7,11 @@
     niuts ctl plan FILE              load a treatment plan (JSON or TOML: name, [[spots]] offset_mm, level, dwell_s)
     niuts ctl arm                    niuts ctl fire        niuts ctl stop        niuts ctl ack
     niuts ctl record on|off          niuts ctl shutdown
+    niuts ctl home [--speed S]       the robot to its configured home (DISARMED, following off)
+    niuts ctl jog AXIS DIST [--speed S]        a joint (J1.., X..) or the focus along x|y|z by DIST mm/deg
+    niuts ctl move V V V [V V] [--speed S]     to a pose: THETA X Y Z PHI (5-DOF), the focus X Y Z (xyz stage)
+    niuts ctl rotate DEG [--about phi|theta]   the beam about the fixed focus (5-DOF)
+    niuts ctl scan x|y|z LENGTH --speed MM_S   a linear scan of the focus, recorded into a session file
 
 Exit status: 0 done, 1 refused or failed (the reason is printed), 2 bad usage, 3 no daemon.
 """
@@ -218,6 +223,54 @@ def _template(conn: Connection, args) -> int:
             return 0
 
 
+def _motion_request(args) -> dict:
+    c = args.ctl_command
+    req: dict = {}
+    if c == "jog":
+        req = {"axis": args.axis, "distance": args.distance}
+    elif c == "move":
+        req = {"pose": args.pose}
+    elif c == "rotate":
+        req = {"angle_deg": args.angle, "about": args.about}
+    elif c == "scan":
+        return {"axis": args.axis, "length_mm": args.length, "speed_mm_s": args.speed}
+    if args.speed is not None:
+        req["speed"] = args.speed
+    return req
+
+
+def _motion(conn: Connection, args) -> int:
+    """A robot motion: started (or refused at once), its progress on stderr, then its end."""
+    rid = conn.send(args.ctl_command, **_motion_request(args))
+    conn.sock.settimeout(60.0)  # progress comes every 0.5 s while it moves
+    while True:
+        r = conn.read()
+        if r.get("id") != rid:
+            continue
+        if "ok" in r:
+            _check(r)  # started; a refusal or a failure raises
+            continue
+        if "progress" in r:
+            p = r["progress"]
+            if not args.json:
+                bar = "#" * int(p["progress"] * 30)
+                print(
+                    f"\r{p['phase']:<9} [{bar:<30}] {p['progress'] * 100:3.0f} %", end="", file=sys.stderr, flush=True
+                )
+            continue
+        if "done" in r:
+            d = r["done"]
+            if args.json:
+                print(json.dumps(d))
+            else:
+                print(file=sys.stderr)
+                q = ", ".join(f"{k} {v:.3f}" for k, v in (d.get("q") or {}).items())
+                print(f"{d['kind']}: done in {d['elapsed_s']:.2f} s; joints {q}")
+                if d.get("recording"):
+                    print(f"recording: {d['recording'].get('file')}")
+            return 0
+
+
 def _load_plan(path: str) -> dict:
     p = Path(path)
     try:
@@ -266,6 +319,24 @@ def build_parser(sub) -> None:
         ("shutdown", "stop the daemon"),
     ):
         cs.add_parser(name, help=h)
+    sp = "a lower speed: mm/s of the focus, deg/s of a turn, the joint's units/s for a joint"
+    p = cs.add_parser("home", help="the robot to its configured home")
+    p.add_argument("--speed", type=float, help=sp)
+    p = cs.add_parser("jog", help="one joint, or the focus along a base axis, by a distance")
+    p.add_argument("axis", help="a joint name (J1..J5, X, Y, Z) or the focus's x, y, z")
+    p.add_argument("distance", type=float, help="mm, or deg for a rotary joint")
+    p.add_argument("--speed", type=float, help=sp)
+    p = cs.add_parser("move", help="to a pose: THETA X Y Z PHI (5-DOF) or the focus X Y Z (xyz stage)")
+    p.add_argument("pose", type=float, nargs="+")
+    p.add_argument("--speed", type=float, help=sp)
+    p = cs.add_parser("rotate", help="the beam about the fixed focus (5-DOF: J1 or theta)")
+    p.add_argument("angle", type=float, help="deg")
+    p.add_argument("--about", choices=["phi", "theta"], default="phi", help="phi: J1 (default), theta: the beam angle")
+    p.add_argument("--speed", type=float, help="deg/s")
+    p = cs.add_parser("scan", help="a linear scan of the focus, recorded (frames and joints) into a session file")
+    p.add_argument("axis", choices=["x", "y", "z"])
+    p.add_argument("length", type=float, help="mm (negative: the other way)")
+    p.add_argument("--speed", type=float, required=True, help="mm/s of the focus")
     ctl.set_defaults(func=run)
 
 
@@ -282,6 +353,8 @@ def run(args) -> int:
             return _watch(conn, args)
         if c == "template":
             return _template(conn, args)
+        if c in ("home", "jog", "move", "rotate", "scan"):
+            return _motion(conn, args)
         if c in ("track", "follow", "record"):
             res = _check(conn.call(c, on=args.on == "on"))
         elif c == "plan":
