@@ -617,7 +617,7 @@ class Cycle:
             motion.end("failed", f"fault latched: {', '.join(sorted(self.supervisor.faults))}")
             return MotionCommand(None)
         if not joints.ok or not all(a.state is DeviceState.ACTIVE for a in self.axes):
-            motion.end("failed", joints.why or "a drive is not enabled")
+            motion.end("failed", f"the drives are not fit to move: {joints.why or 'a drive is not enabled'}")
             return MotionCommand(None)
         try:
             setpoint, timeout = motion.step(now, joints.q)

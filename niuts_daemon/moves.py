@@ -163,5 +163,6 @@ class MoveCommands:
         log.warning("motion_ended", kind=m.kind, phase=m.phase, why=m.why, q=st["q"])
         self.svc.audit("motion_ended", kind=m.kind, phase=m.phase, why=m.why, q=st["q"])
         if m.phase != "done":
-            raise MotionFailed(f"{m.why}; the joints hold at {st['q']}")
+            where = f"the joints hold at {st['q']}" if st["q"] is not None else "nothing had moved"
+            raise MotionFailed(f"{m.why}; {where}")
         return st

@@ -471,6 +471,8 @@ class ControlServer:
         async def run() -> dict:
             try:
                 st = await moves.wait(m, progress)
+                if recording is not None:  # the frames captured at the goal are still on their way in
+                    await asyncio.sleep(3 * self.svc.cfg.service.frame_period_s + 0.1)
             finally:
                 if recording is not None:
                     closed = (await self.svc.set_recording(False))["recording"]

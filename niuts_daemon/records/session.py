@@ -16,7 +16,8 @@ Layout::
                      q_0.., setpoint_0.., pose_RC (the end-effector pose at the frames' capture,
                      4x4, row R column C: places the images), and per plane score_P, state_P, u_P, v_P
     /verdicts        the reasons power was off, per cycle (a string, "" when on)
-    /frames/P        (n, height, width) uint8, chunked and compressed; /frames/P_seq, P_t
+    /frames/P        (n, height, width) uint8, chunked and compressed; /frames/P_seq (the cycle), P_t (its
+                     capture time, CLOCK_MONOTONIC)
     /frames_dropped  cycle numbers whose frames were dropped
     /events          JSON lines (string dataset)
     attrs            config (JSON), started (wall clock), planes
@@ -120,7 +121,9 @@ class SessionRecorder:
         self.cycles += 1
         if out.frames and out.seq % self.frames_every == 0:
             try:
-                self._frames.put_nowait((out.seq, out.t_end, [f.image for f in out.frames]))
+                # each frame stamped with its own capture time: a scan's poses are interpolated to it
+                caps = [f.t_capture for f in out.frames]
+                self._frames.put_nowait((out.seq, caps, [f.image for f in out.frames]))
             except queue.Full:
                 self.dropped.append(out.seq)
 
@@ -241,7 +244,7 @@ class SessionRecorder:
                 )
             self._extend(tables[f"frames/{name}"], imgs)
             self._extend(tables[f"frames/{name}_seq"], np.asarray([seq for seq, _, _ in batch], dtype=np.int64))
-            self._extend(tables[f"frames/{name}_t"], np.asarray([t for _, t, _ in batch], dtype=float))
+            self._extend(tables[f"frames/{name}_t"], np.asarray([caps[k] for _, caps, _ in batch], dtype=float))
         self.frames_written += len(batch)
 
 

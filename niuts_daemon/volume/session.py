@@ -7,8 +7,8 @@ paper's eq. 5-7: ``B_xi_U = B_xi_E(q) . E_xi_P . P_xi_I . I_xi_U`` (forward kine
 hand-eye ``probe_to_ee``, the plane's ``image_to_probe``, its pixel size). The reference frame
 of the volume is then the robot base.
 
-The frames' times are their cycles' times (the recorder stamps them so); at the paper's scan
-speeds (a few mm/s) a cycle's latency misplaces a frame by about 0.1 mm.
+The frames' times are their capture times (the recorder stamps them so), and the joints, read
+every cycle, are interpolated to them: the pose each frame was taken with, not its cycle's.
 """
 
 from __future__ import annotations

@@ -56,7 +56,7 @@ async def _motion(c: Client, req: dict, tries: int = 4) -> dict:
             if "done" in r:
                 return r
             if "ok" in r:  # the motion ended otherwise
-                if "fault latched" in r["error"]["message"]:
+                if any(w in r["error"]["message"] for w in ("fault latched", "not fit to move")):
                     break
                 return r
     raise AssertionError(f"{req}: ended by a fault {tries} times")
@@ -216,3 +216,49 @@ async def test_ctl_moves_the_robot(tmp_path):
         assert rc == 0
 
     await _with_service(_cfg(sock), body)
+
+
+async def test_a_scan_records_its_frames_with_their_poses_for_the_volume(tmp_path):
+    sock = tmp_path / "c.sock"
+    cfg = _cfg(sock).model_copy(
+        update={"recording": _cfg(sock).recording.model_copy(update={"directory": str(tmp_path)})}
+    )
+
+    async def body(svc):
+        c = await Client.open(sock)
+        r = await _motion(c, {"id": 1, "cmd": "scan", "axis": "y", "length_mm": 12.0, "speed_mm_s": 8.0})
+        assert "done" in r, r
+        done = r["done"]
+        assert done["kind"] == "scan" and done["elapsed_s"] >= 12.0 / 8.0
+        assert svc.session_recorder is None  # the scan's own recording is closed
+        c.close()
+        return done["recording"]["file"]
+
+    path = await _with_service(cfg, body)
+    await asyncio.get_running_loop().shutdown_default_executor()  # the recorder's open and close threads
+    from niuts_daemon.volume.session import frames_from_session
+
+    frames = frames_from_session(path, "center")
+    ys = np.array([f.transforms[("Image", "Reference")][1, 3] for f in frames])
+    assert len(frames) >= 8  # 1.5 s at up to 15 frames/s (fewer on a loaded machine), and the time around it
+    assert np.ptp(ys) == pytest.approx(12.0, abs=0.5)  # placed along the scan, start to end
+    p = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "niuts_daemon.cli",
+        "volume",
+        "build",
+        "--session",
+        str(path),
+        "--plane",
+        "center",
+        "--spacing-mm",
+        "1.0",
+        "--out",
+        str(tmp_path / "scan.nrrd"),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    out, err = await p.communicate()
+    assert p.returncode == 0, err.decode()
+    assert (tmp_path / "scan.nrrd").stat().st_size > 0
