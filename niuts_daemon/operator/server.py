@@ -155,6 +155,7 @@ class Client:
         self.peer = peer
         self.operator = operator
         self.watch: asyncio.Task | None = None
+        self.moving = 0  # robot motions this client waits on: it only reads meanwhile, like a watcher
         self.lock = asyncio.Lock()
         self.who = f"{peer.user} (pid {peer.pid})"  # looked up once: a user-database lookup may block
 
@@ -331,13 +332,13 @@ class ControlServer:
 
     async def _read_line(self, reader: asyncio.StreamReader, client: Client) -> bytes:
         """The next request line; TimeoutError after ``idle_timeout_s`` of silence, unless the
-        client watches (a watcher only reads)."""
+        client watches or waits on a robot motion (it only reads then)."""
         while True:
             try:
                 async with asyncio.timeout(self.cfg.idle_timeout_s):
                     return await reader.readuntil(b"\n")
             except TimeoutError:
-                if client.watch is None or client.watch.done():
+                if (client.watch is None or client.watch.done()) and not client.moving:
                     raise
 
     async def _stop_only(self, reader: asyncio.StreamReader, client: Client) -> None:
@@ -482,7 +483,13 @@ class ControlServer:
 
         task = asyncio.create_task(self._long(client, req, run()), name=f"motion {req.cmd}")
         self._motions.add(task)
-        task.add_done_callback(self._motions.discard)
+        client.moving += 1
+
+        def ended(t: asyncio.Task) -> None:
+            self._motions.discard(t)
+            client.moving -= 1
+
+        task.add_done_callback(ended)
         return {"started": True, **P.clean(m.status()), **({"recording": recording} if recording else {})}
 
     async def _long(self, client: Client, req, coro) -> None:

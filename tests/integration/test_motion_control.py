@@ -23,14 +23,14 @@ ROBOT = five_dof.robot()
 KIN = kinematics.build(ROBOT)
 
 
-def _cfg(sock):
+def _cfg(sock, **control):
     """The small machine's room with the 5-DOF robot on its simulated drives, not following.
     On this shared 2-core machine the room's frames and drive reports come late now and then:
     within late_tolerance that only withholds power (none is asked for here) instead of
     latching a fault, which would end the motion under test (the motion's own reaction to a
     fault is tested with STOP here and with faults in tests/unit/niuts_daemon/test_moves.py)."""
     d = tomllib.loads(SIM_ROOM_CONFIG.read_text())
-    d["control"] = {"socket": str(sock)}
+    d["control"] = {"socket": str(sock), **control}
     d["robot"] = ROBOT.model_dump(exclude_none=True)
     d["motion"]["axes"] = [
         {"joint": j.name, "drive": {"backend": "sim"}, "max_status_age_ms": 400.0} for j in ROBOT.joints
@@ -262,3 +262,18 @@ async def test_a_scan_records_its_frames_with_their_poses_for_the_volume(tmp_pat
     out, err = await p.communicate()
     assert p.returncode == 0, err.decode()
     assert (tmp_path / "scan.nrrd").stat().st_size > 0
+
+
+async def test_a_motion_longer_than_the_idle_timeout_keeps_its_connection(tmp_path):
+    """The requester only reads while the robot moves (as a watcher does): the idle timeout
+    does not close its connection before the motion's end comes."""
+    sock = tmp_path / "c.sock"
+
+    async def body(svc):
+        c = await Client.open(sock)
+        r = await _motion(c, {"id": 1, "cmd": "jog", "axis": "J2", "distance": 8.0, "speed": 4.0})  # 2 s
+        assert "done" in r, r
+        assert r["done"]["elapsed_s"] > 1.5
+        c.close()
+
+    await _with_service(_cfg(sock, idle_timeout_s=0.5), body)
