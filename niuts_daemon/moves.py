@@ -59,6 +59,7 @@ class MoveCommands:
         self.vmax = np.array([j.max_speed for j in cfg.robot.joints], dtype=float)
         self.amax = trajectory.accelerations(self.vmax, [j.max_accel for j in cfg.robot.joints])
         self._stops = 0  # STOPs so far: a motion whose start awaited across one does not start
+        self.template_running: Callable[[], bool] = lambda: False  # the operations' pre-operative clip
 
     def busy(self) -> str | None:
         """Why arming, firing and following are refused now (a motion runs), else None."""
@@ -96,6 +97,8 @@ class MoveCommands:
             raise self.refuse(why)
         if self.supervisor.faults:
             raise self.refuse(f"faults latched: {sorted(self.supervisor.faults)}; acknowledge first")
+        if self.template_running():
+            raise self.refuse("a template acquisition is running: the clip needs the probe still")
 
     async def start(
         self,

@@ -270,6 +270,7 @@ class Operations:
         from niuts_daemon.moves import MoveCommands
 
         self.moves = MoveCommands(cfg, supervisor, controls, service, Refused)  # home, jog, move, rotate, scan
+        self.moves.template_running = lambda: self.template_job is not None
 
     # -- called by the service with every cycle outcome ---------------------------------
     def on_outcome(self, out: CycleOutcome) -> None:
@@ -512,6 +513,8 @@ class Operations:
             raise Refused("a template acquisition is already running")
         if self.supervisor.mode.value != "DISARMED":
             raise Refused("stop irradiation before recording the pre-operative clip")
+        if (moving := self.moves.busy()) is not None:
+            raise Refused(f"{moving} (the clip needs the probe still)")
         planes = self.cfg.imaging.planes
         rois = [tuple(r) for r in rois] if rois is not None else [tuple(p.roi_px) for p in planes]
         if len(rois) != len(planes):

@@ -150,6 +150,13 @@ def render_status(s: dict) -> str:
         lines.append(
             f"plan {p['name']!r}: {p['done']}/{p['spots']} spots done, {spot}{'' if p['running'] else ' (not running)'}"
         )
+    m = s.get("motion")
+    if m:
+        why = f" ({m['why']})" if m.get("why") else ""
+        lines.append(
+            f"motion {m['kind']} {json.dumps(m['goal'])}: {m['phase']} {m['progress'] * 100:.0f} % "
+            f"of {m['duration_s']:.1f} s{why}"
+        )
     r = s.get("recording")
     if r:
         lines.append(

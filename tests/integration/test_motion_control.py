@@ -213,7 +213,7 @@ async def test_ctl_moves_the_robot(tmp_path):
         assert done["phase"] == "done" and done["q"]["J1"] == pytest.approx(-12.5, abs=M.TOLERANCE)
         assert _room_q(svc)[0] == pytest.approx(-12.5, abs=M.TOLERANCE)
         rc, out, _ = await ctl("status")
-        assert rc == 0
+        assert rc == 0 and 'motion jog {"axis": "J1", "distance": -12.5}: done 100 %' in out
 
     await _with_service(_cfg(sock), body)
 

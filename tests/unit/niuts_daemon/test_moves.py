@@ -88,8 +88,16 @@ async def test_while_it_runs_arm_fire_follow_and_another_motion_are_refused(ops)
         with pytest.raises(Refused, match="a jog motion is running"):
             await attempt
     assert not ops.controls.following and ops.supervisor.mode.value == "DISARMED"
+    with pytest.raises(Refused, match="a jog motion is running .*the clip needs the probe still"):
+        await ops.template(2.0, None, lambda st: asyncio.sleep(0))
     ops.stop("op")
     assert m.phase == "stopped"
+
+
+async def test_no_motion_while_the_pre_operative_clip_is_recorded(ops):
+    ops.template_job = object()  # as while `template` runs
+    with pytest.raises(Refused, match="a template acquisition is running"):
+        await ops.moves.start("home")
 
 
 async def test_stop_ends_the_motion_at_once_and_the_axes_hold(ops):
