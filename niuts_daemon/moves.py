@@ -32,6 +32,8 @@ log = structlog.get_logger("moves")
 
 #: how often a running motion's progress is streamed to its requester, s
 PROGRESS_EVERY_S = 0.5
+#: beyond the motion's own timeout: a motion no cycle steps to its end fails this much later, s
+STALL_S = 5.0
 
 
 class MotionFailed(OperatorError):
@@ -153,10 +155,15 @@ class MoveCommands:
         """Until the motion ends: its status every PROGRESS_EVERY_S (``progress``); the final
         status when done, else MotionFailed with the reason and where the joints are."""
         loop = asyncio.get_running_loop()
-        next_progress = loop.time()
+        next_progress = t_start = loop.time()
+        limit = m.traj.duration + m.settle_s + STALL_S  # the cycle's own timeout comes first, while it runs
         while not m.finished:
             if self.supervisor.faults:  # also when no cycle runs to see it
                 m.end("failed", f"fault latched: {', '.join(sorted(self.supervisor.faults))}")
+                break
+            if loop.time() - t_start > limit:  # no cycle stepped it to its end (no frames, no fault)
+                m.end("failed", f"{m.kind} timed out: not done {limit:.1f} s after the start ({m.phase})")
+                self.supervisor.fault("motion_timeout", m.why)
                 break
             if progress is not None and loop.time() >= next_progress:
                 next_progress += PROGRESS_EVERY_S

@@ -138,3 +138,16 @@ async def test_a_motion_that_does_not_arrive_times_out_as_a_fault(ops, monkeypat
     await _run(ops, m)
     assert m.phase == "failed"
     assert "jog timed out: joint Z at 0.000, goal 2.000" in ops.supervisor.faults["motion_timeout"]
+
+
+async def test_a_motion_no_cycle_steps_fails_as_a_timeout(ops, monkeypatch):
+    import niuts_daemon.moves as moves
+
+    monkeypatch.setattr(M, "SETTLE_S", 0.05)
+    monkeypatch.setattr(moves, "STALL_S", 0.2)
+    m = await ops.moves.start("jog", axis="X", distance=1.0)  # and no frame comes: no cycle
+    with pytest.raises(
+        MotionFailed, match=r"jog timed out: not done .* after the start \(pending\); nothing had moved"
+    ):
+        await ops.moves.wait(m)
+    assert "motion_timeout" in ops.supervisor.faults and not ops.rig.axes[0].commands
