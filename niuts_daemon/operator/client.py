@@ -250,15 +250,19 @@ def _motion(conn: Connection, args) -> int:
     """A robot motion: started (or refused at once), its progress on stderr, then its end."""
     rid = conn.send(args.ctl_command, **_motion_request(args))
     conn.sock.settimeout(60.0)  # progress comes every 0.5 s while it moves
+    shown = False
     while True:
         r = conn.read()
         if r.get("id") != rid:
             continue
         if "ok" in r:
+            if not r["ok"] and shown and not args.json:
+                print(file=sys.stderr)  # end the progress line before the reason
             _check(r)  # started; a refusal or a failure raises
             continue
         if "progress" in r:
             p = r["progress"]
+            shown = True
             if not args.json:
                 bar = "#" * int(p["progress"] * 30)
                 print(

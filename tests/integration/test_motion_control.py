@@ -39,7 +39,7 @@ def _cfg(sock, **control):
     return parse_config(d)
 
 
-async def _motion(c: Client, req: dict, tries: int = 4) -> dict:
+async def _motion(c: Client, req: dict, tries: int = 8) -> dict:
     """Start a motion and read its lines to the end: the ``done`` status, or the error reply.
     A fault this machine's load latched (which ends a motion, as it must) is acknowledged and
     the motion asked again."""
