@@ -74,8 +74,6 @@ def phantom_boxes(cfg: Config, home_poses: list[np.ndarray]) -> list[tuple[np.nd
     return [(lo, hi) for lo, hi in out if np.all(hi > lo)]
 
 
-START_LAYERS = 6  # speckle-field layers each side of home built before the room reports ready
-IDLE_BUILD_S = 0.02  # the renderer builds another layer after this long without a request, s
 FOLLOW_MARGIN_MM = 3.0  # how far the robot's following may lag or overshoot the target, beyond the breathing
 
 
@@ -227,20 +225,18 @@ def render_worker(cfg_json: str, conn) -> None:
     its own it can never delay the room's answers to the daemon (a power write's read-back).
     """
     room = Room(Config.model_validate_json(cfg_json))
-    fields = [sc for sc in room.scanners if isinstance(sc, SpeckleFieldScanner)]
-    for sc in fields:  # the layers the first breaths need; the rest fill in while the room waits
-        for k in range(sc.kc - START_LAYERS, sc.kc + START_LAYERS + 1):
-            sc.build_layer(min(max(k, 0), sc.n_layers - 1))
+    # Every layer of every speckle field before "ready": a frame must never wait for one. Built
+    # lazily (those nearest home first, the rest in the idle time between requests), the frame
+    # 1 s into following needed 18 layers of the lateral plane that were not there yet (the
+    # robot carries the abdominal wall across the plane as far as the breathing carries the
+    # target): that frame took 0.86 s, the target moved 11 mm meanwhile and the daemon lost it
+    # in both planes; and every idle build (27-35 ms) delayed the next request by up to a frame.
+    for sc in room.scanners:
+        if isinstance(sc, SpeckleFieldScanner):
+            sc.build_all()
     conn.send(("ready",))
     while True:
         try:
-            # one layer at a time, and only after a pause with no request: building holds no
-            # request for more than one layer, and takes at most about half a core from the
-            # daemon and the room's devices while they start
-            if fields and not conn.poll(IDLE_BUILD_S):
-                if not fields[0].build_next():
-                    fields.pop(0)
-                continue
             req = conn.recv()
         except (EOFError, OSError):
             return

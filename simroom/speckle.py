@@ -25,10 +25,10 @@ the elevation, by a smooth random phase per region, so the speckle decorrelates 
 with out-of-plane motion while the anatomy stays.
 
 Cost: the layers take a few seconds of a core to build (166 layers for the default planes and
-breathing; :func:`simroom.room.render_worker` builds those nearest home before the room reports
-ready and the rest while it waits for frame requests; a frame that needs a missing layer builds
-it); a frame is then two remaps and some array operations, about half the scatterer
-renderer's time (``bench/frames.py`` measures both side by side). Memory: 8 bytes per pixel of
+breathing; :func:`simroom.room.render_worker` builds them all before the room reports ready, so
+that no frame waits for one; used directly, a frame that needs a missing layer builds it); a
+frame is then two remaps and some array operations, about half the scatterer renderer's time
+(``bench/frames.py`` measures both side by side). Memory: 8 bytes per pixel of
 the grown tile per layer (about 290 MB for the two default planes).
 """
 
@@ -135,8 +135,8 @@ class SpeckleFieldScanner(PlaneScanner):
     def build_next(self) -> bool:
         """Build the missing layer nearest the home plane; False when every layer is built.
 
-        The room calls this while it waits for the next frame's request, so the layers fill in
-        the renderer's idle time (a frame that needs a missing layer builds it itself)."""
+        One step of :meth:`build_all`, for callers that spread the building over their own time
+        (a frame that needs a missing layer builds it itself: a stall the room cannot afford)."""
         missing = np.flatnonzero(~self.built)
         if len(missing) == 0:
             return False
@@ -147,7 +147,7 @@ class SpeckleFieldScanner(PlaneScanner):
         return True
 
     def build_all(self) -> None:
-        """Build every layer now (benchmarks, and callers that want no slow first frames)."""
+        """Build every layer now (the room's render worker before it reports ready, benchmarks)."""
         while self.build_next():
             pass
 

@@ -197,18 +197,36 @@ def test_layers_built_in_any_order_give_the_same_frame():
     assert not eager.build_next()
 
 
-def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
-    """The renderer's process loop (run here in a thread): it answers a request with the frames
-    the room renders for it, before and after the idle time in which it builds the other layers."""
+def test_the_render_worker_never_builds_a_layer_once_ready(monkeypatch):
+    """The renderer's process loop (run here in a thread) has every layer built before it reports
+    ready, so no frame ever waits for one: it answers requests for the poses following
+    produces (the robot carried with the target to deep inhale, the lateral plane's tissue
+    swept 16 mm along its normal) with the room's own frames and builds nothing after "ready",
+    neither in a frame nor while it waits. (The lazy building this replaces made the frame 1 s
+    into following build 18 layers of the lateral plane: frames stopped for 0.86 s, the target
+    moved 11 mm, and the service tests lost it in both planes, correlation 0.95 -> 0.37.)"""
+    built: list[int] = []
+    build = SpeckleFieldScanner.build_layer
+
+    def counting(self: SpeckleFieldScanner, k: int) -> None:
+        if not self.built[k] and threading.current_thread() is worker:  # the worker's, not the reference's
+            built.append(k)
+        build(self, k)
+
+    monkeypatch.setattr(SpeckleFieldScanner, "build_layer", counting)
     cfg = cfg_with(noise={"nf1": 0.0}, renderer="speckle-field")
     mine, theirs = multiprocessing.Pipe()
-    worker = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
+    worker: threading.Thread = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
     worker.start()
     try:
-        assert mine.poll(60) and mine.recv() == ("ready",)
+        assert mine.poll(120) and mine.recv() == ("ready",)
+        n_ready = len(built)
         ref = Room(cfg)
-        for t in (0.3, 2.1):  # before and after a second of idle building
-            q = list(ref.home + [1.0, -0.5, 0.5])
+        for sc in ref.scanners:
+            assert isinstance(sc, SpeckleFieldScanner)
+            sc.build_all()
+        for t, lag in ((0.3, 0.0), (1.0, 0.5), (1.7, 0.0), (1.7, 2.0), (2.6, -1.0)):
+            q = list(ref.home + (ref.target_at(t) - ref.target0) - lag)
             mine.send(("render", t, 123.0, q))
             assert mine.poll(30)
             kind, t_cap, target, frames = mine.recv()
@@ -218,7 +236,8 @@ def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
             assert target == pytest.approx(tuple(want_target))
             for a, b in zip(frames, want, strict=True):
                 np.testing.assert_array_equal(a, b)
-            time.sleep(1.0)
+            time.sleep(0.2)  # idle time: the lazy worker built layers in it (and delayed the next frame)
+        assert len(built) == n_ready, f"layers built after ready: {built[n_ready:]}"
     finally:
         mine.send(None)
         worker.join(timeout=30)
