@@ -43,9 +43,9 @@ def bilinear(img: np.ndarray, x: float, y: float) -> float:
 
 
 def test_the_configuration_picks_the_renderer():
-    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with(renderer="speckle-field")).scanners)
-    default = Room(cfg_with()).scanners[0]  # the default: the scatterers (the field loses the target, config.toml)
-    assert isinstance(default, PlaneScanner) and not isinstance(default, SpeckleFieldScanner)
+    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with()).scanners)  # config.toml's default
+    slow = Room(cfg_with(renderer="scatterers")).scanners[0]
+    assert isinstance(slow, PlaneScanner) and not isinstance(slow, SpeckleFieldScanner)
     with pytest.raises(ConfigError, match="sim.renderer"):
         cfg_with(renderer="raytrace")
 
