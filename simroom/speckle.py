@@ -35,13 +35,14 @@ the grown tile per layer (about 290 MB for the two default planes).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from niuts_daemon.config import NoiseConfig
 from simroom.phantom import Phantom
-from simroom.scanner import PlaneScanner
+from simroom.scanner import WAVELENGTH_MM, PlaneScanner
 
 NO_NOISE = NoiseConfig(nf1=0.0, nf2=0.0, nf3=0.0, nf4=0.0, nf5=0.0, nf6=0.0)
 _MAX_ATLAS_PX = 32000  # cv2.remap works in 16-bit fixed point: source coordinates below 32767
@@ -51,6 +52,18 @@ def _translation(p: np.ndarray) -> np.ndarray:
     m = np.eye(4)
     m[:3, 3] = p
     return m
+
+
+class _Projected(NamedTuple):
+    """A plane's scatterers on its grown tile, sorted by elevation: per scatterer its elevation
+    from the middle layer (mm), 1 / the beam's elevation sigma at its depth, and its four
+    bilinear pixel indices with the complex amplitude's share of each (real, imaginary)."""
+
+    e: np.ndarray
+    inv_se: np.ndarray
+    idx: np.ndarray
+    re: np.ndarray
+    im: np.ndarray
 
 
 class SpeckleFieldScanner(PlaneScanner):
@@ -102,6 +115,7 @@ class SpeckleFieldScanner(PlaneScanner):
         self.tile_y = ((ks // self.per_row) * self.tile_h).astype(np.float32)
         self.home = home
         self.built = np.zeros(self.n_layers, bool)
+        self._proj: _Projected | None = None
         # the coarse grid as cv2.resize's bilinear upscaling by COARSE_PX sees it (pixel centres:
         # grid point j at x = S (j - 1) + (S - 1) / 2), one point beyond the image on every side,
         # so that cropping the upscaled grid by S leaves only interpolated, never clamped, pixels
@@ -114,23 +128,70 @@ class SpeckleFieldScanner(PlaneScanner):
         phase = np.random.default_rng(seed + 7919).uniform(0, 2 * np.pi, (4, 5)).astype(np.float32)
         self.nf3_phase = cv2.resize(phase, self.coarse_shape[::-1], interpolation=cv2.INTER_CUBIC)
 
+    def _projected(self) -> _Projected:
+        """The scatterers that any layer sees, projected once onto the grown tile (the layers are
+        the same tile shifted along the normal: only the elevation weight differs between them)."""
+        if self._proj is not None:
+            return self._proj
+        shift = _translation(-self.mu * self.su * self.rot0[:, 0] - self.mv * self.sv * self.rot0[:, 1])
+        pose = (shift @ self.home).astype(np.float32)
+        o, uh, vh, nh = pose[:3, 3], pose[:3, 0], pose[:3, 1], pose[:3, 2]
+        h, w = self.tile_h, self.tile_w
+        u = self.pos @ (uh / np.float32(self.su)) - np.float32(o @ uh / self.su)
+        v = self.pos @ (vh / np.float32(self.sv)) - np.float32(o @ vh / self.sv)
+        e = self.pos @ nh - np.float32(o @ nh)  # elevation from the middle layer, mm
+        reach = self.kc * self.ELEV_STEP_MM + self.SLAB_MM
+        keep = np.flatnonzero((u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1) & (np.abs(e) <= reach))
+        keep = keep[np.argsort(e[keep], kind="stable")]  # each layer's slab: one contiguous slice
+        u, v, e = u[keep], v[keep], e[keep]
+        depth = (v - np.float32(self.mv)) * np.float32(self.sv)
+        se = self.ELEV_SIGMA0_MM * np.sqrt(1 + ((depth - self.ELEV_FOCUS_MM) / self.ELEV_RAYLEIGH_MM) ** 2)
+        phase = self.phase0[keep] + np.float32(4 * np.pi / WAVELENGTH_MM) * depth
+        amp = self.amp[keep]
+        iu, iv = u.astype(np.int32), v.astype(np.int32)
+        fu, fv = u - iu, v - iv
+        wt = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], axis=1)
+        base = iv * w + iu
+        idx = np.stack([base, base + 1, base + w, base + w + 1], axis=1)
+        self._proj = _Projected(
+            e,
+            (1.0 / se).astype(np.float32),
+            idx,
+            (amp * np.cos(phase))[:, None] * wt,
+            (amp * np.sin(phase))[:, None] * wt,
+        )
+        return self._proj
+
     def build_layer(self, k: int) -> None:
         """Layer ``k``: the complex echo after the point-spread function, at home shifted along
-        the normal by ``(k - kc) * ELEV_STEP_MM``, on the grown tile (its row ``mv`` is the image's top)."""
+        the normal by ``(k - kc) * ELEV_STEP_MM``, on the grown tile (its row ``mv`` is the image's top):
+        what :meth:`~simroom.scanner.PlaneScanner.scatter_echo` forms for that pose, from the
+        scatterers projected once (:meth:`_projected`; 2x faster than a projection per layer)."""
         if self.built[k]:
             return
-        shift = _translation(-self.mu * self.su * self.rot0[:, 0] - self.mv * self.sv * self.rot0[:, 1])
-        pose = _translation((k - self.kc) * self.ELEV_STEP_MM * self.rot0[:, 2]) @ shift @ self.home
-        re, im = self.scatter_echo(pose, np.zeros(3, np.float32), 0.0, NO_NOISE, (self.tile_h, self.tile_w), self.mv)
+        pr = self._projected()
+        z = np.float32((k - self.kc) * self.ELEV_STEP_MM)
+        # the keys in the array's own dtype: mixed dtypes make searchsorted copy the whole array
+        a, b = np.searchsorted(pr.e, np.array([z - self.SLAB_MM, z + self.SLAB_MM], np.float32))
+        g = np.exp(np.float32(-0.5) * ((pr.e[a:b] - z) * pr.inv_se[a:b]) ** 2)[:, None]
+        n = self.tile_w * self.tile_h
+        idx = pr.idx[a:b].ravel()
+        re = np.bincount(idx, weights=(pr.re[a:b] * g).ravel(), minlength=n)[:n].astype(np.float32)
+        im = np.bincount(idx, weights=(pr.im[a:b] * g).ravel(), minlength=n)[:n].astype(np.float32)
+        shape = (self.tile_h, self.tile_w)
         row, col = divmod(k, self.per_row)
         slots = [(row, col)] if row * self.tile_h < self.atlas.shape[0] else []
         if col == 0 and row > 0:  # also the last tile of the row above
             slots.append((row - 1, self.per_row))
-        field = np.dstack([self._psf(re), self._psf(im)])
+        field = np.dstack([self._psf(re.reshape(shape)), self._psf(im.reshape(shape))])
         for r, c in slots:
             y, x = r * self.tile_h, c * self.tile_w
             self.atlas[y : y + self.tile_h, x : x + self.tile_w] = field
         self.built[k] = True
+        if self.built.all():  # the scatterers served only the layers: free this plane's copies (~100 MB)
+            self._proj = None
+            self.pos, self.f, self.amp = self.pos[:0], self.f[:0], self.amp[:0]
+            self.phase0, self.n_sorted = self.phase0[:0], self.n_sorted[:0]
 
     def build_next(self) -> bool:
         """Build the missing layer nearest the home plane; False when every layer is built.
@@ -141,9 +202,6 @@ class SpeckleFieldScanner(PlaneScanner):
         if len(missing) == 0:
             return False
         self.build_layer(int(missing[np.argmin(np.abs(missing - self.kc))]))
-        if len(missing) == 1:  # the scatterers served only the layers: free this plane's copy (~35 MB)
-            self.pos, self.f, self.amp = self.pos[:0], self.f[:0], self.amp[:0]
-            self.phase0, self.n_sorted = self.phase0[:0], self.n_sorted[:0]
         return True
 
     def build_all(self) -> None:
