@@ -141,6 +141,38 @@ def test_a_template_at_the_stone_is_found_where_the_truth_says(rooms):
         room.actual = room.home.copy()
 
 
+def test_following_the_default_patient_both_renderers_show_the_target_alike():
+    """The service tests' patient (config.toml's: no stone, the tracked tissue at the focus) over
+    a breath to deep inhale, the robot following with the lags and overshoots the servo leaves:
+    in each plane the target's template (the daemon's ROI, from the first frame) is found at
+    the same place in both renderers' frames, to a twentieth of a pixel (0.025 px measured), with
+    the same score, and the frames correlate around it above 0.93 (0.95 measured). (The
+    service tests' loss was not this: it was the render worker's stall, the test below.)"""
+    fast, slow = Room(cfg_with(renderer="speckle-field")), Room(cfg_with(renderer="scatterers"))
+    roi = (168, 168, 64, 64)
+    tpls = [
+        [
+            plain.Template.from_roi(sc.render(pose, np.zeros(3), 0.0, QUIET), roi)
+            for sc, pose in zip(r.scanners, r.plane_poses(), strict=True)
+        ]
+        for r in (fast, slow)
+    ]
+    for t, lag in ((0.6, 0.3), (1.0, 1.5), (1.7, 0.0), (1.7, -1.0), (2.4, 0.8), (3.2, -0.5)):
+        d = fast.breathing.displacement(t)
+        fast.actual = fast.home + (fast.target_at(t) - fast.target0) - lag
+        for i in range(2):
+            pose = fast.plane_poses()[i]
+            a = fast.scanners[i].render(pose, d, t, QUIET)
+            b = slow.scanners[i].render(pose, d, t, QUIET)
+            xa, ya, sa = plain.match(a, tpls[0][i])
+            xb, yb, sb = plain.match(b, tpls[1][i])
+            assert (xa, ya) == pytest.approx((xb, yb), abs=0.05), (t, lag, i)
+            # the score itself falls with the lag out of the plane (0.52 at 1.5 mm), alike in both
+            assert sa == pytest.approx(sb, abs=0.02), (t, lag, i)
+            near = (slice(120, 280), slice(120, 280))
+            assert np.corrcoef(a[near].ravel(), b[near].ravel())[0, 1] > 0.93, (t, lag, i)
+
+
 def test_the_image_model_is_the_scatterers_one(rooms):
     """Brightness, contrast, the stone's echo and shadow: the two renderers agree on a moving frame."""
     fast, slow = rooms
