@@ -43,9 +43,9 @@ def bilinear(img: np.ndarray, x: float, y: float) -> float:
 
 
 def test_the_configuration_picks_the_renderer():
-    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with(renderer="speckle-field")).scanners)
-    default = Room(cfg_with()).scanners[0]  # the default: the scatterers (the field loses the target, config.toml)
-    assert isinstance(default, PlaneScanner) and not isinstance(default, SpeckleFieldScanner)
+    assert all(isinstance(s, SpeckleFieldScanner) for s in Room(cfg_with()).scanners)  # config.toml's default
+    slow = Room(cfg_with(renderer="scatterers")).scanners[0]
+    assert isinstance(slow, PlaneScanner) and not isinstance(slow, SpeckleFieldScanner)
     with pytest.raises(ConfigError, match="sim.renderer"):
         cfg_with(renderer="raytrace")
 
@@ -141,6 +141,38 @@ def test_a_template_at_the_stone_is_found_where_the_truth_says(rooms):
         room.actual = room.home.copy()
 
 
+def test_following_the_default_patient_both_renderers_show_the_target_alike():
+    """The service tests' patient (config.toml's: no stone, the tracked tissue at the focus) over
+    a breath to deep inhale, the robot following with the lags and overshoots the servo leaves:
+    in each plane the target's template (the daemon's ROI, from the first frame) is found at
+    the same place in both renderers' frames, to a twentieth of a pixel (0.025 px measured), with
+    the same score, and the frames correlate around it above 0.93 (0.95 measured). (The
+    service tests' loss was not this: it was the render worker's stall, the test below.)"""
+    fast, slow = Room(cfg_with(renderer="speckle-field")), Room(cfg_with(renderer="scatterers"))
+    roi = (168, 168, 64, 64)
+    tpls = [
+        [
+            plain.Template.from_roi(sc.render(pose, np.zeros(3), 0.0, QUIET), roi)
+            for sc, pose in zip(r.scanners, r.plane_poses(), strict=True)
+        ]
+        for r in (fast, slow)
+    ]
+    for t, lag in ((0.6, 0.3), (1.0, 1.5), (1.7, 0.0), (1.7, -1.0), (2.4, 0.8), (3.2, -0.5)):
+        d = fast.breathing.displacement(t)
+        fast.actual = fast.home + (fast.target_at(t) - fast.target0) - lag
+        for i in range(2):
+            pose = fast.plane_poses()[i]
+            a = fast.scanners[i].render(pose, d, t, QUIET)
+            b = slow.scanners[i].render(pose, d, t, QUIET)
+            xa, ya, sa = plain.match(a, tpls[0][i])
+            xb, yb, sb = plain.match(b, tpls[1][i])
+            assert (xa, ya) == pytest.approx((xb, yb), abs=0.05), (t, lag, i)
+            # the score itself falls with the lag out of the plane (0.52 at 1.5 mm), alike in both
+            assert sa == pytest.approx(sb, abs=0.02), (t, lag, i)
+            near = (slice(120, 280), slice(120, 280))
+            assert np.corrcoef(a[near].ravel(), b[near].ravel())[0, 1] > 0.93, (t, lag, i)
+
+
 def test_the_image_model_is_the_scatterers_one(rooms):
     """Brightness, contrast, the stone's echo and shadow: the two renderers agree on a moving frame."""
     fast, slow = rooms
@@ -197,18 +229,36 @@ def test_layers_built_in_any_order_give_the_same_frame():
     assert not eager.build_next()
 
 
-def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
-    """The renderer's process loop (run here in a thread): it answers a request with the frames
-    the room renders for it, before and after the idle time in which it builds the other layers."""
+def test_the_render_worker_never_builds_a_layer_once_ready(monkeypatch):
+    """The renderer's process loop (run here in a thread) has every layer built before it reports
+    ready, so no frame ever waits for one: it answers requests for the poses following
+    produces (the robot carried with the target to deep inhale, the lateral plane's tissue
+    swept 16 mm along its normal) with the room's own frames and builds nothing after "ready",
+    neither in a frame nor while it waits. (The lazy building this replaces made the frame 1 s
+    into following build 18 layers of the lateral plane: frames stopped for 0.86 s, the target
+    moved 11 mm, and the service tests lost it in both planes, correlation 0.95 -> 0.37.)"""
+    built: list[int] = []
+    build = SpeckleFieldScanner.build_layer
+
+    def counting(self: SpeckleFieldScanner, k: int) -> None:
+        if not self.built[k] and threading.current_thread() is worker:  # the worker's, not the reference's
+            built.append(k)
+        build(self, k)
+
+    monkeypatch.setattr(SpeckleFieldScanner, "build_layer", counting)
     cfg = cfg_with(noise={"nf1": 0.0}, renderer="speckle-field")
     mine, theirs = multiprocessing.Pipe()
-    worker = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
+    worker: threading.Thread = threading.Thread(target=render_worker, args=(cfg.model_dump_json(), theirs), daemon=True)
     worker.start()
     try:
-        assert mine.poll(60) and mine.recv() == ("ready",)
+        assert mine.poll(120) and mine.recv() == ("ready",)
+        n_ready = len(built)
         ref = Room(cfg)
-        for t in (0.3, 2.1):  # before and after a second of idle building
-            q = list(ref.home + [1.0, -0.5, 0.5])
+        for sc in ref.scanners:
+            assert isinstance(sc, SpeckleFieldScanner)
+            sc.build_all()
+        for t, lag in ((0.3, 0.0), (1.0, 0.5), (1.7, 0.0), (1.7, 2.0), (2.6, -1.0)):
+            q = list(ref.home + (ref.target_at(t) - ref.target0) - lag)
             mine.send(("render", t, 123.0, q))
             assert mine.poll(30)
             kind, t_cap, target, frames = mine.recv()
@@ -218,7 +268,8 @@ def test_the_render_worker_serves_the_rooms_frames_while_it_builds_layers():
             assert target == pytest.approx(tuple(want_target))
             for a, b in zip(frames, want, strict=True):
                 np.testing.assert_array_equal(a, b)
-            time.sleep(1.0)
+            time.sleep(0.2)  # idle time: the lazy worker built layers in it (and delayed the next frame)
+        assert len(built) == n_ready, f"layers built after ready: {built[n_ready:]}"
     finally:
         mine.send(None)
         worker.join(timeout=30)
