@@ -226,8 +226,14 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         if clip_t is None:
             raise RuntimeError(f"{name}: no template in {args.template_tries} attempts")
         case.ok("track", on=True)
-        case.call("acknowledge")  # what a loaded machine may have latched while the template was built
-        case.ok("follow", on=True)
+        for attempt in range(10):  # what the machine latched while the template was built, acknowledged
+            case.call("acknowledge")  # (again while a drive still reports its cause: its reset is refused then)
+            r = case.call("follow", on=True)
+            if r.get("ok"):
+                break
+            if attempt == 9:
+                raise RuntimeError(f"follow: {r['error']['message']}")
+            time.sleep(0.5)
         time.sleep(args.settle_s)
         rec = case.ok("record", on=True)["recording"]["file"]
         # dwell counts only while power is on, so the plan outlasts the run; 600 s is a spot's longest dwell

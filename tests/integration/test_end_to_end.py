@@ -466,3 +466,42 @@ def test_a_whole_treatment_through_the_control_socket_with_faults(tmp_path):
     assert any(e["event"] == "power" and e["enable"] for e in first)
     assert [e["event"] for e in second][-1] == "session_end"
     assert "shutdown by" in second[-1]["why"]
+
+
+# Patients the tracker was not tuned on (issue 13): another seed, deeper and faster breathing, a
+# stone with its acoustic shadow and a rib's shadow beside it.
+UNTUNED = {
+    "seed7-20mm-stone-rib": {
+        "seed": 7,
+        "breathing_pp_mm": [20.0, 4.0, 8.0],
+        "breathing_period_s": 3.6,
+        "stone": True,
+        "rib": True,
+    },
+}
+
+
+@pytest.mark.parametrize("patient", list(UNTUNED))
+def test_a_patient_the_tracker_was_not_tuned_on_is_treated_on_target(tmp_path, patient):
+    """Template, track, follow and a plan of three spots on another patient; judged from the
+    room's truth: the plan is delivered and nothing is irradiated off target."""
+    d_room = tomllib.loads(ROOM_CONFIG.read_text())
+    d_room["sim"] |= UNTUNED[patient]
+    path = tmp_path / "room.toml"
+    path.write_text(tomli_w.dumps(d_room))
+    room = Room(tmp_path / "room", config=path)
+    d = None
+    try:
+        d = Daemon(room, tmp_path / "daemon.log")
+        done = d.template()
+        d.ok("track", on=True)
+        d.settle()
+        s = d.run_plan(SPOTS)
+        assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and not s["plan"]["running"]
+        d.ok("shutdown")
+        d.proc.wait(timeout=30)
+    finally:
+        if d is not None:
+            d.close()
+        room.stop()
+    off_target_check(room, done, SPOTS)
