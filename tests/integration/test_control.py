@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import sys
 import tomllib
 
 import pytest
@@ -17,6 +16,7 @@ from niuts_daemon.config import ControlConfig, parse_config
 from niuts_daemon.operator import requests as P
 from niuts_daemon.operator.server import Peer, is_operator
 from niuts_daemon.service import Service
+from tests.helpers.run import run_ctl
 from tests.paths import DEFAULT_CONFIG, REPO
 
 #: the room configuration for a small machine (15 frames/s, 25 ms budget): on a loaded 2-core
@@ -267,19 +267,7 @@ async def test_ctl_drives_the_daemon(tmp_path):
     sock = tmp_path / "c.sock"
 
     async def ctl(*args):
-        p = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "niuts_daemon.cli",
-            "ctl",
-            "--socket",
-            str(sock),
-            *args,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-        )
-        out, err = await p.communicate()
-        return p.returncode, out.decode(), err.decode()
+        return await run_ctl(sock, *args)
 
     async def body(svc):
         rc, out, _ = await ctl("status")

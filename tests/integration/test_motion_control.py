@@ -17,6 +17,7 @@ import pytest
 from niuts_daemon.config import parse_config
 from niuts_daemon.robot import five_dof, kinematics
 from niuts_daemon.robot import motion as M
+from tests.helpers.run import run_ctl
 from tests.integration.test_control import SIM_ROOM_CONFIG, Client, _with_service
 
 ROBOT = five_dof.robot()
@@ -184,19 +185,7 @@ async def test_ctl_moves_the_robot(tmp_path):
     sock = tmp_path / "c.sock"
 
     async def ctl(*args):
-        p = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "niuts_daemon.cli",
-            "ctl",
-            "--socket",
-            str(sock),
-            *args,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-        )
-        out, err = await p.communicate()
-        return p.returncode, out.decode(), err.decode()
+        return await run_ctl(sock, *args)
 
     async def body(svc):
         rc, _, err = await ctl("move", "120", "0", "150", "240", "0")

@@ -18,6 +18,7 @@ from drivers.base import DeviceState
 from drivers.fakes import FakeAxis, FakeFocus, FakeFrameSource, FakeOffLine, FakePowerOutput
 from niuts_daemon.config import Config, parse_config
 from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
+from niuts_daemon.operations import Operations, RunningService
 from niuts_daemon.operator.readback import power_status
 from niuts_daemon.robot import kinematics
 from safety.supervisor import Supervisor
@@ -204,3 +205,12 @@ class RigService:
 
     def use_templates(self, tpls: Any) -> None:
         self.rig.cycle.use_templates(tpls)
+
+
+def operations_on(rig: Rig) -> Operations:
+    """The operator's commands over ``rig``, wired as the service wires them (``o.rig`` is the rig)."""
+    svc: RunningService = RigService(rig)
+    o = Operations(rig.cfg, rig.supervisor, rig.controls, svc)
+    rig.cycle.on_outcome = o.on_outcome
+    o.rig = rig  # type: ignore[attr-defined]
+    return o

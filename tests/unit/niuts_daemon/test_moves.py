@@ -11,18 +11,15 @@ import numpy as np
 import pytest
 
 from niuts_daemon.moves import MotionFailed
-from niuts_daemon.operations import Operations, Refused, RunningService
+from niuts_daemon.operations import Refused
 from niuts_daemon.robot import motion as M
-from tests.unit.niuts_daemon.cycle_rig import Rig, RigService
+from tests.unit.niuts_daemon.cycle_rig import Rig, operations_on
 
 
 @pytest.fixture
 async def ops():
     async with Rig() as rig:
-        svc: RunningService = RigService(rig)
-        o = Operations(rig.cfg, rig.supervisor, rig.controls, svc)
-        rig.cycle.on_outcome = o.on_outcome
-        o.rig = rig  # type: ignore[attr-defined]
+        o = operations_on(rig)
         await rig.step()  # the drives' positions are known from the first cycle on
         yield o
 

@@ -10,19 +10,16 @@ import pytest
 
 from drivers.base import DeviceState
 from niuts_daemon.cycle import CycleOutcome
-from niuts_daemon.operations import Operations, Refused, RunningService
+from niuts_daemon.operations import Refused
 from niuts_daemon.stages import ServoState
 from safety.interlocks import Verdict
-from tests.unit.niuts_daemon.cycle_rig import Rig, RigService
+from tests.unit.niuts_daemon.cycle_rig import Rig, operations_on
 
 
 @pytest.fixture
 async def ops():
     async with Rig() as rig:
-        svc: RunningService = RigService(rig)
-        o = Operations(rig.cfg, rig.supervisor, rig.controls, svc)
-        rig.cycle.on_outcome = o.on_outcome
-        o.rig = rig  # type: ignore[attr-defined]
+        o = operations_on(rig)
         yield o
 
 
