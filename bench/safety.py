@@ -38,10 +38,11 @@ daemon to the module's logged power-off:
 * gil_held: a C call holding the interpreter lock for 500 ms in the daemon's event loop (the
   guard sees the heartbeat stop, ``guard.guard_ms``)
 * sigterm: SIGTERM of a whole daemon process (its orderly stop writes the safe state first)
-* disk_full: STOP through the control socket just after the treatment record's filesystem
-  filled up (timed from the STOP line's send)
-* socket_flood: STOP through the control socket on a connection beyond ``max_clients`` idle
-  ones (timed from the STOP line's send)
+* disk_full: STOP through the STOP socket (where ``niuts ctl stop`` sends it) just after the
+  treatment record's filesystem filled up (timed from the STOP line's send)
+* socket_flood: STOP through the STOP socket on a new connection while every control slot
+  (``max_clients``) and every STOP-socket slot is held by an idle connection (timed from the
+  STOP line's send)
 
 The simulated module runs at SCHED_FIFO 60 where the machine allows it (``--module-fifo``):
 it stands for dedicated hardware, which answers within a fraction of a millisecond. At normal
@@ -435,19 +436,25 @@ class Bench:
             while len(self.results.get(kind, [])) < n and attempts < 2 * n:
                 attempts += 1
                 svc.controls.planned_level = cfg.hifu.planned_level  # a STOP sets it to 0; fire (here) does not
+                stop_sock = str(svc.control.stop_socket.path)  # where `niuts ctl stop` sends it
+                idle, undo = [], None
+                if kind == "socket_flood":  # every control slot, and every STOP-socket slot, held idle
+                    # (made before power is on: the bench's own connects run on the daemon's loop here)
+                    for _ in range(cfg.control.max_clients - len(svc.control.clients)):
+                        idle.append(await asyncio.open_unix_connection(sock))
+                    for _ in range(svc.control.stop_socket.max_conns):
+                        idle.append(await asyncio.open_unix_connection(stop_sock))
+                    await asyncio.sleep(0.3)
                 if not await self.power_on(svc, mlog):
+                    for _, iw in idle:
+                        iw.close()
                     self.failures[kind] = self.failures.get(kind, 0) + 1
                     self.why.setdefault(kind, []).append(f"power not on: {dict(svc.supervisor.faults)}")
                     continue
                 await asyncio.sleep(0.02)
-                idle, undo = [], None
-                if kind == "socket_flood":
-                    for _ in range(cfg.control.max_clients - len(svc.control.clients)):
-                        idle.append(await asyncio.open_unix_connection(sock))
-                    await asyncio.sleep(0.05)
-                else:
+                if kind == "disk_full":
                     undo = _fill(records, svc.treatment_record, mounted)
-                r, w = await asyncio.open_unix_connection(sock)
+                r, w = await asyncio.open_unix_connection(stop_sock)
                 t_inj = time.monotonic()
                 if not mlog.powered_at(t_inj):
                     self.skipped[kind] = self.skipped.get(kind, 0) + 1

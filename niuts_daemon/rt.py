@@ -12,6 +12,7 @@ itself is not real-time (a terminal, the tests), nothing changes.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 
 import structlog
@@ -50,3 +51,18 @@ def raise_threads(prefixes: tuple[str, ...] = GUARD_THREADS, above: int = 5) -> 
             log.error("rt_thread_refused", thread=t.name, priority=prio, error=str(exc))
     log.info("rt_threads", loop=f"{main_pol} {main_prio}", threads=got)
     return got
+
+
+#: how long a thread that wants the interpreter lock waits for the one that holds it, at most, s
+SWITCH_INTERVAL_S = 0.001
+
+
+def short_switch_interval() -> float:
+    """The off paths that run in threads (the cycle watchdog, the CAN listener's EMCY, the STOP
+    socket) need the interpreter lock for a few microseconds when they act; Python makes them
+    wait for the thread that holds it up to ``sys.getswitchinterval()``, 5 ms by default, which
+    is the whole budget of a STOP (``bench/safety.py`` measured its tail at 5.5 ms). 1 ms bounds
+    that wait; the cycle loses nothing when no other thread wants the lock. Returns the old value."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    return old

@@ -100,6 +100,23 @@ def _socket_path(args) -> str:
     return str(default_socket_path())
 
 
+def _stop_connection(control_path: str) -> Connection | None:
+    """The daemon's STOP socket beside its control socket (a thread of its own sends the enable
+    off, whatever the event loop is doing); None when there is none or it does not answer, and
+    the STOP goes to the control socket."""
+    from pathlib import Path
+
+    from niuts_daemon.operator.stop_socket import stop_socket_path
+
+    p = stop_socket_path(Path(control_path))
+    if not p.is_socket():
+        return None
+    try:
+        return Connection(str(p))
+    except CtlError:
+        return None
+
+
 def _check(r: dict) -> dict:
     if not r.get("ok"):
         e = r.get("error", {})
@@ -353,8 +370,10 @@ def build_parser(sub) -> None:
 
 def run(args) -> int:
     """Carry out one ``niuts ctl`` command; returns the exit status (see the module docstring)."""
+    path = _socket_path(args)
     try:
-        conn = Connection(_socket_path(args))
+        conn = _stop_connection(path) if args.ctl_command == "stop" else None
+        conn = conn or Connection(path)
     except CtlError as exc:
         print(f"niuts ctl: {exc}", file=sys.stderr)
         return exc.code

@@ -37,6 +37,7 @@ import structlog
 from niuts_daemon.config import ControlConfig
 from niuts_daemon.operations import Refused
 from niuts_daemon.operator import requests as P
+from niuts_daemon.operator.stop_socket import StopSocket, stop_socket_path
 
 log = structlog.get_logger("control")
 
@@ -189,6 +190,7 @@ class ControlServer:
         self._handlers: set[asyncio.Task] = set()
         self._motions: set[asyncio.Task] = set()  # the robot motions' watchers (home, jog, ...)
         self.uid = os.getuid()
+        self.stop_socket: StopSocket | None = None
 
     async def start(self) -> None:
         """Listen on the socket (refusing to replace a non-socket or a live daemon's socket), set
@@ -211,6 +213,7 @@ class ControlServer:
             os.umask(old)
         try:  # a socket the operators cannot reach (or anyone can) is no control socket: no READY
             os.chmod(self.path, self.cfg.mode)
+            gid = None
             if self.cfg.group:
                 try:
                     gid = grp.getgrnam(self.cfg.group).gr_gid
@@ -224,12 +227,33 @@ class ControlServer:
             raise OSError(f"control socket {self.path}: cannot set its mode or group: {exc}") from None
         self._worker = asyncio.create_task(self._work(), name="control-queue")
         log.info("control_socket", path=str(self.path), mode=oct(self.cfg.mode), group=self.cfg.group)
+        self.stop_socket = StopSocket(
+            stop_socket_path(self.path),
+            self.svc.off_first,
+            self.stop_now,
+            asyncio.get_running_loop(),
+            max_request_bytes=self.cfg.max_request_bytes,
+            idle_s=self.cfg.idle_timeout_s,
+            peer_name=lambda s: peer_of(s).user,
+        )
+        try:
+            self.stop_socket.listen(self.cfg.mode, gid)
+        except OSError:
+            await self.close()
+            raise
+        self.stop_socket.start()
+        from niuts_daemon import rt
+
+        rt.raise_threads(("stop-socket",))  # above the loop, as the watchdog: a STOP is never behind a stage
+        log.info("stop_socket", path=str(self.stop_socket.path))
 
     async def close(self) -> None:
         """Stop listening, end any robot motion, close every connection, stop the queue and
         remove the socket file."""
         if self.server is not None:
             self.server.close()
+        if self.stop_socket is not None:
+            self.stop_socket.close()
         self.ops.moves.stop("daemon shutdown")
         if self._motions:
             await asyncio.wait(set(self._motions), timeout=2.0)
@@ -367,7 +391,19 @@ class ControlServer:
     async def _stop(self, client: Client, req) -> None:
         """Power off and disarm now, answer the STOP, then tell the requesters of every
         dropped queued command. Nothing in it raises past the power off."""
-        who = client.who
+        result, dropped = self._stop_and_drop(client.who)
+        await client.send(P.reply_ok(req.id, result))
+        await self._tell_cancelled(dropped, client.who)
+
+    async def stop_now(self, who: str) -> dict:
+        """The STOP socket's STOP in the loop, after its thread sent the enable off: as the
+        control socket's (:meth:`_stop`); the result its thread answers with. Never raises."""
+        result, dropped = self._stop_and_drop(who)
+        await self._tell_cancelled(dropped, who)
+        return result
+
+    def _stop_and_drop(self, who: str) -> tuple[dict, list]:
+        """The trip line, disarm, the verified write; every queued command dropped. Never raises."""
         try:
             result = self.ops.stop(who)
         except Exception as exc:  # the trip line went first; say so, and keep the socket serving
@@ -378,7 +414,9 @@ class ControlServer:
         while not self.queue.empty():
             dropped.append(self.queue.get_nowait())
         log.warning("control_stop", by=who, dropped=len(dropped))
-        await client.send(P.reply_ok(req.id, {**result, "dropped": len(dropped)}))
+        return {**result, "dropped": len(dropped)}, dropped
+
+    async def _tell_cancelled(self, dropped: list, who: str) -> None:
         for c, r in dropped:
             await c.send(P.reply_error(r.id, "cancelled", f"{r.cmd}: cancelled by STOP from {who}"))
 

@@ -8,7 +8,11 @@ Commands on stdin, one per line (each answered on stdout):
 * ``gil``: the event loop makes a C call that holds the interpreter lock for 500 ms (libc's
   ``usleep`` through ``ctypes.PyDLL``, which keeps the lock), after printing ``gil T`` (T: the
   CLOCK_MONOTONIC time just before the call);
+* ``block``: the event loop sleeps 300 ms (a stage that keeps the loop but not the interpreter
+  lock), after printing ``block T``;
 * ``faults``: prints ``faults [...]``, the latched faults, and the guard's state.
+
+With ``control.socket`` in the config, the control socket (and the STOP socket beside it) is open.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ async def power_on(svc: Service) -> None:
 async def main(path: str) -> int:
     cfg = Config.model_validate_json(open(path).read())
     logs.configure("json", "error")
-    svc = Service(cfg)
+    svc = Service(cfg, control=cfg.control.socket is not None)
     task = asyncio.create_task(svc.run(handle_signals=True))
     loop = asyncio.get_running_loop()
     libc = ctypes.PyDLL(None)  # PyDLL: the call keeps the interpreter lock
@@ -67,9 +71,13 @@ async def main(path: str) -> int:
         elif word == "gil":
             print(f"gil {time.monotonic()}", flush=True)
             libc.usleep(500_000)
+        elif word == "block":
+            print(f"block {time.monotonic()}", flush=True)
+            time.sleep(0.3)
         elif word == "faults":
             guard = svc.guard.state if svc.guard is not None else None
-            print(f"faults {json.dumps({'faults': sorted(svc.supervisor.faults), 'guard': guard})}", flush=True)
+            st = {"faults": sorted(svc.supervisor.faults), "guard": guard, "mode": svc.supervisor.mode.value}
+            print(f"faults {json.dumps(st)}", flush=True)
 
     loop.add_reader(sys.stdin.fileno(), command)
     return await task
