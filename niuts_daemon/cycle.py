@@ -39,7 +39,7 @@ from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unr
 from niuts_daemon.joints import JointReading, JointReports
 from niuts_daemon.lateness import LateTolerance
 from niuts_daemon.plane_tracking import PlaneTracking, forecast_check, roi
-from niuts_daemon.power_law import PredictedErrorLaw
+from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, ramp
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.robot.motion import Motion
@@ -226,6 +226,8 @@ class Cycle:
             if tc.power_law == "predicted"
             else None
         )
+        # the aimed point's measured velocity: power is judged on the error over the interval it acts in
+        self.target_motion = TargetMotion(3.5 * self.period, min_samples=3)
         self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
@@ -471,7 +473,7 @@ class Cycle:
         self._check_budget(clock)
         with clock.stage("servo"):
             est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
-            level = await self._power_level(est, t_cap)
+            level = await self._power_level(est, t_cap, joints, cmd)
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
@@ -631,27 +633,63 @@ class Cycle:
             await self._trip("motion_timeout", timeout)
         return MotionCommand(setpoint)
 
-    async def _power_level(self, est: TargetEstimate, t_cap: float) -> float:
+    async def _power_level(
+        self, est: TargetEstimate, t_cap: float, joints: JointReading | None = None, cmd: MotionCommand | None = None
+    ) -> float:
         """The power law's level for this cycle (0 for a bad plan, which latches): the margin
         law, or with ``target.power_law = "predicted"`` the error predicted over the interval
-        this write acts in (the estimate of the frames captured at ``t_cap``)."""
+        this write acts in (the estimate of the frames captured at ``t_cap``). Either law also
+        takes the error over the interval the power acts in as the cycle knows it
+        (:meth:`_acting_error`): no power while that is unknown or too large."""
+        acting = self._acting_error(est, t_cap, joints, cmd)
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(self.controls.planned_level, est)
+                bound = None if acting is None else acting + self.power_law.model_margin_mm
+                level = min(level, ramp(self.controls.planned_level, bound, tc.limit_mm, self.power_law.full_fraction))
             else:
                 level = power_request(
                     self.controls.planned_level,
                     est,
                     tc.limit_mm - tc.estimate_margin_mm,
-                    recent=tuple(self._recent_err),
+                    recent=(*self._recent_err, acting),  # the worst counts; an unknown one is no power
                 )
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
         self._recent_err.append(est.worst_error_mm)
         return level
+
+    def _acting_error(
+        self, est: TargetEstimate, t_cap: float, joints: JointReading | None, cmd: MotionCommand | None
+    ) -> float | None:
+        """The error over the interval the power written now can act in (until the next write,
+        or the stale-frame off: ``stale_off_after``), from the aimed target carried along its
+        measured velocity and the focus where the drives report it now and where this cycle's
+        setpoint sends it (:func:`niuts_daemon.power_law.acting_error_mm`). None while it
+        cannot be told: no trusted estimate, no velocity yet, no joint reading."""
+        self.target_motion.add(t_cap, est.target_mm if est.trusted else None)
+        v = self.target_motion.velocity()
+        if v is None or est.target_mm is None or joints is None:
+            return None
+        try:
+            now_pose = self.kin.forward(joints.q)
+            end_pose = self.kin.forward(cmd.setpoint) if cmd is not None and cmd.setpoint is not None else now_pose
+        except Exception:  # a pose the model cannot place is no power
+            return None
+        f = np.append(self.focus_in_ee, 1.0)
+        t_write = time.monotonic()
+        return acting_error_mm(
+            np.asarray(est.target_mm, dtype=float),
+            t_cap,
+            v,
+            (now_pose @ f)[:3],
+            t_write,
+            (end_pose @ f)[:3],
+            t_write + self.stale_off_after,
+        )
 
     async def _judge(
         self, clock: StageClock, level: float, est: TargetEstimate, joints: JointReading, fresh: bool

@@ -174,4 +174,59 @@ class PredictedErrorLaw:
         return ramp(planned_level, self.bound_mm(est), self.limit_mm, self.full_fraction)
 
 
-__all__ = ["PredictedErrorLaw", "ramp"]
+class TargetMotion:
+    """How fast the aimed point moves in the base frame, measured from the trusted estimates
+    alone (model-free: no breathing pattern, no forecast): the straight-line velocity between
+    the newest estimate and the oldest one within ``span_s``, once ``min_samples`` estimates
+    are in it (two frame intervals or more, so one frame's tracking noise is not taken for
+    motion). A gap (an untrusted cycle) starts it afresh: a velocity across a loss or a
+    re-acquisition is no measurement."""
+
+    def __init__(self, span_s: float, min_samples: int = 3):
+        self.span_s, self.min_samples = span_s, max(2, min_samples)
+        self._hist: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=32)
+
+    def add(self, t: float, target_mm: np.ndarray | None) -> None:
+        """A cycle's estimate (its frames' capture time); None (untrusted) breaks the history."""
+        if target_mm is None:
+            self._hist.clear()
+            return
+        if self._hist and t <= self._hist[-1][0]:
+            return
+        self._hist.append((t, np.asarray(target_mm, dtype=float).copy()))
+        while self._hist and t - self._hist[0][0] > self.span_s:
+            self._hist.popleft()
+
+    def velocity(self) -> np.ndarray | None:
+        """mm/s, or None while fewer than ``min_samples`` estimates are in the span."""
+        if len(self._hist) < self.min_samples:
+            return None
+        (t0, p0), (t1, p1) = self._hist[0], self._hist[-1]
+        return (p1 - p0) / (t1 - t0)
+
+
+def acting_error_mm(
+    target_mm: np.ndarray,
+    t_cap: float,
+    velocity_mm_s: np.ndarray,
+    focus_now_mm: np.ndarray,
+    t_write: float,
+    focus_end_mm: np.ndarray,
+    t_end: float,
+) -> float:
+    """The error over the interval the power written now acts in, [t_write, t_end], from what
+    the cycle knows rather than from the frame alone: the target (captured at ``t_cap``) carried
+    along its measured velocity, against the focus where the drives report it now at the start
+    and where this cycle commands it (the setpoint) at the end. The error is close to linear
+    over so short an interval, so its largest norm is at one of the two ends.
+
+    The frame's own error describes the moment of capture, a latency (40-70 ms at 30 frames/s)
+    before the power acts. A servo that overshoots and turns back while the tissue moves on (a
+    treatment run at 30 frames/s measured it: an estimate of 0.32 mm and 0.64 mm while the
+    focus was truly 0.85-1.58 mm off, the power on) is seen here, in the setpoint."""
+    start = target_mm + velocity_mm_s * (t_write - t_cap) - focus_now_mm
+    end = target_mm + velocity_mm_s * (t_end - t_cap) - focus_end_mm
+    return float(max(np.linalg.norm(start), np.linalg.norm(end)))
+
+
+__all__ = ["PredictedErrorLaw", "TargetMotion", "acting_error_mm", "ramp"]

@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import time
 
+import numpy as np
+
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -230,3 +232,19 @@ def test_power_is_never_on_when_any_check_fails(broken):
                 assert after and all(w == (0.5, True) for w in after)
 
     asyncio.run(scenario())
+
+
+async def test_power_is_judged_on_the_error_while_it_acts_not_on_the_frame_alone():
+    """The target moves 1 px per frame between frames captured a few ms apart: each frame's own
+    error is small (the margin law alone gives full power), but over the interval the power
+    acts in the target is far away: no power is asked for."""
+    async with Rig() as rig:
+        await rig.powered()
+        spacing = rig.cfg.imaging.planes[0].spacing_mm[0]
+        out = None
+        for k in (1, 2):
+            images = [np.roll(rig.image, k // 2, axis=1), rig.image] + [rig.image] * (len(rig.sources) - 2)
+            out = await rig.step(images=images)
+        assert out is not None
+        assert out.estimate.trusted and out.estimate.error_norm <= spacing + 1e-6  # the frame: one pixel
+        assert out.verdict.level == 0.0 and "no_power_requested" in out.verdict.reasons

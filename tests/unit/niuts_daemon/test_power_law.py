@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from niuts_daemon.config import parse_config
 from niuts_daemon.errors import ConfigError
-from niuts_daemon.power_law import PredictedErrorLaw, ramp
+from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, ramp
 from niuts_daemon.stages import TargetEstimate
 from tests.paths import DEFAULT_CONFIG
 
@@ -199,3 +199,56 @@ def test_power_only_while_the_bound_is_under_the_limit(errors, latency):
             b = law.bound_mm(x)
             assert b is not None and b < LIMIT
             assert x.worst_error_mm is not None and x.worst_error_mm + law.model_margin_mm <= b + 1e-9
+
+
+# -- the error over the interval the power acts in (either law) ----------------------------------
+
+
+def test_target_motion_needs_three_trusted_estimates_and_a_gap_starts_it_afresh():
+    m = TargetMotion(span_s=3.5 * P)
+    m.add(0.0, np.zeros(3))
+    m.add(P, np.array([0.4, 0.0, 0.0]))
+    assert m.velocity() is None  # one interval: a frame's noise would be taken for motion
+    m.add(2 * P, np.array([0.8, 0.0, 0.0]))
+    assert np.allclose(m.velocity(), [0.8 / (2 * P), 0, 0])
+    m.add(3 * P, None)  # untrusted
+    m.add(4 * P, np.array([5.0, 0.0, 0.0]))
+    assert m.velocity() is None  # no velocity across the loss
+    for k in range(5, 12):
+        m.add(k * P, np.array([5.0 + 0.1 * (k - 4), 0.0, 0.0]))
+    assert np.allclose(m.velocity(), [0.1 / P, 0, 0])  # only the last 3.5 periods count
+
+
+def test_the_acting_error_sees_a_focus_turning_back_while_the_tissue_moves_on():
+    """The trace from a 30 frames/s treatment run: the frame said 0.32 mm, the focus was truly
+    0.85-1.58 mm off while the power was on. The target moved +x at 14.5 mm/s, captured 41 ms
+    before the write; the focus at -3.30 now, the setpoint sending it back to -3.50."""
+    target = np.array([-3.41, 0.0, 0.0])
+    e = acting_error_mm(
+        target, 0.0, np.array([14.5, 0, 0]), np.array([-3.30, 0, 0]), 0.041, np.array([-3.50, 0, 0]), 0.041 + 0.047
+    )
+    assert e == pytest.approx(-3.41 + 14.5 * 0.088 + 3.50, abs=1e-9)  # at the end: 1.37 mm
+    law_limit = 1.5 - 0.6  # the stone's margin law reaches zero there
+    assert e > law_limit
+    # the same frame with the focus following the tissue: small
+    e = acting_error_mm(
+        target, 0.0, np.array([14.5, 0, 0]), np.array([-2.8, 0, 0]), 0.041, np.array([-2.15, 0, 0]), 0.088
+    )
+    assert e < 0.1
+
+
+@given(
+    st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+    st.lists(st.floats(-40, 40), min_size=3, max_size=3),
+    st.floats(0.0, 0.1),
+    st.floats(0.0, 0.1),
+)
+@settings(max_examples=200, deadline=None)
+def test_the_acting_error_is_the_exact_error_for_a_straight_motion_at_both_ends(p, v, dt_write, dt_act):
+    """Target and focus on straight lines: the bound equals the larger true error at the ends."""
+    p, v = np.asarray(p), np.asarray(v)
+    focus0, focus1 = np.array([1.0, -2.0, 60.0]), np.array([1.5, -2.0, 60.2])
+    t_w, t_e = dt_write, dt_write + dt_act
+    got = acting_error_mm(p, 0.0, v, focus0, t_w, focus1, t_e)
+    want = max(np.linalg.norm(p + v * t_w - focus0), np.linalg.norm(p + v * t_e - focus1))
+    assert got == pytest.approx(want, rel=1e-9, abs=1e-9)
