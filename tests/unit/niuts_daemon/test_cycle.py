@@ -7,7 +7,6 @@ import asyncio
 import time
 
 import numpy as np
-
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
