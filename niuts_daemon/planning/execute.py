@@ -1,4 +1,5 @@
-"""Executing an absolute plan, as a pure state machine the control cycle can step (not wired yet).
+"""Executing an absolute plan, as a pure state machine the control cycle steps
+(:mod:`niuts_daemon.absolute_plan` wires it into the daemon's cycle).
 
 Per spot: MOVE to its joints, SETTLE (the focus within ``tolerance_mm`` of the spot for
 ``settle_s``), IRRADIATE (request the spot's level while the image-based monitoring holds and
@@ -10,8 +11,11 @@ sends the spot back to MOVE (its dwell so far is kept). A move that takes longer
 
 The executor only *requests* power: the cycle's safety verdict stays the last word, and the
 executor learns whether power was on from the next :class:`Observation`. Its record of each
-spot (the mean focus position while power was on, the delivered seconds) is what
-``niuts plan evaluate --delivered`` reads.
+spot (the mean focus position while power was on, the delivered seconds, the energy in
+level-seconds) is what ``niuts plan evaluate --delivered`` reads. An interval between two steps
+longer than ``max_interval_s`` is credited only that long: the cycle's off path cuts the power
+of a late cycle by then. After a pause (the cycle stopped stepping it: a STOP, a fault),
+:meth:`PlanExecutor.resume` makes the spot settle again before any more power.
 """
 
 from __future__ import annotations
@@ -45,18 +49,21 @@ class ExecParams:
     settle_s: float = 0.5
     reposition_s: float = 1.0
     move_timeout_s: float = 30.0
+    max_interval_s: float = 0.1
 
 
 @dataclass(frozen=True)
 class Observation:
     """What the cycle saw this time: the measured focus (base mm, from the joints' feedback),
     whether the image-based monitoring holds (frames fresh, correlation of the target region
-    against the planning image above threshold), and whether power was on since the last step."""
+    against the planning image above threshold), whether power was on since the last step and
+    at which level (what the cycle wrote; 0 when unknown)."""
 
     t: float
     focus_mm: tuple[float, float, float]
     monitor_ok: bool
     power_on: bool
+    level: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,7 @@ class SpotRecord:
 
     planned_s: float
     delivered_s: float = 0.0
+    energy_level_s: float = 0.0
     focus_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def focus_mm(self) -> list[float] | None:
@@ -107,11 +115,12 @@ class PlanExecutor:
 
     def step(self, obs: Observation) -> Command:
         """The command for this cycle, given what the cycle observed."""
-        dt = 0.0 if self.last_t is None else max(0.0, obs.t - self.last_t)
+        dt = 0.0 if self.last_t is None else min(max(0.0, obs.t - self.last_t), self.p.max_interval_s)
         self.last_t = obs.t
         if obs.power_on:  # power was on since the last command: it went to that command's spot
             prev = self.records[self.prev_spot]
             prev.delivered_s += dt
+            prev.energy_level_s += dt * obs.level
             prev.focus_sum += dt * np.asarray(obs.focus_mm, dtype=float)
         cmd = self._next(obs)
         self.prev_spot = cmd.spot
@@ -158,6 +167,27 @@ class PlanExecutor:
             spot = self.plan.spots[self.spot]
         return Command(self.spot, self.phase, spot.joints, 0.0, self.phase.value)
 
+    def resume(self, t: float) -> None:
+        """After a pause (no steps for a while: the robot may have been moved, the dwell went on
+        or not): the interval since the last step is not credited, and a spot that was settling
+        or irradiating moves and settles again. Cooling goes on counting from where it began."""
+        self.last_t = None
+        if self.phase in (Phase.SETTLE, Phase.IRRADIATE):
+            self._enter(Phase.MOVE, t)
+        elif self.phase == Phase.MOVE:
+            self.since, self.off_since = t, None
+
+    @property
+    def finished(self) -> bool:
+        """DONE or ABORTED: nothing more is commanded."""
+        return self.phase in (Phase.DONE, Phase.ABORTED)
+
+    def completed(self) -> int:
+        """How many spots have had their whole duration (those before the current one, and the
+        current one once it cools or the plan is done)."""
+        n = self.spot + (1 if self.phase in (Phase.COOL, Phase.DONE) else 0)
+        return min(n, len(self.records))
+
     def _enter(self, phase: Phase, t: float) -> None:
         self.phase, self.since, self.off_since = phase, t, None
 
@@ -165,7 +195,12 @@ class PlanExecutor:
         """The record ``niuts plan evaluate --delivered`` reads."""
         return {
             "spots": [
-                {"focus_mm": r.focus_mm(), "delivered_s": round(r.delivered_s, 6), "planned_s": r.planned_s}
+                {
+                    "focus_mm": r.focus_mm(),
+                    "delivered_s": round(r.delivered_s, 6),
+                    "planned_s": r.planned_s,
+                    "energy_level_s": round(r.energy_level_s, 6),
+                }
                 for r in self.records
             ],
             "phase": self.phase.value,

@@ -80,7 +80,7 @@ class Spot:
     plane: int
     focus_mm: tuple[float, float, float]
     pose: tuple[float, float, float, float, float]  # theta deg, x, y, z mm (mechanism frame), phi deg
-    joints: tuple[float, float, float, float, float]
+    joints: tuple[float, ...]  # the robot's joint values: 5 for the 5-DOF robot (3 for the xyz stage in the daemon)
     beam: tuple[float, float, float]  # unit vector, base frame, from the transducer to the focus
     level: float
     duration_s: float
@@ -265,7 +265,7 @@ def make_plan(contours: dict[int, np.ndarray], params: PlanParams, kinematics=No
                     pi,
                     (x, y, z),
                     tuple(float(v) for v in pose),  # type: ignore[arg-type]
-                    tuple(float(v) for v in q),  # type: ignore[arg-type]
+                    tuple(float(v) for v in q),
                     tuple(float(v) for v in beam),  # type: ignore[arg-type]
                     params.level,
                     params.duration_s,

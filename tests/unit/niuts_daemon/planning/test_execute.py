@@ -109,3 +109,42 @@ def test_the_delivered_record_feeds_the_evaluation(tmp_path):
     ex2.write_delivered(tmp_path / "cut.json")
     cut = evaluate(plan, contours, delivered_from_file(tmp_path / "cut.json", plan)).totals
     assert cut["spots_delivered"] == 1 and cut["fnr_percent"] > t["fnr_percent"]
+
+
+def _at_spot(plan, ex, t0=0.0):
+    """Step the executor at its first spot until it irradiates; returns the time reached."""
+    f = plan.spots[0].focus_mm
+    t = t0
+    while ex.phase != Phase.IRRADIATE:
+        ex.step(Observation(t, f, True, False))
+        t += DT
+    return t
+
+
+def test_an_interval_counts_at_most_max_interval_and_carries_its_energy():
+    """A late cycle (0.5 s since the last step, power written on before it) is credited only
+    max_interval_s: the cycle's off path has cut the power of a late cycle by then."""
+    plan, _ = _disc_plan(duration=2.0)
+    ex = PlanExecutor(plan, ExecParams(max_interval_s=0.1))
+    t = _at_spot(plan, ex)
+    f = plan.spots[0].focus_mm
+    ex.step(Observation(t, f, True, False))  # the first request: power on from here
+    ex.step(Observation(t + 0.05, f, True, True, 0.5))
+    ex.step(Observation(t + 0.55, f, True, True, 0.5))  # 0.5 s late
+    rec = ex.records[0]
+    assert rec.delivered_s == pytest.approx(0.05 + 0.1)
+    assert rec.energy_level_s == pytest.approx(0.5 * 0.15)
+    assert ex.delivered_json()["spots"][0]["energy_level_s"] == pytest.approx(0.075)
+
+
+def test_resume_credits_nothing_of_the_pause_and_settles_again():
+    plan, _ = _disc_plan(duration=2.0)
+    ex = PlanExecutor(plan)
+    t = _at_spot(plan, ex)
+    f = plan.spots[0].focus_mm
+    assert ex.step(Observation(t, f, True, False)).level > 0
+    ex.resume(t + 20.0)  # stopped, then fired again 20 s later
+    assert ex.phase == Phase.MOVE
+    cmd = ex.step(Observation(t + 20.0, f, True, True, 0.5))  # "on" since the last step: nothing counts
+    assert ex.records[0].delivered_s == 0.0 and cmd.level == 0.0 and cmd.phase == Phase.SETTLE
+    assert ex.completed() == 0 and not ex.finished
