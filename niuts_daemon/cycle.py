@@ -34,6 +34,7 @@ import numpy as np
 import structlog
 
 from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
+from niuts_daemon.absolute_plan import AbsoluteRun
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
@@ -122,6 +123,7 @@ class Controls:
     planned_level: float = 0.0
     aim_offset_mm: tuple[float, float, float] | None = None  # the current treatment spot, from the target
     motion: Motion | None = None  # a motion outside tracking (home, jog, move, ...): stepped instead of the servo
+    absolute: AbsoluteRun | None = None  # an absolute plan: stepped instead of the servo while IRRADIATING
 
 
 class EarlyTracks:
@@ -412,8 +414,10 @@ class Cycle:
 
     def _offset_in_ee(self) -> np.ndarray | None:
         """The treatment spot's offset from the target, in the end-effector frame (this
-        cycle's orientation once located; the last cycle's before that)."""
-        off = self.controls.aim_offset_mm
+        cycle's orientation once located; the last cycle's before that): a relative plan's
+        spot, or a running absolute plan's spot from the target's reference."""
+        run = self.controls.absolute
+        off = run.offset_mm if run is not None and run.stepping else self.controls.aim_offset_mm
         return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
     async def _alive_wait(self, aw: Awaitable[T], deadline: float, off_at: float | None = None) -> T:
@@ -470,8 +474,15 @@ class Cycle:
             joints, est = self._locate(t_cap, clock.t0)
         self._check_budget(clock)
         with clock.stage("servo"):
-            est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
-            level = await self._power_level(est, t_cap)
+            run = self.controls.absolute
+            if run is not None and not run.finished and self.supervisor.irradiating:
+                est, cmd, planned = await self._absolute(run, est, joints, fresh, clock.t0)
+            else:
+                if run is not None:
+                    run.pause()  # not irradiating: its motion ends, the axes hold
+                est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
+                planned = self.controls.planned_level
+            level = await self._power_level(est, t_cap, planned)
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
@@ -609,6 +620,48 @@ class Cycle:
             cmd = MotionCommand(None)
         return est, cmd
 
+    async def _absolute(
+        self, run: AbsoluteRun, est: TargetEstimate, joints: JointReading, fresh: bool, now: float
+    ) -> tuple[TargetEstimate, MotionCommand, float]:
+        """One step of an absolute plan (:mod:`niuts_daemon.absolute_plan`): the image
+        monitoring, the executor's command (it learns what the last cycle wrote), the robot to
+        the spot through the motion path (then holding it), and the estimate judged for power
+        (the spot's pose error, each plane's view of it). Returns (estimate, command, the level
+        the executor requests: the power law and the verdict still decide)."""
+        tc = self.cfg.target
+        tracks = self.tracking.tracks
+        ok = run.monitor(
+            fresh,
+            tuple(t.trusted for t in tracks) if self.controls.tracking else (),
+            est.min_score,
+            tc.min_correlation,
+            est.target_mm if est.trusted else None,
+            tc.limit_mm - tc.estimate_margin_mm,
+        )
+        last = self.latest  # the last cycle's verdict as written: what the output held since
+        on = last is not None and is_on(last.verdict)
+        cmd = run.step(now, est.focus_mm, ok, on, last.verdict.level if last is not None and on else 0.0)
+        mc = MotionCommand(None)
+        try:
+            motion = run.motion_for(cmd, joints.q)
+        except Unreachable as exc:
+            run.abort(f"spot {cmd.spot}: {exc}")
+            await self._trip("unreachable", f"plan {run.name!r}: spot {cmd.spot}: {exc}")
+            motion = None
+        if motion is not None and not motion.finished:
+            mc = await self._motion(motion, joints, now)
+        elif motion is not None and motion.phase == "done":  # there: hold the spot's joints
+            if joints.ok and all(a.state is DeviceState.ACTIVE for a in self.axes):
+                mc = MotionCommand(motion.traj.goal.copy())
+        errs: tuple[float | None, ...] = ()
+        if tracks and self.tracking.templates is not None:
+            off_ee = self._offset_in_ee()
+            errs = tuple(
+                plane_error(tr, tpl, g, self.focus_in_ee, off_ee) if tr.trusted and off_ee is not None else None
+                for tr, tpl, g in zip(tracks, self.tracking.templates, self.geoms, strict=False)
+            )
+        return run.aimed(est, errs), mc, cmd.level
+
     async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
         """One step of an operator's motion: its setpoints for now, checked like the servo's. A
         latched fault, a drive not fit to move, a setpoint out of range or a timeout ends it (the
@@ -631,18 +684,18 @@ class Cycle:
             await self._trip("motion_timeout", timeout)
         return MotionCommand(setpoint)
 
-    async def _power_level(self, est: TargetEstimate, t_cap: float) -> float:
-        """The power law's level for this cycle (0 for a bad plan, which latches): the margin
-        law, or with ``target.power_law = "predicted"`` the error predicted over the interval
-        this write acts in (the estimate of the frames captured at ``t_cap``)."""
+    async def _power_level(self, est: TargetEstimate, t_cap: float, planned: float) -> float:
+        """The power law's level for this cycle from the ``planned`` level (0 for a bad plan,
+        which latches): the margin law, or with ``target.power_law = "predicted"`` the error
+        predicted over the interval this write acts in (the estimate of the frames captured at ``t_cap``)."""
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
-                level = self.power_law.level(self.controls.planned_level, est)
+                level = self.power_law.level(planned, est)
             else:
                 level = power_request(
-                    self.controls.planned_level,
+                    planned,
                     est,
                     tc.limit_mm - tc.estimate_margin_mm,
                     recent=tuple(self._recent_err),

@@ -281,6 +281,9 @@ class Operations:
             self.template_job.tap(out.frames)
         dt = 0.0 if self._last_t_end is None else min(out.t_end - self._last_t_end, 0.1)
         self._last_t_end = out.t_end
+        if self.controls.absolute is not None:  # its executor counts what was written (niuts_daemon.absolute_plan)
+            self._absolute_outcome()
+            return
         p = self.plan
         if p is None:
             self._unplanned(out, dt)
@@ -307,6 +310,32 @@ class Operations:
                 sup.stop(who="plan", reason="plan complete")
                 log.warning("plan_complete", plan=p.name, spots=len(p.done))
                 self.svc.audit("plan_complete", plan=p.name, spots=len(p.done))
+
+    def _absolute_outcome(self) -> None:
+        """An absolute plan after a cycle: each spot done into the treatment record, and at the
+        plan's end (every spot delivered, or aborted) the stop and the delivered record."""
+        run = self.controls.absolute
+        assert run is not None
+        ex = run.executor
+        for i in range(run.reported, ex.completed()):
+            r = ex.records[i]
+            done = {
+                "index": i,
+                "focus_mm": r.focus_mm(),
+                "planned_focus_mm": list(run.plan.spots[i].focus_mm),
+                "delivered_s": round(r.delivered_s, 4),
+                "energy_level_s": round(r.energy_level_s, 4),
+            }
+            log.warning("spot_done", plan=run.name, **done)
+            self.svc.audit("spot_done", plan=run.name, **done)
+        run.reported = max(run.reported, ex.completed())
+        if run.finished and not run.closed:
+            run.closed = True
+            event = "plan_complete" if ex.phase.value == "done" else "plan_aborted"
+            if self.supervisor.mode.value != "DISARMED":
+                self.supervisor.stop(who="plan", reason=f"plan {'complete' if event == 'plan_complete' else 'aborted'}")
+            log.warning(event, plan=run.name, spots=ex.completed(), reason=ex.reason)
+            self.svc.audit(event, plan=run.name, reason=ex.reason, delivered=run.delivered())
 
     def _unplanned(self, out, dt: float) -> None:
         """Without a plan: stop at ``hifu.unplanned_max_continuous_s`` of power on without a
@@ -395,6 +424,8 @@ class Operations:
         return d
 
     def _plan_status(self) -> dict | None:
+        if self.controls.absolute is not None:
+            return self.controls.absolute.status()
         p = self.plan
         if p is None:
             return None
@@ -441,6 +472,14 @@ class Operations:
             raise Refused("a template acquisition is running: the target may change under it")
         if self.plan is not None and self.plan.finished:
             raise Refused(f"plan {self.plan.name!r} is complete: load a plan")
+        run = self.controls.absolute
+        if run is not None:
+            if run.finished:
+                raise Refused(f"plan {run.name!r} is {run.executor.phase.value}: load a plan")
+            if self.controls.following:
+                raise Refused("following is on: follow off first (the absolute plan moves the robot)")
+            if not self.controls.tracking:
+                raise Refused("tracking is off: the absolute plan's image monitoring needs the target tracked")
         if (moving := self.moves.busy()) is not None:
             raise Refused(moving)
         ok, why = self.supervisor.fire(time.monotonic(), who=who, operator=operator)
@@ -461,6 +500,8 @@ class Operations:
         self.controls.planned_level = 0.0
         if self.plan is not None:
             self.plan.running = False
+        if self.controls.absolute is not None:
+            self.controls.absolute.pause()  # no more setpoints for its spot; fire resumes it
         self.controls.aim_offset_mm = None
         self.svc.power_off_soon("stop")
         return {"mode": self.supervisor.mode.value}
@@ -497,13 +538,48 @@ class Operations:
     def load_plan(self, name: str, spots: list[dict]) -> dict:
         """Load a treatment plan (refused unless DISARMED: the target of the dose must not change
         while power may be on)."""
-        if self.supervisor.mode.value != "DISARMED":
-            raise Refused(f"a plan cannot be loaded while {self.supervisor.mode.value}: stop first")
+        self._loadable()
+        self.controls.absolute = None
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
         self.svc.audit("plan_loaded", plan=name, spots=spots)
         log.warning("plan_loaded", plan=name, spots=len(spots))
         return {"plan": self._plan_status()}
+
+    def _loadable(self) -> None:
+        if self.supervisor.mode.value != "DISARMED":
+            raise Refused(f"a plan cannot be loaded while {self.supervisor.mode.value}: stop first")
+
+    def load_absolute_plan(self, name: str, spots: list[dict]) -> dict:
+        """Load an absolute plan (spots in the base frame, :mod:`niuts_daemon.absolute_plan`),
+        every spot checked against the configured robot (refused naming the spot and the joint;
+        and unless DISARMED, as a relative plan)."""
+        from niuts_daemon.absolute_plan import AbsoluteRun, spots_for_robot
+        from niuts_daemon.planning.execute import ExecParams
+        from niuts_daemon.planning.plan import PlanError
+
+        self._loadable()
+        if (moving := self.moves.busy()) is not None:
+            raise Refused(moving)
+        mv = self.moves
+        try:
+            plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax)
+        except PlanError as exc:
+            raise Refused(str(exc)) from None
+        self.plan = None
+        sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
+        params = ExecParams(max_interval_s=max(sc.stale_off_periods * sc.frame_period_s, sc.cycle_budget_ms / 1000.0))
+        self.controls.absolute = AbsoluteRun(plan, self.cfg.robot, mv.kin, mv.vmax, mv.amax, params)
+        self._aim()
+        self.svc.audit("plan_loaded", plan=name, kind="absolute", spots=spots)
+        log.warning("plan_loaded", plan=name, kind="absolute", spots=len(spots))
+        return {"plan": self._plan_status()}
+
+    def plan_record(self) -> dict:
+        """The absolute plan's delivered record so far (``niuts plan evaluate --delivered``)."""
+        if self.controls.absolute is None:
+            raise Refused("no absolute plan is loaded")
+        return self.controls.absolute.delivered()
 
     async def template(
         self, seconds: float, rois: Sequence[Sequence[int]] | None, progress: Callable[[dict], Awaitable[None]]

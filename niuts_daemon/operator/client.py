@@ -4,7 +4,9 @@
     niuts ctl watch                  a live view: mode, correlation per plane, servo error, power, timing
     niuts ctl template [--seconds 30] [--roi X,Y,W,H ...]   record the pre-operative clip, build the template
     niuts ctl track on|off           niuts ctl follow on|off
-    niuts ctl plan FILE              load a treatment plan (JSON or TOML: name, [[spots]] offset_mm, level, dwell_s)
+    niuts ctl plan FILE              load a treatment plan (JSON or TOML: name, [[spots]] offset_mm, level, dwell_s;
+                                     or an absolute plan from niuts plan make: format = "niuts-absolute-plan")
+    niuts ctl plan-record [--out F]  the absolute plan's delivered spots, as niuts plan evaluate --delivered reads them
     niuts ctl arm                    niuts ctl fire        niuts ctl stop        niuts ctl ack
     niuts ctl record on|off          niuts ctl shutdown
     niuts ctl home [--speed S]       the robot to its configured home (DISARMED, following off)
@@ -141,7 +143,13 @@ def render_status(s: dict) -> str:
     if t:
         lines.append(f"template: {t.get('phase')}" + (f" {t['progress'] * 100:.0f} %" if "progress" in t else ""))
     p = s.get("plan")
-    if p:
+    if p and p.get("kind") == "absolute":
+        lines.append(
+            f"plan {p['name']!r} (absolute): spot {p['spot'] + 1}/{p['spots']} {p['phase']}, "
+            f"{p['delivered_s']:.1f}/{p['duration_s']:.1f} s delivered, {p['done']}/{p['spots']} spots done"
+            f"{'' if p['running'] else ' (not running)'}; {p['why']}; monitoring {p['monitor']}"
+        )
+    elif p:
         spot = (
             f"spot {p['spot'] + 1}/{p['spots']}, {p['dwell_s']:.1f}/{p['dwell_goal_s']:.1f} s"
             if p.get("spot") is not None
@@ -294,7 +302,21 @@ def _load_plan(path: str) -> dict:
         raise CtlError(f"{path}: not a plan ({exc})", EXIT_USAGE) from None
     if not isinstance(d, dict) or "spots" not in d:
         raise CtlError(f"{path}: a plan has a list of spots (offset_mm, level, dwell_s)", EXIT_USAGE)
+    if "format" in d:  # an absolute plan (niuts plan make): what the daemon checks and runs, rounded to fit a request
+        if not isinstance(d["spots"], list) or not all(isinstance(s, dict) for s in d["spots"]):
+            raise CtlError(f"{path}: an absolute plan's spots are tables", EXIT_USAGE)
+        keep = ("focus_mm", "level", "duration_s", "cooling_s", "pose", "joints", "plane")
+        spots = [{k: _round(s[k]) for k in keep if k in s} for s in d["spots"]]
+        return {"name": d.get("name", p.stem), "format": d["format"], "version": d.get("version"), "spots": spots}
     return {"name": d.get("name", p.stem), "spots": d["spots"]}
+
+
+def _round(v):
+    if isinstance(v, float):
+        return round(v, 6)
+    if isinstance(v, list):
+        return [_round(x) for x in v]
+    return v
 
 
 def build_parser(sub) -> None:
@@ -320,8 +342,10 @@ def build_parser(sub) -> None:
     for name in ("track", "follow", "record"):
         p = cs.add_parser(name, help=f"{name} on or off")
         p.add_argument("on", choices=["on", "off"])
-    p = cs.add_parser("plan", help="load a treatment plan file")
+    p = cs.add_parser("plan", help="load a treatment plan file (relative, or absolute: niuts plan make)")
     p.add_argument("file")
+    p = cs.add_parser("plan-record", help="the absolute plan's delivered spots (niuts plan evaluate --delivered)")
+    p.add_argument("--out", metavar="FILE", help="write it to FILE (JSON) instead of printing it")
     for name, h in (
         ("arm", "arm (first step)"),
         ("fire", "fire (second step): irradiation may start"),
@@ -370,6 +394,11 @@ def run(args) -> int:
             res = _check(conn.call(c, on=args.on == "on"))
         elif c == "plan":
             res = _check(conn.call("plan", **_load_plan(args.file)))
+        elif c == "plan-record":
+            res = _check(conn.call("plan_record"))
+            if args.out:
+                Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+                res = {"out": args.out, "spots": len(res.get("spots", [])), "phase": res.get("phase")}
         elif c == "ack":
             res = _check(conn.call("acknowledge"))
         else:

@@ -139,6 +139,52 @@ class Plan(_Req):
     spots: Annotated[list[Spot], Field(min_length=1, max_length=1000)]
 
 
+ABSOLUTE = "niuts-absolute-plan"  # niuts_daemon.planning.plan.FORMAT (not imported: this module stays light)
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1000.0, le=1000.0)]
+
+
+class AbsoluteSpot(BaseModel):
+    """One spot of an absolute plan (``niuts plan make``'s file): where in the base frame, how
+    strong, how long, the cooling after; the 5-DOF robot's pose (and joints, checked against it)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    focus_mm: Annotated[list[Coord], Field(min_length=3, max_length=3)] = Field(description="base frame, mm")
+    level: float = Field(gt=0.0, le=1.0, description="HIFU level, fraction of the calibrated full scale")
+    duration_s: float = Field(gt=0.0, le=600.0, description="irradiation time (counted only while on), s")
+    cooling_s: float = Field(0.0, ge=0.0, le=3600.0, description="wait after the spot, s")
+    pose: Annotated[list[Coord], Field(min_length=5, max_length=5)] | None = Field(
+        None, description="theta, x, y, z, phi (deg, mm, deg): the 5-DOF robot's"
+    )
+    joints: Annotated[list[Coord], Field(min_length=1, max_length=8)] | None = None
+    plane: Annotated[int, Field(ge=0, le=10000)] = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, data):
+        from drivers.settings import reject_bool_numbers
+
+        return reject_bool_numbers(cls, data)
+
+
+class AbsolutePlan(_Req):
+    """Load an absolute plan (``format = "niuts-absolute-plan"``, version 1, spots in the base
+    frame, for a static target): each spot checked against the configured robot (refused
+    naming the spot and the joint); refused unless DISARMED."""
+
+    cmd: Literal["plan"]
+    format: Literal["niuts-absolute-plan"]
+    version: Literal[1] = 1
+    name: Annotated[str, Field(max_length=200)] = "plan"
+    spots: Annotated[list[AbsoluteSpot], Field(min_length=1, max_length=1000)]
+
+
+class PlanRecord(_Req):
+    """The absolute plan's delivered record so far: per spot the mean focus while power was on
+    and the delivered seconds (what ``niuts plan evaluate --delivered`` reads)."""
+
+    cmd: Literal["plan_record"]
+
+
 class Record(_Req):
     """Start (``on``) or stop the session recording (HDF5, written off the cycle)."""
 
@@ -216,6 +262,7 @@ Request = Annotated[
     | Stop
     | Acknowledge
     | Plan
+    | PlanRecord
     | Record
     | Shutdown
     | Home
@@ -237,6 +284,7 @@ COMMANDS = (
     "stop",
     "acknowledge",
     "plan",
+    "plan_record",
     "record",
     "shutdown",
     "home",
@@ -254,6 +302,7 @@ OPERATOR_ONLY = frozenset(
 Anyone who may connect may ask for status, watch, and STOP."""
 
 _adapter = TypeAdapter(Request)
+_absolute = TypeAdapter(AbsolutePlan)  # a plan request with a "format" key
 
 
 class RequestError(OperatorError):
@@ -300,11 +349,12 @@ def parse_request(line: bytes, max_bytes: int = 16384):
         raise RequestError("invalid", 'a request needs "cmd", a string', rid)
     if cmd not in COMMANDS:
         raise RequestError("unknown_command", f"unknown command {cmd[:40]!r}; known: {', '.join(COMMANDS)}", rid)
+    absolute = cmd == "plan" and "format" in obj
     try:
-        return _adapter.validate_python(obj)
+        return (_absolute if absolute else _adapter).validate_python(obj)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(x) for x in first["loc"][1:]) or "request"
+        where = ".".join(str(x) for x in first["loc"][0 if absolute else 1 :]) or "request"
         raise RequestError("invalid", f"{cmd}: {where}: {first['msg']}"[:300], rid) from None
 
 

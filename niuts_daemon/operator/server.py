@@ -421,7 +421,11 @@ class ControlServer:
         if req.cmd == "follow":
             return await o.follow(req.on)
         if req.cmd == "plan":
+            if isinstance(req, P.AbsolutePlan):
+                return o.load_absolute_plan(req.name, [s.model_dump() for s in req.spots])
             return o.load_plan(req.name, [s.model_dump() for s in req.spots])
+        if req.cmd == "plan_record":
+            return o.plan_record()
         if req.cmd == "record":
             return await self.svc.set_recording(req.on)
         if req.cmd == "template":

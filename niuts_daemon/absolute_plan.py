@@ -1,0 +1,275 @@
+"""An absolute plan in the daemon (Tang et al.: spots in the base frame, for a static target).
+
+**Loading** (:func:`spots_for_robot`): every spot is checked against the configured robot
+before anything is accepted, and a refusal names the spot and the joint. For ``xyz_stage`` the
+spot's joints are the stage's, solved from its focus through the kinematics the moves use (the
+plan file's 5-DOF ``joints`` and ``pose`` are not the stage's); for ``five_dof_parallel`` the
+pose goes through the inverse kinematics with the joints' ranges, the file's ``joints`` must
+agree with it, and the focus they give must be the spot's. Every path from one spot to the
+next is sampled and checked as a ``move`` is (:func:`niuts_daemon.robot.motion.plan`).
+
+**Running** (:class:`AbsoluteRun`): the cycle steps it once per cycle while IRRADIATING
+(:meth:`niuts_daemon.cycle.Cycle._absolute`). Its :class:`~niuts_daemon.planning.execute.PlanExecutor`
+decides the phase and the level it *requests*; the robot goes to each spot as a ``move``
+motion (:class:`~niuts_daemon.robot.motion.Motion`: the trajectory within the joints' speed and
+acceleration, through the cycle's setpoint path), then holds the spot's joints. The servo
+error the power law and the interlocks judge is the spot's pose error (the spot minus the
+focus the drives report) together with each plane's own view of it: the tracked target at
+the run's start (``target_ref``) is where the static target was when the plan began, so
+``spot - target_ref`` is the spot's offset from the tracked target, which the early per-plane
+screen and :func:`~niuts_daemon.stages.plane_error` use as they do for a relative plan's
+spot. The image monitoring holds while frames are fresh, every plane is trusted with its
+correlation above ``target.min_correlation``, and the tracked target has not moved from
+``target_ref`` by more than the power law's limit (a static plan's target that moves gets no
+power). The safety verdict stays the last stage, unchanged.
+
+The record (per spot: the mean focus while power was on, the seconds and level-seconds
+delivered) counts the intervals in which the cycle had *written* power on (the previous
+cycle's published verdict), as the relative plans' dwell does; it is what
+``niuts plan evaluate --delivered`` reads (``niuts ctl plan-record --out FILE``, and the
+treatment record's ``plan_complete`` line).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from niuts_daemon.config import RobotConfig
+from niuts_daemon.errors import Unreachable
+from niuts_daemon.planning.execute import Command, ExecParams, Observation, Phase, PlanExecutor
+from niuts_daemon.planning.plan import FORMAT, Plan, PlanError, PlanParams, Spot
+from niuts_daemon.robot import motion as M
+from niuts_daemon.robot.five_dof import FiveDofParallel
+from niuts_daemon.robot.kinematics import Kinematics
+
+__all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
+
+#: the plan's joints must agree with the pose's inverse kinematics this well, mm or deg
+JOINTS_AGREE = 1e-3
+#: the focus the joints give must be the spot's focus this well, mm
+FOCUS_AGREE_MM = 0.05
+
+
+def _focus(robot: RobotConfig, kin: Kinematics, q: np.ndarray) -> np.ndarray:
+    return (kin.forward(q) @ np.append(np.asarray(robot.focus_in_ee_mm, dtype=float), 1.0))[:3]
+
+
+def _where(i: int, s: dict) -> str:
+    f = s["focus_mm"]
+    return f"spot {i} (focus ({f[0]:.2f}, {f[1]:.2f}, {f[2]:.2f}) mm)"
+
+
+def spots_for_robot(
+    name: str,
+    spots: Sequence[dict],
+    robot: RobotConfig,
+    kin: Kinematics,
+    vmax: np.ndarray,
+    amax: np.ndarray,
+) -> Plan:
+    """The plan for the configured robot (its own joints per spot); PlanError names the spot,
+    and the joint or the reason, when one is unreachable or inconsistent. ``spots``: the
+    request's (``focus_mm``, ``level``, ``duration_s``, ``cooling_s``, and for the 5-DOF robot
+    ``pose`` and optionally ``joints``)."""
+    if not spots:
+        raise PlanError("the plan has no spots")
+    five = isinstance(kin, FiveDofParallel)
+    out: list[Spot] = []
+    for i, s in enumerate(spots):
+        focus = np.asarray(s["focus_mm"], dtype=float)
+        try:
+            if five:
+                if s.get("pose") is None or len(s["pose"]) != 5:
+                    raise PlanError(f"{_where(i, s)}: {robot.model} needs the spot's pose (theta, x, y, z, phi)")
+                q = kin.inverse(tuple(float(v) for v in s["pose"]))  # type: ignore[attr-defined]
+                if s.get("joints") is not None:
+                    given = np.asarray(s["joints"], dtype=float)
+                    if given.shape != q.shape:
+                        raise PlanError(f"{_where(i, s)}: {len(given)} joints for the robot's {len(q)}")
+                    j = int(np.argmax(np.abs(given - q)))
+                    if abs(given[j] - q[j]) > JOINTS_AGREE:
+                        raise PlanError(
+                            f"{_where(i, s)}: joint {kin.joint_names[j]} = {given[j]:.3f} in the plan, "
+                            f"{q[j]:.3f} from its pose"
+                        )
+                move = [float(v) for v in s["pose"]]
+            else:
+                q = kin.solve_focus(focus, np.asarray(robot.home, dtype=float))
+                move = [float(v) for v in focus]
+            kin.check(q)
+        except Unreachable as exc:
+            raise PlanError(f"{_where(i, s)} is unreachable for {robot.model}: {exc}") from None
+        off = float(np.linalg.norm(_focus(robot, kin, q) - focus))
+        if off > FOCUS_AGREE_MM:
+            raise PlanError(f"{_where(i, s)}: its pose puts the focus {off:.3f} mm from its focus_mm")
+        if out:  # the way there from the spot before, sampled as a move is
+            try:
+                M.plan(M.move(robot, kin, np.asarray(out[-1].joints), move), vmax, amax)
+            except Unreachable as exc:
+                raise PlanError(f"{_where(i, s)}: the way from spot {i - 1}: {exc}") from None
+        pose = tuple(float(v) for v in s["pose"]) if s.get("pose") is not None else (math.nan,) * 5
+        out.append(
+            Spot(
+                int(s.get("plane", 0)),
+                (float(focus[0]), float(focus[1]), float(focus[2])),
+                pose,  # type: ignore[arg-type]
+                tuple(float(v) for v in q),
+                (0.0, 0.0, 1.0),
+                float(s["level"]),
+                float(s["duration_s"]),
+                float(s.get("cooling_s", 0.0)),
+            )
+        )
+    zs = tuple(sorted({round(sp.focus_mm[2], 6) for sp in out}))
+    return Plan(name, PlanParams(), zs, out)
+
+
+class AbsoluteRun:
+    """An absolute plan being executed: its executor, the spot's motion, the target's
+    reference, and what the cycle last decided (for status)."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        robot: RobotConfig,
+        kin: Kinematics,
+        vmax: np.ndarray,
+        amax: np.ndarray,
+        params: ExecParams | None = None,
+    ):
+        self.plan = plan
+        self.robot = robot
+        self.kin = kin
+        self.vmax, self.amax = vmax, amax
+        self.executor = PlanExecutor(plan, params)
+        five = isinstance(kin, FiveDofParallel)  # what a move to each spot takes: its pose, or the stage's focus
+        self.moves = [list(s.pose) if five else list(s.focus_mm) for s in plan.spots]
+        self.motion: M.Motion | None = None
+        self.motion_spot: int | None = None
+        self.target_ref: np.ndarray | None = None
+        self.stepping = False  # stepped by the last cycle (False: paused, or not started)
+        self.last: Command | None = None
+        self.monitor_why = "not started"
+        self.reported = 0  # spots whose completion the operations have recorded
+        self.closed = False  # the operations have recorded the plan's end
+
+    @property
+    def name(self) -> str:
+        """The plan's name."""
+        return self.plan.name
+
+    @property
+    def finished(self) -> bool:
+        """Every spot delivered (DONE) or the plan ABORTED."""
+        return self.executor.finished
+
+    @property
+    def offset_mm(self) -> np.ndarray | None:
+        """The current spot's offset from the tracked target's reference (None before it is known)."""
+        if self.target_ref is None or not self.stepping or self.finished:
+            return None
+        return np.asarray(self.plan.spots[self.executor.spot].focus_mm, dtype=float) - self.target_ref
+
+    def pause(self) -> None:
+        """The cycle does not step it now (not IRRADIATING): the spot's motion is dropped (its
+        axes hold) and the next step resumes (:meth:`PlanExecutor.resume`)."""
+        if self.stepping:
+            self.stepping = False
+            if self.motion is not None and not self.motion.finished:
+                self.motion.end("stopped", "the plan paused")
+            self.motion = None
+
+    def monitor(
+        self,
+        fresh: bool,
+        trusted: Sequence[bool],
+        min_score: float,
+        threshold: float,
+        target_mm: np.ndarray | None,
+        drift_limit_mm: float,
+    ) -> bool:
+        """Whether the image monitoring holds this cycle (the reason in :attr:`monitor_why`);
+        the tracked target's reference is taken from the first trusted estimate."""
+        why = ""
+        if not fresh:
+            why = "frames not fresh"
+        elif not trusted or not all(trusted):
+            why = "tracking not trusted"
+        elif not (math.isfinite(min_score) and min_score >= threshold):
+            why = f"correlation {min_score:.3f} under {threshold:g}"
+        elif target_mm is None:
+            why = "no target estimate"
+        else:
+            if self.target_ref is None:
+                self.target_ref = np.asarray(target_mm, dtype=float).copy()
+            drift = float(np.linalg.norm(np.asarray(target_mm) - self.target_ref))
+            if drift > drift_limit_mm:
+                why = f"the target moved {drift:.2f} mm from where it was at the plan's start"
+        self.monitor_why = why
+        return not why
+
+    def step(self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float) -> Command:
+        """The executor's command for this cycle (resuming first after a pause)."""
+        if not self.stepping:
+            self.executor.resume(t)
+            self.stepping = True
+        f = (float(focus_mm[0]), float(focus_mm[1]), float(focus_mm[2]))
+        self.last = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0))
+        return self.last
+
+    def motion_for(self, cmd: Command, q: np.ndarray) -> M.Motion | None:
+        """The motion that takes the robot to the command's spot: the current one, or a new
+        one from the measured joints ``q`` (a new spot, after a pause, or after a motion that
+        ended short of its goal). None when the command has no joints. Raises Unreachable."""
+        if cmd.joints is None:
+            return None
+        m = self.motion
+        if m is None or self.motion_spot != cmd.spot or (m.finished and m.phase != "done"):
+            planned = M.move(self.robot, self.kin, np.asarray(q, dtype=float), self.moves[cmd.spot])
+            traj = M.plan(planned, self.vmax, self.amax)
+            m = self.motion = M.Motion("plan", {"spot": cmd.spot, **planned.goal}, traj, self.kin.joint_names)
+            self.motion_spot = cmd.spot
+        return m
+
+    def aimed(self, est: Any, plane_errors: tuple[float | None, ...]) -> Any:
+        """The estimate judged for power: the servo error is the spot's pose error (the spot
+        minus the focus the drives report), with each plane's own view of it."""
+        spot = np.asarray(self.plan.spots[self.executor.spot].focus_mm, dtype=float)
+        return replace(est, error_mm=spot - np.asarray(est.focus_mm), follow_mm=None, plane_errors_mm=plane_errors)
+
+    def abort(self, why: str) -> None:
+        """End the plan (ABORTED) with the reason."""
+        self.executor.abort(why)
+
+    def delivered(self) -> dict:
+        """The record ``niuts plan evaluate --delivered`` reads, with the plan's name."""
+        return {"plan": self.plan.name, "format": "niuts-delivered", **self.executor.delivered_json()}
+
+    def status(self) -> dict:
+        """Spot i of n, the phase, the spot's delivered and planned seconds, why power is not
+        requested, and how many spots are done."""
+        ex = self.executor
+        spot = self.plan.spots[ex.spot]
+        rec = ex.records[ex.spot]
+        return {
+            "name": self.plan.name,
+            "kind": "absolute",
+            "spots": len(self.plan.spots),
+            "done": ex.completed(),
+            "spot": ex.spot,
+            "phase": ex.phase.value,
+            "running": self.stepping and not self.finished,
+            "delivered_s": round(rec.delivered_s, 3),
+            "duration_s": spot.duration_s,
+            "focus_mm": list(spot.focus_mm),
+            "why": (self.last.reason if self.last is not None else "not started")
+            if ex.phase is not Phase.ABORTED
+            else ex.reason,
+            "monitor": self.monitor_why or "holds",
+            "total_delivered_s": round(sum(r.delivered_s for r in ex.records), 3),
+        }

@@ -1,0 +1,242 @@
+"""An absolute plan in the daemon over a real cycle on in-memory fakes: loading checks every
+spot against the configured robot, the cycle steps the executor while IRRADIATING (the robot
+to each spot through the motion path, power requested only there and judged by the verdict),
+the dwell counts only what was written, STOP pauses it, and the record is evaluate's."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from niuts_daemon.absolute_plan import spots_for_robot
+from niuts_daemon.operations import Refused
+from niuts_daemon.planning.plan import PlanError, PlanParams, make_plan
+from niuts_daemon.robot import five_dof, kinematics, trajectory
+from niuts_daemon.robot import motion as M
+from niuts_daemon.write_gate import is_on
+from tests.unit.niuts_daemon.cycle_rig import Rig, operations_on
+
+# the xyz stage's focus is 60 mm below its end-effector: home's focus is (0, 0, 60). The rig's
+# image never changes, so its "target" moves with the probe: the spots stay within the power
+# law's limit of each other (0.9 mm) so that the monitoring's drift check holds
+SPOTS = [
+    {"focus_mm": [0.0, 0.0, 60.0], "level": 0.5, "duration_s": 0.3, "cooling_s": 0.1},
+    {"focus_mm": [0.4, 0.0, 60.0], "level": 0.5, "duration_s": 0.3, "cooling_s": 0.1},
+    {"focus_mm": [0.0, 0.4, 60.2], "level": 0.4, "duration_s": 0.3, "cooling_s": 0.0},
+]
+
+
+@pytest.fixture
+async def ops():
+    async with Rig() as rig:
+        o = operations_on(rig)
+        await rig.step()
+        yield o
+
+
+def _limits(robot):
+    vmax = np.array([j.max_speed for j in robot.joints], dtype=float)
+    return vmax, trajectory.accelerations(vmax, [j.max_accel for j in robot.joints])
+
+
+async def _consent(ops) -> None:
+    ops.controls.tracking = True
+    await ops.rig.step(2)  # the first-frame templates
+    await ops.arm("op")
+    await ops.fire("op")
+
+
+async def _until_disarmed(ops, limit_s: float = 20.0) -> list:
+    """Cycles every 20 ms until the supervisor is DISARMED (the plan's end); the outcomes."""
+    outs = []
+    t_end = time.monotonic() + limit_s
+    while ops.supervisor.mode.value != "DISARMED":
+        assert time.monotonic() < t_end, ops.status()["plan"]
+        outs.append(await ops.rig.step())
+        await asyncio.sleep(0.02)
+    return outs
+
+
+def test_loading_solves_the_stage_joints_and_names_the_unreachable_spot_and_joint():
+    robot = kinematics.xyz_robot().model_copy(update={"focus_in_ee_mm": [0.0, 0.0, 60.0]})
+    kin = kinematics.build(robot)
+    plan = spots_for_robot("p", SPOTS, robot, kin, *_limits(robot))
+    assert np.allclose([s.joints for s in plan.spots], [(0.0, 0.0, 0.0), (0.4, 0.0, 0.0), (0.0, 0.4, 0.2)])
+    bad = [*SPOTS[:1], {**SPOTS[1], "focus_mm": [150.0, 0.0, 60.0]}]
+    with pytest.raises(
+        PlanError,
+        match=r"spot 1 \(focus \(150.00, 0.00, 60.00\) mm\) is unreachable for "
+        r"xyz_stage: joint X = 150.000 outside its range \[-100, 100\]",
+    ):
+        spots_for_robot("p", bad, robot, kin, *_limits(robot))
+
+
+def test_loading_for_the_5dof_robot_takes_plan_makes_poses_and_refuses_joints_that_disagree():
+    robot = five_dof.robot()
+    kin = kinematics.build(robot)
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    contour = np.stack([20 + 3 * np.cos(t), 3 * np.sin(t), np.full(60, 300.0)], axis=1)
+    made = make_plan({0: contour}, PlanParams(duration_s=1.0, cooling_s=0.5))
+    spots = [
+        {
+            "focus_mm": list(s.focus_mm),
+            "pose": list(s.pose),
+            "joints": list(s.joints),
+            "level": s.level,
+            "duration_s": s.duration_s,
+            "cooling_s": s.cooling_s,
+        }
+        for s in made.spots
+    ]
+    plan = spots_for_robot("b", spots, robot, kin, *_limits(robot))
+    assert np.allclose([s.joints for s in plan.spots], [s.joints for s in made.spots], atol=1e-9)
+    wrong = [dict(spots[0], joints=[spots[0]["joints"][0], spots[0]["joints"][1] + 2.0, *spots[0]["joints"][2:]])]
+    with pytest.raises(PlanError, match=r"spot 0 .*: joint J2 = .* in the plan, .* from its pose"):
+        spots_for_robot("b", wrong, robot, kin, *_limits(robot))
+    with pytest.raises(PlanError, match=r"spot 0 .*: five_dof_parallel needs the spot's pose"):
+        spots_for_robot("b", [{**spots[0], "pose": None}], robot, kin, *_limits(robot))
+    far = [{**spots[0], "pose": [90.0, 20.0, 150.0, 300.0, 0.0], "joints": None}]
+    with pytest.raises(PlanError, match=r"spot 0 .* is unreachable for five_dof_parallel"):
+        spots_for_robot("b", far, robot, kin, *_limits(robot))
+
+
+async def test_refused_while_armed_and_fire_needs_tracking_and_no_following(ops):
+    ops.load_absolute_plan("p", SPOTS)
+    await ops.arm("op")
+    with pytest.raises(Refused, match=r"cannot be loaded while ARMED: stop first"):
+        ops.load_absolute_plan("p", SPOTS)
+    with pytest.raises(Refused, match="tracking is off: the absolute plan's image monitoring needs the target"):
+        await ops.fire("op")
+    ops.controls.tracking = True
+    ops.controls.following = True
+    with pytest.raises(Refused, match="following is on: follow off first"):
+        await ops.fire("op")
+    ops.stop("op")
+    with pytest.raises(Refused, match=r"spot 1 .*joint Z = 60.000 outside its range \[-50, 50\]"):
+        ops.load_absolute_plan("p", [SPOTS[0], {**SPOTS[1], "focus_mm": [0.0, 0.0, 120.0]}])
+    assert ops.controls.absolute is not None and ops.controls.absolute.plan.spots[1].focus_mm == (0.4, 0.0, 60.0)
+    ops.load_plan("rel", [{"offset_mm": [0.0, 0.0, 0.0], "level": 0.5, "dwell_s": 1.0}])
+    assert ops.controls.absolute is None and ops.status()["plan"]["name"] == "rel"  # a relative plan replaces it
+
+
+async def test_the_cycle_treats_every_spot_for_its_duration_where_it_is(ops):
+    rig = ops.rig
+    ops.load_absolute_plan("p", SPOTS)
+    st = ops.status()["plan"]
+    assert st["kind"] == "absolute" and st["spots"] == 3 and st["spot"] == 0 and not st["running"]
+    await _consent(ops)
+    outs = await _until_disarmed(ops)
+    run = ops.controls.absolute
+    assert run.executor.phase.value == "done" and ops.status()["plan"]["done"] == 3
+    q_on = [np.asarray(o.q) for o in outs if is_on(o.verdict)]
+    assert q_on, "power never came on"
+    spots_q = [np.asarray(s.joints) for s in run.plan.spots]
+    for q in q_on:  # power only where a spot is: never while moving between them
+        assert min(float(np.max(np.abs(q - sq))) for sq in spots_q) <= M.TOLERANCE
+    rec = ops.plan_record()
+    for r, s in zip(rec["spots"], SPOTS, strict=True):
+        assert s["duration_s"] <= r["delivered_s"] <= s["duration_s"] + 0.1  # within one interval
+        assert np.allclose(r["focus_mm"], s["focus_mm"], atol=0.01)
+        assert r["energy_level_s"] == pytest.approx(s["level"] * r["delivered_s"], abs=2e-6)
+    assert np.allclose([a.actual()[0] for a in rig.axes], spots_q[-1], atol=M.TOLERANCE)
+    events = [e for e, _ in ops.svc.audited]
+    assert events.count("spot_done") == 3 and "plan_complete" in events
+    done = dict(ops.svc.audited)["plan_complete"]
+    assert done["delivered"]["spots"][2]["delivered_s"] == rec["spots"][2]["delivered_s"]
+    with pytest.raises(Refused, match="plan 'p' is done: load a plan"):
+        await ops.arm("op")
+        await ops.fire("op")
+
+
+async def test_stop_pauses_the_plan_and_fire_resumes_it_without_crediting_the_pause(ops):
+    rig = ops.rig
+    ops.load_absolute_plan("p", SPOTS)
+    await _consent(ops)
+    run = ops.controls.absolute
+    t_end = time.monotonic() + 10
+    while run.executor.records[0].delivered_s < 0.1:  # into the first spot's dwell
+        assert time.monotonic() < t_end
+        await rig.step()
+        await asyncio.sleep(0.02)
+    ops.stop("op")
+    before = run.executor.records[0].delivered_s
+    sent = [len(a.commands) for a in rig.axes]
+    for _ in range(10):
+        out = await rig.step()
+        assert not is_on(out.verdict)
+    assert [len(a.commands) for a in rig.axes] == sent  # paused: no setpoints
+    assert run.executor.records[0].delivered_s == before and not ops.status()["plan"]["running"]
+    await asyncio.sleep(0.3)
+    await ops.arm("op")
+    await ops.fire("op")
+    await _until_disarmed(ops)
+    assert run.executor.phase.value == "done"
+    assert all(0.3 <= r.delivered_s <= 0.4 for r in run.executor.records)
+
+
+async def test_the_verdict_stays_the_last_word_the_executor_only_requests(ops):
+    """The executor requests power at its spot, but a condition of the verdict fails (the
+    focus link is down): nothing is written on, and nothing is credited."""
+    rig = ops.rig
+    ops.load_absolute_plan("p", SPOTS)
+    await _consent(ops)
+    await rig.focus.deactivate()  # the HIFU driver's focus link not active: the verdict forbids power
+    requested = False
+    for _ in range(60):
+        out = await rig.step()
+        run = ops.controls.absolute
+        requested |= run.last is not None and run.last.level > 0
+        assert not is_on(out.verdict) and "drive_not_ok" in out.verdict.reasons
+        await asyncio.sleep(0.02)
+    assert requested and run.executor.records[0].delivered_s == 0.0
+
+
+def test_the_request_and_ctl_read_an_absolute_plan_file(tmp_path):
+    import json
+
+    from niuts_daemon.operator import requests as P
+    from niuts_daemon.operator.client import _load_plan, render_status
+    from niuts_daemon.planning.plan import write_plan
+
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    contour = np.stack([20 + 3 * np.cos(t), 3 * np.sin(t), np.full(60, 300.0)], axis=1)
+    path = tmp_path / "plan.toml"
+    write_plan(path, make_plan({0: contour}, PlanParams()))
+    body = _load_plan(str(path))
+    assert body["format"] == "niuts-absolute-plan" and set(body["spots"][0]) == {
+        "focus_mm",
+        "level",
+        "duration_s",
+        "cooling_s",
+        "pose",
+        "joints",
+        "plane",
+    }
+    line = json.dumps({"id": 1, "cmd": "plan", **body}).encode()
+    assert len(line) < 16384
+    req = P.parse_request(line)
+    assert isinstance(req, P.AbsolutePlan) and len(req.spots) == len(body["spots"])
+    with pytest.raises(P.RequestError, match=r"plan: spots.0.duration_s: Input should be greater than 0"):
+        P.parse_request(json.dumps({"cmd": "plan", **body, "spots": [{**body["spots"][0], "duration_s": 0}]}).encode())
+    with pytest.raises(P.RequestError, match=r"plan: format: Input should be 'niuts-absolute-plan'"):
+        P.parse_request(json.dumps({"cmd": "plan", **body, "format": "x"}).encode())
+    with pytest.raises(P.RequestError, match="spots.0.level"):  # the relative plans' errors as before
+        P.parse_request(b'{"cmd": "plan", "spots": [{"offset_mm": [0,0,0], "level": 1.5, "dwell_s": 1}]}')
+    assert P.parse_request(b'{"id": 2, "cmd": "plan_record"}').cmd == "plan_record"
+    st = {
+        "name": "p",
+        "kind": "absolute",
+        "spots": 3,
+        "done": 1,
+        "spot": 1,
+        "phase": "irradiate",
+        "running": True,
+        "delivered_s": 0.4,
+        "duration_s": 3.0,
+        "why": "irradiating",
+        "monitor": "holds",
+    }
+    assert "plan 'p' (absolute): spot 2/3 irradiate, 0.4/3.0 s delivered, 1/3 spots done" in render_status({"plan": st})
