@@ -480,6 +480,9 @@ class Operations:
                 raise Refused("following is on: follow off first (the absolute plan moves the robot)")
             if not self.controls.tracking:
                 raise Refused("tracking is off: the absolute plan's image monitoring needs the target tracked")
+            stuck = await self.svc.activate_axes()  # the plan moves the robot: every drive enabled first
+            if stuck is not None:
+                raise Refused(f"{stuck[0]} is {stuck[1].value}: acknowledge first")
         if (moving := self.moves.busy()) is not None:
             raise Refused(moving)
         ok, why = self.supervisor.fire(time.monotonic(), who=who, operator=operator)

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from drivers.base import DeviceState
 from niuts_daemon.absolute_plan import spots_for_robot
 from niuts_daemon.operations import Refused
 from niuts_daemon.planning.plan import PlanError, PlanParams, make_plan
@@ -127,7 +128,10 @@ async def test_the_cycle_treats_every_spot_for_its_duration_where_it_is(ops):
     ops.load_absolute_plan("p", SPOTS)
     st = ops.status()["plan"]
     assert st["kind"] == "absolute" and st["spots"] == 3 and st["spot"] == 0 and not st["running"]
+    for a in rig.axes:  # as the daemon starts: the drives are enabled by fire (as by follow on, or a move)
+        await a.deactivate()
     await _consent(ops)
+    assert all(a.state is DeviceState.ACTIVE for a in rig.axes)
     outs = await _until_disarmed(ops)
     run = ops.controls.absolute
     assert run.executor.phase.value == "done" and ops.status()["plan"]["done"] == 3
@@ -240,3 +244,28 @@ def test_the_request_and_ctl_read_an_absolute_plan_file(tmp_path):
         "monitor": "holds",
     }
     assert "plan 'p' (absolute): spot 2/3 irradiate, 0.4/3.0 s delivered, 1/3 spots done" in render_status({"plan": st})
+
+
+async def test_no_power_while_the_tracked_target_is_off_where_it_was_at_the_start(ops):
+    """The rig's image never changes, so its tracked target moves with the probe: a spot 2 mm
+    from the first takes the target 2 mm from where it was when the plan began. A static
+    plan's target that moved gets no power there (the monitoring says why), and the first
+    spot, where it had not moved, got its full dwell."""
+    rig = ops.rig
+    far = {"focus_mm": [2.0, 0.0, 60.0], "level": 0.5, "duration_s": 0.3, "cooling_s": 0.0}
+    ops.load_absolute_plan("p", [SPOTS[0], far])
+    await _consent(ops)
+    run = ops.controls.absolute
+    t_end = time.monotonic() + 10
+    while not (run.executor.spot == 1 and run.executor.phase.value == "irradiate"):
+        assert time.monotonic() < t_end, ops.status()["plan"]
+        await rig.step()
+        await asyncio.sleep(0.02)
+    for _ in range(20):
+        out = await rig.step()
+        assert not is_on(out.verdict)
+        await asyncio.sleep(0.02)
+    st = ops.status()["plan"]
+    assert st["monitor"].startswith("the target moved 2.00 mm from where it was at the plan's start"), st
+    assert st["why"] == "image monitoring does not hold" and st["delivered_s"] == 0.0
+    assert run.executor.records[0].delivered_s >= 0.3

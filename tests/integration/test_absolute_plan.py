@@ -1,0 +1,154 @@
+"""An absolute plan treated end to end through the real control socket, on the simulated room
+(its own process: robot axes, output, images rendered for the robot's pose) with the xyz stage
+and a static target (no breathing): ``niuts ctl plan`` loads niuts plan make's file format,
+arm and fire, the daemon moves to each spot, settles, irradiates, cools; every spot gets its
+duration, ``niuts ctl plan-record`` gives the record that ``niuts plan evaluate --delivered``
+reads, and the room's own truth (where its focus was while its output was on) is on the spots.
+
+The daemon runs on the relaxed limits of a loaded 2-core machine (tests.helpers.timing); a
+fault its load latches pauses the plan, which is acknowledged and fired again (resumed)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from niuts_daemon.config import parse_config
+from niuts_daemon.planning.plan import Plan, PlanParams, Spot, write_plan
+from simroom.truth import TruthRobot
+from tests.helpers.run import run_ctl
+from tests.helpers.timing import loaded_machine
+from tests.integration.test_control import SIM_ROOM_CONFIG, Client, _with_service
+
+pytestmark = pytest.mark.timeout(240)
+
+# the stage's focus is 60 mm below its end-effector: home's focus is (0, 0, 60), on the target
+FOCI = [(0.0, 0.0, 60.0), (0.8, 0.0, 60.0), (0.0, 0.8, 60.0)]
+DURATION_S, COOLING_S, LEVEL = 1.0, 0.4, 0.5
+TRUTH_TOL_MM = 0.3  # the room's focus while its output was on, from the spot
+
+
+def _cfg(sock):
+    d = tomllib.loads(SIM_ROOM_CONFIG.read_text())
+    d["control"] = {"socket": str(sock)}
+    d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]  # a static target: what an absolute plan is for
+    d["service"].update({"auto_follow": False, "auto_track": False, "late_tolerance": 100, "late_window_s": 1.0})
+    return parse_config(loaded_machine(d))
+
+
+def _files(tmp_path):
+    spots = [
+        Spot(0, f, (90.0, *f, 0.0), (f[0], f[1], f[2] - 60.0), (0.0, 0.0, 1.0), LEVEL, DURATION_S, COOLING_S)
+        for f in FOCI
+    ]
+    plan = tmp_path / "plan.toml"
+    write_plan(plan, Plan("itest", PlanParams(level=LEVEL, duration_s=DURATION_S, cooling_s=COOLING_S), (60.0,), spots))
+    a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    contour = [[0.3 + 2.5 * np.cos(t), 0.3 + 2.5 * np.sin(t), 60.0] for t in a]
+    seg = tmp_path / "seg.json"
+    seg.write_text(
+        json.dumps(
+            {
+                "format": "niuts-segmentation",
+                "version": 1,
+                "frame": "base",
+                "slices": [{"index": 0, "z_mm": 60.0, "contour_mm": contour}],
+            }
+        )
+    )
+    return plan, seg
+
+
+async def _truth(link, out: list, stop: asyncio.Event) -> None:
+    """The room's own status per frame: its axes' positions and its output."""
+    last = None
+    while not stop.is_set():
+        st = link.status
+        if st and st.get("t") != last:
+            last = st["t"]
+            out.append((st["t"], [v[0] for v in st["axes"].values()], list(st["power"])))
+        await asyncio.sleep(0.005)
+
+
+async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tmp_path):
+    sock = tmp_path / "c.sock"
+    cfg = _cfg(sock)
+    plan_file, seg_file = _files(tmp_path)
+
+    async def body(svc):
+        link = await svc.ctx.room()
+        truth: list = []
+        stop = asyncio.Event()
+        sampler = asyncio.create_task(_truth(link, truth, stop))
+        try:
+            c = await Client.open(sock)
+            rc, out, err = await run_ctl(sock, "plan", str(plan_file))
+            assert rc == 0, err
+            st = (await c.call({"id": 1, "cmd": "status"}))["result"]["plan"]
+            assert st["kind"] == "absolute" and st["spots"] == 3 and st["spot"] == 0
+            assert (await c.call({"id": 2, "cmd": "track", "on": True}))["ok"]
+            loop = asyncio.get_running_loop()
+            t_end = loop.time() + 90
+            while True:  # fire (again after a fault this machine's load latched: the plan resumes)
+                s = (await c.call({"id": "s", "cmd": "status"}))["result"]
+                assert loop.time() < t_end, json.dumps(
+                    {k: s[k] for k in ("mode", "faults", "plan", "planes", "verdict", "servo_error_mm")}
+                )
+                if s["plan"]["phase"] == "done":
+                    break
+                if s["mode"] == "DISARMED":
+                    await c.call({"id": "ack", "cmd": "acknowledge"})
+                    if all(p["state"] == "tracking" for p in s["planes"]):
+                        await c.call({"id": "arm", "cmd": "arm"})
+                        await c.call({"id": "fire", "cmd": "fire"})
+                await asyncio.sleep(0.2)
+            assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3
+            rc, out, err = await run_ctl(sock, "--json", "status")
+            assert rc == 0 and json.loads(out)["plan"]["phase"] == "done"
+            rc, out, err = await run_ctl(sock, "status")
+            assert "plan 'itest' (absolute): spot 3/3 done" in out, out
+            record = tmp_path / "delivered.json"
+            rc, out, err = await run_ctl(sock, "plan-record", "--out", str(record))
+            assert rc == 0, err
+            c.close()
+        finally:
+            stop.set()
+            await sampler
+        return truth, json.loads(record.read_text())
+
+    truth, rec = await _with_service(cfg, body)
+    # the daemon's record: every spot its duration (within an interval), where it was planned
+    for r, f in zip(rec["spots"], FOCI, strict=True):
+        assert DURATION_S <= r["delivered_s"] <= DURATION_S + 0.15, r
+        assert np.linalg.norm(np.asarray(r["focus_mm"]) - f) <= TRUTH_TOL_MM, r
+    # evaluate reads it: every spot delivered
+    p = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "niuts_daemon.cli", "plan", "evaluate", "--segmentation", str(seg_file),
+        "--plan", str(plan_file), "--delivered", str(tmp_path / "delivered.json"),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    out, err = await p.communicate()
+    assert p.returncode == 0, err.decode()
+    assert json.loads(out)["total"]["spots_delivered"] == 3
+    # the room's truth: while its output was on, its focus was on a spot, and each spot got its time
+    robot = TruthRobot(cfg.robot)
+    on = [(t, robot.focus(q)) for t, q, (level, enable) in truth if enable and level > 0]
+    assert on, "the room's output never came on"
+    period = cfg.service.frame_period_s
+    got = np.zeros(len(FOCI))
+    for _, f in on:
+        d = [float(np.linalg.norm(f - np.asarray(s))) for s in FOCI]
+        i = int(np.argmin(d))
+        assert d[i] <= TRUTH_TOL_MM, (f, FOCI[i])
+        got[i] += period
+    assert np.all(got >= DURATION_S - 3 * period), got
+    worst = max(min(float(np.linalg.norm(f - np.asarray(s))) for s in FOCI) for _, f in on)
+    print(
+        f"delivered {[r['delivered_s'] for r in rec['spots']]} s; the room's output on {got.round(3).tolist()} s "
+        f"at its frames, its focus at most {worst:.3f} mm from the spot"
+    )
