@@ -213,13 +213,16 @@ class AbsoluteRun:
         self.monitor_why = why
         return not why
 
-    def step(self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float) -> Command:
-        """The executor's command for this cycle (resuming first after a pause)."""
+    def step(
+        self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float, on_s: float | None = None
+    ) -> Command:
+        """The executor's command for this cycle (resuming first after a pause), told what the
+        output held since the last step (``on_s``: power went off that long into the interval)."""
         if not self.stepping:
             self.executor.resume(t)
             self.stepping = True
         f = (float(focus_mm[0]), float(focus_mm[1]), float(focus_mm[2]))
-        self.last = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0))
+        self.last = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0, on_s))
         return self.last
 
     def motion_for(self, cmd: Command, q: np.ndarray) -> M.Motion | None:

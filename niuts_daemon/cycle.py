@@ -200,6 +200,7 @@ class Cycle:
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self._last_power = (0.0, False)
         self._cuts: list[str] = []  # the offs this cycle made since its verdict (niuts_daemon.write_gate)
+        self.off_sent_at: float | None = None  # CLOCK_MONOTONIC of the last off sent through the trip line
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
@@ -293,6 +294,7 @@ class Cycle:
         (one send from this thread), ahead of the cycle's own verified write."""
         if self.watchdog is not None and self._power_may_be_on() and self.watchdog.off_now(why):
             self._cut(why)
+            self.off_sent_at = time.monotonic()
 
     def _cut(self, why: str) -> None:
         """Power was turned off after this cycle's verdict: what it writes and publishes is off."""
@@ -479,9 +481,9 @@ class Cycle:
                 est, cmd, planned = await self._absolute(run, est, joints, fresh, clock.t0)
             else:
                 if run is not None:
-                    run.pause()  # not irradiating: its motion ends, the axes hold
+                    run.pause()  # not irradiating (or done): its motion ends, the axes hold
                 est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
-                planned = self.controls.planned_level
+                planned = self.controls.planned_level if run is None else 0.0  # an absolute plan's power is its own
             level = await self._power_level(est, t_cap, planned)
         self._check_budget(clock)
         with clock.stage("safety"):
@@ -638,9 +640,11 @@ class Cycle:
             est.target_mm if est.trusted else None,
             tc.limit_mm - tc.estimate_margin_mm,
         )
-        last = self.latest  # the last cycle's verdict as written: what the output held since
-        on = last is not None and is_on(last.verdict)
-        cmd = run.step(now, est.focus_mm, ok, on, last.verdict.level if last is not None and on else 0.0)
+        last = self.latest  # the last cycle's verdict as written: what the output held since, until
+        on = last is not None and is_on(last.verdict)  # an off through the trip line, if one went out since
+        cut = self.off_sent_at
+        on_s = cut - last.t_end if on and last is not None and cut is not None and cut > last.t_end else None
+        cmd = run.step(now, est.focus_mm, ok, on, last.verdict.level if last is not None and on else 0.0, on_s)
         mc = MotionCommand(None)
         try:
             motion = run.motion_for(cmd, joints.q)
@@ -648,8 +652,10 @@ class Cycle:
             run.abort(f"spot {cmd.spot}: {exc}")
             await self._trip("unreachable", f"plan {run.name!r}: spot {cmd.spot}: {exc}")
             motion = None
+        level = cmd.level
         if motion is not None and not motion.finished:
             mc = await self._motion(motion, joints, now)
+            level = 0.0  # no power before the spot's motion has reached its goal
         elif motion is not None and motion.phase == "done":  # there: hold the spot's joints
             if joints.ok and all(a.state is DeviceState.ACTIVE for a in self.axes):
                 mc = MotionCommand(motion.traj.goal.copy())
@@ -660,7 +666,7 @@ class Cycle:
                 plane_error(tr, tpl, g, self.focus_in_ee, off_ee) if tr.trusted and off_ee is not None else None
                 for tr, tpl, g in zip(tracks, self.tracking.templates, self.geoms, strict=False)
             )
-        return run.aimed(est, errs), mc, cmd.level
+        return run.aimed(est, errs), mc, level
 
     async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
         """One step of an operator's motion: its setpoints for now, checked like the servo's. A

@@ -57,13 +57,15 @@ class Observation:
     """What the cycle saw this time: the measured focus (base mm, from the joints' feedback),
     whether the image-based monitoring holds (frames fresh, correlation of the target region
     against the planning image above threshold), whether power was on since the last step and
-    at which level (what the cycle wrote; 0 when unknown)."""
+    at which level (what the cycle wrote; 0 when unknown), and, when it went off during the
+    interval, for how long it had been on (``on_s``; None: the whole interval)."""
 
     t: float
     focus_mm: tuple[float, float, float]
     monitor_ok: bool
     power_on: bool
     level: float = 0.0
+    on_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,8 @@ class PlanExecutor:
         dt = 0.0 if self.last_t is None else min(max(0.0, obs.t - self.last_t), self.p.max_interval_s)
         self.last_t = obs.t
         if obs.power_on:  # power was on since the last command: it went to that command's spot
+            if obs.on_s is not None:
+                dt = min(dt, max(0.0, obs.on_s))
             prev = self.records[self.prev_spot]
             prev.delivered_s += dt
             prev.energy_level_s += dt * obs.level

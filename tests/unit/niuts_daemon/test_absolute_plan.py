@@ -269,3 +269,27 @@ async def test_no_power_while_the_tracked_target_is_off_where_it_was_at_the_star
     assert st["monitor"].startswith("the target moved 2.00 mm from where it was at the plan's start"), st
     assert st["why"] == "image monitoring does not hold" and st["delivered_s"] == 0.0
     assert run.executor.records[0].delivered_s >= 0.3
+
+
+async def test_an_off_through_the_trip_line_between_cycles_ends_the_credit_there(ops):
+    """Power written on, then cut through the trip line before the next cycle (the early
+    per-plane screen does that): the interval counts only up to the cut."""
+    rig = ops.rig
+    ops.load_absolute_plan("p", SPOTS)
+    await _consent(ops)
+    run = ops.controls.absolute
+    t_end = time.monotonic() + 10
+    while not is_on(rig.cycle.latest.verdict):
+        assert time.monotonic() < t_end, ops.status()["plan"]
+        await rig.step()
+        await asyncio.sleep(0.02)
+    before = run.executor.records[0].delivered_s
+    t_written = rig.cycle.latest.t_end
+    await asyncio.sleep(0.01)
+    rig.cycle._off_now("test: a plane lost")
+    await asyncio.sleep(0.04)
+    await rig.step()
+    got = run.executor.records[0].delivered_s - before
+    assert got == pytest.approx(rig.cycle.off_sent_at - t_written, abs=1e-6)
+    interval = rig.cycle.latest.t_start - t_written  # what the whole interval would have credited
+    assert 0.0 < got < interval - 0.03, (got, interval)

@@ -148,3 +148,14 @@ def test_resume_credits_nothing_of_the_pause_and_settles_again():
     cmd = ex.step(Observation(t + 20.0, f, True, True, 0.5))  # "on" since the last step: nothing counts
     assert ex.records[0].delivered_s == 0.0 and cmd.level == 0.0 and cmd.phase == Phase.SETTLE
     assert ex.completed() == 0 and not ex.finished
+
+
+def test_power_cut_during_an_interval_is_credited_only_until_the_cut():
+    plan, _ = _disc_plan(duration=2.0)
+    ex = PlanExecutor(plan)
+    t = _at_spot(plan, ex)
+    f = plan.spots[0].focus_mm
+    ex.step(Observation(t, f, True, False))
+    ex.step(Observation(t + 0.06, f, True, True, 0.5, on_s=0.02))  # off 20 ms into the 60 ms interval
+    assert ex.records[0].delivered_s == pytest.approx(0.02)
+    assert ex.records[0].energy_level_s == pytest.approx(0.01)
