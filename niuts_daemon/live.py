@@ -90,10 +90,14 @@ def snapshot_of(svc, out) -> tuple[dict, list]:
         "FocusToReference": _translation(focus),
     }
     plan = svc.ops.plan
+    run = svc.controls.absolute  # an absolute plan's spots are where they are, in the base frame
     if plan is not None:
         for k, spot in enumerate(plan.spots):
             at = None if target is None else target + np.asarray(spot["offset_mm"], dtype=float)
             transforms[f"Spot{k + 1}ToReference"] = _translation(at)
+    elif run is not None:
+        for k, sp in enumerate(run.plan.spots):
+            transforms[f"Spot{k + 1}ToReference"] = _translation(np.asarray(sp.focus_mm, dtype=float))
     meta = {
         "seq": out.seq,
         "t": out.t_end,
@@ -110,7 +114,9 @@ def snapshot_of(svc, out) -> tuple[dict, list]:
         "cycle_ms": finite(out.cycle_ms),
         "tracking": svc.controls.tracking,
         "following": svc.controls.following,
-        "plan": None if plan is None else {"name": plan.name, "spot": plan.index, "spots": len(plan.spots)},
+        "plan": {"name": plan.name, "spot": plan.index, "spots": len(plan.spots)}
+        if plan is not None
+        else ({"name": run.name, "spot": run.executor.spot, "spots": len(run.plan.spots)} if run is not None else None),
         "planes": planes,
         "transforms": transforms,
     }

@@ -523,6 +523,9 @@ class Operations:
             raise Refused(f"following off while {self.supervisor.mode.value}: stop first")
         if on and (moving := self.moves.busy()) is not None:
             raise Refused(moving)
+        run = self.controls.absolute
+        if on and run is not None and not run.finished and self.supervisor.irradiating:
+            raise Refused(f"absolute plan {run.name!r} is moving the robot: stop first")
         if on:
             stuck = await self.svc.activate_axes()
             if stuck is not None:

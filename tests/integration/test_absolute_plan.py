@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from niuts_daemon.config import parse_config
+from niuts_daemon.live import snapshot_of
 from niuts_daemon.planning.plan import Plan, PlanParams, Spot, write_plan
 from simroom.truth import TruthRobot
 from tests.helpers.run import run_ctl
@@ -91,6 +92,11 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
             assert rc == 0, err
             st = (await c.call({"id": 1, "cmd": "status"}))["result"]["plan"]
             assert st["kind"] == "absolute" and st["spots"] == 3 and st["spot"] == 0
+            meta, _ = snapshot_of(svc, svc.cycle.latest)  # the live views (3D Slicer) see the spots where they are
+            assert meta["plan"] == {"name": "itest", "spot": 0, "spots": 3}
+            assert [meta["transforms"][f"Spot{k + 1}ToReference"][i][3] for k in range(3) for i in range(3)] == [
+                v for f in FOCI for v in f
+            ]
             assert (await c.call({"id": 2, "cmd": "track", "on": True}))["ok"]
             loop = asyncio.get_running_loop()
             t_end = loop.time() + 90

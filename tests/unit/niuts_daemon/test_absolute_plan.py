@@ -165,6 +165,8 @@ async def test_stop_pauses_the_plan_and_fire_resumes_it_without_crediting_the_pa
         assert time.monotonic() < t_end
         await rig.step()
         await asyncio.sleep(0.02)
+    with pytest.raises(Refused, match="absolute plan 'p' is moving the robot: stop first"):
+        await ops.follow(True)
     ops.stop("op")
     before = run.executor.records[0].delivered_s
     sent = [len(a.commands) for a in rig.axes]
