@@ -1,6 +1,7 @@
 """An absolute plan treated end to end through the real control socket, on the simulated room
 (its own process: robot axes, output, images rendered for the robot's pose) with the xyz stage
-and a static target (no breathing): ``niuts ctl plan`` loads niuts plan make's file format,
+or the 5-DOF robot (its spots at the home pose's beam angles, the focus moved) and a static
+target (no breathing; the room's kidney phantom, not a breast): ``niuts ctl plan`` loads niuts plan make's file format,
 arm and fire, the daemon moves to each spot, settles, irradiates, cools; every spot gets its
 duration, ``niuts ctl plan-record`` gives the record that ``niuts plan evaluate --delivered``
 reads, and the room's own truth (where its focus was while its output was on) is on the spots.
@@ -21,6 +22,7 @@ import pytest
 from niuts_daemon.config import parse_config
 from niuts_daemon.live import snapshot_of
 from niuts_daemon.planning.plan import Plan, PlanParams, Spot, write_plan
+from niuts_daemon.robot import five_dof, kinematics
 from simroom.truth import TruthRobot
 from tests.helpers.run import run_ctl
 from tests.helpers.timing import loaded_machine
@@ -28,29 +30,51 @@ from tests.integration.test_control import SIM_ROOM_CONFIG, Client, _with_servic
 
 pytestmark = pytest.mark.timeout(240)
 
-# the stage's focus is 60 mm below its end-effector: home's focus is (0, 0, 60), on the target
-FOCI = [(0.0, 0.0, 60.0), (0.8, 0.0, 60.0), (0.0, 0.8, 60.0)]
+# the stage's focus is 60 mm below its end-effector: home's focus is (0, 0, 60), on the target;
+# the 5-DOF robot's spots are poses (theta, x, y, z, phi) about its home pose, the focus moved so
+OFFSETS = [(0.0, 0.0, 0.0), (0.8, 0.0, 0.0), (0.0, 0.8, 0.0)]
+FIVE = five_dof.robot()
 DURATION_S, COOLING_S, LEVEL = 1.0, 0.4, 0.5
 TRUTH_TOL_MM = 0.3  # the room's focus while its output was on, from the spot
 
 
-def _cfg(sock):
+def _cfg(sock, model: str):
     d = tomllib.loads(SIM_ROOM_CONFIG.read_text())
     d["control"] = {"socket": str(sock)}
+    if model == "five_dof_parallel":  # as tests/integration/test_motion_control.py: the room's sim drives
+        d["robot"] = FIVE.model_dump(exclude_none=True)
+        d["motion"]["axes"] = [{"joint": j.name, "drive": {"backend": "sim"}} for j in FIVE.joints]
     d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]  # a static target: what an absolute plan is for
     d["service"].update({"auto_follow": False, "auto_track": False, "late_tolerance": 100, "late_window_s": 1.0})
     return parse_config(loaded_machine(d))
 
 
-def _files(tmp_path):
-    spots = [
-        Spot(0, f, (90.0, *f, 0.0), (f[0], f[1], f[2] - 60.0), (0.0, 0.0, 1.0), LEVEL, DURATION_S, COOLING_S)
-        for f in FOCI
-    ]
+def _spots(model: str) -> list[Spot]:
+    """The plan's spots, with the joints and focus of the model's own kinematics."""
+    if model == "xyz_stage":
+        foci = [(dx, dy, 60.0 + dz) for dx, dy, dz in OFFSETS]
+        return [
+            Spot(0, f, (90.0, *f, 0.0), (f[0], f[1], f[2] - 60.0), (0.0, 0.0, 1.0), LEVEL, DURATION_S, COOLING_S)
+            for f in foci
+        ]
+    kin = kinematics.build(FIVE)
+    th, x, y, z, ph = five_dof.HOME_POSE
+    out = []
+    for dx, dy, dz in OFFSETS:
+        pose = (th, x + dx, y + dy, z + dz, ph)
+        q = kin.inverse(pose)
+        f = tuple(float(v) for v in kin.forward(q)[:3, 3])
+        out.append(Spot(0, f, pose, tuple(float(v) for v in q), (0.0, 0.0, 1.0), LEVEL, DURATION_S, COOLING_S))
+    return out
+
+
+def _files(tmp_path, spots: list[Spot]):
     plan = tmp_path / "plan.toml"
-    write_plan(plan, Plan("itest", PlanParams(level=LEVEL, duration_s=DURATION_S, cooling_s=COOLING_S), (60.0,), spots))
+    z = spots[0].focus_mm[2]
+    write_plan(plan, Plan("itest", PlanParams(level=LEVEL, duration_s=DURATION_S, cooling_s=COOLING_S), (z,), spots))
     a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
-    contour = [[0.3 + 2.5 * np.cos(t), 0.3 + 2.5 * np.sin(t), 60.0] for t in a]
+    cx, cy = np.mean([sp.focus_mm[:2] for sp in spots], axis=0)
+    contour = [[cx + 2.5 * np.cos(t), cy + 2.5 * np.sin(t), z] for t in a]
     seg = tmp_path / "seg.json"
     seg.write_text(
         json.dumps(
@@ -58,7 +82,7 @@ def _files(tmp_path):
                 "format": "niuts-segmentation",
                 "version": 1,
                 "frame": "base",
-                "slices": [{"index": 0, "z_mm": 60.0, "contour_mm": contour}],
+                "slices": [{"index": 0, "z_mm": z, "contour_mm": contour}],
             }
         )
     )
@@ -76,10 +100,13 @@ async def _truth(link, out: list, stop: asyncio.Event) -> None:
         await asyncio.sleep(0.005)
 
 
-async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tmp_path):
+@pytest.mark.parametrize("model", ["xyz_stage", "five_dof_parallel"])
+async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tmp_path, model):
     sock = tmp_path / "c.sock"
-    cfg = _cfg(sock)
-    plan_file, seg_file = _files(tmp_path)
+    cfg = _cfg(sock, model)
+    spots = _spots(model)
+    foci = [sp.focus_mm for sp in spots]
+    plan_file, seg_file = _files(tmp_path, spots)
 
     async def body(svc):
         link = await svc.ctx.room()
@@ -94,9 +121,9 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
             assert st["kind"] == "absolute" and st["spots"] == 3 and st["spot"] == 0
             meta, _ = snapshot_of(svc, svc.cycle.latest)  # the live views (3D Slicer) see the spots where they are
             assert meta["plan"] == {"name": "itest", "spot": 0, "spots": 3}
-            assert [meta["transforms"][f"Spot{k + 1}ToReference"][i][3] for k in range(3) for i in range(3)] == [
-                v for f in FOCI for v in f
-            ]
+            assert [meta["transforms"][f"Spot{k + 1}ToReference"][i][3] for k in range(3) for i in range(3)] == (
+                pytest.approx([v for f in foci for v in f])
+            )
             assert (await c.call({"id": 2, "cmd": "track", "on": True}))["ok"]
             loop = asyncio.get_running_loop()
             t_end = loop.time() + 90
@@ -129,7 +156,7 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
 
     truth, rec = await _with_service(cfg, body)
     # the daemon's record: every spot its duration (within an interval), where it was planned
-    for r, f in zip(rec["spots"], FOCI, strict=True):
+    for r, f in zip(rec["spots"], foci, strict=True):
         assert DURATION_S <= r["delivered_s"] <= DURATION_S + 0.15, r
         assert np.linalg.norm(np.asarray(r["focus_mm"]) - f) <= TRUTH_TOL_MM, r
     # evaluate reads it: every spot delivered
@@ -146,14 +173,14 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
     on = [(t, robot.focus(q)) for t, q, (level, enable) in truth if enable and level > 0]
     assert on, "the room's output never came on"
     period = cfg.service.frame_period_s
-    got = np.zeros(len(FOCI))
+    got = np.zeros(len(foci))
     for _, f in on:
-        d = [float(np.linalg.norm(f - np.asarray(s))) for s in FOCI]
+        d = [float(np.linalg.norm(f - np.asarray(s))) for s in foci]
         i = int(np.argmin(d))
-        assert d[i] <= TRUTH_TOL_MM, (f, FOCI[i])
+        assert d[i] <= TRUTH_TOL_MM, (f, foci[i])
         got[i] += period
     assert np.all(got >= DURATION_S - 3 * period), got
-    worst = max(min(float(np.linalg.norm(f - np.asarray(s))) for s in FOCI) for _, f in on)
+    worst = max(min(float(np.linalg.norm(f - np.asarray(s))) for s in foci) for _, f in on)
     print(
         f"delivered {[r['delivered_s'] for r in rec['spots']]} s; the room's output on {got.round(3).tolist()} s "
         f"at its frames, its focus at most {worst:.3f} mm from the spot"
