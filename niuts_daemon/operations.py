@@ -545,7 +545,7 @@ class Operations:
         """Load a treatment plan (refused unless DISARMED: the target of the dose must not change
         while power may be on)."""
         self._loadable()
-        self.controls.absolute = None
+        self._drop_absolute()
         self.plan = PlanRun(name, [dict(s) for s in spots])
         self._aim()
         self.svc.audit("plan_loaded", plan=name, spots=spots)
@@ -555,6 +555,15 @@ class Operations:
     def _loadable(self) -> None:
         if self.supervisor.mode.value != "DISARMED":
             raise Refused(f"a plan cannot be loaded while {self.supervisor.mode.value}: stop first")
+
+    def _drop_absolute(self) -> None:
+        """An absolute plan replaced before its end: what it delivered goes into the treatment record."""
+        run = self.controls.absolute
+        if run is not None and not run.closed:
+            run.closed = True
+            self.svc.audit("plan_dropped", plan=run.name, delivered=run.delivered())
+            log.warning("plan_dropped", plan=run.name, spots_done=run.executor.completed())
+        self.controls.absolute = None
 
     def load_absolute_plan(self, name: str, spots: list[dict]) -> dict:
         """Load an absolute plan (spots in the base frame, :mod:`niuts_daemon.absolute_plan`),
@@ -572,6 +581,7 @@ class Operations:
             plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax)
         except PlanError as exc:
             raise Refused(str(exc)) from None
+        self._drop_absolute()
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
         params = ExecParams(max_interval_s=max(sc.stale_off_periods * sc.frame_period_s, sc.cycle_budget_ms / 1000.0))

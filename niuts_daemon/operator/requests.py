@@ -6,6 +6,9 @@ Request::
 
     {"id": 7, "cmd": "arm"}
     {"id": "a", "cmd": "plan", "spots": [{"offset_mm": [0, 0, 0], "level": 0.5, "dwell_s": 3}]}
+    {"id": "b", "cmd": "plan", "format": "niuts-absolute-plan", "version": 1, "name": "breast-1",
+     "spots": [{"focus_mm": [20, -2, 300], "pose": [90, 20, -2, 300, 0], "level": 0.5, "duration_s": 3,
+                "cooling_s": 6}]}
 
 Reply::
 

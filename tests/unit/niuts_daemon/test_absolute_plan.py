@@ -121,6 +121,8 @@ async def test_refused_while_armed_and_fire_needs_tracking_and_no_following(ops)
     assert ops.controls.absolute is not None and ops.controls.absolute.plan.spots[1].focus_mm == (0.4, 0.0, 60.0)
     ops.load_plan("rel", [{"offset_mm": [0.0, 0.0, 0.0], "level": 0.5, "dwell_s": 1.0}])
     assert ops.controls.absolute is None and ops.status()["plan"]["name"] == "rel"  # a relative plan replaces it
+    dropped = dict(ops.svc.audited)["plan_dropped"]  # and the treatment record keeps what it had delivered
+    assert dropped["plan"] == "p" and [r["delivered_s"] for r in dropped["delivered"]["spots"]] == [0.0, 0.0, 0.0]
 
 
 async def test_the_cycle_treats_every_spot_for_its_duration_where_it_is(ops):
