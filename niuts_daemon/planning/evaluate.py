@@ -68,10 +68,20 @@ def delivered_from_file(path: str | Path, plan: Plan) -> list[Delivered]:
     """Delivered spots from ``{"spots": [{"focus_mm": [x, y, z], "delivered_s": s}, ...]}``.
 
     A spot without ``focus_mm`` is taken where the plan put it (same index), so a treatment
-    record listing only delivered times per spot works too.
+    record listing only delivered times per spot works too. The daemon's treatment record
+    itself (JSON lines) is read too: its last ``delivered`` record (``plan_complete``,
+    ``plan_aborted`` or ``plan_dropped``).
     """
     try:
-        doc = json.loads(Path(path).read_text())
+        text = Path(path).read_text()
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError:  # a treatment record: one JSON object a line
+            lines = [json.loads(x) for x in text.splitlines() if x.strip()]
+            found = [x["delivered"] for x in lines if isinstance(x, dict) and isinstance(x.get("delivered"), dict)]
+            if not found:
+                raise KeyError("no line with a delivered record") from None
+            doc = found[-1]
         out = []
         for i, s in enumerate(doc["spots"]):
             planned = plan.spots[i] if i < len(plan.spots) else None

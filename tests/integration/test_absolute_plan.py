@@ -38,9 +38,10 @@ DURATION_S, COOLING_S, LEVEL = 1.0, 0.4, 0.5
 TRUTH_TOL_MM = 0.3  # the room's focus while its output was on, from the spot
 
 
-def _cfg(sock, model: str):
+def _cfg(sock, model: str, records):
     d = tomllib.loads(SIM_ROOM_CONFIG.read_text())
     d["control"] = {"socket": str(sock)}
+    d["service"]["treatment_records"] = str(records)
     if model == "five_dof_parallel":  # as tests/integration/test_motion_control.py: the room's sim drives
         d["robot"] = FIVE.model_dump(exclude_none=True)
         d["motion"]["axes"] = [{"joint": j.name, "drive": {"backend": "sim"}} for j in FIVE.joints]
@@ -103,7 +104,7 @@ async def _truth(link, out: list, stop: asyncio.Event) -> None:
 @pytest.mark.parametrize("model", ["xyz_stage", "five_dof_parallel"])
 async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tmp_path, model):
     sock = tmp_path / "c.sock"
-    cfg = _cfg(sock, model)
+    cfg = _cfg(sock, model, tmp_path / "records")
     spots = _spots(model)
     foci = [sp.focus_mm for sp in spots]
     plan_file, seg_file = _files(tmp_path, spots)
@@ -159,15 +160,19 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
     for r, f in zip(rec["spots"], foci, strict=True):
         assert DURATION_S <= r["delivered_s"] <= DURATION_S + 0.15, r
         assert np.linalg.norm(np.asarray(r["focus_mm"]) - f) <= TRUTH_TOL_MM, r
-    # evaluate reads it: every spot delivered
-    p = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "niuts_daemon.cli", "plan", "evaluate", "--segmentation", str(seg_file),
-        "--plan", str(plan_file), "--delivered", str(tmp_path / "delivered.json"),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-    )  # fmt: skip
-    out, err = await p.communicate()
-    assert p.returncode == 0, err.decode()
-    assert json.loads(out)["total"]["spots_delivered"] == 3
+    # evaluate reads it, and the treatment record's plan_complete line: every spot delivered
+    (treatment,) = (tmp_path / "records").glob("treatment-*.jsonl")
+    done = [x for x in map(json.loads, treatment.read_text().splitlines()) if x["event"] == "plan_complete"]
+    assert done[0]["delivered"]["spots"] == rec["spots"]
+    for delivered in (tmp_path / "delivered.json", treatment):
+        p = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "niuts_daemon.cli", "plan", "evaluate", "--segmentation", str(seg_file),
+            "--plan", str(plan_file), "--delivered", str(delivered),
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        out, err = await p.communicate()
+        assert p.returncode == 0, err.decode()
+        assert json.loads(out)["total"]["spots_delivered"] == 3
     # the room's truth: while its output was on, its focus was on a spot, and each spot got its time
     robot = TruthRobot(cfg.robot)
     on = [(t, robot.focus(q)) for t, q, (level, enable) in truth if enable and level > 0]

@@ -159,3 +159,20 @@ def test_power_cut_during_an_interval_is_credited_only_until_the_cut():
     ex.step(Observation(t + 0.06, f, True, True, 0.5, on_s=0.02))  # off 20 ms into the 60 ms interval
     assert ex.records[0].delivered_s == pytest.approx(0.02)
     assert ex.records[0].energy_level_s == pytest.approx(0.01)
+
+
+def test_evaluate_reads_the_daemons_treatment_record_its_last_delivered_record(tmp_path):
+    import json
+
+    plan, _ = _disc_plan()
+    ex, _ = _run(plan)
+    lines = [
+        {"event": "session_start"},
+        {"event": "plan_dropped", "delivered": {"spots": [{"delivered_s": 0.0}]}},
+        {"event": "spot_done", "index": 0},
+        {"event": "plan_complete", "delivered": ex.delivered_json()},
+    ]
+    path = tmp_path / "treatment-x.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    got = delivered_from_file(path, plan)
+    assert len(got) == len(plan.spots) and all(d.delivered_s >= d.planned_s - DT for d in got)
