@@ -128,20 +128,28 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
             assert (await c.call({"id": 2, "cmd": "track", "on": True}))["ok"]
             loop = asyncio.get_running_loop()
             t_end = loop.time() + 90
-            while True:  # fire (again after a fault this machine's load latched: the plan resumes)
+            stopped = False
+            while True:  # fire (again after a STOP, or a fault this machine's load latched: the plan resumes)
                 s = (await c.call({"id": "s", "cmd": "status"}))["result"]
                 assert loop.time() < t_end, json.dumps(
                     {k: s[k] for k in ("mode", "faults", "plan", "planes", "verdict", "servo_error_mm")}
                 )
                 if s["plan"]["phase"] == "done":
                     break
+                if not stopped and s["plan"]["spot"] == 1 and s["plan"]["delivered_s"] >= 0.3:
+                    stopped = True  # STOP in the middle of a spot: the plan pauses, fire resumes it
+                    assert (await c.call({"id": "stop", "cmd": "stop"}))["ok"]
+                    s = (await c.call({"id": "s", "cmd": "status"}))["result"]
+                    assert s["mode"] == "DISARMED" and not s["plan"]["running"]
+                    await asyncio.sleep(0.5)
+                    continue
                 if s["mode"] == "DISARMED":
                     await c.call({"id": "ack", "cmd": "acknowledge"})
                     if all(p["state"] == "tracking" for p in s["planes"]):
                         await c.call({"id": "arm", "cmd": "arm"})
                         await c.call({"id": "fire", "cmd": "fire"})
                 await asyncio.sleep(0.2)
-            assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3
+            assert s["mode"] == "DISARMED" and s["plan"]["done"] == 3 and stopped
             rc, out, err = await run_ctl(sock, "--json", "status")
             assert rc == 0 and json.loads(out)["plan"]["phase"] == "done"
             rc, out, err = await run_ctl(sock, "status")
@@ -184,7 +192,7 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
         i = int(np.argmin(d))
         assert d[i] <= TRUTH_TOL_MM, (f, foci[i])
         got[i] += period
-    assert np.all(got >= DURATION_S - 3 * period), got
+    assert np.all(got >= DURATION_S - 3 * period) and np.all(got <= DURATION_S + 3 * period), got  # none twice
     worst = max(min(float(np.linalg.norm(f - np.asarray(s))) for s in foci) for _, f in on)
     print(
         f"delivered {[r['delivered_s'] for r in rec['spots']]} s; the room's output on {got.round(3).tolist()} s "
