@@ -2,8 +2,9 @@
 
     niuts sim room [--config FILE] [--dir DIR] [--faults FILE]
 
-* the CiA 402 drives (every joint but the last) behind a simulated slcan USB-CAN adapter on a
-  pty; the last joint on a simulated Applied Motion SCL drive on a pty (the RS-232 axis);
+* the CiA 402 drives (every joint but the RS-232 one) behind a simulated slcan USB-CAN adapter
+  on a pty; on a simulated Applied Motion SCL drive on a pty (the RS-232 axis): the last joint,
+  or for the 5-DOF robot its J1, the rotation of the whole mechanism (Tang et al.), in degrees;
 * the HIFU focus input (framed UART protocol) on a pty;
 * the HIFU output module as a Modbus TCP server on 127.0.0.1 (register map, read-back, host
   watchdog), logging every change of its outputs;
@@ -47,6 +48,9 @@ from niuts_daemon.config import Config, load_or_report
 
 COUNTS_PER_MM = 1500.83  # Table 2's linear axes
 SCL_STEPS_PER_MM = 1000.0
+#: the RS-232 drive's steps per degree for the 5-DOF robot's J1: its 20000 steps a turn, so that
+#: J1's 1200 deg/s (Table 2's 200 r/min) is within the drive's 3.4 rev/s
+SCL_STEPS_PER_DEG = 20000.0 / 360.0
 
 
 class ImageServer:
@@ -130,13 +134,18 @@ class HardwareRoom:
         chan = f"niuts-room-{os.getpid()}"
         self.net = canopen.Network()
         self.net.connect(interface="virtual", channel=chan)
-        self.cia = {}
-        for k, j in enumerate(self.joints[:-1]):
-            self.cia[j] = SimCia402Drive(self.net, 2 + k, position=int(round(home[k] * COUNTS_PER_MM))).start()
+        self.cia: dict[str, SimCia402Drive] = {}
+        rotary = self.cfg.robot.model == "five_dof_parallel"
+        self.scl_joint = "J1" if rotary else self.joints[-1]
+        self.scl_steps = SCL_STEPS_PER_DEG if rotary else SCL_STEPS_PER_MM
+        for k, j in enumerate(self.joints):
+            if j != self.scl_joint:
+                node = 2 + len(self.cia)
+                self.cia[j] = SimCia402Drive(self.net, node, position=int(round(home[k] * COUNTS_PER_MM))).start()
         self.adapter_bus = can.Bus(interface="virtual", channel=chan)
         self.bridge = SlcanBridge(self.adapter_bus).start()
-        self.scl_joint = self.joints[-1]
-        self.scl = SimSclDrive(position_steps=int(round(home[-1] * SCL_STEPS_PER_MM))).start()
+        k = self.joints.index(self.scl_joint)
+        self.scl = SimSclDrive(position_steps=int(round(home[k] * self.scl_steps))).start()
         self.focus = SimFocusUart().start()
         self.module_log = self.dir / "module.jsonl"
         self.module = OutputModule(log_path=str(self.module_log))
@@ -199,7 +208,7 @@ class HardwareRoom:
         axes[self.scl_joint]["drive"] = {
             "backend": "scl",
             "port": self.scl.path,
-            "steps_per_unit": SCL_STEPS_PER_MM,
+            "steps_per_unit": self.scl_steps,
             "max_accel": 500.0,
         }
         axes[self.scl_joint]["max_status_age_ms"] = 150.0
@@ -230,7 +239,7 @@ class HardwareRoom:
             if j in self.cia:
                 q.append(self.cia[j].position / COUNTS_PER_MM)
             else:
-                q.append(self.scl.position / SCL_STEPS_PER_MM)
+                q.append(self.scl.position / self.scl_steps)
         return np.asarray(q, dtype=float)
 
     async def run(self, stop: asyncio.Event) -> None:
