@@ -35,7 +35,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
@@ -46,6 +45,7 @@ from niuts_daemon.planning.plan import FORMAT, Plan, PlanError, PlanParams, Spot
 from niuts_daemon.robot import motion as M
 from niuts_daemon.robot.five_dof import FiveDofParallel
 from niuts_daemon.robot.kinematics import Kinematics
+from niuts_daemon.stages import TargetEstimate
 
 __all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
 
@@ -239,7 +239,7 @@ class AbsoluteRun:
             self.motion_spot = cmd.spot
         return m
 
-    def aimed(self, est: Any, plane_errors: tuple[float | None, ...]) -> Any:
+    def aimed(self, est: TargetEstimate, plane_errors: tuple[float | None, ...]) -> TargetEstimate:
         """The estimate judged for power: the servo error is the spot's pose error (the spot
         minus the focus the drives report), with each plane's own view of it."""
         spot = np.asarray(self.plan.spots[self.executor.spot].focus_mm, dtype=float)
