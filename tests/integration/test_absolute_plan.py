@@ -15,6 +15,7 @@ import asyncio
 import json
 import sys
 import tomllib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -116,6 +117,16 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
         sampler = asyncio.create_task(_truth(link, truth, stop))
         try:
             c = await Client.open(sock)
+            far = replace(spots[1], focus_mm=(150.0, 0.0, 60.0), pose=(120.0, 150.0, 0.0, 230.0, 0.0))
+            bad = tmp_path / "bad.toml"
+            write_plan(bad, Plan("bad", PlanParams(), (60.0,), [spots[0], far, spots[2]]))
+            rc, out, err = await run_ctl(sock, "plan", str(bad))  # refused, naming the spot and why
+            assert (
+                rc == 1
+                and "[refused]" in err
+                and f"spot 1 (focus (150.00, 0.00, 60.00) mm) is unreachable for {model}: " in err
+            ), err
+            assert (await c.call({"id": 0, "cmd": "status"}))["result"]["plan"] is None  # nothing loaded
             rc, out, err = await run_ctl(sock, "plan", str(plan_file))
             assert rc == 0, err
             st = (await c.call({"id": 1, "cmd": "status"}))["result"]["plan"]
@@ -134,7 +145,7 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
                 assert loop.time() < t_end, json.dumps(
                     {k: s[k] for k in ("mode", "faults", "plan", "planes", "verdict", "servo_error_mm")}
                 )
-                if s["plan"]["phase"] == "done":
+                if s["plan"]["phase"] == "done" and s["mode"] == "DISARMED":  # the cycle's end disarms
                     break
                 if not stopped and s["plan"]["spot"] == 1 and s["plan"]["delivered_s"] >= 0.3:
                     stopped = True  # STOP in the middle of a spot: the plan pauses, fire resumes it
@@ -143,7 +154,7 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
                     assert s["mode"] == "DISARMED" and not s["plan"]["running"]
                     await asyncio.sleep(0.5)
                     continue
-                if s["mode"] == "DISARMED":
+                if s["mode"] == "DISARMED" and s["plan"]["phase"] != "done":
                     await c.call({"id": "ack", "cmd": "acknowledge"})
                     if all(p["state"] == "tracking" for p in s["planes"]):
                         await c.call({"id": "arm", "cmd": "arm"})
