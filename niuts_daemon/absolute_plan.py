@@ -45,6 +45,7 @@ from niuts_daemon.planning.plan import FORMAT, Plan, PlanError, PlanParams, Spot
 from niuts_daemon.robot import motion as M
 from niuts_daemon.robot.five_dof import FiveDofParallel
 from niuts_daemon.robot.kinematics import Kinematics
+from niuts_daemon.robot.trajectory import Trajectory
 from niuts_daemon.stages import TargetEstimate
 
 __all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
@@ -53,6 +54,9 @@ __all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
 JOINTS_AGREE = 1e-3
 #: the focus the joints give must be the spot's focus this well, mm
 FOCUS_AGREE_MM = 0.05
+
+#: a checked way to a spot: the move's goal (as status shows it) and its trajectory
+Leg = tuple[dict, Trajectory]
 
 
 def _focus(robot: RobotConfig, kin: Kinematics, q: np.ndarray) -> np.ndarray:
@@ -71,11 +75,13 @@ def spots_for_robot(
     kin: Kinematics,
     vmax: np.ndarray,
     amax: np.ndarray,
+    legs: list[Leg | None] | None = None,
 ) -> Plan:
     """The plan for the configured robot (its own joints per spot); PlanError names the spot,
     and the joint or the reason, when one is unreachable or inconsistent. ``spots``: the
     request's (``focus_mm``, ``level``, ``duration_s``, ``cooling_s``, and for the 5-DOF robot
-    ``pose`` and optionally ``joints``)."""
+    ``pose`` and optionally ``joints``). ``legs``, when given, gets the checked way to every
+    spot from the one before (None for the first), for :class:`AbsoluteRun`."""
     if not spots:
         raise PlanError("the plan has no spots")
     five = isinstance(kin, FiveDofParallel)
@@ -107,11 +113,15 @@ def spots_for_robot(
         off = float(np.linalg.norm(_focus(robot, kin, q) - focus))
         if off > FOCUS_AGREE_MM:
             raise PlanError(f"{_where(i, s)}: its pose puts the focus {off:.3f} mm from its focus_mm")
+        leg: Leg | None = None
         if out:  # the way there from the spot before, sampled as a move is
             try:
-                M.plan(M.move(robot, kin, np.asarray(out[-1].joints), move), vmax, amax)
+                planned = M.move(robot, kin, np.asarray(out[-1].joints), move)
+                leg = (planned.goal, M.plan(planned, vmax, amax))
             except Unreachable as exc:
                 raise PlanError(f"{_where(i, s)}: the way from spot {i - 1}: {exc}") from None
+        if legs is not None:
+            legs.append(leg)
         pose = tuple(float(v) for v in s["pose"]) if s.get("pose") is not None else (math.nan,) * 5
         out.append(
             Spot(
@@ -141,6 +151,7 @@ class AbsoluteRun:
         vmax: np.ndarray,
         amax: np.ndarray,
         params: ExecParams | None = None,
+        legs: Sequence[Leg | None] = (),
     ):
         self.plan = plan
         self.robot = robot
@@ -149,6 +160,8 @@ class AbsoluteRun:
         self.executor = PlanExecutor(plan, params)
         five = isinstance(kin, FiveDofParallel)  # what a move to each spot takes: its pose, or the stage's focus
         self.moves = [list(s.pose) if five else list(s.focus_mm) for s in plan.spots]
+        self.legs = list(legs)  # the checked way to each spot from the one before: nothing to plan in the cycle
+        self.ready: tuple[int, Leg] | None = None  # the way to the current spot from where fire found the robot
         self.motion: M.Motion | None = None
         self.motion_spot: int | None = None
         self.target_ref: np.ndarray | None = None
@@ -225,18 +238,34 @@ class AbsoluteRun:
         self.last = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0, on_s))
         return self.last
 
+    def prepare(self, q: np.ndarray) -> None:
+        """Before fire (outside the cycle): the way from the measured joints ``q`` to the
+        current spot, checked and timed, so that the cycle has nothing to plan (a long move
+        on the 5-DOF robot takes milliseconds of IK). Raises Unreachable."""
+        self.ready = (self.executor.spot, self._plan(q, self.executor.spot))
+
+    def _plan(self, q: np.ndarray, spot: int) -> Leg:
+        planned = M.move(self.robot, self.kin, np.asarray(q, dtype=float), self.moves[spot])
+        return planned.goal, M.plan(planned, self.vmax, self.amax)
+
     def motion_for(self, cmd: Command, q: np.ndarray) -> M.Motion | None:
         """The motion that takes the robot to the command's spot: the current one, or a new
         one from the measured joints ``q`` (a new spot, after a pause, or after a motion that
-        ended short of its goal). None when the command has no joints. Raises Unreachable."""
+        ended short of its goal): the way fire prepared or the plan's leg from the spot
+        before when it starts where the robot is, else planned now. None when the command has
+        no joints. Raises Unreachable."""
         if cmd.joints is None:
             return None
         m = self.motion
         if m is None or self.motion_spot != cmd.spot or (m.finished and m.phase != "done"):
-            planned = M.move(self.robot, self.kin, np.asarray(q, dtype=float), self.moves[cmd.spot])
-            traj = M.plan(planned, self.vmax, self.amax)
-            m = self.motion = M.Motion("plan", {"spot": cmd.spot, **planned.goal}, traj, self.kin.joint_names)
+            q = np.asarray(q, dtype=float)
+            ways = [self.ready[1] if self.ready is not None and self.ready[0] == cmd.spot else None]
+            ways.append(self.legs[cmd.spot] if cmd.spot < len(self.legs) else None)
+            leg = next((w for w in ways if w is not None and np.all(np.abs(w[1].start - q) <= M.TOLERANCE)), None)
+            goal, traj = leg if leg is not None else self._plan(q, cmd.spot)
+            m = self.motion = M.Motion("plan", {"spot": cmd.spot, **goal}, traj, self.kin.joint_names)
             self.motion_spot = cmd.spot
+            self.ready = None
         return m
 
     def aimed(self, est: TargetEstimate, plane_errors: tuple[float | None, ...]) -> TargetEstimate:

@@ -83,7 +83,8 @@ class MoveCommands:
             m.end("stopped", f"stopped by {who}")
             log.warning("motion_stopped", kind=m.kind, by=who, q=m.status()["q"])
 
-    def _measured(self) -> np.ndarray:
+    def measured(self) -> np.ndarray:
+        """The joints as the last cycle read them (refused while they are not known)."""
         last = self.svc.latest_outcome()
         if last is None or len(last.q) != len(self.kin.joint_names) or not np.all(np.isfinite(last.q)):
             raise self.refuse("the joints' positions are not known yet (no cycle has read the drives)")
@@ -114,7 +115,7 @@ class MoveCommands:
         ``args``: the kind's own (axis and distance for jog and scan, pose for move, angle_deg
         and about for rotate)."""
         self._check_mode()
-        q0 = self._measured()
+        q0 = self.measured()
         robot = self.cfg.robot
         try:
             if kind == "home":

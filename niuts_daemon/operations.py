@@ -30,7 +30,7 @@ import structlog
 from drivers.base import DeviceState
 from niuts_daemon.config import Config
 from niuts_daemon.cycle import Controls, CycleOutcome
-from niuts_daemon.errors import OperatorError
+from niuts_daemon.errors import OperatorError, Unreachable
 from safety.supervisor import Supervisor
 
 log = structlog.get_logger("operations")
@@ -480,6 +480,10 @@ class Operations:
                 raise Refused("following is on: follow off first (the absolute plan moves the robot)")
             if not self.controls.tracking:
                 raise Refused("tracking is off: the absolute plan's image monitoring needs the target tracked")
+            try:  # the way from where the robot is to the spot, planned here, not in the cycle
+                run.prepare(self.moves.measured())
+            except Unreachable as exc:
+                raise Refused(f"plan {run.name!r}: the way to spot {run.executor.spot}: {exc}") from None
             stuck = await self.svc.activate_axes()  # the plan moves the robot: every drive enabled first
             if stuck is not None:
                 raise Refused(f"{stuck[0]} is {stuck[1].value}: acknowledge first")
@@ -577,15 +581,16 @@ class Operations:
         if (moving := self.moves.busy()) is not None:
             raise Refused(moving)
         mv = self.moves
+        legs: list = []
         try:
-            plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax)
+            plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax, legs)
         except PlanError as exc:
             raise Refused(str(exc)) from None
         self._drop_absolute()
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
         params = ExecParams(max_interval_s=max(sc.stale_off_periods * sc.frame_period_s, sc.cycle_budget_ms / 1000.0))
-        self.controls.absolute = AbsoluteRun(plan, self.cfg.robot, mv.kin, mv.vmax, mv.amax, params)
+        self.controls.absolute = AbsoluteRun(plan, self.cfg.robot, mv.kin, mv.vmax, mv.amax, params, legs)
         self._aim()
         self.svc.audit("plan_loaded", plan=name, kind="absolute", spots=spots)
         log.warning("plan_loaded", plan=name, kind="absolute", spots=len(spots))

@@ -297,3 +297,25 @@ async def test_an_off_through_the_trip_line_between_cycles_ends_the_credit_there
     assert got == pytest.approx(rig.cycle.off_sent_at - t_written, abs=1e-6)
     interval = rig.cycle.latest.t_start - t_written  # what the whole interval would have credited
     assert 0.0 < got < interval - 0.03, (got, interval)
+
+
+async def test_the_cycle_plans_no_motion_fire_and_the_load_checked_the_ways(ops, monkeypatch):
+    """The way to each spot was checked and timed when the plan was loaded (from the spot
+    before) and by fire (from where the robot is): the cycle only steps them."""
+    from niuts_daemon.absolute_plan import AbsoluteRun
+
+    planned = []
+    real = AbsoluteRun._plan
+
+    def counted(self, q, spot):
+        planned.append(spot)
+        return real(self, q, spot)
+
+    monkeypatch.setattr(AbsoluteRun, "_plan", counted)
+    ops.load_absolute_plan("p", SPOTS)
+    run = ops.controls.absolute
+    assert [leg is None for leg in run.legs] == [True, False, False]
+    await _consent(ops)
+    assert planned == [0]  # fire: from the robot's joints to the first spot
+    await _until_disarmed(ops)
+    assert run.executor.phase.value == "done" and planned == [0]  # the cycle planned nothing
