@@ -34,6 +34,7 @@ import numpy as np
 import structlog
 
 from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
+from niuts_daemon.absolute_plan import AbsoluteRun
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
@@ -122,6 +123,7 @@ class Controls:
     planned_level: float = 0.0
     aim_offset_mm: tuple[float, float, float] | None = None  # the current treatment spot, from the target
     motion: Motion | None = None  # a motion outside tracking (home, jog, move, ...): stepped instead of the servo
+    absolute: AbsoluteRun | None = None  # an absolute plan: stepped instead of the servo while IRRADIATING
 
 
 class EarlyTracks:
@@ -198,6 +200,7 @@ class Cycle:
         self.alive_t: float | None = None  # CLOCK_MONOTONIC of the cycle's last sign of life (for the watchdog)
         self._last_power = (0.0, False)
         self._cuts: list[str] = []  # the offs this cycle made since its verdict (niuts_daemon.write_gate)
+        self.off_sent_at: float | None = None  # CLOCK_MONOTONIC of the last off sent through the trip line
         s = cfg.service
         self.period = s.frame_period_s
         self.budget = s.cycle_budget_ms / 1000.0
@@ -227,7 +230,7 @@ class Cycle:
             else None
         )
         # the aimed point's measured velocity: power is judged on the error over the interval it acts in
-        self.target_motion = TargetMotion(3.5 * self.period, min_samples=3)
+        self.target_motion = TargetMotion(3.5 * self.period, min_samples=3, min_spacing_s=0.5 * self.period)
         self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
@@ -293,6 +296,7 @@ class Cycle:
         (one send from this thread), ahead of the cycle's own verified write."""
         if self.watchdog is not None and self._power_may_be_on() and self.watchdog.off_now(why):
             self._cut(why)
+            self.off_sent_at = time.monotonic()
 
     def _cut(self, why: str) -> None:
         """Power was turned off after this cycle's verdict: what it writes and publishes is off."""
@@ -414,8 +418,10 @@ class Cycle:
 
     def _offset_in_ee(self) -> np.ndarray | None:
         """The treatment spot's offset from the target, in the end-effector frame (this
-        cycle's orientation once located; the last cycle's before that)."""
-        off = self.controls.aim_offset_mm
+        cycle's orientation once located; the last cycle's before that): a relative plan's
+        spot, or a running absolute plan's spot from the target's reference."""
+        run = self.controls.absolute
+        off = run.offset_mm if run is not None and run.stepping else self.controls.aim_offset_mm
         return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
     async def _alive_wait(self, aw: Awaitable[T], deadline: float, off_at: float | None = None) -> T:
@@ -472,8 +478,15 @@ class Cycle:
             joints, est = self._locate(t_cap, clock.t0)
         self._check_budget(clock)
         with clock.stage("servo"):
-            est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
-            level = await self._power_level(est, t_cap, joints, cmd)
+            run = self.controls.absolute
+            if run is not None and not run.finished and self.supervisor.irradiating:
+                est, cmd, planned = await self._absolute(run, est, joints, fresh, clock.t0)
+            else:
+                if run is not None:
+                    run.pause()  # not irradiating (or done): its motion ends, the axes hold
+                est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
+                planned = self.controls.planned_level if run is None else 0.0  # an absolute plan's power is its own
+            level = await self._power_level(est, t_cap, planned, joints, cmd)
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
@@ -611,6 +624,52 @@ class Cycle:
             cmd = MotionCommand(None)
         return est, cmd
 
+    async def _absolute(
+        self, run: AbsoluteRun, est: TargetEstimate, joints: JointReading, fresh: bool, now: float
+    ) -> tuple[TargetEstimate, MotionCommand, float]:
+        """One step of an absolute plan (:mod:`niuts_daemon.absolute_plan`): the image
+        monitoring, the executor's command (it learns what the last cycle wrote), the robot to
+        the spot through the motion path (then holding it), and the estimate judged for power
+        (the spot's pose error, each plane's view of it). Returns (estimate, command, the level
+        the executor requests: the power law and the verdict still decide)."""
+        tc = self.cfg.target
+        tracks = self.tracking.tracks
+        ok = run.monitor(
+            fresh,
+            tuple(t.trusted for t in tracks) if self.controls.tracking else (),
+            est.min_score,
+            tc.min_correlation,
+            est.target_mm if est.trusted else None,
+            tc.limit_mm - tc.estimate_margin_mm,
+        )
+        last = self.latest  # the last cycle's verdict as written: what the output held since, until
+        on = last is not None and is_on(last.verdict)  # an off through the trip line, if one went out since
+        cut = self.off_sent_at
+        on_s = cut - last.t_end if on and last is not None and cut is not None and cut > last.t_end else None
+        cmd = run.step(now, est.focus_mm, ok, on, last.verdict.level if last is not None and on else 0.0, on_s)
+        mc = MotionCommand(None)
+        try:
+            motion = run.motion_for(cmd, joints.q)
+        except Unreachable as exc:
+            run.abort(f"spot {cmd.spot}: {exc}")
+            await self._trip("unreachable", f"plan {run.name!r}: spot {cmd.spot}: {exc}")
+            motion = None
+        level = cmd.level
+        if motion is not None and not motion.finished:
+            mc = await self._motion(motion, joints, now)
+            level = 0.0  # no power before the spot's motion has reached its goal
+        elif motion is not None and motion.phase == "done":  # there: hold the spot's joints
+            if joints.ok and all(a.state is DeviceState.ACTIVE for a in self.axes):
+                mc = MotionCommand(motion.traj.goal.copy())
+        errs: tuple[float | None, ...] = ()
+        if tracks and self.tracking.templates is not None:
+            off_ee = self._offset_in_ee()
+            errs = tuple(
+                plane_error(tr, tpl, g, self.focus_in_ee, off_ee) if tr.trusted and off_ee is not None else None
+                for tr, tpl, g in zip(tracks, self.tracking.templates, self.geoms, strict=False)
+            )
+        return run.aimed(est, errs), mc, level
+
     async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
         """One step of an operator's motion: its setpoints for now, checked like the servo's. A
         latched fault, a drive not fit to move, a setpoint out of range or a timeout ends it (the
@@ -634,24 +693,29 @@ class Cycle:
         return MotionCommand(setpoint)
 
     async def _power_level(
-        self, est: TargetEstimate, t_cap: float, joints: JointReading | None = None, cmd: MotionCommand | None = None
+        self,
+        est: TargetEstimate,
+        t_cap: float,
+        planned: float,
+        joints: JointReading | None = None,
+        cmd: MotionCommand | None = None,
     ) -> float:
-        """The power law's level for this cycle (0 for a bad plan, which latches): the margin
-        law, or with ``target.power_law = "predicted"`` the error predicted over the interval
-        this write acts in (the estimate of the frames captured at ``t_cap``). Either law also
-        takes the error over the interval the power acts in as the cycle knows it
-        (:meth:`_acting_error`): no power while that is unknown or too large."""
+        """The power law's level for this cycle from the ``planned`` level (0 for a bad plan,
+        which latches): the margin law, or with ``target.power_law = "predicted"`` the error
+        predicted over the interval this write acts in (the estimate of the frames captured at
+        ``t_cap``). Either law also takes the error over the interval the power acts in as the
+        cycle knows it (:meth:`_acting_error`): no power while that is unknown or too large."""
         acting = self._acting_error(est, t_cap, joints, cmd)
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
-                level = self.power_law.level(self.controls.planned_level, est)
+                level = self.power_law.level(planned, est)
                 bound = None if acting is None else acting + self.power_law.model_margin_mm
-                level = min(level, ramp(self.controls.planned_level, bound, tc.limit_mm, self.power_law.full_fraction))
+                level = min(level, ramp(planned, bound, tc.limit_mm, self.power_law.full_fraction))
             else:
                 level = power_request(
-                    self.controls.planned_level,
+                    planned,
                     est,
                     tc.limit_mm - tc.estimate_margin_mm,
                     recent=(*self._recent_err, acting),  # the worst counts; an unknown one is no power

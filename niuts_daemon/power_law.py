@@ -182,8 +182,8 @@ class TargetMotion:
     motion). A gap (an untrusted cycle) starts it afresh: a velocity across a loss or a
     re-acquisition is no measurement."""
 
-    def __init__(self, span_s: float, min_samples: int = 3):
-        self.span_s, self.min_samples = span_s, max(2, min_samples)
+    def __init__(self, span_s: float, min_samples: int = 3, min_spacing_s: float = 0.0):
+        self.span_s, self.min_samples, self.min_spacing_s = span_s, max(2, min_samples), min_spacing_s
         self._hist: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=32)
 
     def add(self, t: float, target_mm: np.ndarray | None) -> None:
@@ -202,7 +202,10 @@ class TargetMotion:
         if len(self._hist) < self.min_samples:
             return None
         (t0, p0), (t1, p1) = self._hist[0], self._hist[-1]
-        return (p1 - p0) / (t1 - t0)
+        # frames of a source come a frame period apart: estimates captured closer than
+        # ``min_spacing_s`` (half a period: nothing a real source delivers, but back-to-back test
+        # frames) are not taken for a speed of their sub-pixel differences
+        return (p1 - p0) / max(t1 - t0, (len(self._hist) - 1) * self.min_spacing_s)
 
 
 def acting_error_mm(

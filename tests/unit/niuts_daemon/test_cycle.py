@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-
-import numpy as np
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -234,16 +232,15 @@ def test_power_is_never_on_when_any_check_fails(broken):
 
 
 async def test_power_is_judged_on_the_error_while_it_acts_not_on_the_frame_alone():
-    """The target moves 1 px per frame between frames captured a few ms apart: each frame's own
-    error is small (the margin law alone gives full power), but over the interval the power
-    acts in the target is far away: no power is asked for."""
+    """The focus moved 1.5 mm after the frames were captured (an overshoot, as a treatment run at
+    30 frames/s traced): the frames' own error, at their capture, is near zero and the margin
+    law alone gives full power, but the power written now acts with the focus 1.5 mm away."""
     async with Rig() as rig:
         await rig.powered()
-        spacing = rig.cfg.imaging.planes[0].spacing_mm[0]
-        out = None
-        for k in (1, 2):
-            images = [np.roll(rig.image, k // 2, axis=1), rig.image] + [rig.image] * (len(rig.sources) - 2)
-            out = await rig.step(images=images)
-        assert out is not None
-        assert out.estimate.trusted and out.estimate.error_norm <= spacing + 1e-6  # the frame: one pixel
-        assert out.verdict.level == 0.0 and "no_power_requested" in out.verdict.reasons
+        x = rig.axes[0]
+        await asyncio.sleep(0.04)  # captures never go backwards
+        x.setpoint = x._pos = x._pos + 1.5  # the drive is somewhere else now
+        out = await rig.step(age_s=0.03)  # frames captured 30 ms ago, before it moved
+        assert out.estimate.trusted and out.estimate.error_norm < 0.45  # the margin law alone: full power
+        assert out.verdict.level == 0.0 and out.verdict.reasons == ("no_power_requested",), out.verdict.reasons
+        assert not rig.supervisor.faults
