@@ -734,9 +734,12 @@ class Cycle:
         measured velocity and the focus where the drives report it now and where this cycle's
         setpoint sends it (:func:`niuts_daemon.power_law.acting_error_mm`). None while it
         cannot be told: no trusted estimate, no velocity yet, no joint reading."""
-        self.target_motion.add(t_cap, est.target_mm if est.trusted else None)
+        # the aimed point: the focus plus its error (the tracked target, a relative spot on it,
+        # or an absolute plan's spot)
+        aimed = None if est.error_mm is None else np.asarray(est.focus_mm, float) + np.asarray(est.error_mm, float)
+        self.target_motion.add(t_cap, aimed if est.trusted else None)
         v = self.target_motion.velocity()
-        if v is None or est.target_mm is None or joints is None:
+        if v is None or aimed is None or joints is None:
             return None
         try:
             now_pose = self.kin.forward(joints.q)
@@ -746,7 +749,7 @@ class Cycle:
         f = np.append(self.focus_in_ee, 1.0)
         t_write = time.monotonic()
         return acting_error_mm(
-            np.asarray(est.target_mm, dtype=float),
+            aimed,
             t_cap,
             v,
             (now_pose @ f)[:3],
