@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
