@@ -147,6 +147,13 @@ class TargetConfig(Model):
         description="the power law uses the largest servo error of the last "
         "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power",
     )
+    acting_error: bool = Field(
+        False,
+        description="also judge the error over the interval the power acts in (the target along its measured "
+        "velocity against the focus now and at this cycle's setpoint, until the stale-frame off): safer against a "
+        "servo that overshoots while the frame ages; costs duty while following at speed (off by default until "
+        "its margin is measured against the ground truth)",
+    )
     power_law: Literal["margin", "predicted"] = Field(
         "margin",
         description='"margin": the measured error, worst of settle_cycles, zero estimate_margin_mm before the limit; '

@@ -703,22 +703,25 @@ class Cycle:
         """The power law's level for this cycle from the ``planned`` level (0 for a bad plan,
         which latches): the margin law, or with ``target.power_law = "predicted"`` the error
         predicted over the interval this write acts in (the estimate of the frames captured at
-        ``t_cap``). Either law also takes the error over the interval the power acts in as the
-        cycle knows it (:meth:`_acting_error`): no power while that is unknown or too large."""
-        acting = self._acting_error(est, t_cap, joints, cmd)
+        ``t_cap``). With ``target.acting_error``, either law also takes the error over the interval
+        the power acts in as the cycle knows it (:meth:`_acting_error`): no power while that is
+        unknown or too large."""
+        acting = self._acting_error(est, t_cap, joints, cmd) if self.cfg.target.acting_error else None
         try:
             tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(planned, est)
-                bound = None if acting is None else acting + self.power_law.model_margin_mm
-                level = min(level, ramp(planned, bound, tc.limit_mm, self.power_law.full_fraction))
+                if tc.acting_error:
+                    bound = None if acting is None else acting + self.power_law.model_margin_mm
+                    level = min(level, ramp(planned, bound, tc.limit_mm, self.power_law.full_fraction))
             else:
                 level = power_request(
                     planned,
                     est,
                     tc.limit_mm - tc.estimate_margin_mm,
-                    recent=(*self._recent_err, acting),  # the worst counts; an unknown one is no power
+                    # the worst counts; an unknown one is no power
+                    recent=(*self._recent_err, acting) if tc.acting_error else tuple(self._recent_err),
                 )
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))

@@ -235,8 +235,11 @@ def test_power_is_never_on_when_any_check_fails(broken):
 async def test_power_is_judged_on_the_error_while_it_acts_not_on_the_frame_alone():
     """The focus moved 1.5 mm after the frames were captured (an overshoot, as a treatment run at
     30 frames/s traced): the frames' own error, at their capture, is near zero and the margin
-    law alone gives full power, but the power written now acts with the focus 1.5 mm away."""
-    async with Rig() as rig:
+    law alone gives full power, but the power written now acts with the focus 1.5 mm away
+    (``target.acting_error``)."""
+    cfg = config()
+    cfg = cfg.model_copy(update={"target": cfg.target.model_copy(update={"acting_error": True})})
+    async with Rig(cfg) as rig:
         await rig.powered()
         x = rig.axes[0]
         await asyncio.sleep(0.04)  # captures never go backwards
