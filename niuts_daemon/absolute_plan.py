@@ -21,7 +21,11 @@ screen and :func:`~niuts_daemon.stages.plane_error` use as they do for a relativ
 spot. The image monitoring holds while frames are fresh, every plane is trusted with its
 correlation above ``target.min_correlation``, and the tracked target has not moved from
 ``target_ref`` by more than the power law's limit (a static plan's target that moves gets no
-power). The safety verdict stays the last stage, unchanged.
+power). With ``target.plan_reference = "spot"`` the templates and ``target_ref`` are taken
+again at each spot once it has settled (:attr:`AbsoluteRun.recut`, before its power): spots
+further out of the imaging plane than its speckle stays correlated (about 2 mm) are then
+monitored against their own start, and a patient who moved between spots is not seen. The
+safety verdict stays the last stage, unchanged.
 
 The record (per spot: the mean focus while power was on, the seconds and level-seconds
 delivered) counts the intervals in which the cycle had *written* power on (the previous
@@ -152,8 +156,11 @@ class AbsoluteRun:
         amax: np.ndarray,
         params: ExecParams | None = None,
         legs: Sequence[Leg | None] = (),
+        per_spot_reference: bool = False,
     ):
         self.plan = plan
+        self.per_spot_reference = per_spot_reference
+        self.recut = False  # the cycle is to cut the planes' templates again (``per_spot_reference``)
         self.robot = robot
         self.kin = kin
         self.vmax, self.amax = vmax, amax
@@ -235,8 +242,20 @@ class AbsoluteRun:
             self.executor.resume(t)
             self.stepping = True
         f = (float(focus_mm[0]), float(focus_mm[1]), float(focus_mm[2]))
-        self.last = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0, on_s))
-        return self.last
+        prev = self.last
+        cmd = self.executor.step(Observation(t, f, monitor_ok, power_on, level if power_on else 0.0, on_s))
+        if (
+            self.per_spot_reference
+            and cmd.phase is Phase.IRRADIATE
+            and (prev is None or prev.phase is not Phase.IRRADIATE or prev.spot != cmd.spot)
+        ):
+            # settled at a new spot: the monitoring's reference is taken here, from the frames of
+            # this pose; no power until it is (this cycle's monitoring judged the old one)
+            self.target_ref = None
+            self.recut = True
+            cmd = replace(cmd, level=0.0, reason="taking the spot's monitoring reference")
+        self.last = cmd
+        return cmd
 
     def prepare(self, q: np.ndarray) -> None:
         """Before fire (outside the cycle): the way from the measured joints ``q`` to the

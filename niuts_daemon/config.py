@@ -133,6 +133,13 @@ class TargetConfig(Model):
         None, gt=0, description="servo-error limit, mm; default and maximum: 1.5 (stone), 2.5 (tumour)"
     )
     min_correlation: float = Field(0.6, gt=0, lt=1, description="correlation below which tracking is not trusted")
+    plan_reference: Literal["plan_start", "spot"] = Field(
+        "plan_start",
+        description='an absolute plan\'s image monitoring: "plan_start" compares every spot with the templates and '
+        'the target of the plan\'s start; "spot" cuts them again when each spot has settled, before its power (for '
+        "spots further out of the imaging plane than its speckle stays correlated; a patient who moved between "
+        "spots is then not seen)",
+    )
     estimate_margin_mm: float = Field(
         0.6,
         ge=0,

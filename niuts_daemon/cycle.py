@@ -647,6 +647,10 @@ class Cycle:
         cut = self.off_sent_at
         on_s = cut - last.t_end if on and last is not None and cut is not None and cut > last.t_end else None
         cmd = run.step(now, est.focus_mm, ok, on, last.verdict.level if last is not None and on else 0.0, on_s)
+        if run.recut and self.tracking.robust is None:  # the spot's own reference: the next frames' ROI
+            run.recut = False
+            self.tracking.templates, self.tracking.tracks = None, ()
+            log.info("plan_reference", plan=run.name, spot=cmd.spot)
         mc = MotionCommand(None)
         try:
             motion = run.motion_for(cmd, joints.q)

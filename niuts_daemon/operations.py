@@ -590,7 +590,16 @@ class Operations:
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
         params = ExecParams(max_interval_s=max(sc.stale_off_periods * sc.frame_period_s, sc.cycle_budget_ms / 1000.0))
-        self.controls.absolute = AbsoluteRun(plan, self.cfg.robot, mv.kin, mv.vmax, mv.amax, params, legs)
+        self.controls.absolute = AbsoluteRun(
+            plan,
+            self.cfg.robot,
+            mv.kin,
+            mv.vmax,
+            mv.amax,
+            params,
+            legs,
+            per_spot_reference=self.cfg.target.plan_reference == "spot",
+        )
         self._aim()
         self.svc.audit("plan_loaded", plan=name, kind="absolute", spots=spots)
         log.warning("plan_loaded", plan=name, kind="absolute", spots=len(spots))

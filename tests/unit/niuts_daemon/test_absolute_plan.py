@@ -202,6 +202,51 @@ async def test_the_verdict_stays_the_last_word_the_executor_only_requests(ops):
     assert requested and run.executor.records[0].delivered_s == 0.0
 
 
+async def test_a_per_spot_reference_is_cut_at_each_settled_spot_before_its_power():
+    """``target.plan_reference = "spot"``: spots 3 mm apart (the rig's image moves with the
+    probe, so from the plan's start its target seems to move 3 mm: the drift check would hold
+    their power back for ever) are each monitored against the templates cut once the spot has
+    settled; no power is asked for in the cycle that takes them, and every spot is delivered."""
+
+    from tests.unit.niuts_daemon.cycle_rig import config
+
+    cfg = config()
+    cfg = cfg.model_copy(update={"target": cfg.target.model_copy(update={"plan_reference": "spot"})})
+    spots = [dict(s, focus_mm=[3.0 * i, 0.0, 60.0]) for i, s in enumerate(SPOTS)]
+    async with Rig(cfg) as rig:
+        o = operations_on(rig)
+        await rig.step()
+        o.load_absolute_plan("p", spots)
+        run = o.controls.absolute
+        assert run.per_spot_reference
+        cuts = []
+        cut = rig.cycle.tracking.cut
+
+        def counting(frames):
+            cuts.append(run.executor.spot)
+            cut(frames)
+
+        rig.cycle.tracking.cut = counting  # type: ignore[method-assign]
+        o.controls.tracking = True
+        await rig.step(2)
+        await o.arm("op")
+        await o.fire("op")
+        outs = []
+        t_end = time.monotonic() + 20
+        while o.supervisor.mode.value != "DISARMED":
+            assert time.monotonic() < t_end, o.status()["plan"]
+            outs.append(await rig.step())
+            assert not (run.recut and is_on(outs[-1].verdict))
+            await asyncio.sleep(0.02)
+        assert run.executor.phase.value == "done"
+        assert cuts[0] == 0 and cuts[1:] == [0, 1, 2]  # track on's, then one per settled spot
+        rec = o.plan_record()
+        assert all(
+            s["duration_s"] <= r["delivered_s"] <= s["duration_s"] + 0.1
+            for r, s in zip(rec["spots"], spots, strict=True)
+        )
+
+
 def test_the_request_and_ctl_read_an_absolute_plan_file(tmp_path):
     import json
 
