@@ -434,6 +434,45 @@ class ChainErrorConfig(Model):
     )
 
 
+class BreastConfig(Model):
+    """The breast phantom of the simulated room (``[sim] phantom = "breast"``): breast tissue above
+    the skin, water below it (the patient lies prone over the robot's water tank, Tang et al.),
+    and a hypoechoic ellipsoid lesion of known shape. Base frame, mm; z up, into the breast."""
+
+    lesion_center_mm: list[Annotated[float, Field(ge=-500, le=500)]] = Field(
+        [20.0, 0.0, 300.0], min_length=3, max_length=3, description="the lesion's centre in the base frame, mm"
+    )
+    lesion_semi_axes_mm: list[Annotated[float, Field(ge=1, le=30)]] = Field(
+        [6.0, 4.5, 4.5], min_length=3, max_length=3, description="its semi-axes along x, y, z before the yaw, mm"
+    )
+    lesion_yaw_deg: float = Field(0.0, ge=-180, le=180, description="its rotation about base z, deg")
+    lesion_echo: float = Field(
+        0.15, ge=0, lt=1, description="its backscatter relative to the glandular tissue's (hypoechoic: below 1)"
+    )
+    skin_z_mm: float = Field(270.0, ge=-500, le=500, description="base z of the skin: water below, breast above, mm")
+    half_width_mm: float = Field(
+        40.0, ge=10, le=150, description="the breast's extent about the lesion along x and y (and above it), mm"
+    )
+    drift_mm: list[Annotated[float, Field(ge=-20, le=20)]] = Field(
+        [0.0, 0.0, 0.0],
+        min_length=3,
+        max_length=3,
+        description="a slow drift of the whole breast (the patient settling): this far, reached linearly, mm",
+    )
+    drift_s: float = Field(60.0, gt=0, le=3600, description="... over this time from the room's start, then still, s")
+
+    @model_validator(mode="after")
+    def _lesion_in_the_breast(self) -> BreastConfig:
+        c, a = self.lesion_center_mm, self.lesion_semi_axes_mm
+        if c[2] - max(a) <= self.skin_z_mm:
+            raise ValueError(
+                f"lesion_center_mm: the lesion (z {c[2]:g} - {max(a):g} mm) must lie above the skin (skin_z_mm {self.skin_z_mm:g})"
+            )
+        if max(a) + 5.0 > self.half_width_mm:
+            raise ValueError(f"half_width_mm: {self.half_width_mm:g} mm leaves no tissue around a {max(a):g} mm lesion")
+        return self
+
+
 class SimConfig(Model):
     """The simulated patient and treatment room (used by every ``sim`` backend)."""
 
@@ -466,6 +505,23 @@ class SimConfig(Model):
         default_factory=lambda: ChainErrorConfig(),
         description="the room's true calibration chain against the typed-in one (0: exact)",
     )
+    phantom: Literal["kidney", "breast"] = Field(
+        "kidney",
+        description="the patient: 'kidney' (the NIUTS abdomen, breathing) or 'breast' (Tang et al.: a lesion of"
+        " known shape in breast tissue, [sim.breast]; rendered by 'scatterers' only)",
+    )
+    breast: BreastConfig = Field(default_factory=lambda: BreastConfig(), description="the breast phantom")
+
+    @model_validator(mode="after")
+    def _breast_renderer(self) -> SimConfig:
+        if self.phantom == "breast" and self.renderer != "scatterers":
+            # the speckle field is built once around the planes' home poses; the breast workflow
+            # scans and treats tens of mm away from home with the beam turned
+            raise ValueError(
+                f"renderer: the breast phantom is rendered by 'scatterers' (got {self.renderer!r}: the speckle field"
+                " covers only the reach about the planes' home poses)"
+            )
+        return self
 
 
 class ControlConfig(Model):

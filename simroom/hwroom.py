@@ -15,7 +15,10 @@
 It writes ``DIR/daemon.toml`` (a daemon configuration that uses exactly these devices) and
 ``DIR/room.json`` (the device paths and ports), prints the latter as one JSON line, and keeps
 ``DIR/truth.jsonl``: per frame, the target's and the focus's true positions and the output's
-state and the joints, so that a test can check from the room's side that nothing was irradiated off target.
+state and the joints, so that a test can check from the room's side that nothing was irradiated off target
+(with the breast phantom, ``[sim] phantom = "breast"``, a first line gives the lesion's shape,
+``{"phantom": "breast", "lesion": {"center_mm", "semi_axes_mm", "yaw_deg"}}``, and every frame its
+centre now, ``lesion_center``: where the drift took it).
 
 Faults, on demand (one per line on stdin) or from a timed list (``--faults FILE``: JSON, a
 list of ``{"at_s": T, "fault": NAME, "arg": ..}``; times from the room's start)::
@@ -165,6 +168,9 @@ class HardwareRoom:
         ready = await loop.run_in_executor(None, self.pipe.recv)
         assert ready[0] == "ready"
         self.truth = open(self.dir / "truth.jsonl", "w", buffering=1)
+        lesion = self.room.lesion_at(0.0)
+        if lesion is not None:  # the breast phantom's lesion, as configured: the first line
+            self.truth.write(json.dumps({"t": time.monotonic(), "phantom": "breast", "lesion": lesion}) + "\n")
         self.info = {
             "slcan": self.bridge.path,
             "cia402_nodes": {j: d.node.id for j, d in self.cia.items()},
@@ -274,10 +280,12 @@ class HardwareRoom:
             self.images.send(messages)
             focus = self.room.robot.focus(q)
             m = self.module
+            lesion = self.room.lesion_at(now - self.t_start)
             self.truth.write(
                 json.dumps(
                     {
                         "t": now,
+                        **({} if lesion is None else {"lesion_center": lesion["center_mm"]}),
                         "target": None if target is None else [round(x, 4) for x in target],
                         "focus": [round(float(x), 4) for x in focus],
                         "q": [round(float(x), 5) for x in q],  # the joints: the planes' true poses follow from them

@@ -25,11 +25,12 @@ import numpy as np
 
 from drivers.roomlink.wire import Decoder, WireError, encode_frame, encode_json
 from niuts_daemon.config import Config, NoiseConfig
+from simroom.breast import BreastPhantom, drift_at, set_gain
 from simroom.patient import Breathing, BreathingParams
 from simroom.phantom import Phantom, PhantomParams
 from simroom.scanner import PlaneScanner
 from simroom.speckle import SpeckleFieldScanner
-from simroom.truth import TruthRobot, image_to_ee
+from simroom.truth import TruthRobot, image_to_ee, translation
 
 
 def noise_at(cfg: Config, t: float, override: dict | None = None) -> NoiseConfig:
@@ -144,6 +145,13 @@ class Room:
         self.scanners: list[PlaneScanner] = []
         if not world:  # the room's device process: axes, power and focus only
             return
+        if s.phantom == "breast":
+            self.phantom = BreastPhantom(s.breast, seed=s.seed)
+            self.scanners = [make_scanner(cfg, self.phantom, i, pose) for i, pose in enumerate(poses)]
+            at_lesion = translation(s.breast.lesion_center_mm)  # the beam upright, its focus on the lesion
+            for sc, m in zip(self.scanners, self.image_to_ee, strict=True):
+                set_gain(sc, at_lesion @ m)
+            return
         params = PhantomParams(stone=s.stone, rib=s.rib, stone_center=tuple(self.target0), seed=s.seed)
         self.phantom = Phantom(params, phantom_boxes(cfg, poses))
         self.scanners = [make_scanner(cfg, self.phantom, i, pose) for i, pose in enumerate(poses)]
@@ -191,9 +199,28 @@ class Room:
             if self.enabled[j]:
                 self.actual[i] += step[i]
 
+    def displacement(self, t: float) -> np.ndarray:
+        """The patient's displacement at room time t (s): the breathing, and the breast's drift."""
+        d = self.breathing.displacement(t)
+        if self.cfg.sim.phantom == "breast":
+            d = d + drift_at(self.cfg.sim.breast, t)
+        return d
+
+    def lesion_at(self, t: float) -> dict | None:
+        """Ground truth of the breast's lesion at room time t: centre (moved), semi-axes, yaw; None for the kidney."""
+        if self.cfg.sim.phantom != "breast":
+            return None
+        b = self.cfg.sim.breast
+        c = np.asarray(b.lesion_center_mm, dtype=float) + self.displacement(t)
+        return {
+            "center_mm": [round(float(x), 4) for x in c],
+            "semi_axes_mm": list(b.lesion_semi_axes_mm),
+            "yaw_deg": b.lesion_yaw_deg,
+        }
+
     def target_at(self, t: float) -> np.ndarray:
         """Ground truth: the tracked target in the base frame at room time t (s)."""
-        return self.world_phantom().position(self.target0, self.breathing.displacement(t))[0]
+        return self.world_phantom().position(self.target0, self.displacement(t))[0]
 
     def plane_poses(self) -> list[np.ndarray]:
         """image -> base of every plane for the robot's actual pose."""
@@ -202,7 +229,7 @@ class Room:
 
     def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """(target in base, one frame per plane) at room time t."""
-        d = self.breathing.displacement(t)
+        d = self.displacement(t)
         nl = noise_at(self.cfg, t, override)
         ee = self.robot.ee_pose(self.actual)
         focus = (ee @ np.append(self.focus_in_ee, 1.0))[:3]
