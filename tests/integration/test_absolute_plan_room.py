@@ -4,7 +4,7 @@ RS-232 SCL drive in degrees; J2-J5 on CiA 402 over slcan; the output on Modbus T
 on OpenIGTLink), checked from the room's side: its truth log (the focus from its drives'
 positions, its output module's state) while the output was on. The spots are poses about the
 robot's home at its beam angles (theta 120, phi 0: J1 holds), on the room's static phantom (no
-breathing); the room has no breast phantom yet. The daemon runs on the relaxed limits of a
+breathing; the breast phantom is tests/integration/test_breast_workflow.py's). The daemon runs on the relaxed limits of a
 loaded 2-core machine (tests.helpers.timing, through the end-to-end test's Room)."""
 
 from __future__ import annotations
