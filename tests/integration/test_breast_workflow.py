@@ -197,7 +197,8 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
             if s["mode"] == "DISARMED":
                 if s["faults"]:
                     daemon.recover()
-                elif all(p["state"] == "tracking" for p in s["planes"]):
+                else:  # tracking need not hold here: a plan paused on its way is off its template, and
+                    # each spot takes its own reference once settled (target.plan_reference = "spot")
                     daemon.call("arm")
                     daemon.call("fire")
             time.sleep(0.3)
