@@ -206,8 +206,9 @@ class Daemon:
 
     def template(self) -> dict:
         """The pre-operative clip and the robust template (5 breaths: the build needs 3 whole
-        ones), as the operator records it: again, up to three times, when it is refused."""
-        for attempt in range(3):
+        ones), as the operator records it: again, up to five times, when it is refused (the
+        untuned patient's lateral plane sees the target in about a fifth of each breath)."""
+        for attempt in range(5):
             rid = self.c.send("template", seconds=20)
             progress, done, refused = [], None, None
             while done is None and refused is None:
@@ -215,7 +216,7 @@ class Daemon:
                 if r.get("id") != rid:
                     continue
                 if "ok" in r and not r["ok"]:
-                    assert r["error"]["code"] == "refused" and attempt < 2, r
+                    assert r["error"]["code"] == "refused" and attempt < 4, r
                     refused = r
                 progress += [r["progress"]] if "progress" in r else []
                 done = r.get("done")
