@@ -29,11 +29,15 @@ async def module():
     await sim.stop()
 
 
-async def _armed_daemon(port: int, tmp_path):
+async def _armed_daemon(port: int, tmp_path, edit=None):
+    """``tests.helpers.armed_daemon`` on the module at ``port``, still breathing, irradiating;
+    ``edit(d)`` changes its configuration (a dict of config.toml) first."""
     d = tomllib.loads((REPO / "config.toml").read_text())
     d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
     d["sim"]["drift_mm"] = 0.0
     d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": port}
+    if edit is not None:
+        edit(d)
     path = tmp_path / "daemon.json"
     path.write_text(parse_config(d).model_dump_json())
     child = await asyncio.create_subprocess_exec(

@@ -6,22 +6,18 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import socket
-import sys
 import time
-import tomllib
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from niuts_daemon.config import parse_config
 from niuts_daemon.operator.stop_socket import stop_socket_path
 from simroom.devices.modbus_module import OutputModule, SimModbusModule
 from tests.helpers.run import run_ctl
 from tests.integration.test_control import Client, _cfg, _with_service
+from tests.integration.test_guard import _armed_daemon, _finish, _first_off_after, _on_now
 from tests.integration.test_stop_always import _irradiating
-from tests.paths import REPO
 
 
 @pytest.fixture
@@ -50,35 +46,17 @@ async def test_a_stop_on_the_stop_socket_turns_power_off_while_the_event_loop_is
     """The daemon's loop is held for 300 ms (a stage that keeps it); a STOP sent meanwhile must
     reach the module as a write while the loop is still held, not when it is free again (the
     control socket's STOP) nor by the cycle watchdog (set to 900 ms here)."""
-    d = tomllib.loads((REPO / "config.toml").read_text())
-    d["sim"]["breathing_pp_mm"] = [0.0, 0.0, 0.0]
-    d["sim"]["drift_mm"] = 0.0
-    d["hifu"]["output"] = {"backend": "modbus", "host": "127.0.0.1", "port": module.port}
-    d["service"]["watchdog_ms"] = 900.0
-    d.setdefault("guard", {})["enabled"] = False  # the guard would trip on the held loop's silence
     sock = tmp_path / "c.sock"
-    d["control"] = {"socket": str(sock)}
-    path = tmp_path / "daemon.json"
-    path.write_text(parse_config(d).model_dump_json())
-    child = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "tests.helpers.armed_daemon",
-        str(path),
-        cwd=REPO,
-        stdin=asyncio.subprocess.PIPE,
-        stdout=asyncio.subprocess.PIPE,
-    )
+
+    def edit(d: dict) -> None:
+        d["service"]["watchdog_ms"] = 900.0
+        d.setdefault("guard", {})["enabled"] = False  # the guard would trip on the held loop's silence
+        d["control"] = {"socket": str(sock)}
+
+    child = await _armed_daemon(module.port, tmp_path, edit)
     m = module.module
     try:
-        line = await asyncio.wait_for(child.stdout.readline(), 90)
-        assert line.strip() == b"on", line
-        for _ in range(20):  # a late frame on a busy machine may have paused it
-            if m.powered:
-                break
-            child.stdin.write(b"arm\n")
-            await asyncio.sleep(0.3)
-        assert m.powered
+        await _on_now(child, m)  # a late frame on a busy machine may have paused it
         child.stdin.write(b"block\n")
         await child.stdin.drain()
         t_block = float((await asyncio.wait_for(child.stdout.readline(), 10)).split()[1])
@@ -87,18 +65,12 @@ async def test_a_stop_on_the_stop_socket_turns_power_off_while_the_event_loop_is
         reply = await _in_thread(_stop_line, stop_socket_path(sock))
         assert reply["ok"] and reply["result"]["mode"] == "DISARMED", reply
         await asyncio.sleep(0.2)
-        off = next((e for e in m.log if e["t"] >= t_stop and not (e["enable"] and e["level"] > 0)), None)
+        off = _first_off_after(m, t_stop)
         assert off is not None and off["why"] == "write", m.log[-4:]
         assert off["t"] < t_block + 0.3, "power went off only once the loop was free"
         assert not m.powered
     finally:
-        if child.returncode is None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                await asyncio.wait_for(child.wait(), 30)
-            except TimeoutError:
-                child.kill()
-                await child.wait()
+        await _finish(child)
 
 
 async def test_the_stop_socket_takes_only_stop_and_names_what_it_refuses(tmp_path):
