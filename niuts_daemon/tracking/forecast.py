@@ -59,15 +59,22 @@ class BreathingPredictor:
 
     def predict(self, horizon_s: float) -> np.ndarray | None:
         """Where the target will be ``horizon_s`` after the newest sample; None without data."""
+        path = self.predict_path(np.array([horizon_s], dtype=float))
+        return None if path is None else path[0]
+
+    def predict_path(self, horizons_s: np.ndarray) -> np.ndarray | None:
+        """Where the target will be at each of ``horizons_s`` (N,) after the newest sample,
+        (N, 3) mm, from one search for the analogs; None without data."""
         if len(self.t) < 2:
             return None
+        hs = np.asarray(horizons_s, dtype=float)
         t = np.asarray(self.t)
         p = np.asarray(self.p)
         if not self.ready:
             v = (p[-1] - p[-2]) / max(t[-1] - t[-2], 1e-6)
-            return p[-1] + v * horizon_s
+            return p[-1][None, :] + hs[:, None] * v[None, :]
         grid = np.arange(t[0], t[-1] + 1e-9, 1.0 / self.fs)
         pattern = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(p.shape[1])])
         k = max(3, int(round(self.history_s * self.fs)))
         recent_t = t[-4 * k :]
-        return Predictor(pattern, self.fs, self.history_s).predict(recent_t, p[-len(recent_t) :], horizon_s)
+        return Predictor(pattern, self.fs, self.history_s).predict_path(recent_t, p[-len(recent_t) :], hs)

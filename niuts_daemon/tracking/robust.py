@@ -88,27 +88,34 @@ class Predictor:
 
     def predict(self, hist_t: np.ndarray, hist_xy: np.ndarray, horizon_s: float) -> np.ndarray:
         """Position ``horizon_s`` after the newest of the (t, xy) history."""
+        return self.predict_path(hist_t, hist_xy, np.array([horizon_s], dtype=float))[0]
+
+    def predict_path(self, hist_t: np.ndarray, hist_xy: np.ndarray, horizons_s: np.ndarray) -> np.ndarray:
+        """Positions at each of ``horizons_s`` (N,) after the newest of the (t, xy) history,
+        (N, dim): one search for the analogs (among the pattern's windows that reach the
+        longest horizon), read at every horizon. One horizon gives :meth:`predict`."""
+        hs = np.maximum(np.asarray(horizons_s, dtype=float), 0.0)
         last = hist_xy[-1]
         if len(hist_t) < 2:
-            return last.copy()
+            return np.repeat(last[None, :], len(hs), axis=0)
+        v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
+        linear = last[None, :] + hs[:, None] * v[None, :]
         if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < self.k + 2:
-            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
-            return last + v * horizon_s
+            return linear
         if self.fs is None:
             raise ValueError("a breathing pattern needs its sample rate (pattern_fs)")
         # resample the recent history at the pattern's rate, as displacements from the newest point
         ts = hist_t[-1] - np.arange(self.k)[::-1] / self.fs
         if ts[0] < hist_t[0]:
-            v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
-            return last + v * horizon_s
+            return linear
         rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
         pat = self.pattern
-        hf = max(horizon_s, 0.0) * self.fs
-        h0 = int(hf)
+        hf = hs * self.fs
+        h0 = hf.astype(int)
         frac = hf - h0
-        n = len(pat) - self.k - h0 - 1
+        n = len(pat) - self.k - int(h0.max()) - 1
         if n <= 0:
-            return last.copy()
+            return np.repeat(last[None, :], len(hs), axis=0)
         # windows of the pattern as displacements from their newest point (vectorised)
         idx = np.arange(n)[:, None] + np.arange(self.k)[None, :]
         wins = pat[idx] - pat[idx[:, -1]][:, None, :]
@@ -122,10 +129,13 @@ class Predictor:
                 if len(picks) == self.analogs:
                     break
         js = np.asarray(picks) + self.k - 1  # the analogs' newest samples
-        ahead = pat[js + h0] + frac * (pat[js + h0 + 1] - pat[js + h0])
         w = 1.0 / (cost[picks] + 1e-6 * self.k)
-        step = ((ahead - pat[js]) * w[:, None]).sum(axis=0) / w.sum()
-        return last + step
+        # ahead[h, a]: analog a's position at horizon h
+        ahead = pat[js[None, :] + h0[:, None]] + frac[:, None, None] * (
+            pat[js[None, :] + h0[:, None] + 1] - pat[js[None, :] + h0[:, None]]
+        )
+        step = ((ahead - pat[js][None, :, :]) * w[None, :, None]).sum(axis=1) / w.sum()
+        return last[None, :] + step
 
 
 @dataclass

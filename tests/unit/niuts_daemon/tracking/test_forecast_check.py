@@ -53,3 +53,19 @@ def test_no_judgement_without_a_ready_fresh_forecast():
     assert forecast_check(pr, stale, estimate(target), 2.0).trusted
     untrusted = estimate(target, trusted=False)
     assert forecast_check(pr, t + 1 / FS, untrusted, 2.0) is untrusted
+
+
+def test_the_forecast_path_is_the_forecast_at_each_horizon_from_one_search():
+    """``predict_path`` reads the same analogs at every horizon: with a pattern of several
+    breaths it is the single-horizon forecast at each, and it tracks the breathing."""
+    pr, t = fed(20.0)
+    hs = np.linspace(0.04, 0.15, 6)
+    path = pr.predict_path(hs)
+    assert path is not None and path.shape == (6, 3)
+    assert np.allclose(path, [pr.predict(h) for h in hs], atol=1e-9)
+    assert np.abs(path - np.array([breathing(t + h) for h in hs])).max() < 0.1  # mm, a clean breath
+    short = BreathingPredictor(FS)
+    short.add(0.0, breathing(0.0))
+    short.add(1 / FS, breathing(1 / FS))  # before the pattern: the last velocity
+    v = (breathing(1 / FS) - breathing(0.0)) * FS
+    assert np.allclose(short.predict_path(hs), breathing(1 / FS) + hs[:, None] * v)
