@@ -155,11 +155,11 @@ class TargetConfig(Model):
         "this many cycles: a jittering or oscillating estimate, or a focus still settling, gets no power",
     )
     acting_error: bool = Field(
-        False,
-        description="also judge the error over the interval the power acts in (the target along its measured "
-        "velocity against the focus now and at this cycle's setpoint, until the stale-frame off): safer against a "
-        "servo that overshoots while the frame ages; costs duty while following at speed (off by default until "
-        "its margin is measured against the ground truth)",
+        True,
+        description="cap either law's level by the error over the interval the power acts in (the target along the "
+        "breathing forecast against the focus going from the drives' position to this cycle's setpoint, until the "
+        "stale-frame off), zero model_margin_mm before the limit: safer against a servo that overshoots or lags "
+        "while the frame ages",
     )
     power_law: Literal["margin", "predicted"] = Field(
         "margin",
@@ -177,8 +177,9 @@ class TargetConfig(Model):
         0.5,
         ge=0,
         le=2.0,
-        description="predicted law: what no residual shows (calibration, a bias common to every frame), mm "
-        "(bench/treatment.py measures the estimate against the ground truth)",
+        description="what no residual shows (calibration, a bias common to every frame, the forecast's miss), mm: "
+        "the predicted law's margin and the acting error's (bench/treatment.py measures the estimate against "
+        "the ground truth)",
     )
 
     @model_validator(mode="after")

@@ -40,7 +40,7 @@ from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unr
 from niuts_daemon.joints import JointReading, JointReports
 from niuts_daemon.lateness import LateTolerance
 from niuts_daemon.plane_tracking import PlaneTracking, forecast_check, roi
-from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, ramp
+from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, focus_path_mm, ramp
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.robot.motion import Motion
@@ -486,7 +486,7 @@ class Cycle:
                     run.pause()  # not irradiating (or done): its motion ends, the axes hold
                 est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
                 planned = self.controls.planned_level if run is None else 0.0  # an absolute plan's power is its own
-            level = await self._power_level(est, t_cap, planned, joints, cmd)
+            level = await self._power_level(est, t_cap, planned, joints, cmd, clock.t0)
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
@@ -703,30 +703,30 @@ class Cycle:
         planned: float,
         joints: JointReading | None = None,
         cmd: MotionCommand | None = None,
+        t0: float | None = None,
     ) -> float:
         """The power law's level for this cycle from the ``planned`` level (0 for a bad plan,
         which latches): the margin law, or with ``target.power_law = "predicted"`` the error
         predicted over the interval this write acts in (the estimate of the frames captured at
-        ``t_cap``). With ``target.acting_error``, either law also takes the error over the interval
-        the power acts in as the cycle knows it (:meth:`_acting_error`): no power while that is
-        unknown or too large."""
-        acting = self._acting_error(est, t_cap, joints, cmd) if self.cfg.target.acting_error else None
+        ``t_cap``). With ``target.acting_error`` (the default), either law's level is also capped
+        by the error over the interval the power acts in as the cycle knows it
+        (:meth:`_acting_error`), ramped as the margin law is: to zero ``target.model_margin_mm``
+        before the limit (what it cannot see: the forecast's miss, a bias of the tracking or the
+        calibration); no power while that is unknown or too large."""
+        tc = self.cfg.target
+        acting = (
+            self._acting_error(est, t_cap, time.monotonic() if t0 is None else t0, joints, cmd)
+            if tc.acting_error
+            else None
+        )
         try:
-            tc = self.cfg.target  # the estimate may be off by the margin: zero power that much before the limit
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(planned, est)
-                if tc.acting_error:
-                    bound = None if acting is None else acting + self.power_law.model_margin_mm
-                    level = min(level, ramp(planned, bound, tc.limit_mm, self.power_law.full_fraction))
-            else:
-                level = power_request(
-                    planned,
-                    est,
-                    tc.limit_mm - tc.estimate_margin_mm,
-                    # the worst counts; an unknown one is no power
-                    recent=(*self._recent_err, acting) if tc.acting_error else tuple(self._recent_err),
-                )
+            else:  # the estimate may be off by the margin: zero power that much before the limit
+                level = power_request(planned, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err))
+            if tc.acting_error:  # zero model_margin_mm before the limit, full up to half of that
+                level = min(level, ramp(planned, acting, tc.limit_mm - tc.model_margin_mm))
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
@@ -734,36 +734,41 @@ class Cycle:
         return level
 
     def _acting_error(
-        self, est: TargetEstimate, t_cap: float, joints: JointReading | None, cmd: MotionCommand | None
+        self, est: TargetEstimate, t_cap: float, t0: float, joints: JointReading | None, cmd: MotionCommand | None
     ) -> float | None:
-        """The error over the interval the power written now can act in (until the next write,
-        or the stale-frame off: ``stale_off_after``), from the aimed target carried along its
-        measured velocity and the focus where the drives report it now and where this cycle's
-        setpoint sends it (:func:`niuts_daemon.power_law.acting_error_mm`). None while it
-        cannot be told: no trusted estimate, no velocity yet, no joint reading."""
+        """The error over the interval the power written now can act in: from the write until
+        the stale-frame off (``stale_off_after`` from this cycle's frames, ``t0``), when no later
+        write replaces it. The aimed target is carried along the breathing forecast (or, before
+        the forecast has its pattern, along its measured velocity); the focus goes from where the
+        drives report it now to this cycle's setpoint over a period, and stays
+        (:func:`niuts_daemon.power_law.acting_error_mm`). None while it cannot be told: no
+        trusted estimate, no velocity yet, no joint reading."""
         # the aimed point: the focus plus its error (the tracked target, a relative spot on it,
         # or an absolute plan's spot)
         aimed = None if est.error_mm is None else np.asarray(est.focus_mm, float) + np.asarray(est.error_mm, float)
         self.target_motion.add(t_cap, aimed if est.trusted else None)
-        v = self.target_motion.velocity()
-        if v is None or aimed is None or joints is None:
+        if aimed is None or not est.trusted or joints is None:
             return None
         try:
             now_pose = self.kin.forward(joints.q)
             end_pose = self.kin.forward(cmd.setpoint) if cmd is not None and cmd.setpoint is not None else now_pose
         except Exception:  # a pose the model cannot place is no power
             return None
-        f = np.append(self.focus_in_ee, 1.0)
         t_write = time.monotonic()
-        return acting_error_mm(
-            aimed,
-            t_cap,
-            v,
-            (now_pose @ f)[:3],
-            t_write,
-            (end_pose @ f)[:3],
-            t_write + self.stale_off_after,
-        )
+        ts = np.linspace(t_write, max(t_write, t0 + self.stale_off_after), 6)
+        moves = None
+        pr = self.predictor
+        if pr is not None and pr.ready and pr.t and pr.t[-1] == t_cap:  # the forecast from this very frame
+            ahead = pr.predict_path(ts - t_cap)
+            moves = None if ahead is None else ahead - pr.p[-1][None, :]
+        if moves is None:
+            v = self.target_motion.velocity()
+            if v is None:
+                return None
+            moves = (ts - t_cap)[:, None] * v[None, :]
+        f = np.append(self.focus_in_ee, 1.0)
+        focus = focus_path_mm(ts, (now_pose @ f)[:3], t_write, (end_pose @ f)[:3], self.period)
+        return acting_error_mm(aimed[None, :] + moves, focus)
 
     async def _judge(
         self, clock: StageClock, level: float, est: TargetEstimate, joints: JointReading, fresh: bool

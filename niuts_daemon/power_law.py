@@ -208,28 +208,34 @@ class TargetMotion:
         return (p1 - p0) / max(t1 - t0, (len(self._hist) - 1) * self.min_spacing_s)
 
 
-def acting_error_mm(
-    target_mm: np.ndarray,
-    t_cap: float,
-    velocity_mm_s: np.ndarray,
-    focus_now_mm: np.ndarray,
-    t_write: float,
-    focus_end_mm: np.ndarray,
-    t_end: float,
-) -> float:
-    """The error over the interval the power written now acts in, [t_write, t_end], from what
-    the cycle knows rather than from the frame alone: the target (captured at ``t_cap``) carried
-    along its measured velocity, against the focus where the drives report it now at the start
-    and where this cycle commands it (the setpoint) at the end. The error is close to linear
-    over so short an interval, so its largest norm is at one of the two ends.
+def focus_path_mm(
+    ts: np.ndarray, focus_now_mm: np.ndarray, t_write: float, setpoint_mm: np.ndarray, reach_s: float
+) -> np.ndarray:
+    """Where the focus is at the times ``ts`` (N,) after a write at ``t_write``: from where the
+    drives report it now, linearly to this cycle's setpoint over ``reach_s`` (a CiA 402 drive
+    in cyclic synchronous position interpolates to its setpoint over the period after the
+    SYNC), then held there (no further write: the frames stopped). Returns (N, 3) mm."""
+    a = np.clip((np.asarray(ts, dtype=float) - t_write) / max(reach_s, 1e-9), 0.0, 1.0)[:, None]
+    f0 = np.asarray(focus_now_mm, dtype=float)
+    return f0 + a * (np.asarray(setpoint_mm, dtype=float) - f0)
+
+
+def acting_error_mm(target_path_mm: np.ndarray, focus_path: np.ndarray) -> float:
+    """The error over the interval the power written now acts in, from what the cycle knows
+    rather than from the frame alone: the largest distance between the target's path over the
+    interval (the aimed point at the frame's capture carried along the breathing forecast, or
+    along its measured velocity) and the focus's (:func:`focus_path_mm`), sampled at the same
+    times (both (N, 3) mm).
 
     The frame's own error describes the moment of capture, a latency (40-70 ms at 30 frames/s)
     before the power acts. A servo that overshoots and turns back while the tissue moves on (a
     treatment run at 30 frames/s measured it: an estimate of 0.32 mm and 0.64 mm while the
-    focus was truly 0.85-1.58 mm off, the power on) is seen here, in the setpoint."""
-    start = target_mm + velocity_mm_s * (t_write - t_cap) - focus_now_mm
-    end = target_mm + velocity_mm_s * (t_end - t_cap) - focus_end_mm
-    return float(max(np.linalg.norm(start), np.linalg.norm(end)))
+    focus was truly 0.85-1.58 mm off, the power on), or one that lags a target accelerating out
+    of the breath's pause (the end-to-end test's untuned patient, 20 mm breathing: the frame's
+    error within the law's zero while the focus was truly 1.5-1.7 mm off), is seen here, in the
+    setpoint against the forecast."""
+    d = np.asarray(target_path_mm, dtype=float) - np.asarray(focus_path, dtype=float)
+    return float(np.max(np.linalg.norm(d, axis=-1)))
 
 
-__all__ = ["PredictedErrorLaw", "TargetMotion", "acting_error_mm", "ramp"]
+__all__ = ["PredictedErrorLaw", "TargetMotion", "acting_error_mm", "focus_path_mm", "ramp"]

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from niuts_daemon.config import parse_config
 from niuts_daemon.errors import ConfigError
-from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, ramp
+from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, focus_path_mm, ramp
 from niuts_daemon.stages import TargetEstimate
 from tests.paths import DEFAULT_CONFIG
 
@@ -223,32 +223,60 @@ def test_the_acting_error_sees_a_focus_turning_back_while_the_tissue_moves_on():
     """The trace from a 30 frames/s treatment run: the frame said 0.32 mm, the focus was truly
     0.85-1.58 mm off while the power was on. The target moved +x at 14.5 mm/s, captured 41 ms
     before the write; the focus at -3.30 now, the setpoint sending it back to -3.50."""
-    target = np.array([-3.41, 0.0, 0.0])
-    e = acting_error_mm(
-        target, 0.0, np.array([14.5, 0, 0]), np.array([-3.30, 0, 0]), 0.041, np.array([-3.50, 0, 0]), 0.041 + 0.047
-    )
+    target, v = np.array([-3.41, 0.0, 0.0]), np.array([14.5, 0, 0])
+    t_w, t_e = 0.041, 0.041 + 0.047
+    ts = np.linspace(t_w, t_e, 6)
+    path = target + ts[:, None] * v
+    e = acting_error_mm(path, focus_path_mm(ts, np.array([-3.30, 0, 0]), t_w, np.array([-3.50, 0, 0]), 0.033))
     assert e == pytest.approx(-3.41 + 14.5 * 0.088 + 3.50, abs=1e-9)  # at the end: 1.37 mm
-    law_limit = 1.5 - 0.6  # the stone's margin law reaches zero there
-    assert e > law_limit
+    assert e + 0.5 > 1.5  # with its 0.5 mm model margin, past the stone's limit: no power
     # the same frame with the focus following the tissue: small
-    e = acting_error_mm(
-        target, 0.0, np.array([14.5, 0, 0]), np.array([-2.8, 0, 0]), 0.041, np.array([-2.15, 0, 0]), 0.088
-    )
+    e = acting_error_mm(path, focus_path_mm(ts, np.array([-2.8, 0, 0]), t_w, np.array([-2.15, 0, 0]), 0.047))
     assert e < 0.1
+
+
+def test_the_focus_path_reaches_the_setpoint_over_the_drives_period_and_holds_it():
+    f0, f1 = np.array([0.0, 0.0, 60.0]), np.array([1.0, -2.0, 60.0])
+    ts = np.array([0.9, 1.0, 1.05, 1.1, 1.5])
+    got = focus_path_mm(ts, f0, 1.0, f1, 0.1)
+    assert np.allclose(got[0], f0) and np.allclose(got[1], f0)  # not before the write
+    assert np.allclose(got[2], (f0 + f1) / 2)  # half-way through the period
+    assert np.allclose(got[3], f1) and np.allclose(got[4], f1)  # there, and held (no later write)
+
+
+def test_a_focus_lagging_a_target_that_accelerates_out_of_the_pause_is_seen_before_the_frame_shows_it():
+    """The untuned patient of the end-to-end test (20 mm breathing): the tissue accelerating out
+    of the breath's pause while the setpoint lags it. The frame (40 ms old at the write) shows
+    0.5 mm; along the target's path, by the stale-frame off 90 ms later, the focus is over 1 mm off."""
+    a = np.array([120.0, 0.0, 0.0])  # mm/s^2 out of the pause, from 5 mm/s at capture
+    t_w, t_e = 0.040, 0.130
+    ts = np.linspace(t_w, t_e, 6)
+    path = np.array([0.6, 0, 0]) + ts[:, None] * np.array([5.0, 0, 0]) + 0.5 * ts[:, None] ** 2 * a
+    focus_now, setpoint = np.array([0.1, 0, 0]), np.array([0.6, 0, 0])  # the command behind the tissue
+    e = acting_error_mm(path, focus_path_mm(ts, focus_now, t_w, setpoint, 0.067))
+    assert e == pytest.approx(np.linalg.norm(path[-1] - setpoint), abs=1e-9)
+    assert e + 0.5 > 1.5  # with the model margin: no power
 
 
 @given(
     st.lists(st.floats(-50, 50), min_size=3, max_size=3),
     st.lists(st.floats(-40, 40), min_size=3, max_size=3),
     st.floats(0.0, 0.1),
-    st.floats(0.0, 0.1),
+    st.floats(0.001, 0.1),
 )
 @settings(max_examples=200, deadline=None)
-def test_the_acting_error_is_the_exact_error_for_a_straight_motion_at_both_ends(p, v, dt_write, dt_act):
-    """Target and focus on straight lines: the bound equals the larger true error at the ends."""
+def test_the_acting_error_is_the_largest_sampled_error_and_exact_for_straight_motion(p, v, dt_write, reach):
+    """Target on a straight line, the focus reaching its setpoint over ``reach``: the error is
+    linear in time on each piece, so its largest norm over the samples is at the write, the
+    setpoint's reach or the end, and the function returns the largest of those."""
     p, v = np.asarray(p), np.asarray(v)
     focus0, focus1 = np.array([1.0, -2.0, 60.0]), np.array([1.5, -2.0, 60.2])
-    t_w, t_e = dt_write, dt_write + dt_act
-    got = acting_error_mm(p, 0.0, v, focus0, t_w, focus1, t_e)
-    want = max(np.linalg.norm(p + v * t_w - focus0), np.linalg.norm(p + v * t_e - focus1))
+    t_w = dt_write
+    ts = np.array([t_w, t_w + reach, t_w + 0.1])
+    got = acting_error_mm(p + ts[:, None] * v, focus_path_mm(ts, focus0, t_w, focus1, reach))
+    want = max(
+        np.linalg.norm(p + v * t_w - focus0),
+        np.linalg.norm(p + v * (t_w + reach) - focus1),
+        np.linalg.norm(p + v * (t_w + 0.1) - focus1),
+    )
     assert got == pytest.approx(want, rel=1e-9, abs=1e-9)
