@@ -70,6 +70,9 @@ class Service:
         self.focus: FocusDriver = built.focus
         self._loop: asyncio.AbstractEventLoop | None = None  # the service's loop, once started
         self.watchdog = self._make_watchdog()  # its thread starts with the service
+        if hasattr(self.power, "off_elsewhere_t"):  # an enable read back off after its trip line's off is that off
+            wd = self.watchdog
+            self.power.off_elsewhere_t = lambda: wd.last_trip_t
         self.cycle = Cycle(
             cfg,
             self.sources,

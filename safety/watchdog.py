@@ -148,6 +148,13 @@ class CycleWatchdog:
         return self.offs_requested != self.offs_latched
 
     @property
+    def last_trip_t(self) -> float | None:
+        """When this watchdog's own line last sent an enable off (CLOCK_MONOTONIC), None if never;
+        any thread (one attribute read each)."""
+        line = self._line
+        return getattr(line, "t_trip", None) if line is not None else None
+
+    @property
     def ready(self) -> bool:
         """Running, and (for a line of its own) connected: the independent off path is there."""
         if not self._thread.is_alive() or self._stop.is_set() or self.error:

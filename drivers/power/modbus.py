@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 
 import structlog
 from pymodbus import FramerType
@@ -55,6 +56,9 @@ class ModbusPowerOutput(LifecycleMixin):
         self._connects = 0
         self._lock = asyncio.Lock()
         self._t_watchdog_check = 0.0
+        # when another connection of ours (the cycle watchdog's trip line) last sent the enable
+        # off, CLOCK_MONOTONIC: an enable that reads back off after such an off is that off
+        self.off_elsewhere_t: Callable[[], float | None] | None = None
 
     @property
     def output(self) -> tuple[float, bool]:
@@ -163,6 +167,7 @@ class ModbusPowerOutput(LifecycleMixin):
     async def _write(self, level: float, enable: bool) -> None:
         c = self.cfg
         raw = int(round(level * c.level_full_scale))
+        t_begin = time.monotonic()
         async with self._lock:
             cl = self.client
             if cl is None:
@@ -184,12 +189,23 @@ class ModbusPowerOutput(LifecycleMixin):
                 )
             )
         self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
+        if enable and not en and lvl == raw and self._off_sent_since(t_begin):
+            # our own trip line turned the enable off between this write and its read-back (the
+            # early screen, a device's fault): the module did what it was told, last; it is off
+            log.info("power_off_by_trip_line", device=self.name, level=level)
+            self._output = (level, False)
+            return
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")
             raise DeviceError(
                 self.name, f"read-back level {lvl}, enable {en} does not match the written level {raw}, enable {enable}"
             )
         self._output = (level, enable)
+
+    def _off_sent_since(self, t: float) -> bool:
+        f = self.off_elsewhere_t
+        t_off = f() if f is not None else None
+        return t_off is not None and t_off >= t
 
     async def set_output(self, level: float, enable: bool) -> None:
         """Write level and enable, read both back; a failure faults the output."""

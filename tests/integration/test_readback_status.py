@@ -146,3 +146,35 @@ def test_the_report_marks_the_time_the_power_was_unknown(tmp_path):
         f.attrs["planes"] = '["center", "lateral"]'
     r = plot(path, tmp_path / "s.png")
     assert r["power_unknown_s"] == pytest.approx(40 / 30.0, abs=0.05)
+
+
+async def test_an_enable_our_trip_line_turned_off_before_the_read_back_is_that_off_not_a_fault(module):
+    """The cycle watchdog's trip line (the early screen, a drive's EMCY) sends the enable off on
+    its own connection while a write of the main output is between its writes and its
+    read-back: the read-back finds the enable off. That is the module doing what it was told,
+    last: the output is off, and nothing is faulted. An enable found off with no trip of ours
+    since the write began is still a fault."""
+    out = ModbusPowerOutput(ModbusPowerBackend(host="127.0.0.1", port=module.port))
+    await out.connect()
+    try:
+        await out.activate()
+        trips: list[float] = []
+        real_write_coil = out.client.write_coil
+
+        async def write_then_tripped(*a, **kw):  # turning on writes the level, then the enable
+            r = await real_write_coil(*a, **kw)
+            trips.append(time.monotonic())
+            module.module._set_outputs(enable=False, why="trip line")  # what the trip line's write does
+            return r
+
+        out.client.write_coil = write_then_tripped
+        out.off_elsewhere_t = lambda: trips[-1] if trips else None
+        await out.set_output(0.5, True)
+        assert out.output == (0.5, False) and out.state.value == "active"
+        assert not module.module.powered
+        out.off_elsewhere_t = lambda: time.monotonic() - 10.0
+        with pytest.raises(DeviceError, match="does not match"):
+            await out.set_output(0.5, True)
+        assert out.state.value == "fault"
+    finally:
+        await out.close()
