@@ -184,6 +184,9 @@ class TargetMotion:
 
     def __init__(self, span_s: float, min_samples: int = 3, min_spacing_s: float = 0.0):
         self.span_s, self.min_samples, self.min_spacing_s = span_s, max(2, min_samples), min_spacing_s
+        # a loaded machine's cycle that takes every other frame: up to twice the span, so that
+        # min_samples estimates are still found (no velocity would be no power, at rest too)
+        self.max_span_s = 2.0 * span_s
         self._hist: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=32)
 
     def add(self, t: float, target_mm: np.ndarray | None) -> None:
@@ -194,18 +197,23 @@ class TargetMotion:
         if self._hist and t <= self._hist[-1][0]:
             return
         self._hist.append((t, np.asarray(target_mm, dtype=float).copy()))
-        while self._hist and t - self._hist[0][0] > self.span_s:
+        while self._hist and t - self._hist[0][0] > self.max_span_s:
             self._hist.popleft()
 
     def velocity(self) -> np.ndarray | None:
-        """mm/s, or None while fewer than ``min_samples`` estimates are in the span."""
-        if len(self._hist) < self.min_samples:
+        """mm/s, or None while fewer than ``min_samples`` estimates are in the span (or, when
+        frames were skipped, in twice the span)."""
+        t1, p1 = self._hist[-1] if self._hist else (0.0, None)
+        within = [h for h in self._hist if t1 - h[0] <= self.span_s]
+        if len(within) < self.min_samples:
+            within = list(self._hist)
+        if p1 is None or len(within) < self.min_samples:
             return None
-        (t0, p0), (t1, p1) = self._hist[0], self._hist[-1]
+        t0, p0 = within[0]
         # frames of a source come a frame period apart: estimates captured closer than
         # ``min_spacing_s`` (half a period: nothing a real source delivers, but back-to-back test
         # frames) are not taken for a speed of their sub-pixel differences
-        return (p1 - p0) / max(t1 - t0, (len(self._hist) - 1) * self.min_spacing_s)
+        return (p1 - p0) / max(t1 - t0, (len(within) - 1) * self.min_spacing_s)
 
 
 def focus_path_mm(

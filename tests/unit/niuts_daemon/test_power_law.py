@@ -219,6 +219,19 @@ def test_target_motion_needs_three_trusted_estimates_and_a_gap_starts_it_afresh(
     assert np.allclose(m.velocity(), [0.1 / P, 0, 0])  # only the last 3.5 periods count
 
 
+def test_target_motion_still_measures_when_a_loaded_cycle_takes_every_other_frame():
+    """Two periods between trusted estimates: three are never within 3.5 periods, but they are
+    within twice that, so a target at rest still has its (zero) velocity and power its bound."""
+    m = TargetMotion(span_s=3.5 * P, min_samples=3)
+    for k in range(0, 12, 2):
+        m.add(k * P, np.array([0.5 * k * P, 0.0, 0.0]))
+    assert np.allclose(m.velocity(), [0.5, 0, 0])  # over the last 6 periods: three estimates
+    m = TargetMotion(span_s=3.5 * P, min_samples=3)
+    for k in range(0, 12, 4):  # every fourth frame: three estimates span 8 periods, more than twice the span
+        m.add(k * P, np.zeros(3))
+    assert m.velocity() is None
+
+
 def test_the_acting_error_sees_a_focus_turning_back_while_the_tissue_moves_on():
     """The trace from a 30 frames/s treatment run: the frame said 0.32 mm, the focus was truly
     0.85-1.58 mm off while the power was on. The target moved +x at 14.5 mm/s, captured 41 ms
