@@ -9,8 +9,6 @@ loaded 2-core machine (tests.helpers.timing, through the end-to-end test's Room)
 
 from __future__ import annotations
 
-import json
-import time
 import tomllib
 
 import numpy as np
@@ -50,19 +48,7 @@ def test_an_absolute_plan_on_the_5dof_robot_over_the_rooms_real_transports(tmp_p
         r = daemon.call("plan", **_load_plan(str(plan_file)))
         assert r["ok"], r
         daemon.ok("track", on=True)
-        t_end = time.monotonic() + 120
-        while True:  # arm and fire (again after a fault this machine's load latched: the plan resumes)
-            s = daemon.status()
-            assert time.monotonic() < t_end, json.dumps({k: s[k] for k in ("mode", "faults", "plan", "verdict")})
-            if s["plan"]["phase"] == "done":
-                break
-            if s["mode"] == "DISARMED":
-                if s["faults"]:
-                    daemon.recover()
-                elif all(p["state"] == "tracking" for p in s["planes"]):
-                    daemon.call("arm")
-                    daemon.call("fire")
-            time.sleep(0.3)
+        daemon.fire_absolute_plan(120)
         rec = daemon.ok("plan_record")
     finally:
         if daemon is not None:

@@ -188,20 +188,7 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
         t0 = time.monotonic()
         _ok("ctl", "--socket", sock, "plan", plan)
         _ok("ctl", "--socket", sock, "track", "on")
-        t_end = time.monotonic() + 200
-        while True:  # arm and fire (again after a fault this machine's load latched: the plan resumes)
-            s = daemon.status()
-            assert time.monotonic() < t_end, json.dumps({k: s[k] for k in ("mode", "faults", "plan", "verdict")})
-            if s["plan"]["phase"] == "done":
-                break
-            if s["mode"] == "DISARMED":
-                if s["faults"]:
-                    daemon.recover()
-                else:  # tracking need not hold here: a plan paused on its way is off its template, and
-                    # each spot takes its own reference once settled (target.plan_reference = "spot")
-                    daemon.call("arm")
-                    daemon.call("fire")
-            time.sleep(0.3)
+        daemon.fire_absolute_plan(200, need_tracking=False)  # each spot takes its own reference
         times["treat_s"] = time.monotonic() - t0
         record = tmp_path / "delivered.json"
         _ok("ctl", "--socket", sock, "plan-record", "--out", record)

@@ -227,6 +227,26 @@ class Daemon:
         assert all(p["method"] == "robust" for p in done["planes"])
         return done
 
+    def fire_absolute_plan(self, timeout: float, need_tracking: bool = True) -> None:
+        """Arm and fire a loaded absolute plan until its phase is done, again after a fault this
+        machine's load latched (acknowledged: the plan resumes). ``need_tracking``: fire only
+        while every plane tracks (with ``target.plan_reference = "spot"`` tracking need not hold
+        here: a plan paused on its way is off its template, and each spot takes its own
+        reference once settled)."""
+        t_end = time.monotonic() + timeout
+        while True:
+            s = self.status()
+            assert time.monotonic() < t_end, json.dumps({k: s[k] for k in ("mode", "faults", "plan", "verdict")})
+            if s["plan"]["phase"] == "done":
+                return
+            if s["mode"] == "DISARMED":
+                if s["faults"]:
+                    self.recover()
+                elif not need_tracking or all(p["state"] == "tracking" for p in s["planes"]):
+                    self.call("arm")
+                    self.call("fire")
+            time.sleep(0.3)
+
     def run_plan(self, spots: list, timeout: float = 150.0) -> dict:
         """Load a plan of 1 s spots at these offsets, fire it, and wait until every spot is
         done (a fault that interrupts it is acknowledged and the plan fired again)."""
