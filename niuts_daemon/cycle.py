@@ -701,9 +701,9 @@ class Cycle:
         est: TargetEstimate,
         t_cap: float,
         planned: float,
-        joints: JointReading | None = None,
-        cmd: MotionCommand | None = None,
-        t0: float | None = None,
+        joints: JointReading | None,
+        cmd: MotionCommand | None,
+        t0: float,
     ) -> float:
         """The power law's level for this cycle from the ``planned`` level (0 for a bad plan,
         which latches): the margin law, or with ``target.power_law = "predicted"`` the error
@@ -714,11 +714,7 @@ class Cycle:
         before the limit (what it cannot see: the forecast's miss, a bias of the tracking or the
         calibration); no power while that is unknown or too large."""
         tc = self.cfg.target
-        acting = (
-            self._acting_error(est, t_cap, time.monotonic() if t0 is None else t0, joints, cmd)
-            if tc.acting_error
-            else None
-        )
+        acting = self._acting_error(est, t_cap, t0, joints, cmd) if tc.acting_error else None
         try:
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 self.power_law.observe(t_cap, est.error_mm)
