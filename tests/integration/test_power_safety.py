@@ -264,7 +264,11 @@ async def test_the_host_watchdog_turns_power_off_when_the_host_goes_quiet(module
     await asyncio.sleep(0.3)
     off = [e for e in m.log if e["why"] == "host_watchdog"]
     assert off and not m.powered and m.tripped
-    assert 0.1 <= off[0]["t"] - t_last < 0.2
+    # the module times out from the last request it heard (our write's read-back, just before
+    # t_last), not from our clock: never early, and within its tick and a loaded loop's delay
+    heard = m.last_request
+    assert heard <= t_last
+    assert 0.1 <= off[0]["t"] - heard < 0.25
     await out.set_output(0.0, False)  # a write takes the outputs back from the watchdog
     assert not m.tripped
     await out.close()
