@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -35,7 +36,11 @@ def _segment(args: argparse.Namespace) -> int:
             raise SegmentationError(f"{args.anchors}: expected {{'slices': [{{'anchors_mm': [[x, y, z], ...]}}]}}")
         groups = [s.get("anchors_mm") or [] for s in doc["slices"] if isinstance(s, dict)]
         anchored = anchors_to_slices(vol, groups)
-        p = LivewireParams(smooth_px=args.smooth_px)
+        if args.smooth_slices < 0:
+            raise SegmentationError(f"--smooth-slices must be 0 or more, got {args.smooth_slices}")
+        p = LivewireParams(smooth_px=args.smooth_px, smooth_slices=args.smooth_slices)
+        if args.smooth_slices == 0:
+            p = replace(p, smooth_rays=0.0)
         seg = segment(vol, anchored, p, propagate_slices=not args.no_propagate)
     except (OSError, json.JSONDecodeError) as exc:
         return _fail(f"{args.anchors}: {exc}")
@@ -140,6 +145,12 @@ def add_parsers(sub) -> None:
     sg.add_argument("--labels", metavar="LABELS.nrrd", help="also write the label volume (1 = lesion)")
     sg.add_argument("--no-propagate", action="store_true", help="only the anchored slices")
     sg.add_argument("--smooth-px", type=float, default=1.0, help="Gaussian smoothing against speckle (pixels)")
+    sg.add_argument(
+        "--smooth-slices",
+        type=float,
+        default=1.0,
+        help="the propagated contours regularised over this many slices (Gaussian sigma; 0: each slice on its own)",
+    )
     sg.set_defaults(func=_segment)
 
     pl = sub.add_parser("plan", help="treatment plans in base coordinates for the 5-DOF robot, and their evaluation")

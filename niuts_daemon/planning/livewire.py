@@ -34,6 +34,11 @@ class LivewireParams:
     snap_px: int = 3
     min_area_px: float = 12.0
     stop_ratio: float = 0.35
+    # the propagated contours regularised across slices (see segmentation.smooth_across_slices):
+    # Gaussian widths in slices and in rays (of ``n_rays`` about each contour's centre); 0 turns it off
+    smooth_slices: float = 1.0
+    smooth_rays: float = 2.0
+    n_rays: int = 90
 
 
 @dataclass(frozen=True)
@@ -41,7 +46,7 @@ class SliceContour:
     """A closed contour on slice ``index`` (pixel x, y of the slice), and where it came from."""
 
     index: int
-    points_px: np.ndarray  # (M, 2) int, x then y
+    points_px: np.ndarray  # (M, 2) x then y: Livewire's pixels (int), sub-pixel once regularised
     anchors_px: np.ndarray  # (A, 2)
     source: str  # "anchors" or "propagated"
 

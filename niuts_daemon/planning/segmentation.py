@@ -10,6 +10,14 @@ The segmentation file (``niuts-segmentation`` version 1)::
 Slices are planes of constant voxel index k (constant base z for a volume built in the base
 frame), parallel to Tang's treatment plane. Anchors come as points in mm (base frame); each
 anchored slice's points must lie on one slice.
+
+Each slice's Livewire follows its own speckle, so a propagated contour wanders by a pixel or so
+from one slice to the next where the lesion's surface does not. The propagated contours are
+therefore regularised across slices (:func:`smooth_across_slices`): each contour as a radius per
+ray about its centre, the radii and centres smoothed over neighbouring slices and rays. The
+operator's anchored slices are kept as drawn (they weigh in on their neighbours), and a contour
+that is not star-shaped about its centre (a ray crosses it more than once) is left as it is and
+left out of its neighbours' smoothing: a radius function would fill its concavity.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from niuts_daemon.volume.io import Volume
 
 FORMAT = "niuts-segmentation"
 VERSION = 1
+WIGGLE_PX = 2.0  # a ray's crossings of one contour this close together are one edge, not a concavity
 
 
 class SegmentationError(ValueError):
@@ -111,7 +120,102 @@ def segment(
                 extra.setdefault(c.index, c)
         for k, c in extra.items():
             contours.setdefault(k, c)
+        contours = smooth_across_slices(contours, p)
     return Segmentation(vol, contours)
+
+
+def _without_spurs(points: np.ndarray) -> np.ndarray:
+    """The closed path without repeated points and without the spurs where it runs out and back
+    along the same pixels (Livewire does, where a segment joins an anchor from its far side)."""
+    pts = [tuple(q) for q in np.asarray(points).tolist()]
+    for _ in range(2):  # the second pass takes a spur that straddles the path's start
+        out: list[tuple] = []
+        for q in pts:
+            if out and q == out[-1]:
+                continue
+            if len(out) >= 2 and q == out[-2]:
+                out.pop()
+                continue
+            out.append(q)
+        while len(out) > 2 and out[-1] == out[0]:
+            out.pop()
+        pts = out[len(out) // 2 :] + out[: len(out) // 2]
+    return np.asarray(pts, dtype=float)
+
+
+def _radii(points: np.ndarray, center: np.ndarray, n_rays: int) -> np.ndarray | None:
+    """The contour's distance from ``center`` along ``n_rays`` rays, or None where a ray meets
+    it more than once or not at all (the contour is not star-shaped about ``center``)."""
+    a = _without_spurs(points) - center
+    if len(a) < 3:
+        return None
+    b = np.roll(a, -1, axis=0)
+    th = np.linspace(0.0, 2 * np.pi, n_rays, endpoint=False)
+    d = np.stack([np.cos(th), np.sin(th)], axis=1)  # (R, 2)
+    # which side of each ray's line each vertex lies on; an edge crosses the line where its two
+    # ends differ (half-open: a ray through a vertex counts it once)
+    ca = d[:, None, 0] * a[None, :, 1] - d[:, None, 1] * a[None, :, 0]  # (R, M)
+    cb = d[:, None, 0] * b[None, :, 1] - d[:, None, 1] * b[None, :, 0]
+    crosses = (ca >= 0) != (cb >= 0)
+    t = ca / np.where(crosses, ca - cb, 1.0)  # where along the edge the line is crossed
+    q = a[None, :, :] + t[..., None] * (b - a)[None, :, :]
+    s = (q * d[:, None, :]).sum(axis=-1)  # how far along the ray
+    hit = crosses & (s > 1e-9)
+    n = hit.sum(axis=1)
+    far = np.where(hit, s, -np.inf).max(axis=1)
+    near = np.where(hit, s, np.inf).min(axis=1)
+    # a ray may cross a pixel's zig-zag where a path joins an anchor three times: that is a
+    # wiggle, not a concavity, when its crossings lie within ``WIGGLE_PX`` of each other
+    if not np.all((n % 2 == 1) & (far - near <= WIGGLE_PX)):
+        return None
+    return far
+
+
+def _gauss(values: np.ndarray, sigma: float, axis: int, wrap: bool) -> np.ndarray:
+    if sigma <= 0:
+        return values
+    n = int(np.ceil(3 * sigma))
+    w = np.exp(-0.5 * (np.arange(-n, n + 1) / sigma) ** 2)
+    v = np.moveaxis(values, axis, 0)
+    idx = np.arange(-n, len(v) + n)
+    idx = idx % len(v) if wrap else np.clip(idx, 0, len(v) - 1)  # rays go round; slices end at the last
+    padded = v[idx]
+    out = sum(w[i] * padded[i : i + len(v)] for i in range(2 * n + 1)) / w.sum()
+    return np.moveaxis(out, 0, axis)
+
+
+def smooth_across_slices(contours: dict[int, SliceContour], p: LivewireParams) -> dict[int, SliceContour]:
+    """Regularise the propagated contours over neighbouring slices (see the module docstring):
+    radii and centres smoothed with Gaussians of ``p.smooth_slices`` slices and ``p.smooth_rays``
+    rays, over each run of consecutive star-shaped slices; anchored slices are kept as drawn."""
+    if p.smooth_slices <= 0 and p.smooth_rays <= 0:
+        return contours
+    out = dict(contours)
+    radial: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for k, c in contours.items():
+        center = c.points_px.astype(float).mean(axis=0)
+        r = _radii(c.points_px, center, p.n_rays)
+        if r is not None:
+            radial[k] = (center, r)
+    runs: list[list[int]] = []
+    for k in sorted(radial):
+        if runs and k == runs[-1][-1] + 1:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    th = np.linspace(0.0, 2 * np.pi, p.n_rays, endpoint=False)
+    d = np.stack([np.cos(th), np.sin(th)], axis=1)
+    for run in runs:
+        centers = np.array([radial[k][0] for k in run])
+        radii = np.array([radial[k][1] for k in run])
+        centers = _gauss(centers, p.smooth_slices, 0, wrap=False)
+        radii = _gauss(_gauss(radii, p.smooth_slices, 0, wrap=False), p.smooth_rays, 1, wrap=True)
+        for i, k in enumerate(run):
+            c = contours[k]
+            if c.source == "anchors":
+                continue
+            out[k] = SliceContour(k, centers[i] + radii[i][:, None] * d, c.anchors_px, c.source)
+    return out
 
 
 def write_segmentation(path: str | Path, seg: Segmentation, volume_name: str = "") -> None:

@@ -7,9 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from niuts_daemon.planning.livewire import livewire, segment_slice
+from niuts_daemon.planning.livewire import LivewireParams, SliceContour, livewire, segment_slice
 from niuts_daemon.planning.phantom import Ellipsoid, breast_volume, dice
-from niuts_daemon.planning.segmentation import SegmentationError, anchors_to_slices, read_contours, segment
+from niuts_daemon.planning.segmentation import (
+    SegmentationError,
+    _radii,
+    anchors_to_slices,
+    read_contours,
+    segment,
+    smooth_across_slices,
+)
 from niuts_daemon.volume.io import read_volume, write_volume
 from tests.unit.niuts_daemon.planning.conftest import LESION, anchors_px
 
@@ -106,6 +113,91 @@ def test_cli_segment_writes_contours_and_labels(breast, tmp_path, niuts):
     lab = read_volume(tmp_path / "labels.nrrd")
     assert np.allclose(lab.origin, vol.origin) and dice(lab.data > 0, truth) >= 0.9
     assert json.loads((tmp_path / "seg.json").read_text())["format"] == "niuts-segmentation"
+    # each slice on its own: other contours, and the regularised ones closer to the lesion
+    r = niuts(*cmd, "--labels", tmp_path / "own.nrrd", "--smooth-slices", "0")
+    assert r.returncode == 0, r.stderr
+    own = read_volume(tmp_path / "own.nrrd")
+    assert dice(own.data > 0, truth) < dice(lab.data > 0, truth)
+    bad = niuts(*cmd, "--smooth-slices", "-1")
+    assert bad.returncode == 2 and "--smooth-slices" in bad.stderr
     (tmp_path / "anchors.json").write_text("{}")
     bad = niuts(*cmd)
     assert bad.returncode == 2 and "slices" in bad.stderr
+
+
+# -- the propagated contours regularised across slices ---------------------------------------
+
+
+def _polygon(center, radii):
+    th = np.linspace(0.0, 2 * np.pi, len(radii), endpoint=False)
+    return np.asarray(center, float) + np.asarray(radii, float)[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+
+
+def test_radii_of_a_star_shaped_contour_and_none_for_a_concave_one():
+    circle = _polygon((40.0, 30.0), np.full(360, 12.0))
+    r = _radii(circle, np.array([40.0, 30.0]), 90)
+    assert r is not None and np.allclose(r, 12.0, atol=0.01)
+    # a C: the rays through its opening cross it three times, far apart
+    th = np.linspace(0.3, 2 * np.pi - 0.3, 200)
+    outer = np.stack([40 + 12 * np.cos(th), 30 + 12 * np.sin(th)], axis=1)
+    inner = np.stack([40 + 6 * np.cos(th[::-1]), 30 + 6 * np.sin(th[::-1])], axis=1)
+    assert _radii(np.vstack([outer, inner]), np.array([40.0, 30.0]), 90) is None
+
+
+def test_a_livewire_spur_and_a_pixel_zigzag_are_not_concavities():
+    square = [(x, 10) for x in range(10, 30)] + [(30, y) for y in range(10, 30)]
+    square += [(x, 30) for x in range(30, 10, -1)] + [(10, y) for y in range(30, 10, -1)]
+    spur = square[:5] + [(14, 11), (14, 12), (14, 11), (14, 10)] + square[5:]  # out and back along the same pixels
+    zigzag = square[:25] + [(29, 15), (30, 16)] + square[26:]  # a pixel's step back where a path joins
+    c = np.array([20.0, 20.0])
+    ref = _radii(np.array(square), c, 90)
+    assert ref is not None
+    assert np.allclose(_radii(np.array(spur), c, 90), ref)
+    got = _radii(np.array(zigzag), c, 90)
+    assert got is not None and np.abs(got - ref).max() <= 1.5
+
+
+def test_smoothing_across_slices_brings_noisy_contours_to_the_surface_and_keeps_the_anchored_slice():
+    rng = np.random.default_rng(3)
+    true_r = 10.0 + 2.0 * np.sin(np.linspace(0, np.pi, 15))  # a smooth surface over 15 slices
+    contours = {}
+    for k, r in enumerate(true_r):
+        noisy = _polygon((50.0, 40.0), r + rng.normal(0.0, 1.0, 120))  # a pixel of Livewire's wander
+        contours[k] = SliceContour(k, noisy, noisy[:8], "anchors" if k == 7 else "propagated")
+    out = smooth_across_slices(contours, LivewireParams())
+    assert out[7] is contours[7]  # the operator's slice as drawn
+    c = np.array([50.0, 40.0])
+
+    def rms(cs):
+        errs = [_radii(cs[k].points_px, c, 90) - true_r[k] for k in cs if k != 7]
+        return float(np.sqrt(np.mean(np.square(errs))))
+
+    assert rms(out) < 0.6 * rms(contours)
+
+
+def test_a_concave_slice_is_left_as_it_is():
+    th = np.linspace(0.3, 2 * np.pi - 0.3, 200)
+    c_shape = np.vstack(
+        [
+            np.stack([40 + 12 * np.cos(th), 30 + 12 * np.sin(th)], axis=1),
+            np.stack([40 + 6 * np.cos(th[::-1]), 30 + 6 * np.sin(th[::-1])], axis=1),
+        ]
+    )
+    contours = {
+        k: SliceContour(k, _polygon((40.0, 30.0), np.full(90, 11.0 + k)), np.zeros((4, 2)), "propagated")
+        for k in range(5)
+    }
+    contours[2] = SliceContour(2, c_shape, np.zeros((4, 2)), "propagated")
+    out = smooth_across_slices(contours, LivewireParams())
+    assert out[2] is contours[2]
+    # its neighbours are smoothed over their own runs (0-1 and 3-4), not through it
+    assert all(out[k] is not contours[k] for k in (0, 1, 3, 4))
+
+
+def test_regularising_the_propagation_raises_dice_on_the_phantom(breast):
+    vol, truth = breast
+    k0 = int(round((LESION.center[2] - vol.origin[2]) / vol.spacing[2]))
+    anchored = {k0: anchors_px(vol, LESION, k0)}
+    off = dice(segment(vol, anchored, LivewireParams(smooth_slices=0, smooth_rays=0)).labels().astype(bool), truth)
+    on = dice(segment(vol, anchored).labels().astype(bool), truth)
+    assert on > off and on >= 0.95, (off, on)
