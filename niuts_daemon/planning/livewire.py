@@ -13,7 +13,8 @@ resampled to ``n_anchors`` points, each point is moved along the contour's norma
 ``snap_px``) to the strongest edge of the new slice with the seed's polarity (darker inside
 for a hypoechoic lesion, brighter for a hyperechoic one), and Livewire joins them.
 Propagation stops where the lesion ends: the contour shrinks below ``min_area_px`` or its
-edge strength falls below ``stop_ratio`` of the seed slice's.
+edge strength falls below ``stop_ratio`` of the seed slice's. It stops too at a slice where
+OpenCV's search fails (:class:`LivewireError`); on an anchored slice that error names the anchors.
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+
+class LivewireError(ValueError):
+    """OpenCV's intelligent scissors failed between two anchors (named in the message)."""
 
 
 @dataclass(frozen=True)
@@ -97,8 +102,12 @@ def livewire(img: np.ndarray, anchors_px, p: LivewireParams | None = None) -> np
     path: list[np.ndarray] = []
     for i, src in enumerate(pts):
         dst = pts[(i + 1) % len(pts)]
-        tool.buildMap(src)
-        seg = tool.getContour(dst, backward=True).reshape(-1, 2)  # from src to dst
+        try:
+            tool.buildMap(src)
+            seg = tool.getContour(dst, backward=True).reshape(-1, 2)  # from src to dst
+        except cv2.error as exc:  # e.g. "Map is invalid. Contour loop is detected", seen once in the room
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise LivewireError(f"Livewire found no path from anchor {src} to anchor {dst}: {msg}") from None
         if len(seg) and tuple(seg[0]) != src:
             seg = seg[::-1]
         path.append(seg[:-1] if len(seg) > 1 else seg)
@@ -175,7 +184,10 @@ def propagate(
         sm = _prepare(slices[k], p)
         center = prev.points_px.mean(axis=0)
         anchors = _snap(sm, _resample(prev.points_px, p.n_anchors), center, p.snap_px, polarity)
-        cur = SliceContour(k, livewire(slices[k], anchors, p), anchors, "propagated")
+        try:
+            cur = SliceContour(k, livewire(slices[k], anchors, p), anchors, "propagated")
+        except LivewireError:
+            break  # a slice Livewire cannot close ends the propagation: the slices beyond are not guessed
         strength = polarity * _edge_strength(sm, cur.points_px.astype(float), cur.points_px.mean(axis=0))
         if cur.area_px < p.min_area_px or strength < p.stop_ratio * seed_strength:
             break

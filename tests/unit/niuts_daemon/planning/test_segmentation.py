@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
-from niuts_daemon.planning.livewire import LivewireParams, SliceContour, livewire, segment_slice
+from niuts_daemon.planning.livewire import (
+    LivewireError,
+    LivewireParams,
+    SliceContour,
+    livewire,
+    propagate,
+    segment_slice,
+)
 from niuts_daemon.planning.phantom import Ellipsoid, breast_volume, dice
 from niuts_daemon.planning.segmentation import (
     SegmentationError,
@@ -201,3 +209,36 @@ def test_regularising_the_propagation_raises_dice_on_the_phantom(breast):
     off = dice(segment(vol, anchored, LivewireParams(smooth_slices=0, smooth_rays=0)).labels().astype(bool), truth)
     on = dice(segment(vol, anchored).labels().astype(bool), truth)
     assert on > off and on >= 0.95, (off, on)
+
+
+class _FailingScissors:
+    """OpenCV's intelligent scissors, failing as it once did in the room after ``ok`` paths."""
+
+    def __init__(self, real, ok: int):
+        self.real, self.ok = real(), ok
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def getContour(self, *a, **kw):  # noqa: N802 (OpenCV's name)
+        if self.ok <= 0:
+            raise cv2.error("OpenCV(4.10.0) error: (-215:Assertion failed) Map is invalid. Contour loop is detected")
+        self.ok -= 1
+        return self.real.getContour(*a, **kw)
+
+
+def test_a_livewire_failure_names_the_anchors_and_ends_the_propagation_there(breast, monkeypatch):
+    vol, truth = breast
+    k0 = int(round((LESION.center[2] - vol.origin[2]) / vol.spacing[2]))
+    anchors = anchors_px(vol, LESION, k0)
+    real = cv2.segmentation.IntelligentScissorsMB
+    monkeypatch.setattr(cv2.segmentation, "IntelligentScissorsMB", lambda: _FailingScissors(real, 0))
+    with pytest.raises(LivewireError, match=r"no path from anchor \(\d+, \d+\) to anchor .*Contour loop"):
+        segment_slice(vol.data[k0], k0, anchors)
+    # the seed slice and its next 2 slices up close (4 anchors, then 8 per propagated slice), the 3rd fails
+    monkeypatch.setattr(cv2.segmentation, "IntelligentScissorsMB", real)
+    seed = segment_slice(vol.data[k0], k0, anchors)
+    left = iter([8, 8, 0])
+    monkeypatch.setattr(cv2.segmentation, "IntelligentScissorsMB", lambda: _FailingScissors(real, next(left)))
+    got = propagate(vol.data, seed, +1)
+    assert [c.index for c in got] == [k0 + 1, k0 + 2]
