@@ -24,8 +24,14 @@ correlation above ``target.min_correlation``, and the tracked target has not mov
 power). With ``target.plan_reference = "spot"`` the templates and ``target_ref`` are taken
 again at each spot once it has settled (:attr:`AbsoluteRun.recut`, before its power): spots
 further out of the imaging plane than its speckle stays correlated (about 2 mm) are then
-monitored against their own start, and a patient who moved between spots is not seen. The
-safety verdict stays the last stage, unchanged.
+monitored against their own start. A plan loaded with its planning scan (the volume its spots
+were planned on, :mod:`niuts_daemon.planning.registration`) is also checked at each spot, on
+the first frame after the spot has settled (and its reference was taken): that frame's ROI
+against the volume resliced at the robot's pose at its capture. Until that check has held, the
+monitoring fails; after it, the tissue's displacement since the scan counts against the drift
+budget together with the drift seen during the spot. So a patient who moved between spots, or
+since the scan, gets no power where the lesion no longer is. The safety verdict stays the last
+stage, unchanged.
 
 The record (per spot: the mean focus while power was on, the seconds and level-seconds
 delivered) counts the intervals in which the cycle had *written* power on (the previous
@@ -46,11 +52,13 @@ from niuts_daemon.config import RobotConfig
 from niuts_daemon.errors import Unreachable
 from niuts_daemon.planning.execute import Command, ExecParams, Observation, Phase, PlanExecutor
 from niuts_daemon.planning.plan import FORMAT, Plan, PlanError, PlanParams, Spot
+from niuts_daemon.planning.registration import PlanMatch, match_planning
 from niuts_daemon.robot import motion as M
 from niuts_daemon.robot.five_dof import FiveDofParallel
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.robot.trajectory import Trajectory
 from niuts_daemon.stages import TargetEstimate
+from niuts_daemon.volume.io import Volume
 
 __all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
 
@@ -157,10 +165,17 @@ class AbsoluteRun:
         params: ExecParams | None = None,
         legs: Sequence[Leg | None] = (),
         per_spot_reference: bool = False,
+        volume: Volume | None = None,
+        volume_name: str = "",
     ):
         self.plan = plan
         self.per_spot_reference = per_spot_reference
         self.recut = False  # the cycle is to cut the planes' templates again (``per_spot_reference``)
+        self.volume = volume  # the planning scan, base frame (None: the plan came without it)
+        self.volume_name = volume_name
+        self.plan_check_pending = False  # the cycle is to check the next frame against the planning scan
+        self.plan_match: PlanMatch | None = None  # this spot's check, once made
+        self.plan_checked_t = -math.inf  # when it was made (monotonic s)
         self.robot = robot
         self.kin = kin
         self.vmax, self.amax = vmax, amax
@@ -195,6 +210,11 @@ class AbsoluteRun:
             return None
         return np.asarray(self.plan.spots[self.executor.spot].focus_mm, dtype=float) - self.target_ref
 
+    @property
+    def waiting_at_spot(self) -> bool:
+        """At a settled spot (IRRADIATE) whose image monitoring did not hold last cycle."""
+        return bool(self.monitor_why) and self.last is not None and self.last.phase is Phase.IRRADIATE
+
     def pause(self) -> None:
         """The cycle does not step it now (not IRRADIATING): the spot's motion is dropped (its
         axes hold) and the next step resumes (:meth:`PlanExecutor.resume`)."""
@@ -224,14 +244,35 @@ class AbsoluteRun:
             why = f"correlation {min_score:.3f} under {threshold:g}"
         elif target_mm is None:
             why = "no target estimate"
+        elif self.volume is not None and (self.plan_match is None or not self.plan_match.ok):
+            why = (
+                "the spot is not yet checked against the planning scan"
+                if self.plan_match is None
+                else f"planning scan: {self.plan_match.why}"
+            )
         else:
             if self.target_ref is None:
                 self.target_ref = np.asarray(target_mm, dtype=float).copy()
             drift = float(np.linalg.norm(np.asarray(target_mm) - self.target_ref))
-            if drift > drift_limit_mm:
-                why = f"the target moved {drift:.2f} mm from where it was at the plan's start"
+            since_scan = self.plan_match.moved_mm if self.volume is not None and self.plan_match is not None else 0.0
+            if drift + since_scan > drift_limit_mm:
+                why = f"the target moved {drift:.2f} mm from where it was at the plan's start" + (
+                    f", and {since_scan:.2f} mm from the planning scan before" if self.volume is not None else ""
+                )
         self.monitor_why = why
         return not why
+
+    def check_planning(self, views: Sequence[tuple], search_mm: float, min_score: float, budget_mm: float) -> None:
+        """This spot's check against the planning scan, on one frame per plane: ``views`` are
+        (image, roi, pix_to_base at its capture, pixel spacing). The worst plane decides."""
+        assert self.volume is not None, "no planning scan"
+        worst: PlanMatch | None = None
+        for image, roi, p2b, spacing in views:
+            m = match_planning(self.volume, image, roi, p2b, spacing, search_mm, min_score, budget_mm)
+            if worst is None or (not m.ok and worst.ok) or (m.ok == worst.ok and m.moved_mm > worst.moved_mm):
+                worst = m
+        self.plan_match = worst
+        self.plan_check_pending = False
 
     def step(
         self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float, on_s: float | None = None
@@ -254,6 +295,16 @@ class AbsoluteRun:
             self.target_ref = None
             self.recut = True
             cmd = replace(cmd, level=0.0, reason="taking the spot's monitoring reference")
+        if (
+            self.volume is not None
+            and cmd.phase is Phase.IRRADIATE
+            and (prev is None or prev.phase is not Phase.IRRADIATE or prev.spot != cmd.spot)
+        ):
+            # settled at a new spot (or back at it after a pause): checked against the planning
+            # scan on the next frame, before any power here
+            self.plan_match = None
+            self.plan_check_pending = True
+            cmd = replace(cmd, level=0.0, reason="checking the spot against the planning scan")
         self.last = cmd
         return cmd
 
@@ -322,5 +373,18 @@ class AbsoluteRun:
             if ex.phase is not Phase.ABORTED
             else ex.reason,
             "monitor": self.monitor_why or "holds",
+            "planning_scan": None
+            if self.volume is None
+            else {
+                "volume": self.volume_name,
+                "checked": self.plan_match is not None,
+                "score": None
+                if self.plan_match is None or not math.isfinite(self.plan_match.score)
+                else round(self.plan_match.score, 3),
+                "moved_mm": None
+                if self.plan_match is None or self.plan_match.displacement_mm is None
+                else round(self.plan_match.moved_mm, 3),
+                "why": "" if self.plan_match is None else self.plan_match.why,
+            },
             "total_delivered_s": round(sum(r.delivered_s for r in ex.records), 3),
         }

@@ -140,6 +140,14 @@ class TargetConfig(Model):
         "spots further out of the imaging plane than its speckle stays correlated; a patient who moved between "
         "spots is then not seen)",
     )
+    planning_min_correlation: float = Field(
+        0.5,
+        gt=0,
+        lt=1,
+        description="an absolute plan with its planning scan (the plan's volume): at each spot the live image must "
+        "match the scan resliced at the robot's pose at least this well, and the tissue must not have moved from it "
+        "by more than the error budget (niuts_daemon.planning.registration)",
+    )
     estimate_margin_mm: float = Field(
         0.6,
         ge=0,

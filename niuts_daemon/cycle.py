@@ -64,6 +64,10 @@ from safety.supervisor import Supervisor
 from safety.watchdog import CycleWatchdog
 
 log = structlog.get_logger("cycle")
+#: a spot whose monitoring fails is checked against the planning scan again this often, s
+PLAN_RECHECK_S = 1.0
+#: the planning-scan check searches this far beyond the error budget, mm (so a move over it is measured)
+PLAN_SEARCH_BEYOND_MM = 2.0
 
 __all__ = ["STAGES", "Controls", "Cycle", "CycleCounters", "CycleOutcome", "EarlyTracks"]
 
@@ -240,6 +244,7 @@ class Cycle:
         self._stale_since: float | None = None
         self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
         self._capture_pose: np.ndarray | None = None  # this cycle's end-effector pose at capture
+        self._frames_now: list[Frame] = []  # this cycle's frames
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
     def attach_guard(self, guard: GuardReady) -> None:
@@ -522,6 +527,7 @@ class Cycle:
         """Track every plane (using the early tracks made for these very frames), or cut the
         first-frame templates. Returns the seconds of early tracking used."""
         early_s = 0.0
+        self._frames_now = frames  # an absolute plan's check against its planning scan reads them
         if self._can_track():
             tracks = []
             for i, f in enumerate(frames):
@@ -634,6 +640,14 @@ class Cycle:
         the executor requests: the power law and the verdict still decide)."""
         tc = self.cfg.target
         tracks = self.tracking.tracks
+        if (
+            run.volume is not None
+            and fresh
+            and self.tracking.templates is not None
+            and self._capture_pose is not None
+            and (run.plan_check_pending or (run.waiting_at_spot and now - run.plan_checked_t >= PLAN_RECHECK_S))
+        ):
+            self._check_planning(run, now)
         ok = run.monitor(
             fresh,
             tuple(t.trusted for t in tracks) if self.controls.tracking else (),
@@ -673,6 +687,32 @@ class Cycle:
                 for tr, tpl, g in zip(tracks, self.tracking.templates, self.geoms, strict=False)
             )
         return run.aimed(est, errs), mc, level
+
+    def _check_planning(self, run: AbsoluteRun, now: float) -> None:
+        """This spot against the plan's planning scan: each plane's ROI in this cycle's frame,
+        placed by the robot's pose at the frames' capture (:mod:`niuts_daemon.planning.registration`);
+        made when the spot has settled, and again every ``PLAN_RECHECK_S`` while its monitoring
+        fails (so that the status says where the tissue is now)."""
+        run.plan_checked_t = now
+        tc = self.cfg.target
+        base_from_ee = self._capture_pose
+        assert base_from_ee is not None
+        views = []
+        for f, box, g in zip(self._frames_now, self.tracking.rois, self.geoms, strict=True):
+            p2b = base_from_ee @ g.ee_from_image @ np.diag([g.spacing[0], g.spacing[1], 1.0, 1.0])
+            views.append((f.image, box, p2b, g.spacing))
+        budget = tc.limit_mm - tc.estimate_margin_mm
+        run.check_planning(views, budget + PLAN_SEARCH_BEYOND_MM, tc.planning_min_correlation, budget)
+        m = run.plan_match
+        assert m is not None
+        log.info(
+            "planning_scan_check",
+            plan=run.name,
+            spot=run.executor.spot,
+            score=None if not math.isfinite(m.score) else round(m.score, 3),
+            moved_mm=None if m.displacement_mm is None else [round(float(v), 3) for v in m.displacement_mm],
+            why=m.why,
+        )
 
     async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
         """One step of an operator's motion: its setpoints for now, checked like the servo's. A

@@ -569,13 +569,16 @@ class Operations:
             log.warning("plan_dropped", plan=run.name, spots_done=run.executor.completed())
         self.controls.absolute = None
 
-    def load_absolute_plan(self, name: str, spots: list[dict]) -> dict:
+    def load_absolute_plan(self, name: str, spots: list[dict], volume: str | None = None) -> dict:
         """Load an absolute plan (spots in the base frame, :mod:`niuts_daemon.absolute_plan`),
         every spot checked against the configured robot (refused naming the spot and the joint;
-        and unless DISARMED, as a relative plan)."""
+        and unless DISARMED, as a relative plan), with its planning scan when given (refused
+        naming the file when it cannot be read)."""
         from niuts_daemon.absolute_plan import AbsoluteRun, spots_for_robot
+        from niuts_daemon.errors import FrameError
         from niuts_daemon.planning.execute import ExecParams
         from niuts_daemon.planning.plan import PlanError
+        from niuts_daemon.volume.io import read_volume
 
         self._loadable()
         if (moving := self.moves.busy()) is not None:
@@ -586,6 +589,14 @@ class Operations:
             plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax, legs)
         except PlanError as exc:
             raise Refused(str(exc)) from None
+        scan = None
+        if volume:
+            try:
+                scan = read_volume(volume)
+            except (FrameError, OSError, ValueError) as exc:
+                raise Refused(f"the plan's planning scan {volume!r} cannot be read: {exc}") from None
+            if scan.data.ndim != 3 or min(scan.data.shape) < 2:
+                raise Refused(f"the plan's planning scan {volume!r} is not a 3-D volume (shape {scan.data.shape})")
         self._drop_absolute()
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
@@ -599,10 +610,12 @@ class Operations:
             params,
             legs,
             per_spot_reference=self.cfg.target.plan_reference == "spot",
+            volume=scan,
+            volume_name=volume or "",
         )
         self._aim()
-        self.svc.audit("plan_loaded", plan=name, kind="absolute", spots=spots)
-        log.warning("plan_loaded", plan=name, kind="absolute", spots=len(spots))
+        self.svc.audit("plan_loaded", plan=name, kind="absolute", spots=spots, volume=volume)
+        log.warning("plan_loaded", plan=name, kind="absolute", spots=len(spots), volume=volume)
         return {"plan": self._plan_status()}
 
     def plan_record(self) -> dict:

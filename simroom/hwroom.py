@@ -31,6 +31,7 @@ list of ``{"at_s": T, "fault": NAME, "arg": ..}``; times from the room's start):
     serial_silent S     the SCL drive answers nothing for S seconds
     modbus_fail on|off  the output module refuses writes
     modbus_silent on|off   the output module answers nothing (its cable is pulled)
+    patient_moves X,Y,Z[,S]   the patient moves by (X, Y, Z) mm in the base frame, over S seconds (default 1)
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ class HardwareRoom:
         self.joints = [j.name for j in cfg.robot.joints]
         self.override: dict = {}
         self.override_until = 0.0
+        self.moves: list[tuple[float, float, np.ndarray]] = []  # patient_moves: (start, seconds, mm)
         self.freeze_until = 0.0
         self.last_messages = b""
         self.t_start = time.monotonic()
@@ -270,7 +272,12 @@ class HardwareRoom:
                 messages = self.last_messages
                 target = None
             else:
-                self.pipe.send(("render", now - self.t_start, now, q.tolist(), dict(self.override)))
+                override = dict(self.override)
+                if self.moves:  # the patient's own move so far, in the renderer and in the truth
+                    moved = sum((v * min(max((now - t0) / s, 0.0), 1.0) for t0, s, v in self.moves), np.zeros(3))
+                    self.room.moved_mm = moved
+                    override["moved_mm"] = moved.tolist()
+                self.pipe.send(("render", now - self.t_start, now, q.tolist(), override))
                 _, t_cap, target, frames = await loop.run_in_executor(None, self.pipe.recv)
                 messages = b"".join(
                     pyigtl.ImageMessage(img[None], device_name=name, timestamp=t_cap).pack()
@@ -338,6 +345,14 @@ class HardwareRoom:
             self.module.fail_writes = arg != "off"
         elif fault == "modbus_silent":
             self.module.silent = arg != "off"
+        elif fault == "patient_moves":
+            try:
+                vals = [float(v) for v in str(arg).split(",")]
+            except ValueError:
+                vals = []
+            if len(vals) not in (3, 4) or not all(np.isfinite(vals)) or (len(vals) == 4 and vals[3] <= 0):
+                raise ValueError(f"patient_moves takes X,Y,Z[,S] (mm, seconds > 0), not {arg!r}")
+            self.moves.append((now, vals[3] if len(vals) == 4 else 1.0, np.asarray(vals[:3])))
         else:
             raise ValueError(f"unknown fault {fault!r}")
         print(json.dumps({"injected": fault, "arg": arg, "t": now}), flush=True)

@@ -114,6 +114,7 @@ class Room:
 
     def __init__(self, cfg: Config, world: bool = True):
         self.cfg = cfg
+        self.moved_mm = np.zeros(3)  # the patient's own move (the hardware room's "patient_moves"), base mm
         s = cfg.sim
         self.breathing = Breathing(
             BreathingParams(
@@ -201,7 +202,7 @@ class Room:
 
     def displacement(self, t: float) -> np.ndarray:
         """The patient's displacement at room time t (s): the breathing, and the breast's drift."""
-        d = self.breathing.displacement(t)
+        d = self.breathing.displacement(t) + self.moved_mm
         if self.cfg.sim.phantom == "breast":
             d = d + drift_at(self.cfg.sim.breast, t)
         return d
@@ -228,7 +229,12 @@ class Room:
         return [ee @ m for m in self.image_to_ee]
 
     def render(self, t: float, override: dict | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
-        """(target in base, one frame per plane) at room time t."""
+        """(target in base, one frame per plane) at room time t; ``override`` holds the noise
+        factors an injected fault sets, and ``moved_mm``, the patient's own move."""
+        override = dict(override or {})
+        moved = override.pop("moved_mm", None)
+        if moved is not None:
+            self.moved_mm = np.asarray(moved, dtype=float)
         d = self.displacement(t)
         nl = noise_at(self.cfg, t, override)
         ee = self.robot.ee_pose(self.actual)

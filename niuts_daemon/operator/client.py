@@ -324,7 +324,10 @@ def _load_plan(path: str) -> dict:
             raise CtlError(f"{path}: an absolute plan's spots are tables", EXIT_USAGE)
         keep = ("focus_mm", "level", "duration_s", "cooling_s", "pose", "joints", "plane")
         spots = [{k: _round(s[k]) for k in keep if k in s} for s in d["spots"]]
-        return {"name": d.get("name", p.stem), "format": d["format"], "version": d.get("version"), "spots": spots}
+        req = {"name": d.get("name", p.stem), "format": d["format"], "version": d.get("version"), "spots": spots}
+        if d.get("volume"):  # the planning scan: a path the daemon opens, so absolute (relative: to the plan file)
+            req["volume"] = str((p.parent / str(d["volume"])).resolve())
+        return req
     return {"name": d.get("name", p.stem), "spots": d["spots"]}
 
 

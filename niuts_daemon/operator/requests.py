@@ -179,6 +179,11 @@ class AbsolutePlan(_Req):
     version: Literal[1] = 1
     name: Annotated[str, Field(max_length=200)] = "plan"
     spots: Annotated[list[AbsoluteSpot], Field(min_length=1, max_length=1000)]
+    volume: Annotated[str, Field(max_length=4096)] | None = Field(
+        None,
+        description="the planning scan (.nrrd or .mha, an absolute path on the daemon's machine): each spot's "
+        "live image is checked against it before power",
+    )
 
 
 class PlanRecord(_Req):

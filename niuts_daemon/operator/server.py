@@ -460,7 +460,7 @@ class ControlServer:
             return await o.follow(req.on)
         if req.cmd == "plan":
             if isinstance(req, P.AbsolutePlan):
-                return o.load_absolute_plan(req.name, [s.model_dump() for s in req.spots])
+                return o.load_absolute_plan(req.name, [s.model_dump() for s in req.spots], req.volume)
             return o.load_plan(req.name, [s.model_dump() for s in req.spots])
         if req.cmd == "plan_record":
             return o.plan_record()

@@ -46,7 +46,7 @@ def _segment(args: argparse.Namespace) -> int:
         return _fail(f"{args.anchors}: {exc}")
     except (FrameError, SegmentationError, ValueError) as exc:
         return _fail(str(exc))
-    write_segmentation(args.out, seg, volume_name=str(args.volume))
+    write_segmentation(args.out, seg, volume_name=str(Path(args.volume).resolve()))
     if args.labels:
         write_volume(args.labels, Volume(seg.labels(), vol.origin, vol.spacing, vol.direction))
     print(json.dumps({"out": args.out, "slices": sorted(seg.contours), "anchored": sorted(anchored)}))
@@ -74,10 +74,24 @@ def _plan_make(args: argparse.Namespace) -> int:
             fill_gaps=not args.grid_only,
         )
         plan = make_plan(contours, params, name=args.name)
+        volume = args.volume
+        if volume is None:  # the scan the segmentation was drawn on
+            volume = json.loads(Path(args.segmentation).read_text()).get("volume") or ""
+        if volume:
+            if not Path(volume).is_file():
+                raise PlanError(
+                    f"the planning scan {volume!r} is not a file (give --volume VOL, or --volume '' for none)"
+                )
+            volume = str(Path(volume).resolve())
+        plan = replace(plan, volume=volume)
     except (SegmentationError, PlanError, Unreachable, ValueError) as exc:
         return _fail(str(exc))
     write_plan(args.out, plan)
-    print(json.dumps({"out": args.out, "spots": len(plan.spots), "planes_z_mm": list(plan.planes_z_mm)}))
+    print(
+        json.dumps(
+            {"out": args.out, "spots": len(plan.spots), "planes_z_mm": list(plan.planes_z_mm), "volume": plan.volume}
+        )
+    )
     return 0
 
 
@@ -170,6 +184,12 @@ def add_parsers(sub) -> None:
     mk.add_argument("--duration-s", type=float, default=3.0, help="irradiation per spot")
     mk.add_argument("--cooling-s", type=float, default=6.0, help="cooling after each spot")
     mk.add_argument("--grid-only", action="store_true", help="Tang's plain grid: no extra spots in uncovered gaps")
+    mk.add_argument(
+        "--volume",
+        metavar="VOL",
+        help="the planning scan, which the daemon checks each spot's live image against "
+        "(default: the segmentation's volume; '' for none)",
+    )
     mk.set_defaults(func=_plan_make)
     sm = psub.add_parser("simulate", help="execute a plan on a simulated 5-DOF robot; write where power truly went")
     sm.add_argument("--plan", required=True, metavar="PLAN.toml")

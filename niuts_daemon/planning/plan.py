@@ -95,6 +95,7 @@ class Plan:
     params: PlanParams
     planes_z_mm: tuple[float, ...]
     spots: list[Spot] = field(default_factory=list)
+    volume: str = ""  # the planning scan the spots were planned on (its path; "" when not known)
 
     @property
     def travel_mm(self) -> float:
@@ -289,6 +290,7 @@ def write_plan(path: str | Path, plan: Plan) -> None:
         "name": plan.name,
         "planes_z_mm": [float(z) for z in plan.planes_z_mm],
         "travel_mm": round(plan.travel_mm, 3),
+        **({"volume": plan.volume} if plan.volume else {}),
         "params": prm,
         "spots": [
             {
@@ -334,4 +336,4 @@ def read_plan(path: str | Path) -> Plan:
         ]
     except (KeyError, TypeError, ValueError) as exc:
         raise PlanError(f"{path}: bad plan field: {exc}") from None
-    return Plan(str(doc.get("name", "")), params, tuple(doc["planes_z_mm"]), spots)
+    return Plan(str(doc.get("name", "")), params, tuple(doc["planes_z_mm"]), spots, str(doc.get("volume", "")))

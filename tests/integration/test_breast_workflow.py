@@ -18,18 +18,22 @@ acknowledged and asked again (the plan resumes at its spot)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import re
 import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
 import tomli_w
 
-from niuts_daemon.planning.phantom import dice, voxel_centers
+from niuts_daemon.planning.phantom import Ellipsoid, dice, voxel_centers
 from niuts_daemon.volume.io import read_volume
 from simroom.breast import lesion_of
 from tests.helpers.breast_room import breast_room
@@ -128,8 +132,26 @@ def _truth_delivered(room: Room, plan_spots: list[dict]) -> tuple[dict, float]:
     return {"spots": spots}, worst
 
 
-def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path):
-    t_start = time.monotonic()
+@dataclass
+class Planned:
+    """The room and the daemon after scan -> volume -> segment -> plan: what the tests treat."""
+
+    room: Room
+    daemon: Daemon
+    sock: str
+    lesion: Ellipsoid
+    seg: Path
+    plan: Path
+    spots: list[dict]
+    dice: float
+    times: dict[str, float] = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def _planned(tmp_path: Path) -> Iterator[Planned]:
+    """``niuts sim room`` with the breast phantom, the daemon; the scan, the volume, Livewire
+    from 4 anchors on the true boundary of the lesion's middle slice (propagated), the plan;
+    the daemon and the room stopped after."""
     lesion_cfg = breast_room(**LESION)
     cfg_path = tmp_path / "breast-room.toml"
     cfg_path.write_text(tomli_w.dumps(lesion_cfg))
@@ -178,13 +200,31 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
         assert truth_mask.sum() == pytest.approx(whole, rel=0.05)  # the whole lesion is in the volume
         d = dice(lab.data > 0, truth_mask)
         times["segment_s"] = time.monotonic() - t0
-        # 4. the plan: one plane through the lesion's middle, Tang's grid, short spots
+        # 4. the plan: one plane through the lesion's middle, Tang's grid, short spots; its planning
+        # scan is the segmentation's volume, which the daemon checks each spot's live image against
         plan = tmp_path / "plan.toml"
-        _ok("plan", "make", "--segmentation", seg, "--out", plan, "--plane-z", str(cz), "--theta", "90",
-            "--level", str(LEVEL), "--duration-s", str(DURATION_S), "--cooling-s", str(COOLING_S))  # fmt: skip
+        spots = ["--level", LEVEL, "--duration-s", DURATION_S, "--cooling-s", COOLING_S]
+        made = json.loads(
+            _ok("plan", "make", "--segmentation", seg, "--out", plan, "--plane-z", cz, "--theta", 90, *spots)
+        )
+        assert made["volume"] == str(vol_path.resolve())
         plan_spots = tomllib.loads(plan.read_text())["spots"]
         assert len(plan_spots) >= 4
-        # 5. the treatment: the daemon moves to each spot, settles, takes its reference, irradiates, cools
+        yield Planned(room, daemon, sock, lesion, seg, plan, plan_spots, d, times)
+    finally:
+        if daemon is not None:
+            daemon.close()
+        room.stop()
+
+
+def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path):
+    t_start = time.monotonic()
+    with _planned(tmp_path) as p:
+        room, daemon, sock, seg, plan, plan_spots, d, times = (
+            p.room, p.daemon, p.sock, p.seg, p.plan, p.spots, p.dice, p.times
+        )  # fmt: skip
+        # 5. the treatment: the daemon moves to each spot, settles, takes its reference, checks it
+        # against the planning scan, irradiates, cools
         t0 = time.monotonic()
         _ok("ctl", "--socket", sock, "plan", plan)
         _ok("ctl", "--socket", sock, "track", "on")
@@ -192,10 +232,8 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
         times["treat_s"] = time.monotonic() - t0
         record = tmp_path / "delivered.json"
         _ok("ctl", "--socket", sock, "plan-record", "--out", record)
-    finally:
-        if daemon is not None:
-            daemon.close()
-        room.stop()
+        scan_check = daemon.status()["plan"]["planning_scan"]
+        assert scan_check["checked"] and scan_check["why"] == "" and scan_check["moved_mm"] < 0.2, scan_check
     # 6. the evaluation: the daemon's record, and the room's truth of where the power went
     rec = json.loads(record.read_text())
     assert len(rec["spots"]) == len(plan_spots)
@@ -233,3 +271,55 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
     assert d >= MIN_DICE, d
     assert evr["fnr_percent"] <= 5.0, evr
     assert evr["centroid_deviation_mm_max"] <= 1.0, evr
+
+
+MOVE_MM = (3.0, 0.0, 0.0)  # in the imaging plane (base x), more than the tumour's 2.5 mm limit
+
+
+def test_a_patient_who_moves_during_the_plan_gets_no_power_where_the_lesion_was(tmp_path):
+    """The patient moves 3 mm (in 1 s) once two spots are done. A spot whose dwell the move
+    comes in is stopped by the drift from its own reference; every spot after it is refused by
+    the check against the planning scan (the per-spot reference alone would trust it: it is cut
+    after the move). From the room's truth: no power at all once the move is over, and none,
+    while it lasted, with the focus more than the limit from where the spot now is in the tissue."""
+    with _planned(tmp_path) as p:
+        room, daemon, sock = p.room, p.daemon, p.sock
+        _ok("ctl", "--socket", sock, "plan", p.plan)
+        _ok("ctl", "--socket", sock, "track", "on")
+        t_end = time.monotonic() + 200
+        t_move = None
+        refused: dict | None = None
+        while refused is None:
+            s = daemon.status()
+            assert time.monotonic() < t_end, json.dumps({k: s[k] for k in ("mode", "faults", "plan", "verdict")})
+            assert s["plan"]["phase"] != "done", "the plan went on to its end after the patient moved"
+            if t_move is None and s["plan"]["done"] >= 2:
+                t_move = room.inject("patient_moves", ",".join(str(v) for v in (*MOVE_MM, 1.0)))
+            check = s["plan"]["planning_scan"]
+            if t_move is not None and time.monotonic() > t_move + 2.0 and "moved" in check["why"]:
+                refused = s  # the move is over, and the spot waiting was checked again since
+            if s["mode"] == "DISARMED":
+                if s["faults"]:
+                    daemon.recover()
+                else:
+                    daemon.call("arm")
+                    daemon.call("fire")
+            time.sleep(0.3)
+        time.sleep(3.0)  # the plan waits at the refused spot: no power
+        waited = daemon.status()
+        assert waited["plan"]["done"] == refused["plan"]["done"], waited
+        assert waited["plan"]["total_delivered_s"] == refused["plan"]["total_delivered_s"], waited
+    why = refused["plan"]["planning_scan"]["why"]
+    assert re.search(r"the tissue moved (2\.[89]|3\.[01])\d mm", why), why  # the 3 mm move, measured
+    assert refused["plan"]["monitor"].startswith("planning scan: the tissue moved"), refused["plan"]
+    frames = [x for x in room.truth() if "focus" in x]
+    lim = 2.5  # the tumour's limit
+    foci = np.array([sp["focus_mm"] for sp in p.spots], dtype=float)
+    on_after = [x for x in frames if x["t"] >= t_move + 1.0 and x["enable"] and x["level"] > 0]
+    assert not on_after, on_after[:3]  # the move is over: the plan's spots are off the lesion by 3 mm
+    for x in frames:
+        if t_move <= x["t"] < t_move + 1.0 and x["enable"] and x["level"] > 0:
+            moved = np.asarray(x["lesion_center"]) - np.asarray(p.lesion.center)  # the tissue's move so far
+            off = float(np.min(np.linalg.norm(foci + moved - np.asarray(x["focus"]), axis=1)))
+            assert off <= lim, (x, off)
+    print(f"refused after the move: {why}; {refused['plan']['done']} spots done before it")
