@@ -127,6 +127,11 @@ async def test_an_absolute_plan_is_treated_spot_by_spot_on_the_simulated_room(tm
                 and f"spot 1 (focus (150.00, 0.00, 60.00) mm) is unreachable for {model}: " in err
             ), err
             assert (await c.call({"id": 0, "cmd": "status"}))["result"]["plan"] is None  # nothing loaded
+            gone = tmp_path / "gone.toml"  # a plan whose planning scan is not there: refused, naming it
+            write_plan(gone, Plan("gone", PlanParams(), (60.0,), list(spots), volume=str(tmp_path / "scan.nrrd")))
+            rc, out, err = await run_ctl(sock, "plan", str(gone))
+            assert rc == 1 and "[refused]" in err and "planning scan" in err and "scan.nrrd" in err, err
+            assert (await c.call({"id": 0, "cmd": "status"}))["result"]["plan"] is None
             rc, out, err = await run_ctl(sock, "plan", str(plan_file))
             assert rc == 0, err
             st = (await c.call({"id": 1, "cmd": "status"}))["result"]["plan"]

@@ -50,7 +50,7 @@ LESION = {
 }
 SCAN_MM, SCAN_SPEED = 16.0, 5.0  # along y, centred on the lesion: 2 mm beyond its reach (5.7 mm) on each side
 SMOOTH_PX = 4  # the room's speckle is elongated along the scan (the elevation beam, 2.6 mm FWHM at the focus)
-MIN_DICE = 0.85  # the goal is 0.9: see the README (Breast workflow, End to end in the room)
+MIN_DICE = 0.88  # the goal is 0.9, measured 0.905-0.913 here: see the README (Breast workflow, End to end in the room)
 DURATION_S, COOLING_S, LEVEL = 0.4, 0.2, 0.5
 FRAME_S = 1.0 / 15.0
 
