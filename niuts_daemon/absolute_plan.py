@@ -176,6 +176,7 @@ class AbsoluteRun:
         self.plan_check_pending = False  # the cycle is to check the next frame against the planning scan
         self.plan_match: PlanMatch | None = None  # this spot's check, once made
         self.plan_checked_t = -math.inf  # when it was made (monotonic s)
+        self._checked_now = False  # made on this cycle's frame (monitor reads and clears it)
         self.robot = robot
         self.kin = kin
         self.vmax, self.amax = vmax, amax
@@ -223,6 +224,9 @@ class AbsoluteRun:
             if self.motion is not None and not self.motion.finished:
                 self.motion.end("stopped", "the plan paused")
             self.motion = None
+        if self.volume is not None:  # whatever is checked after the pause is checked again
+            self.plan_match = None
+            self.plan_check_pending = False
 
     def monitor(
         self,
@@ -234,8 +238,10 @@ class AbsoluteRun:
         drift_limit_mm: float,
     ) -> bool:
         """Whether the image monitoring holds this cycle (the reason in :attr:`monitor_why`);
-        the tracked target's reference is taken from the first trusted estimate."""
+        the tracked target's reference is taken from the first trusted estimate (with a
+        planning scan: from the first one on a frame the check was made on)."""
         why = ""
+        checked_now, self._checked_now = self._checked_now, False
         if not fresh:
             why = "frames not fresh"
         elif not trusted or not all(trusted):
@@ -250,6 +256,11 @@ class AbsoluteRun:
                 if self.plan_match is None
                 else f"planning scan: {self.plan_match.why}"
             )
+        elif self.target_ref is None and self.volume is not None and not checked_now:
+            # the reference is taken only on a frame the check was made on: a move between the
+            # check and the reference would be in neither the check nor the drift from it
+            self.plan_check_pending = True
+            why = "the spot's reference waits for a frame checked against the planning scan"
         else:
             if self.target_ref is None:
                 self.target_ref = np.asarray(target_mm, dtype=float).copy()
@@ -263,16 +274,45 @@ class AbsoluteRun:
         return not why
 
     def check_planning(self, views: Sequence[tuple], search_mm: float, min_score: float, budget_mm: float) -> None:
-        """This spot's check against the planning scan, on one frame per plane: ``views`` are
-        (image, roi, pix_to_base at its capture, pixel spacing). The worst plane decides."""
+        """This spot's check against the planning scan, on this cycle's frame of every plane:
+        ``views`` are (image, roi, pix_to_base at its capture, pixel spacing). A plane that
+        fails fails it; else the planes' in-plane moves are combined into one (each plane sees
+        the move's projection on it: the least-squares move, as the planes' matches combine in
+        :func:`niuts_daemon.stages.locate`), judged against the budget. Any error in the check
+        fails it (closed), naming the error. With per-spot references the spot's reference is
+        taken again on this frame (:meth:`monitor`)."""
         assert self.volume is not None, "no planning scan"
-        worst: PlanMatch | None = None
-        for image, roi, p2b, spacing in views:
-            m = match_planning(self.volume, image, roi, p2b, spacing, search_mm, min_score, budget_mm)
-            if worst is None or (not m.ok and worst.ok) or (m.ok == worst.ok and m.moved_mm > worst.moved_mm):
-                worst = m
-        self.plan_match = worst
         self.plan_check_pending = False
+        self._checked_now = True
+        if self.per_spot_reference:
+            self.target_ref = None
+        try:
+            matches = [
+                (match_planning(self.volume, image, roi, p2b, spacing, search_mm, min_score, budget_mm), p2b)
+                for image, roi, p2b, spacing in views
+            ]
+            bad = [m for m, _ in matches if not m.ok]
+            if bad or not matches:
+                self.plan_match = bad[0] if bad else PlanMatch(math.nan, None, "no plane to check")
+                return
+            a = np.zeros((3, 3))
+            b = np.zeros(3)
+            for m, p2b in matches:
+                n = np.asarray(p2b, dtype=float)[:3, 2]
+                proj = np.eye(3) - np.outer(n, n) / float(n @ n)
+                a += proj
+                b += proj @ np.asarray(m.displacement_mm, dtype=float)
+            moved = np.linalg.lstsq(a, b, rcond=None)[0]
+            score = min(m.score for m, _ in matches)
+            dist = float(np.linalg.norm(moved))
+            why = (
+                ""
+                if dist <= budget_mm
+                else f"the tissue moved {dist:.2f} mm from the planning scan (budget {budget_mm:.2f} mm)"
+            )
+            self.plan_match = PlanMatch(score, moved, why)
+        except Exception as exc:  # noqa: BLE001 - a check that cannot be made fails: no power
+            self.plan_match = PlanMatch(math.nan, None, f"the check could not be made: {type(exc).__name__}: {exc}")
 
     def step(
         self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float, on_s: float | None = None

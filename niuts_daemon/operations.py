@@ -575,9 +575,9 @@ class Operations:
         and unless DISARMED, as a relative plan), with its planning scan when given (refused
         naming the file when it cannot be read)."""
         from niuts_daemon.absolute_plan import AbsoluteRun, spots_for_robot
-        from niuts_daemon.errors import FrameError
         from niuts_daemon.planning.execute import ExecParams
         from niuts_daemon.planning.plan import PlanError
+        from niuts_daemon.planning.registration import planning_volume_problem
         from niuts_daemon.volume.io import read_volume
 
         self._loadable()
@@ -593,10 +593,11 @@ class Operations:
         if volume:
             try:
                 scan = read_volume(volume)
-            except (FrameError, OSError, ValueError) as exc:
+            except Exception as exc:  # noqa: BLE001 - whatever a corrupt file raises (zlib, numpy, ...)
                 raise Refused(f"the plan's planning scan {volume!r} cannot be read: {exc}") from None
-            if scan.data.ndim != 3 or min(scan.data.shape) < 2:
-                raise Refused(f"the plan's planning scan {volume!r} is not a 3-D volume (shape {scan.data.shape})")
+            why = planning_volume_problem(scan)
+            if why:
+                raise Refused(f"the plan's planning scan {volume!r}: {why}")
         self._drop_absolute()
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited

@@ -32,6 +32,32 @@ import numpy as np
 from niuts_daemon.tracking.ncc import subpixel
 from niuts_daemon.volume.io import Volume
 
+#: what a planning scan may be: voxels this size (mm), at most this many of them
+SPACING_MM = (0.01, 10.0)
+MAX_VOXELS = 400_000_000
+
+
+def planning_volume_problem(vol: Volume) -> str:
+    """Why ``vol`` cannot be a planning scan ("" when it can): 3-D, finite, a sane voxel size,
+    an orthonormal direction, not absurdly large."""
+    shape = np.shape(vol.data)
+    if len(shape) != 3 or min(shape) < 2:
+        return f"not a 3-D volume (shape {shape})"
+    if int(np.prod(shape)) > MAX_VOXELS:
+        return f"{int(np.prod(shape))} voxels, over {MAX_VOXELS}"
+    if not np.issubdtype(np.asarray(vol.data).dtype, np.number):
+        return f"voxels of type {np.asarray(vol.data).dtype}, not numbers"
+    sp = np.asarray(vol.spacing, dtype=float)
+    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or not np.all((sp >= SPACING_MM[0]) & (sp <= SPACING_MM[1])):
+        return f"voxel spacing {sp.tolist()} mm, not 3 values within {SPACING_MM[0]}-{SPACING_MM[1]} mm"
+    origin = np.asarray(vol.origin, dtype=float)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        return f"origin {origin.tolist()} is not 3 finite values"
+    rot = np.asarray(vol.direction, dtype=float)
+    if rot.shape != (3, 3) or not np.all(np.isfinite(rot)) or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3):
+        return "its direction matrix is not orthonormal"
+    return ""
+
 
 def reslice(vol: Volume, pix_to_base: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
     """The volume sampled (trilinear) at pixels x0..x0+w-1, y0..y0+h-1 of an image whose pixel

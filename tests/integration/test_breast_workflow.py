@@ -50,7 +50,7 @@ LESION = {
 }
 SCAN_MM, SCAN_SPEED = 16.0, 5.0  # along y, centred on the lesion: 2 mm beyond its reach (5.7 mm) on each side
 SMOOTH_PX = 4  # the room's speckle is elongated along the scan (the elevation beam, 2.6 mm FWHM at the focus)
-MIN_DICE = 0.88  # the goal is 0.9, measured 0.905-0.913 here: see the README (Breast workflow, End to end in the room)
+MIN_DICE = 0.88  # the goal is 0.9, measured 0.905-0.913: see the README (Breast workflow, in the room)
 DURATION_S, COOLING_S, LEVEL = 0.4, 0.2, 0.5
 FRAME_S = 1.0 / 15.0
 
@@ -232,8 +232,11 @@ def test_scan_volume_segment_plan_treat_evaluate_on_the_breast_phantom(tmp_path)
         times["treat_s"] = time.monotonic() - t0
         record = tmp_path / "delivered.json"
         _ok("ctl", "--socket", sock, "plan-record", "--out", record)
-        scan_check = daemon.status()["plan"]["planning_scan"]
-        assert scan_check["checked"] and scan_check["why"] == "" and scan_check["moved_mm"] < 0.2, scan_check
+    # every spot was checked against the planning scan, and the static patient held at each
+    checks = [json.loads(x) for x in (tmp_path / "daemon.log").read_text().splitlines() if "planning_scan_check" in x]
+    assert {c["spot"] for c in checks if c["why"] == ""} == set(range(len(plan_spots))), checks
+    held = [c for c in checks if c["why"] == ""]
+    assert all(float(np.linalg.norm(c["moved_mm"])) < 0.2 and c["score"] > 0.8 for c in held), held
     # 6. the evaluation: the daemon's record, and the room's truth of where the power went
     rec = json.loads(record.read_text())
     assert len(rec["spots"]) == len(plan_spots)

@@ -364,3 +364,148 @@ async def test_the_cycle_plans_no_motion_fire_and_the_load_checked_the_ways(ops,
     assert planned == [0]  # fire: from the robot's joints to the first spot
     await _until_disarmed(ops)
     assert run.executor.phase.value == "done" and planned == [0]  # the cycle planned nothing
+
+
+# -- the check against the planning scan (niuts_daemon.planning.registration), gating the cycle --
+
+
+def _scan_file(tmp_path):
+    from niuts_daemon.volume.io import Volume, write_volume
+
+    path = tmp_path / "scan.nrrd"
+    data = np.random.default_rng(1).integers(1, 255, (20, 20, 20), dtype=np.uint8)
+    write_volume(path, Volume(data, np.array([-5.0, -5.0, 50.0]), np.array([0.5, 0.5, 0.5])))
+    return path
+
+
+@pytest.mark.parametrize("plan_reference", ["plan_start", "spot"])
+async def test_no_power_at_a_spot_until_its_own_frame_was_checked_against_the_planning_scan(
+    tmp_path, monkeypatch, plan_reference
+):
+    """The registration stubbed to answer from a script (it has its own tests): every spot is
+    checked on a frame of its settled pose before any power there; its reference is taken in the
+    very cycle of a check that held; a failed or a crashing check holds power back, naming why."""
+    import niuts_daemon.absolute_plan as ap
+    from niuts_daemon.planning.registration import PlanMatch
+    from tests.unit.niuts_daemon.cycle_rig import config
+
+    answer = {"mode": "ok"}
+    checks: list[tuple[int, str]] = []
+
+    def fake(vol, image, roi, p2b, spacing, search_mm, min_score, budget_mm):
+        run = o.controls.absolute
+        checks.append((run.executor.spot, run.executor.phase.value))
+        if answer["mode"] == "raise":
+            raise np.linalg.LinAlgError("Singular matrix")
+        if answer["mode"] == "moved":
+            return PlanMatch(0.95, np.array([2.5, 0.0, 0.0]), "the tissue moved 2.50 mm from the planning scan")
+        return PlanMatch(0.99, np.zeros(3))
+
+    monkeypatch.setattr(ap, "match_planning", fake)
+    cfg = config()
+    cfg = cfg.model_copy(update={"target": cfg.target.model_copy(update={"plan_reference": plan_reference})})
+    async with Rig(cfg) as rig:
+        o = operations_on(rig)
+        await rig.step()
+        o.load_absolute_plan("p", SPOTS, str(_scan_file(tmp_path)))
+        run = o.controls.absolute
+        assert o.status()["plan"]["planning_scan"] == {
+            "volume": str(tmp_path / "scan.nrrd"), "checked": False, "score": None, "moved_mm": None, "why": ""
+        }  # fmt: skip
+        refs: list[int] = []
+        real_monitor = run.monitor
+
+        def monitor(*a, **kw):
+            had_ref = run.target_ref is not None
+            checked = run._checked_now
+            ok = real_monitor(*a, **kw)
+            if run.target_ref is not None and not had_ref:
+                assert checked, "a reference taken on a frame that was not checked"
+                refs.append(run.executor.spot)
+            return ok
+
+        run.monitor = monitor  # type: ignore[method-assign]
+        await _consent(ops=o)
+        outs = await _until_disarmed(o)
+        assert run.executor.phase.value == "done"
+        for spot in range(len(SPOTS)):  # every spot checked while settled there, and its reference taken
+            assert (spot, "irradiate") in checks, checks
+        assert sorted(set(refs)) == ([0, 1, 2] if plan_reference == "spot" else [0]), refs
+        assert all(p == "irradiate" for _, p in checks)  # never while moving
+        on = [x for x in outs if is_on(x.verdict)]
+        assert on
+        # a failing check, then one that raises: no power, and the status says why
+        for mode, why in (("moved", "planning scan: the tissue moved 2.50 mm"), ("raise", "could not be made")):
+            answer["mode"] = mode
+            o.load_absolute_plan("p", SPOTS, str(tmp_path / "scan.nrrd"))
+            run2 = o.controls.absolute
+            await o.arm("op")
+            await o.fire("op")
+            outs, at_spot = [], 0
+            t_end = time.monotonic() + 10
+            while at_spot < 30:  # settled at spot 0, and 30 cycles there (checked again each second)
+                assert time.monotonic() < t_end, o.status()["plan"]
+                outs.append(await rig.step())
+                at_spot += run2.executor.phase.value == "irradiate"
+                await asyncio.sleep(0.02)
+            assert not any(is_on(x.verdict) for x in outs)
+            assert run2.executor.spot == 0 and why in run2.monitor_why, run2.monitor_why
+            o.stop("op")
+            await rig.step()
+
+
+async def test_a_planning_scan_that_is_not_a_sane_volume_is_refused_naming_why(ops, tmp_path):
+    from niuts_daemon.volume.io import Volume, write_volume
+
+    bad = tmp_path / "flat.mha"
+    write_volume(bad, Volume(np.ones((4, 4, 4), np.uint8), np.zeros(3), np.array([0.0, 0.5, 0.5])))
+    with pytest.raises(Refused, match=r"planning scan '.*flat.mha': voxel spacing \[0.0, 0.5, 0.5\]"):
+        ops.load_absolute_plan("p", SPOTS, str(bad))
+    junk = tmp_path / "junk.nrrd"
+    junk.write_bytes(b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 9 9 9\nencoding: gzip\n\n\x1f\x8b garbage")
+    with pytest.raises(Refused, match=r"planning scan '.*junk.nrrd' cannot be read"):
+        ops.load_absolute_plan("p", SPOTS, str(junk))
+    assert ops.controls.absolute is None
+
+
+async def test_the_spot_reference_is_taken_only_on_a_checked_frame_and_a_move_since_counts(ops, tmp_path, monkeypatch):
+    """Between the check and the reference no move may fall: a cycle whose frame was not checked
+    cannot take the reference (it asks for a check on the next frame); after the reference the
+    move measured by the check counts with the drift against the budget."""
+    import niuts_daemon.absolute_plan as ap
+    from niuts_daemon.planning.registration import PlanMatch
+
+    moved = {"mm": np.zeros(3)}
+    monkeypatch.setattr(ap, "match_planning", lambda *a: PlanMatch(0.99, moved["mm"].copy()))
+    ops.load_absolute_plan("p", SPOTS, str(_scan_file(tmp_path)))
+    run = ops.controls.absolute
+    run.per_spot_reference = True
+    view = [(np.zeros((4, 4), np.uint8), (0, 0, 4, 4), np.eye(4), (0.3, 0.3))]
+    here = np.array([0.0, 0.0, 60.0])
+
+    def monitor(target):
+        return run.monitor(True, (True,), 0.9, 0.6, target, 1.9)
+
+    run.check_planning(view, 3.9, 0.5, 1.9)
+    assert not run.monitor(True, (False,), 0.9, 0.6, here, 1.9)  # the checked cycle's tracking failed
+    assert run.target_ref is None
+    assert not monitor(here + [0.5, 0, 0])  # trusted now, but this frame was not checked
+    assert run.target_ref is None and run.plan_check_pending and "waits for a frame checked" in run.monitor_why
+    moved["mm"] = np.array([0.5, 0.0, 0.0])  # the check on the next frame sees the move
+    run.check_planning(view, 3.9, 0.5, 1.9)
+    assert monitor(here + [0.5, 0, 0]) and np.allclose(run.target_ref, here + [0.5, 0, 0])
+    assert monitor(here + [1.8, 0, 0])  # 1.3 mm of drift + 0.5 since the scan: within 1.9
+    assert not monitor(here + [2.0, 0, 0]) and "and 0.50 mm from the planning scan before" in run.monitor_why
+    # a recheck (a waiting spot) takes the reference again, on its own frame: no move counted twice
+    moved["mm"] = np.array([1.0, 0.0, 0.0])
+    run.check_planning(view, 3.9, 0.5, 1.9)
+    assert monitor(here + [1.5, 0, 0]) and np.allclose(run.target_ref, here + [1.5, 0, 0])
+    # two planes: the moves each sees (its projection) make one 3-D move
+    moved["mm"] = np.array([0.0, 0.0, 1.2])
+    side = np.array([[0.0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])  # a plane whose normal is base x
+    both = [view[0], (view[0][0], view[0][1], side, (0.3, 0.3))]
+    calls = iter([np.array([1.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.2])])  # x seen by one, z by the other
+    monkeypatch.setattr(ap, "match_planning", lambda *a: PlanMatch(0.99, next(calls)))
+    run.check_planning(both, 3.9, 0.5, 1.5)  # each plane's 1.2 mm is within 1.5; the move, 1.70 mm, is not
+    assert np.allclose(run.plan_match.displacement_mm, [1.2, 0.0, 1.2])
+    assert run.plan_match.ok is False and "moved 1.70 mm" in run.plan_match.why, run.plan_match

@@ -16,9 +16,9 @@ ROI = (30, 30, 64, 64)
 
 @pytest.fixture(scope="module")
 def tissue() -> Volume:
-    """A 40 x 24 x 40 mm speckle field at 0.5 mm (x, y, z), correlated over about a millimetre."""
+    """A 48 x 24 x 40 mm speckle field at 0.5 mm (x, y, z), correlated over about a millimetre."""
     rng = np.random.default_rng(5)
-    raw = rng.normal(0.0, 1.0, (80, 48, 80)).astype(np.float32)  # (z, y, x)
+    raw = rng.normal(0.0, 1.0, (80, 48, 96)).astype(np.float32)  # (z, y, x): x and z of other sizes
     sm = np.stack([cv2.GaussianBlur(s, (0, 0), 1.0) for s in raw])
     sm = np.stack([cv2.GaussianBlur(sm[:, j, :], (0, 0), 1.0) for j in range(sm.shape[1])], axis=1)
     data = np.clip(100 + 60 * sm / sm.std(), 0, 255).astype(np.uint8)
@@ -53,7 +53,12 @@ def test_reslice_samples_the_volume_on_the_frame_grid_and_marks_outside_nan(tiss
     img = reslice(tissue, p2b, 0, 0, 10, 10)
     # pixel (0, 0) is at base (5, 10, 282) mm: voxel (10, 20, 4) exactly
     assert img[0, 0] == pytest.approx(float(tissue.data[4, 20, 10]), abs=1e-3)
-    far = reslice(tissue, p2b, 0, 0, 10, 200)  # 60 mm deep: past the volume's 40 mm
+    # pixel (5, 3) is at (6.5, 10, 282.9) mm: between voxels x 13 and z 5.8 (trilinear along z)
+    want = 0.2 * float(tissue.data[5, 20, 13]) + 0.8 * float(tissue.data[6, 20, 13])
+    assert img[3, 5] == pytest.approx(want, abs=1e-3)
+    wide = reslice(tissue, p2b, 0, 0, 150, 10)  # x past 47.5 mm (the last voxel): outside; z is not
+    assert np.isnan(wide[0, -1]) and not np.isnan(wide[0, 130])  # 44 mm: inside x, not inside z's 40
+    far = reslice(tissue, p2b, 0, 0, 10, 200)  # 60 mm deep: past the volume's 40 mm (its x reaches 48)
     assert np.isnan(far[-1]).all() and not np.isnan(far[0]).any()
 
 
