@@ -60,7 +60,7 @@ from niuts_daemon.robot.trajectory import Trajectory
 from niuts_daemon.stages import TargetEstimate
 from niuts_daemon.volume.io import Volume
 
-__all__ = ["FORMAT", "AbsoluteRun", "spots_for_robot"]
+__all__ = ["FORMAT", "AbsoluteRun", "check_views", "spots_for_robot"]
 
 #: the plan's joints must agree with the pose's inverse kinematics this well, mm or deg
 JOINTS_AGREE = 1e-3
@@ -151,6 +151,43 @@ def spots_for_robot(
     return Plan(name, PlanParams(), zs, out)
 
 
+def check_views(
+    volume: Volume, views: Sequence[tuple], search_mm: float, min_score: float, budget_mm: float
+) -> PlanMatch:
+    """One frame of every plane against the planning scan: ``views`` are (image, roi,
+    pix_to_base at its capture, pixel spacing). A plane that fails fails it; else the planes'
+    in-plane moves are combined into one (each plane sees the move's projection on it: the
+    least-squares move, as the planes' matches combine in :func:`niuts_daemon.stages.locate`),
+    judged against the budget. Any error fails it (closed), naming the error. Pure: the cycle
+    runs it in a worker thread."""
+    try:
+        matches = [
+            (match_planning(volume, image, roi, p2b, spacing, search_mm, min_score, budget_mm), p2b)
+            for image, roi, p2b, spacing in views
+        ]
+        bad = [m for m, _ in matches if not m.ok]
+        if bad or not matches:
+            return bad[0] if bad else PlanMatch(math.nan, None, "no plane to check")
+        a = np.zeros((3, 3))
+        b = np.zeros(3)
+        for m, p2b in matches:
+            n = np.asarray(p2b, dtype=float)[:3, 2]
+            proj = np.eye(3) - np.outer(n, n) / float(n @ n)
+            a += proj
+            b += proj @ np.asarray(m.displacement_mm, dtype=float)
+        moved = np.linalg.lstsq(a, b, rcond=None)[0]
+        score = min(m.score for m, _ in matches)
+        dist = float(np.linalg.norm(moved))
+        why = (
+            ""
+            if dist <= budget_mm
+            else f"the tissue moved {dist:.2f} mm from the planning scan (budget {budget_mm:.2f} mm)"
+        )
+        return PlanMatch(score, moved, why)
+    except Exception as exc:  # noqa: BLE001 - a check that cannot be made fails: no power
+        return PlanMatch(math.nan, None, f"the check could not be made: {type(exc).__name__}: {exc}")
+
+
 class AbsoluteRun:
     """An absolute plan being executed: its executor, the spot's motion, the target's
     reference, and what the cycle last decided (for status)."""
@@ -176,7 +213,7 @@ class AbsoluteRun:
         self.plan_check_pending = False  # the cycle is to check the next frame against the planning scan
         self.plan_match: PlanMatch | None = None  # this spot's check, once made
         self.plan_checked_t = -math.inf  # when it was made (monotonic s)
-        self._checked_now = False  # made on this cycle's frame (monitor reads and clears it)
+        self.check_epoch = 0  # counts the resets of this spot's check: a result made before one is dropped
         self.robot = robot
         self.kin = kin
         self.vmax, self.amax = vmax, amax
@@ -227,6 +264,7 @@ class AbsoluteRun:
         if self.volume is not None:  # whatever is checked after the pause is checked again
             self.plan_match = None
             self.plan_check_pending = False
+            self.check_epoch += 1
 
     def monitor(
         self,
@@ -241,7 +279,6 @@ class AbsoluteRun:
         the tracked target's reference is taken from the first trusted estimate (with a
         planning scan: from the first one on a frame the check was made on)."""
         why = ""
-        checked_now, self._checked_now = self._checked_now, False
         if not fresh:
             why = "frames not fresh"
         elif not trusted or not all(trusted):
@@ -256,9 +293,9 @@ class AbsoluteRun:
                 if self.plan_match is None
                 else f"planning scan: {self.plan_match.why}"
             )
-        elif self.target_ref is None and self.volume is not None and not checked_now:
-            # the reference is taken only on a frame the check was made on: a move between the
-            # check and the reference would be in neither the check nor the drift from it
+        elif self.target_ref is None and self.volume is not None:
+            # the reference is taken only from a frame the check was made on (apply_planning): a
+            # move between the check and the reference would be in neither the check nor the drift
             self.plan_check_pending = True
             why = "the spot's reference waits for a frame checked against the planning scan"
         else:
@@ -273,46 +310,33 @@ class AbsoluteRun:
         self.monitor_why = why
         return not why
 
-    def check_planning(self, views: Sequence[tuple], search_mm: float, min_score: float, budget_mm: float) -> None:
-        """This spot's check against the planning scan, on this cycle's frame of every plane:
-        ``views`` are (image, roi, pix_to_base at its capture, pixel spacing). A plane that
-        fails fails it; else the planes' in-plane moves are combined into one (each plane sees
-        the move's projection on it: the least-squares move, as the planes' matches combine in
-        :func:`niuts_daemon.stages.locate`), judged against the budget. Any error in the check
-        fails it (closed), naming the error. With per-spot references the spot's reference is
-        taken again on this frame (:meth:`monitor`)."""
+    def check_planning(
+        self,
+        views: Sequence[tuple],
+        search_mm: float,
+        min_score: float,
+        budget_mm: float,
+        target_mm: np.ndarray | None,
+    ) -> None:
+        """The check made here and now (:func:`check_views`) and applied (:meth:`apply_planning`);
+        the cycle makes it in a worker thread instead, off its deadline."""
         assert self.volume is not None, "no planning scan"
         self.plan_check_pending = False
-        self._checked_now = True
-        if self.per_spot_reference:
-            self.target_ref = None
-        try:
-            matches = [
-                (match_planning(self.volume, image, roi, p2b, spacing, search_mm, min_score, budget_mm), p2b)
-                for image, roi, p2b, spacing in views
-            ]
-            bad = [m for m, _ in matches if not m.ok]
-            if bad or not matches:
-                self.plan_match = bad[0] if bad else PlanMatch(math.nan, None, "no plane to check")
-                return
-            a = np.zeros((3, 3))
-            b = np.zeros(3)
-            for m, p2b in matches:
-                n = np.asarray(p2b, dtype=float)[:3, 2]
-                proj = np.eye(3) - np.outer(n, n) / float(n @ n)
-                a += proj
-                b += proj @ np.asarray(m.displacement_mm, dtype=float)
-            moved = np.linalg.lstsq(a, b, rcond=None)[0]
-            score = min(m.score for m, _ in matches)
-            dist = float(np.linalg.norm(moved))
-            why = (
-                ""
-                if dist <= budget_mm
-                else f"the tissue moved {dist:.2f} mm from the planning scan (budget {budget_mm:.2f} mm)"
-            )
-            self.plan_match = PlanMatch(score, moved, why)
-        except Exception as exc:  # noqa: BLE001 - a check that cannot be made fails: no power
-            self.plan_match = PlanMatch(math.nan, None, f"the check could not be made: {type(exc).__name__}: {exc}")
+        self.apply_planning(
+            check_views(self.volume, views, search_mm, min_score, budget_mm), target_mm, self.check_epoch
+        )
+
+    def apply_planning(self, match: PlanMatch, target_mm: np.ndarray | None, epoch: int) -> bool:
+        """A check made on one frame: ``target_mm``, that frame's tracked target when it was
+        trusted. Dropped (False) when the spot's check was reset since (a new spot, a pause).
+        The spot's reference (with per-spot references; else the plan's, if not yet taken) is
+        that frame's target: no move can fall between the check and the reference."""
+        if epoch != self.check_epoch:
+            return False
+        self.plan_match = match
+        if self.per_spot_reference or self.target_ref is None:
+            self.target_ref = None if target_mm is None else np.asarray(target_mm, dtype=float).copy()
+        return True
 
     def step(
         self, t: float, focus_mm: np.ndarray, monitor_ok: bool, power_on: bool, level: float, on_s: float | None = None
@@ -344,6 +368,7 @@ class AbsoluteRun:
             # scan on the next frame, before any power here
             self.plan_match = None
             self.plan_check_pending = True
+            self.check_epoch += 1
             cmd = replace(cmd, level=0.0, reason="checking the spot against the planning scan")
         self.last = cmd
         return cmd

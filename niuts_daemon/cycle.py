@@ -25,8 +25,10 @@ import asyncio
 import collections
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
@@ -34,12 +36,13 @@ import numpy as np
 import structlog
 
 from drivers.base import Device, DeviceState, Frame, FrameSource, MotorAxis, PowerOutput
-from niuts_daemon.absolute_plan import AbsoluteRun
+from niuts_daemon.absolute_plan import AbsoluteRun, check_views
 from niuts_daemon.config import Config
 from niuts_daemon.errors import DeviceError, DeviceNotConnected, FrameError, Unreachable
 from niuts_daemon.joints import JointReading, JointReports
 from niuts_daemon.lateness import LateTolerance
 from niuts_daemon.plane_tracking import PlaneTracking, forecast_check, roi
+from niuts_daemon.planning.registration import PlanMatch
 from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error_mm, focus_path_mm, ramp
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
@@ -68,6 +71,22 @@ log = structlog.get_logger("cycle")
 PLAN_RECHECK_S = 1.0
 #: the planning-scan check searches this far beyond the error budget, mm (so a move over it is measured)
 PLAN_SEARCH_BEYOND_MM = 2.0
+
+
+def _in_thread(fn, *args) -> Future:
+    """``fn(*args)`` in a thread of its own (a planning-scan check: OpenCV and numpy release the
+    GIL for most of it), its result or exception in the future; the thread ends with it."""
+    fut: Future = Future()
+
+    def work() -> None:
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to whoever reads the future
+            fut.set_exception(exc)
+
+    threading.Thread(target=work, name="planning-scan-check", daemon=True).start()
+    return fut
+
 
 __all__ = ["STAGES", "Controls", "Cycle", "CycleCounters", "CycleOutcome", "EarlyTracks"]
 
@@ -245,6 +264,9 @@ class Cycle:
         self._early: EarlyTracks | None = None  # the current cycle's, while its frames come in
         self._capture_pose: np.ndarray | None = None  # this cycle's end-effector pose at capture
         self._frames_now: list[Frame] = []  # this cycle's frames
+        # an absolute plan's check against its planning scan in the worker thread: (its future,
+        # the run, the check's epoch, the checked frame's target, the spot)
+        self._plan_job: tuple[Future, AbsoluteRun, int, np.ndarray | None, int] | None = None
         self._base_rot = np.eye(3)  # the last cycle's end-effector orientation (the early screen's aim offset)
 
     def attach_guard(self, guard: GuardReady) -> None:
@@ -640,14 +662,8 @@ class Cycle:
         the executor requests: the power law and the verdict still decide)."""
         tc = self.cfg.target
         tracks = self.tracking.tracks
-        if (
-            run.volume is not None
-            and fresh
-            and self.tracking.templates is not None
-            and self._capture_pose is not None
-            and (run.plan_check_pending or (run.waiting_at_spot and now - run.plan_checked_t >= PLAN_RECHECK_S))
-        ):
-            self._check_planning(run, now)
+        if run.volume is not None:
+            self._check_planning(run, est, fresh, now)
         ok = run.monitor(
             fresh,
             tuple(t.trusted for t in tracks) if self.controls.tracking else (),
@@ -688,31 +704,56 @@ class Cycle:
             )
         return run.aimed(est, errs), mc, level
 
-    def _check_planning(self, run: AbsoluteRun, now: float) -> None:
-        """This spot against the plan's planning scan: each plane's ROI in this cycle's frame,
-        placed by the robot's pose at the frames' capture (:mod:`niuts_daemon.planning.registration`);
-        made when the spot has settled, and again every ``PLAN_RECHECK_S`` while its monitoring
-        fails (so that the status says where the tissue is now)."""
+    def _check_planning(self, run: AbsoluteRun, est: TargetEstimate, fresh: bool, now: float) -> None:
+        """This spot against the plan's planning scan (:mod:`niuts_daemon.planning.registration`):
+        each plane's ROI in this cycle's frame, placed by the robot's pose at the frames'
+        capture, made when the spot has settled and again every ``PLAN_RECHECK_S`` while its
+        monitoring fails (so that the status says where the tissue is now). The check (about
+        1.3 ms a plane on this project's 2-core machine) runs in a worker thread, off the
+        cycle's deadline; a later cycle applies its result, with this frame's target as the
+        spot's reference, unless the spot's check was reset meanwhile."""
+        job = self._plan_job
+        if job is not None and job[0].done():
+            self._plan_job = None
+            fut, job_run, epoch, target, spot = job
+            try:
+                m = fut.result()
+            except Exception as exc:  # noqa: BLE001 - check_views catches its own; this is the pool's
+                m = PlanMatch(math.nan, None, f"the check could not be made: {type(exc).__name__}: {exc}")
+            if job_run is run and run.apply_planning(m, target, epoch):
+                log.info(
+                    "planning_scan_check",
+                    plan=run.name,
+                    spot=spot,
+                    score=None if not math.isfinite(m.score) else round(m.score, 3),
+                    moved_mm=None if m.displacement_mm is None else [round(float(v), 3) for v in m.displacement_mm],
+                    why=m.why,
+                )
+        due = run.plan_check_pending or (run.waiting_at_spot and now - run.plan_checked_t >= PLAN_RECHECK_S)
+        if (
+            self._plan_job is not None
+            or not due
+            or run.volume is None
+            or not fresh
+            or not est.trusted  # its target is the spot's reference: a check without one would be made again
+            or est.target_mm is None
+            or self.tracking.templates is None
+            or self._capture_pose is None
+        ):
+            return
+        run.plan_check_pending = False
         run.plan_checked_t = now
         tc = self.cfg.target
-        base_from_ee = self._capture_pose
-        assert base_from_ee is not None
         views = []
         for f, box, g in zip(self._frames_now, self.tracking.rois, self.geoms, strict=True):
-            p2b = base_from_ee @ g.ee_from_image @ np.diag([g.spacing[0], g.spacing[1], 1.0, 1.0])
+            p2b = self._capture_pose @ g.ee_from_image @ np.diag([g.spacing[0], g.spacing[1], 1.0, 1.0])
             views.append((f.image, box, p2b, g.spacing))
         budget = tc.limit_mm - tc.estimate_margin_mm
-        run.check_planning(views, budget + PLAN_SEARCH_BEYOND_MM, tc.planning_min_correlation, budget)
-        m = run.plan_match
-        assert m is not None
-        log.info(
-            "planning_scan_check",
-            plan=run.name,
-            spot=run.executor.spot,
-            score=None if not math.isfinite(m.score) else round(m.score, 3),
-            moved_mm=None if m.displacement_mm is None else [round(float(v), 3) for v in m.displacement_mm],
-            why=m.why,
+        target = np.asarray(est.target_mm, dtype=float).copy()
+        fut = _in_thread(
+            check_views, run.volume, views, budget + PLAN_SEARCH_BEYOND_MM, tc.planning_min_correlation, budget
         )
+        self._plan_job = (fut, run, run.check_epoch, target, run.executor.spot)
 
     async def _motion(self, motion: Motion, joints: JointReading, now: float) -> MotionCommand:
         """One step of an operator's motion: its setpoints for now, checked like the servo's. A

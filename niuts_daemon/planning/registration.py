@@ -63,22 +63,23 @@ def reslice(vol: Volume, pix_to_base: np.ndarray, x0: int, y0: int, w: int, h: i
     """The volume sampled (trilinear) at pixels x0..x0+w-1, y0..y0+h-1 of an image whose pixel
     (x, y) is at ``pix_to_base @ (x, y, 0, 1)`` mm; NaN where a pixel is outside the volume."""
     xs, ys = np.meshgrid(np.arange(x0, x0 + w, dtype=float), np.arange(y0, y0 + h, dtype=float))
-    pix = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size), np.ones(xs.size)])
-    idx = (vol.world_to_index() @ np.asarray(pix_to_base, dtype=float) @ pix)[:3]  # (x, y, z) voxel index
+    m = vol.world_to_index() @ np.asarray(pix_to_base, dtype=float)  # pixel -> voxel index (x, y, z)
+    idx = m[:3, :2] @ np.stack([xs.ravel(), ys.ravel()]) + m[:3, 3:4]
     nz, ny, nx = vol.data.shape
-    lo = np.floor(idx).astype(int)
-    f = idx - lo
+    lo = np.floor(idx).astype(np.int64)
+    f = (idx - lo).astype(np.float32)
     inside = np.all((lo >= 0) & (lo + 1 < np.array([[nx], [ny], [nz]])), axis=0)
     lo = np.where(inside, lo, 0)
-    d = vol.data.astype(np.float32)
-    out = np.zeros(xs.size, np.float32)
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                wgt = ((f[0] if dx else 1 - f[0]) * (f[1] if dy else 1 - f[1]) * (f[2] if dz else 1 - f[2])).astype(
-                    np.float32
-                )
-                out += wgt * d[lo[2] + dz, lo[1] + dy, lo[0] + dx]
+    # one gather of the 8 corners from the flat voxels (the volume itself is never converted)
+    base = (lo[2] * ny + lo[1]) * nx + lo[0]
+    corner = np.array([(dz * ny + dy) * nx + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+    vals = np.ravel(vol.data).take(base[None, :] + corner[:, None]).astype(np.float32)
+    fx, fy, fz = f
+    wx = np.stack([1 - fx, fx])
+    wy = np.stack([1 - fy, fy])
+    wz = np.stack([1 - fz, fz])
+    wgt = (wz[:, None, None, :] * wy[None, :, None, :] * wx[None, None, :, :]).reshape(8, -1)
+    out = (vals * wgt).sum(axis=0)
     out[~inside] = np.nan
     return out.reshape(h, w)
 

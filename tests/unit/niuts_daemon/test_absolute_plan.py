@@ -415,16 +415,27 @@ async def test_no_power_at_a_spot_until_its_own_frame_was_checked_against_the_pl
         refs: list[int] = []
         real_monitor = run.monitor
 
+        real_apply = run.apply_planning
+
         def monitor(*a, **kw):
             had_ref = run.target_ref is not None
-            checked = run._checked_now
             ok = real_monitor(*a, **kw)
-            if run.target_ref is not None and not had_ref:
-                assert checked, "a reference taken on a frame that was not checked"
-                refs.append(run.executor.spot)
+            assert had_ref == (run.target_ref is not None), "the monitoring took a reference: only a check may"
             return ok
 
+        def apply(match, target, epoch):
+            before = None if run.target_ref is None else run.target_ref.copy()
+            applied = real_apply(match, target, epoch)
+            if (
+                applied
+                and run.target_ref is not None
+                and (before is None or not np.array_equal(before, run.target_ref))
+            ):
+                refs.append(run.executor.spot)  # a reference taken (again)
+            return applied
+
         run.monitor = monitor  # type: ignore[method-assign]
+        run.apply_planning = apply  # type: ignore[method-assign]
         await _consent(ops=o)
         outs = await _until_disarmed(o)
         assert run.executor.phase.value == "done"
@@ -486,26 +497,30 @@ async def test_the_spot_reference_is_taken_only_on_a_checked_frame_and_a_move_si
     def monitor(target):
         return run.monitor(True, (True,), 0.9, 0.6, target, 1.9)
 
-    run.check_planning(view, 3.9, 0.5, 1.9)
-    assert not run.monitor(True, (False,), 0.9, 0.6, here, 1.9)  # the checked cycle's tracking failed
+    run.check_planning(view, 3.9, 0.5, 1.9, None)  # a frame whose target was not trusted
     assert run.target_ref is None
     assert not monitor(here + [0.5, 0, 0])  # trusted now, but this frame was not checked
     assert run.target_ref is None and run.plan_check_pending and "waits for a frame checked" in run.monitor_why
     moved["mm"] = np.array([0.5, 0.0, 0.0])  # the check on the next frame sees the move
-    run.check_planning(view, 3.9, 0.5, 1.9)
-    assert monitor(here + [0.5, 0, 0]) and np.allclose(run.target_ref, here + [0.5, 0, 0])
+    run.check_planning(view, 3.9, 0.5, 1.9, here + [0.5, 0, 0])
+    assert np.allclose(run.target_ref, here + [0.5, 0, 0])  # the checked frame's target
+    assert monitor(here + [0.5, 0, 0])
     assert monitor(here + [1.8, 0, 0])  # 1.3 mm of drift + 0.5 since the scan: within 1.9
     assert not monitor(here + [2.0, 0, 0]) and "and 0.50 mm from the planning scan before" in run.monitor_why
     # a recheck (a waiting spot) takes the reference again, on its own frame: no move counted twice
     moved["mm"] = np.array([1.0, 0.0, 0.0])
-    run.check_planning(view, 3.9, 0.5, 1.9)
+    run.check_planning(view, 3.9, 0.5, 1.9, here + [1.5, 0, 0])
     assert monitor(here + [1.5, 0, 0]) and np.allclose(run.target_ref, here + [1.5, 0, 0])
+    # a result made before the spot's check was reset (a new spot, a pause) is dropped
+    stale = run.check_epoch
+    run.pause()
+    assert not run.apply_planning(PlanMatch(0.99, np.zeros(3)), here, stale) and run.plan_match is None
     # two planes: the moves each sees (its projection) make one 3-D move
     moved["mm"] = np.array([0.0, 0.0, 1.2])
     side = np.array([[0.0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])  # a plane whose normal is base x
     both = [view[0], (view[0][0], view[0][1], side, (0.3, 0.3))]
     calls = iter([np.array([1.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.2])])  # x seen by one, z by the other
     monkeypatch.setattr(ap, "match_planning", lambda *a: PlanMatch(0.99, next(calls)))
-    run.check_planning(both, 3.9, 0.5, 1.5)  # each plane's 1.2 mm is within 1.5; the move, 1.70 mm, is not
+    run.check_planning(both, 3.9, 0.5, 1.5, here)  # each plane's 1.2 mm is within 1.5; the move, 1.70 mm, is not
     assert np.allclose(run.plan_match.displacement_mm, [1.2, 0.0, 1.2])
     assert run.plan_match.ok is False and "moved 1.70 mm" in run.plan_match.why, run.plan_match
