@@ -26,10 +26,12 @@ again at each spot once it has settled (:attr:`AbsoluteRun.recut`, before its po
 further out of the imaging plane than its speckle stays correlated (about 2 mm) are then
 monitored against their own start. A plan loaded with its planning scan (the volume its spots
 were planned on, :mod:`niuts_daemon.planning.registration`) is also checked at each spot, on
-the first frame after the spot has settled (and its reference was taken): that frame's ROI
-against the volume resliced at the robot's pose at its capture. Until that check has held, the
-monitoring fails; after it, the tissue's displacement since the scan counts against the drift
-budget together with the drift seen during the spot. So a patient who moved between spots, or
+the first frame with a trusted target after the spot has settled: that frame's ROIs against
+the volume resliced at the robot's pose at its capture (:func:`check_views`, in a thread of
+its own; the cycle applies the result, :meth:`AbsoluteRun.apply_planning`). The spot's
+reference is that frame's target. Until a check has held, the monitoring fails; after it, the
+tissue's move since the scan counts against the drift budget together with the drift from the
+reference. So a patient who moved between spots, or
 since the scan, gets no power where the lesion no longer is. The safety verdict stays the last
 stage, unchanged.
 
