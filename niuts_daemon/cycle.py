@@ -747,7 +747,8 @@ class Cycle:
         views = []
         for f, box, g in zip(self._frames_now, self.tracking.rois, self.geoms, strict=True):
             p2b = self._capture_pose @ g.ee_from_image @ np.diag([g.spacing[0], g.spacing[1], 1.0, 1.0])
-            views.append((f.image, box, p2b, g.spacing))
+            # the thread reads its own copy: a grabber may hand out the next frame in the same buffer
+            views.append((np.array(f.image, copy=True), box, p2b, g.spacing))
         budget = tc.limit_mm - tc.estimate_margin_mm
         target = np.asarray(est.target_mm, dtype=float).copy()
         fut = _in_thread(
