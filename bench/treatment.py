@@ -143,7 +143,8 @@ class Case:
         return self.ok("status")
 
     def template(self, seconds: float) -> float:
-        """The pre-operative clip and the robust template; the clip's start (CLOCK_MONOTONIC)."""
+        """The pre-operative clip and the robust template; the time of its reference frame, where
+        the tracked tissue was under the ROIs (CLOCK_MONOTONIC)."""
         rid = self.c.send("template", seconds=seconds)
         while True:
             r = self.c.read()
@@ -152,7 +153,7 @@ class Case:
             if r.get("ok") is False:
                 raise RuntimeError(f"template: {r['error']['message']}")
             if "done" in r:
-                return float(r["done"]["clip_start_t"])
+                return float(r["done"]["reference_t"])
 
     def refire(self) -> bool:
         """After a latched fault: acknowledge, follow again, arm and fire. True when fired."""

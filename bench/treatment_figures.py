@@ -69,13 +69,14 @@ def duty_and_energy(module_log: Sequence[dict], window: Window, planned_level: f
     }
 
 
-def tissue_shift(truth: Sequence[dict], clip_start_t: float) -> np.ndarray:
-    """Where the tracked tissue is relative to the room's target: at the clip's first frame the
-    robot was at home with the focus on the tissue under the ROIs, so focus minus target then."""
+def tissue_shift(truth: Sequence[dict], reference_t: float) -> np.ndarray:
+    """Where the tracked tissue is relative to the room's target: at the clip's reference frame
+    (the template's ``reference_t``) the robot was at home with the focus on the tissue under
+    the ROIs, so focus minus target then."""
     rows = [x for x in truth if x.get("target") is not None]
     if not rows:
         raise ValueError("the room's truth has no frame with a target")
-    at = min(rows, key=lambda x: abs(x["t"] - clip_start_t))
+    at = min(rows, key=lambda x: abs(x["t"] - reference_t))
     return np.asarray(at["focus"], float) - np.asarray(at["target"], float)
 
 

@@ -20,7 +20,7 @@ import os
 import queue
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -84,6 +84,7 @@ class TemplateJob:
         self.progress = 0.0
         self.t0: float | None = None
         self.shape: tuple[int, int] | None = None
+        self.rest: Any = None  # the clip's reference frame (template.RestFrame), once chosen
         self._q: queue.Queue = queue.Queue()
 
     def tap(self, frames) -> None:
@@ -148,42 +149,52 @@ class TemplateJob:
             await writer
         assert self.shape is not None, "recording ended with frames"  # else the wait above raised
         t = np.asarray(self.times) - self.times[0]
-        (self.dir / "meta.json").write_text(
-            json.dumps(
-                {
-                    "planes": self.planes,
-                    "shape": list(self.shape),
-                    "t0_monotonic": self.t0,
-                    "dtype": "uint8",
-                    "t_s": t.tolist(),
-                    "rois": self.rois,
-                }
-            )
-        )
+        meta = {
+            "planes": self.planes,
+            "shape": list(self.shape),
+            "t0_monotonic": self.t0,
+            "dtype": "uint8",
+            "t_s": t.tolist(),
+            "rois": self.rois,
+        }
+        (self.dir / "meta.json").write_text(json.dumps(meta))
         loop = asyncio.get_running_loop()
         # the build is seconds of CPU: at the lowest priority, so that the cycle (and, here, the
         # simulated room) keep their cores on a 2-core machine
         with ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=os.nice, initargs=(19,)
         ) as pool:
+            paths = [str(self.dir / f"{name}.u8") for name in self.planes]
+            self.rest = await loop.run_in_executor(pool, _rest, paths, tuple(self.shape), t, self.rois)
+            k = self.rest.frame
+            log.info("template_reference_frame", **asdict(self.rest))
+            meta["reference_frame"] = k  # T_org's frame: a rebuild from this clip starts there
+            (self.dir / "meta.json").write_text(json.dumps(meta))
             tpls = []
-            for i, name in enumerate(self.planes):
-                tpls.append(
-                    await loop.run_in_executor(
-                        pool, _build, str(self.dir / f"{name}.u8"), tuple(self.shape), t, self.rois[i]
-                    )
-                )
+            for i, path in enumerate(paths):
+                tpls.append(await loop.run_in_executor(pool, _build, path, tuple(self.shape), t, self.rois[i], k))
                 self.progress = (i + 1) / len(self.planes)
         return tpls
 
 
-def _build(path: str, shape, t, roi):
-    """In the builder process: the plane's clip from its raw file, then the robust template."""
+def _clip(path: str, shape, n: int) -> np.ndarray:
+    return np.fromfile(path, dtype=np.uint8, count=n * shape[0] * shape[1]).reshape(n, *shape)
+
+
+def _rest(paths: Sequence[str], shape, t, rois):
+    """In the builder process: the clip's reference frame (the breathing's rest, every plane)."""
     from niuts_daemon.tracking import template
 
-    n = len(t)
-    frames = np.fromfile(path, dtype=np.uint8, count=n * shape[0] * shape[1]).reshape(n, *shape)
-    return template.build(list(frames), t, tuple(roi))
+    return template.rest_frame([_clip(p, shape, len(t)) for p in paths], t, [tuple(r) for r in rois])
+
+
+def _build(path: str, shape, t, roi, first: int = 0):
+    """In the builder process: the plane's clip from its raw file, from its reference frame
+    ``first`` on (T_org is cut there), then the robust template."""
+    from niuts_daemon.tracking import template
+
+    frames = _clip(path, shape, len(t))[first:]
+    return template.build(list(frames), t[first:] - t[first], tuple(roi))
 
 
 class RunningService(Protocol):
@@ -662,9 +673,18 @@ class Operations:
             {"plane": p.name, "size": list(t.size), "frames": len(t.t), **_params(t)}
             for p, t in zip(planes, tpls, strict=True)
         ]
-        log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir))
-        # the tracked target is the tissue under each ROI in the clip's first frame, captured at t0
-        return {"planes": self.template_info, "clip": str(job.dir), "clip_start_t": job.t0}
+        assert job.t0 is not None and job.rest is not None  # the build ran on a recorded clip
+        reference = {**asdict(job.rest), "t": job.t0 + job.rest.t_s}
+        log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir), reference=reference)
+        # the tracked target is the tissue under each ROI in the clip's reference frame (the
+        # breathing's rest), captured at reference["t"] (CLOCK_MONOTONIC)
+        return {
+            "planes": self.template_info,
+            "clip": str(job.dir),
+            "clip_start_t": job.t0,
+            "reference": reference,
+            "reference_t": reference["t"],
+        }
 
 
 def _params(t) -> dict:

@@ -108,6 +108,58 @@ class BuiltTemplate:
         return dict(self.params.get("diagnostics", {}))
 
 
+REST_MATCH = 0.5  # a frame's ROI content "recurs" in another frame at this normalised correlation or more
+REST_WINDOW = 0.25  # the reference frame is sought in the clip's first quarter (the build keeps the rest)
+
+
+@dataclass(frozen=True)
+class RestFrame:
+    """The clip's reference frame: where every plane's T_org is cut."""
+
+    frame: int
+    t_s: float  # its time from the clip's first frame
+    recurrence: list[float]  # per plane: the fraction of the clip's frames its ROI content recurs in
+    first_frame_recurrence: list[float]  # the same for the clip's first frame (what it replaced)
+
+
+def rest_frame(planes: list[np.ndarray], t: np.ndarray, rois: list[tuple[int, int, int, int]]) -> RestFrame:
+    """The frame of the clip's first quarter at which the ROIs' content recurs most often over
+    the clip, summed over the planes: the breathing's rest (end-exhale, where it dwells; Lujan's
+    cos^2n): the tissue under each ROI then is the tissue under it most of the time.
+
+    The operator's ROIs mark where the target is; the clip starts whenever the operator asks, at
+    any phase. Cut at end-inhale, T_org is tissue the ROI holds only for an instant each breath,
+    and a plane the breathing crosses (the target in it a fifth of each breath) sees it in too
+    few frames to build on: the build was refused on such a patient in four starts of ten. The
+    ROI's patch at a fixed place is compared with every frame's (normalised correlation, no
+    search): a frame whose patch matches many others holds the tissue at rest. A still clip
+    keeps its first frame (every frame ties; the earliest of the best wins)."""
+    n = min(len(f) for f in planes)
+    if n == 0 or len(t) < n:
+        return RestFrame(0, 0.0, [0.0] * len(planes), [0.0] * len(planes))
+    last = int(np.searchsorted(t[:n], t[0] + REST_WINDOW * (t[n - 1] - t[0]), side="right"))
+    cand = np.arange(max(1, last))
+    total = np.zeros(len(cand))
+    per_plane = []
+    for frames, (x, y, w, h) in zip(planes, rois, strict=True):
+        if x < 0 or y < 0 or w < 8 or h < 8 or y + h > frames.shape[1] or x + w > frames.shape[2]:
+            return RestFrame(0, 0.0, [0.0] * len(planes), [0.0] * len(planes))  # the build names the bad ROI
+        p = frames[:n, y : y + h, x : x + w].reshape(n, -1).astype(np.float32)
+        p -= p.mean(axis=1, keepdims=True)
+        norm = np.linalg.norm(p, axis=1, keepdims=True)
+        p /= np.where(norm > 0, norm, 1.0)
+        r = (p @ p[cand].T >= REST_MATCH).mean(axis=0)  # per candidate: the fraction of frames it recurs in
+        per_plane.append(r)
+        total += r
+    k = int(cand[np.flatnonzero(total >= total.max() - 1e-9)[0]])
+    return RestFrame(
+        k,
+        float(t[k] - t[0]),
+        [round(float(r[k]), 3) for r in per_plane],
+        [round(float(r[0]), 3) for r in per_plane],
+    )
+
+
 def _t_org(frames: list[np.ndarray], roi: tuple[int, int, int, int]) -> np.ndarray:
     if not frames:
         raise TemplateError("no frames: a template needs at least the operator's frame")

@@ -207,7 +207,9 @@ class Daemon:
     def template(self) -> dict:
         """The pre-operative clip and the robust template (5 breaths: the build needs 3 whole
         ones), as the operator records it: again, up to five times, when it is refused (the
-        untuned patient's lateral plane sees the target in about a fifth of each breath)."""
+        untuned patient's lateral plane sees the target in about a third of each breath; T_org
+        is cut at the breathing's rest, where it is in the plane, yet a clip can still see it
+        in under the 20 % the build needs)."""
         for attempt in range(5):
             rid = self.c.send("template", seconds=20)
             progress, done, refused = [], None, None
@@ -222,6 +224,7 @@ class Daemon:
                 done = r.get("done")
             if done is not None:
                 break
+        print(f"template: {attempt + 1} recording(s); reference {done['reference']}")
         assert progress and progress[-1]["phase"] == "building"
         assert [p["plane"] for p in done["planes"]] == ["center", "lateral"]
         assert all(p["method"] == "robust" for p in done["planes"])
@@ -282,11 +285,11 @@ def _records(room: Room) -> list[list[dict]]:
 def off_target_check(room: Room, done: dict, spots: list, limit_mm: float = LIMIT_MM) -> list[float]:
     """Nothing irradiated off target: whenever the room's output was on, the focus was within
     the limit of the target (or of a spot of the plan). The target is the tissue under the
-    ROIs in the clip's first frame, which was then at the focus (the robot still at home);
+    ROIs in the clip's reference frame, which was then at the focus (the robot still at home);
     it moves with the phantom's breathing from there. Returns that shift (tracked tissue minus
     the room's target), mm."""
     truth = [x for x in room.truth() if "target" in x and x["target"] is not None]
-    t1 = done["clip_start_t"]
+    t1 = done["reference_t"]
     at_t1 = min(truth, key=lambda x: abs(x["t"] - t1))
     shift = [f - g for f, g in zip(at_t1["focus"], at_t1["target"], strict=True)]
     on = [x for x in truth if x["enable"] and x["level"] > 0]

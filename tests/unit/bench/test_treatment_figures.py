@@ -64,7 +64,7 @@ def test_true_error_is_judged_against_the_tracked_tissue_not_the_rooms_target():
             (3.0, (3, 0, 0), (3, 3, 2), 0, False),  # 3 mm off, power off
         ]
     )
-    shift = tf.tissue_shift(truth, clip_start_t=0.01)
+    shift = tf.tissue_shift(truth, reference_t=0.01)
     np.testing.assert_allclose(shift, [0, 0, 2])
     errs, on = tf.true_errors(truth, shift, (0.5, 3.5))
     np.testing.assert_allclose(errs, [0.0, 0.5, 3.0])

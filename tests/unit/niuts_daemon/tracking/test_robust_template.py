@@ -384,3 +384,31 @@ def test_a_target_in_the_plane_for_part_of_each_breath_is_built_with_a_warning()
     assert not [w for w in at_exhale.diagnostics["warnings"] if "the original template is lost in" in w]
     with pytest.raises(tm.TemplateError, match=r"lost in \d+ of 300 pre-operative frames \(it must match in 90 %\)"):
         tm.build(frames, ts, (60, 40, 40, 40), tm.BuildParams(min_matched_fraction=0.9))
+
+
+def test_the_clip_s_reference_frame_is_the_breathing_s_rest_in_every_plane():
+    """A clip started at end-inhale: its first frame holds the tissue the ROI sees an instant
+    each breath. The reference frame is found at the rest (end-exhale, from 2 s in), in the plane
+    the breathing crosses as in one it does not, and a template cut there matches most of the
+    clip; a still clip keeps its first frame."""
+    crossing, ts = _crossing_plane(start_phase_s=2.0)
+    rng = np.random.default_rng(3)
+    base = rng.normal(0, 1, (200, 220)).astype(np.float32)
+    base = cv2.GaussianBlur(base, (0, 0), 1.5)
+    in_plane = []  # the other plane: the breathing moves the tissue along it (up to 12 px)
+    for t in ts:
+        dy = 12 * np.sin(np.pi * (t + 2.0) / 4.0) ** 4
+        m = np.float32([[1, 0, 0], [0, 1, dy]])
+        img = cv2.warpAffine(base, m, (220, 200), flags=cv2.INTER_LINEAR)[20:140, 20:180]
+        in_plane.append(np.clip(128 + 40 * img / base.std() + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8))
+    rois = [(60, 40, 40, 40), (60, 40, 40, 40)]
+    r = tm.rest_frame([np.array(in_plane), np.array(crossing)], ts, rois)
+    assert np.sin(np.pi * (r.t_s + 2.0) / 4.0) ** 4 < 0.1, r  # within a tenth of the breath's excursion of rest
+    assert all(a > 2 * b for a, b in zip(r.recurrence, r.first_frame_recurrence, strict=True)), r
+    k = r.frame
+    t = tm.build(crossing[k:], ts[k:] - ts[k], rois[1])
+    assert not [w for w in t.diagnostics["warnings"] if "the original template is lost in" in w]
+    still = [in_plane[0]] * 60
+    assert tm.rest_frame([np.array(still)], ts[:60], rois[:1]).frame == 0
+    with pytest.raises(ValueError):
+        tm.rest_frame([np.array(in_plane)], ts, rois)  # a plane without its ROI
