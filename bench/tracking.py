@@ -40,7 +40,7 @@ import sim_sets
 
 from niuts_daemon.stats import summarize, write_json
 from niuts_daemon.tracking import template as tm
-from niuts_daemon.tracking.ncc import PreparedTemplate, peak
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak, refine
 from niuts_daemon.tracking.offline import track_frames, tracker_for
 from niuts_daemon.tracking.robust import PlaneTracker
 
@@ -116,12 +116,15 @@ def speed(rng: np.random.Generator, reps: int) -> dict:
     # +-40 px window around the template
     region_of = lambda f: f[78 : 78 + 144, 128 : 128 + 144]  # noqa: E731
     prep = PreparedTemplate(tpl, mask, (144, 144))
-    ours, ocv, same = [], [], 0
+    ours, ocv, same, fine = [], [], 0, []
     for k in range(reps):
         r = region_of(frames[k % len(frames)])
         t0 = time.perf_counter()
         x, y, _ = peak(prep.scores(r))
         ours.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        refine(r, tpl, mask, x, y)  # the robust tracker's sub-pixel step after the peak
+        fine.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         s = cv2.matchTemplate(r, tpl, cv2.TM_CCOEFF_NORMED, mask=mask)
         s[~np.isfinite(s)] = -1
@@ -132,6 +135,7 @@ def speed(rng: np.random.Generator, reps: int) -> dict:
         "ours_ms": summarize(ours),
         "opencv_ms": summarize(ocv),
         "same_position_pct": 100 * same / reps,
+        "refine_ms": summarize(fine),
     }
     btpl = big[0][236:300, 288:352].copy()
     tr = PlaneTracker(btpl, mask)
@@ -215,6 +219,10 @@ def main() -> int:
                 f"{v['opencv_ms']['median']:.3f} / {v['opencv_ms']['p99']:.3f} ms (median / p99), "
                 f"same position {v['same_position_pct']:.0f} %"
             )
+            if "refine_ms" in v:
+                print(
+                    f"  then the ECC sub-pixel refinement: {v['refine_ms']['median']:.3f} / {v['refine_ms']['p99']:.3f} ms"
+                )
     if args.json:
         write_json(args.json, res)
     return 0

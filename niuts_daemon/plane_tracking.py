@@ -87,7 +87,9 @@ class PlaneTracking:
             # the static pre-operative path: no path prior and constant-velocity prediction here
             # (breathing-pattern prediction is done in base coordinates, by the servo).
             params = dataclasses.replace(params, predict=False)
-            trackers.append(PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries()))
+            trackers.append(
+                PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries(), offsets=t.entry_offsets())
+            )
             flat.append(plain.Template(t.image, tuple(t.roi[:2])))
         self.robust = trackers
         self._robust_templates = tuple(flat)

@@ -141,3 +141,49 @@ def peak(scores: np.ndarray) -> tuple[float, float, float]:
     _, best, _, (bx, by) = cv2.minMaxLoc(scores)
     x, y = subpixel(scores, bx, by, best)
     return x, y, float(best)
+
+
+_ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-4)
+_ECC_PAD = 3  # px of image around the template's box: room for the refinement's +-1 px and its gradient
+
+
+def refine(
+    img: np.ndarray, tpl: np.ndarray, mask: np.ndarray | None, x: float, y: float, max_shift: float = 1.0
+) -> tuple[float, float] | None:
+    """The template's top-left at (x, y) refined to the continuous maximum of the (masked)
+    correlation coefficient: ECC (Evangelidis & Psarakis, 2008; OpenCV's
+    ``findTransformECCWithMask``, translation only), started at the correlation peak.
+
+    The parabola through three integer scores per axis is biased towards the integer positions
+    and takes noise of its three samples alone; ECC registers the template's every (unmasked)
+    pixel by Gauss-Newton on the image's interpolated intensities. None, to keep the peak,
+    where there is nothing to refine against: the box plus a margin is not inside the frame,
+    the iteration fails or ends more than ``max_shift`` px from where it started (then the
+    peak, not ECC's local optimum, is the match)."""
+    if not hasattr(cv2, "findTransformECCWithMask"):  # OpenCV < 4.13: no template mask
+        return None
+    h, w = tpl.shape
+    x0, y0 = math.floor(x) - _ECC_PAD, math.floor(y) - _ECC_PAD
+    x1, y1 = x0 + w + 2 * _ECC_PAD + 1, y0 + h + 2 * _ECC_PAD + 1
+    if x0 < 0 or y0 < 0 or x1 > img.shape[1] or y1 > img.shape[0]:
+        return None
+    win = img[y0:y1, x0:x1].astype(np.float32)
+    warp = np.array([[1.0, 0.0, x - x0], [0.0, 1.0, y - y0]], np.float32)
+    tmask = np.full(tpl.shape, 255, np.uint8) if mask is None else np.where(mask > 0, 255, 0).astype(np.uint8)
+    try:
+        _, found = cv2.findTransformECCWithMask(
+            tpl.astype(np.float32),
+            win,
+            tmask,
+            np.full(win.shape, 255, np.uint8),
+            warp,
+            cv2.MOTION_TRANSLATION,
+            _ECC_CRITERIA,
+            1,
+        )
+    except cv2.error:  # uncorrelated or degenerate: the peak stands
+        return None
+    nx, ny = x0 + float(found[0, 2]), y0 + float(found[1, 2])
+    if not (math.isfinite(nx) and math.isfinite(ny)) or abs(nx - x) > max_shift or abs(ny - y) > max_shift:
+        return None
+    return nx, ny

@@ -58,10 +58,15 @@ def write_diagnostics(path: str | Path, t: tmpl.BuiltTemplate, out: str | Path) 
 def tracker_for(t: tmpl.BuiltTemplate, params: TrackerParams | None = None) -> PlaneTracker:
     """The online tracker for a built template: the plain one matches T_org alone, without
     prediction; the robust one its phase bank with the breathing pattern."""
-    p = params or TrackerParams(predict=t.method == "robust" and bool(len(t.ml_xy)))
+    p = params or TrackerParams(
+        predict=t.method == "robust" and bool(len(t.ml_xy)),
+        refine_subpixel=t.method == "robust",  # the plain one is the paper's: the parabola's sub-pixel peak
+    )
     fs = t.params.get("fps")
     mask = None if t.method == "plain" else t.mask
-    return PlaneTracker(t.image, mask, p, t.ml_xy if p.predict else None, fs, entries=t.entries())
+    return PlaneTracker(
+        t.image, mask, p, t.ml_xy if p.predict else None, fs, entries=t.entries(), offsets=t.entry_offsets()
+    )
 
 
 def track_frames(tr: PlaneTracker, frames, ts) -> list[TrackOutput]:

@@ -18,7 +18,13 @@
   pre-operative curve plus a margin for drift). A lost target has no position; the output
   says why.
 * **Phase bank**: with a template bank (:func:`niuts_daemon.tracking.template.phase_bank`) every entry
-  is matched and the best one wins, so the template fits the current breathing phase.
+  is matched and the best one wins, so the template fits the current breathing phase. Each
+  entry's match is taken less its own offset from the target's reference point, measured at
+  the operator's frame (``offsets``, :func:`~niuts_daemon.tracking.template.entry_offsets`):
+  whichever entry wins, the same tissue is at the same place.
+* **Sub-pixel**: a match the tracker may trust is refined from its correlation peak to the
+  continuous maximum (ECC, :func:`~niuts_daemon.tracking.ncc.refine`; ``refine_subpixel``)
+  instead of the parabola through three scores per axis.
 * **Re-acquisition**: for a short loss (up to ``forecast_s``) the breathing pattern is
   forecast across the gap from the last trusted history and a wide window (``r_max_px``) around
   that forecast is searched, and a match is a candidate only within ``max_jump_px`` plus
@@ -33,13 +39,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from niuts_daemon.tracking import reacquire
-from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak, refine, search_box
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,7 @@ class TrackerParams:
     support_min_correlation: float = 0.2  # ... and each supporting entry's own peak at least this high
     plausible_speed_factor: float = 1.5  # after a long loss, a match is plausible within max_jump_px + this x
     min_plausible_speed_px_s: float = 10.0  # ... the fastest measured speed (at least this) x the loss's length
+    refine_subpixel: bool = True  # ECC from the peak (ncc.refine) instead of the parabola alone
 
 
 @dataclass
@@ -90,46 +98,50 @@ class Predictor:
         """Position ``horizon_s`` after the newest of the (t, xy) history."""
         return self.predict_path(hist_t, hist_xy, np.array([horizon_s], dtype=float))[0]
 
-    def predict_path(self, hist_t: np.ndarray, hist_xy: np.ndarray, horizons_s: np.ndarray) -> np.ndarray:
+    def predict_path(
+        self, hist_t: np.ndarray, hist_xy: np.ndarray, horizons_s: np.ndarray, k: int | None = None
+    ) -> np.ndarray:
         """Positions at each of ``horizons_s`` (N,) after the newest of the (t, xy) history,
         (N, dim): one search for the analogs (among the pattern's windows that reach the
-        longest horizon), read at every horizon. One horizon gives :meth:`predict`."""
+        longest horizon), read at every horizon. One horizon gives :meth:`predict`. ``k``: match
+        this many samples of history instead of ``history_s``'s (a shorter history)."""
+        k = self.k if k is None else max(3, k)
         hs = np.maximum(np.asarray(horizons_s, dtype=float), 0.0)
         last = hist_xy[-1]
         if len(hist_t) < 2:
             return np.repeat(last[None, :], len(hs), axis=0)
         v = (hist_xy[-1] - hist_xy[-2]) / max(hist_t[-1] - hist_t[-2], 1e-6)
         linear = last[None, :] + hs[:, None] * v[None, :]
-        if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < self.k + 2:
+        if self.pattern is None or len(hist_t) < 3 or len(self.pattern) < k + 2:
             return linear
         if self.fs is None:
             raise ValueError("a breathing pattern needs its sample rate (pattern_fs)")
         # resample the recent history at the pattern's rate, as displacements from the newest point
-        ts = hist_t[-1] - np.arange(self.k)[::-1] / self.fs
-        if ts[0] < hist_t[0]:
+        ts = hist_t[-1] - np.arange(k)[::-1] / self.fs
+        if ts[0] < hist_t[0] - 1e-6:  # (np.interp holds the end value across that rounding)
             return linear
         rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
         pat = self.pattern
         hf = hs * self.fs
         h0 = hf.astype(int)
         frac = hf - h0
-        n = len(pat) - self.k - int(h0.max()) - 1
+        n = len(pat) - k - int(h0.max()) - 1
         if n <= 0:
             return np.repeat(last[None, :], len(hs), axis=0)
         # windows of the pattern as displacements from their newest point (vectorised)
-        idx = np.arange(n)[:, None] + np.arange(self.k)[None, :]
+        idx = np.arange(n)[:, None] + np.arange(k)[None, :]
         wins = pat[idx] - pat[idx[:, -1]][:, None, :]
         cost = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
         # the few best analogs from different breaths (at least a window apart), averaged with
         # weights 1/cost: one best window alone jumps between breaths from cycle to cycle
         picks: list[int] = []
         for i in np.argsort(cost):
-            if all(abs(int(i) - q) >= self.k for q in picks):
+            if all(abs(int(i) - q) >= k for q in picks):
                 picks.append(int(i))
                 if len(picks) == self.analogs:
                     break
-        js = np.asarray(picks) + self.k - 1  # the analogs' newest samples
-        w = 1.0 / (cost[picks] + 1e-6 * self.k)
+        js = np.asarray(picks) + k - 1  # the analogs' newest samples
+        w = 1.0 / (cost[picks] + 1e-6 * k)
         # ahead[h, a]: analog a's position at horizon h
         ahead = pat[js[None, :] + h0[:, None]] + frac[:, None, None] * (
             pat[js[None, :] + h0[:, None] + 1] - pat[js[None, :] + h0[:, None]]
@@ -148,6 +160,7 @@ class PlaneTracker:
     pattern_xy: np.ndarray | None = None
     pattern_fs: float | None = None
     entries: list | None = None  # [(image, mask)]: a phase bank; the best-matching entry wins
+    offsets: list | None = None  # [(dx, dy)] px per entry: its match minus the target's reference point
     _prep: dict = field(default_factory=dict)
     _coarse: dict = field(default_factory=dict)
 
@@ -155,6 +168,8 @@ class PlaneTracker:
         self.h, self.w = self.image.shape
         if not self.entries:
             self.entries = [(self.image, self.mask)]
+        if self.offsets is None or len(self.offsets) != len(self.entries):
+            self.offsets = [(0.0, 0.0)] * len(self.entries)
         self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
         self.last_drop = 1.0
@@ -253,6 +268,13 @@ class PlaneTracker:
         # a peak on the frame's edge is where a window clipped by the edge ends: the target may
         # be leaving the image, and the best match is then a look-alike, not a position
         self.at_border = not (0.5 <= x <= W - self.w - 0.5 and 0.5 <= y <= H - self.h - 0.5)
+        if self.params.refine_subpixel and s >= self.params.min_correlation and not self.at_border:
+            fine = refine(img, *self.bank[k], x, y)  # the winning entry, its own mask
+            if fine is not None:
+                x, y = fine
+        if s >= self.params.min_correlation:  # the entry's own reference offset (a lost match keeps its raw peak)
+            ox, oy = self.offsets[k]  # type: ignore[index]
+            x, y = x - ox, y - oy
         return x, y, s
 
     def _prepared_coarse(self, k: int, shape) -> PreparedTemplate:
@@ -382,14 +404,19 @@ class PlaneTracker:
         """Where the breathing pattern puts the target at t, forecast from the last trusted
         history across a loss of up to ``forecast_s``; None without a pattern or history."""
         p = self.params
-        if (
-            not p.predict
-            or self.predictor.pattern is None
-            or len(self.hist_t) < self.predictor.k
-            or t - self.hist_t[-1] > p.forecast_s
-        ):
+        if not p.predict or self.predictor.pattern is None or not self.hist_t or t - self.hist_t[-1] > p.forecast_s:
             return None
-        return self.predictor.predict(np.asarray(self.hist_t), np.asarray(self.hist_xy), t - self.hist_t[-1])
+        # a history shorter than history_s (tracked a few frames since a re-acquisition) is
+        # matched on what it spans: without a forecast the next loss searches the whole frame,
+        # where a static look-alike beside a target dwelling at end-inhale stayed consistent
+        # for the 3 frames of a re-acquisition (trusted 3 mm off, 25 mm breathing)
+        fs = self.predictor.fs or 0.0
+        k = min(self.predictor.k, int(math.floor((self.hist_t[-1] - self.hist_t[0]) * fs + 1e-6)) + 1)
+        if len(self.hist_t) < 3 or k < 3:
+            return None
+        return self.predictor.predict_path(
+            np.asarray(self.hist_t), np.asarray(self.hist_xy), np.array([t - self.hist_t[-1]]), k
+        )[0]
 
     def _on_path(self, x: float, y: float) -> bool:
         """Is (x, y) near the breathing path (the pre-operative ML trajectory, a curve, not

@@ -41,7 +41,7 @@ import numpy as np
 
 from niuts_daemon.errors import NiutsError
 from niuts_daemon.tracking import trajectory as tj
-from niuts_daemon.tracking.ncc import PreparedTemplate, peak, search_box
+from niuts_daemon.tracking.ncc import PreparedTemplate, peak, refine, search_box
 
 FORMAT_VERSION = 2
 
@@ -90,12 +90,25 @@ class BuiltTemplate:
     params: dict = field(default_factory=dict)
     bank: np.ndarray | None = None  # (K, h, w) uint8: the target at K breathing phases
     bank_masks: np.ndarray | None = None  # (K, h, w) uint8
+    bank_offsets: np.ndarray | None = (
+        None  # (K, 2) px: where each entry registers at the operator's frame, from the ROI
+    )
 
     def entries(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
         """(image, mask) pairs to match: the phase bank when there is one, else T (masked)."""
         if self.bank is not None and self.bank_masks is not None and len(self.bank):
             return [(self.bank[k], self.bank_masks[k]) for k in range(len(self.bank))]
         return [(self.image, None if self.method == "plain" else self.mask)]
+
+    def entry_offsets(self) -> list[tuple[float, float]]:
+        """Per entry of :meth:`entries`, the (dx, dy) px its match is off the target's reference
+        point (measured at the operator's frame): subtracted from each of its matches, so that
+        every entry puts the same tissue at the same place. Zero where nothing was measured."""
+        n = len(self.entries())
+        o = self.bank_offsets
+        if o is None or len(o) != n or self.bank is None or not len(self.bank):
+            return [(0.0, 0.0)] * n
+        return [(float(a), float(b)) for a, b in o]
 
     @property
     def size(self) -> tuple[int, int]:
@@ -240,7 +253,9 @@ def build(
     well = good & (raw[:, 2] >= p.bank_min_score)  # bank entries only where T_org matched well
     bank, bank_masks = phase_bank(frames, ml, well, t_org, mask, shadow_mask & part, p)
     bank, bank_masks, ref = _consistent(frames[0], roi, bank, bank_masks, p.max_reference_px)
+    offsets = entry_offsets(frames[0], roi, bank, bank_masks, p.max_reference_px)
     d["reference"] = ref
+    d["entry_offsets_px"] = np.round(offsets, 3).tolist()
     d["bank_entries"] = len(bank)
     dropped = [r for r in ref if not r["kept"]]
     if dropped:
@@ -263,7 +278,7 @@ def build(
         "bank_size": len(bank),
         "diagnostics": d,
     }
-    return BuiltTemplate(t_org, mask, roi, "robust", t - t[0], xy, ml, params, bank, bank_masks)
+    return BuiltTemplate(t_org, mask, roi, "robust", t - t[0], xy, ml, params, bank, bank_masks, offsets)
 
 
 def _trajectory(
@@ -394,6 +409,24 @@ def register_offset(frame: np.ndarray, x: int, y: int, image: np.ndarray, mask: 
     return float(math.hypot(x0 + px - x, y0 + py - y)), s
 
 
+def entry_offsets(frame0, roi, bank, bank_masks, max_px: float) -> np.ndarray:
+    """(K, 2) px: where each entry registers in the operator's frame, from the ROI's corner,
+    to the continuous correlation maximum (:func:`ncc.refine`), each axis within +-max_px.
+
+    An entry is cut where step 1's trajectory put the target at its phase, and that
+    trajectory is off by a fraction of a pixel, differently per phase: when the entry wins a
+    frame it carries its offset into the position. T_org's own (entry 0, masked) is zero to
+    the refinement's precision; the others' are what the tracker takes off their matches. Where
+    the refinement cannot be made (the ROI at the frame's edge, a failed iteration) it is 0."""
+    x, y = roi[:2]
+    out = np.zeros((len(bank), 2))
+    for k in range(len(bank)):
+        fine = refine(frame0, bank[k], bank_masks[k], float(x), float(y))
+        if fine is not None:
+            out[k] = np.clip((fine[0] - x, fine[1] - y), -max_px, max_px)
+    return out
+
+
 def _consistent(frame0, roi, bank, bank_masks, max_px: float):
     """Keep the entries that register to T_org at the operator's frame within max_px (entry 0,
     T_org with its mask, always does unless the mask left it ambiguous)."""
@@ -475,6 +508,7 @@ def save(tpl: BuiltTemplate, path: str | Path) -> None:
         params=json.dumps(tpl.params),
         bank=tpl.bank if tpl.bank is not None else np.zeros((0, *tpl.image.shape), np.uint8),
         bank_masks=tpl.bank_masks if tpl.bank_masks is not None else np.zeros((0, *tpl.image.shape), np.uint8),
+        bank_offsets=tpl.bank_offsets if tpl.bank_offsets is not None else np.zeros((0, 2)),
     )
 
 
@@ -502,6 +536,7 @@ def load(path: str | Path) -> BuiltTemplate:
                 json.loads(str(z["params"])),
                 z["bank"].astype(np.uint8),
                 z["bank_masks"].astype(np.uint8),
+                z["bank_offsets"].astype(float) if "bank_offsets" in z.files else None,  # absent before 2026-12
             )
     except TemplateError:
         raise

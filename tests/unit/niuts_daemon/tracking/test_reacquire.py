@@ -93,3 +93,32 @@ def test_plausible_reach_grows_with_the_loss_and_the_speed():
     assert reacquire.plausible((16, 0), (0, 0), 2.0, 5.0, 6.0, 1.5, 1.0)  # 16 <= 21
     assert reacquire.plausible((16, 0), (0, 0), 1.0, 0.0, 6.0, 1.5, 10.0)  # the floor on the speed: 21
     assert not reacquire.plausible((16, 0), (0, 0), 1.0, 0.0, 6.0, 1.5, 1.0)
+
+
+def test_a_loss_soon_after_a_re_acquisition_is_still_searched_around_the_breathing_forecast():
+    """Five frames tracked since a re-acquisition are under the forecast's 0.5 s of history. A
+    loss then used to get no forecast: the whole frame was searched, and a static look-alike
+    beside a target dwelling at end-inhale stayed consistent for the re-acquisition's 3 frames
+    (trusted 3 mm off in bench/tracking.py, 25 mm breathing). The short history is matched on
+    the samples it spans, and the forecast follows the pattern, not a straight line."""
+    fs = 15.0
+    tt = np.arange(0, 20, 1 / fs)
+    pattern = np.column_stack([100 + 30 * np.sin(np.pi * tt / 4.0) ** 4, 80 + 0 * tt])  # 4 s breaths
+    img = np.zeros((32, 32), np.uint8)
+    tr = PlaneTracker(img, None, TrackerParams(), pattern, fs)
+    t0 = 9.0  # inhaling: 1 s before end-inhale (10 s)
+    for k in range(5):  # what a re-acquisition leaves: 3 candidates and 2 tracked frames
+        t = t0 + k / fs
+        tr.hist_t.append(t)
+        tr.hist_xy.append((100 + 30 * np.sin(np.pi * t / 4.0) ** 4, 80.0))
+    assert len(tr.hist_t) < tr.predictor.k  # shorter than history_s
+    t_lost = tr.hist_t[-1] + 0.8
+    f = tr._forecast(t_lost)
+    assert f is not None
+    truth = 100 + 30 * np.sin(np.pi * t_lost / 4.0) ** 4
+    v = (tr.hist_xy[-1][0] - tr.hist_xy[-2][0]) * fs
+    linear = tr.hist_xy[-1][0] + v * 0.8
+    assert abs(f[0] - truth) < 2.0 and abs(linear - truth) > 5.0, (f, truth, linear)
+    tr.hist_t[:] = tr.hist_t[:2]  # two samples: nothing to match, no forecast
+    tr.hist_xy[:] = tr.hist_xy[:2]
+    assert tr._forecast(t_lost) is None

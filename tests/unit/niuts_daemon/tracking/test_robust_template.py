@@ -122,6 +122,11 @@ def test_robust_template_masks_the_shadow_and_saves_with_a_version(tmp_path):
     back = tm.load(p)
     np.testing.assert_array_equal(back.mask, t.mask)
     assert back.roi == (170, 100, 40, 40) and back.params["v_th"] == t.params["v_th"]
+    assert t.bank_offsets is not None and len(t.bank_offsets) == len(t.bank)
+    assert back.entry_offsets() == t.entry_offsets() and np.abs(t.bank_offsets).max() <= 0.5
+    old = tmp_path / "old.npz"  # written before the entries' offsets were kept: none subtracted
+    np.savez(old, **{k: v for k, v in np.load(p).items() if k != "bank_offsets"})
+    assert tm.load(old).entry_offsets() == [(0.0, 0.0)] * len(t.bank)
     bad = tmp_path / "bad.npz"
     np.savez(bad, format_version=99)
     with pytest.raises(tm.TemplateError, match="format 99"):
@@ -412,3 +417,57 @@ def test_the_clip_s_reference_frame_is_the_breathing_s_rest_in_every_plane():
     assert tm.rest_frame([np.array(still)], ts[:60], rois[:1]).frame == 0
     with pytest.raises(ValueError):
         tm.rest_frame([np.array(in_plane)], ts, rois)  # a plane without its ROI
+
+
+def _shifted(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """img moved by (dx, dy) px, sub-pixel (bicubic)."""
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_the_match_is_refined_to_the_continuous_maximum_not_the_parabola_s():
+    """A target moved by fractions of a pixel: the parabola through three scores per axis is
+    off by up to 0.07 px here (it assumes a symmetric peak); ECC from the peak is off by half
+    as much on average (what remains is its own bilinear interpolation's bias, at most 0.05 px
+    between the integers and the half-pixels). At the frame's edge there is no margin to
+    refine in: the peak stands."""
+    from niuts_daemon.tracking.ncc import refine
+
+    rng = np.random.default_rng(11)
+    base = speckle(rng, 160, 160, blur=2.0)
+    tpl = base[60:92, 60:92].copy()
+    parabola, refined = [], []
+    for dx, dy in [(0.3, -0.2), (-0.45, 0.1), (0.25, 0.4), (0.0, 0.0), (0.5, -0.5)]:
+        img = _shifted(base, dx, dy)
+        region = img[50:110, 50:110]
+        px, py, _ = peak(PreparedTemplate(tpl, None, region.shape).scores(region))
+        x, y = 50 + px, 50 + py
+        fine = refine(img, tpl, None, x, y)
+        assert fine is not None
+        parabola += [abs(x - 60 - dx), abs(y - 60 - dy)]
+        refined += [abs(fine[0] - 60 - dx), abs(fine[1] - 60 - dy)]
+    assert max(refined) < 0.05 and np.mean(refined) < 0.7 * np.mean(parabola), (refined, parabola)
+    assert refine(base, tpl, None, 1.0, 60.0) is None  # 1 px from the left edge: no margin
+
+
+def test_every_bank_entry_puts_the_target_at_the_reference_point_after_its_offset():
+    """An entry cut 0.3 px off the target's reference point (step 1's trajectory off by that
+    at its phase) carries 0.3 px into every frame it wins. Measured at the operator's frame and
+    taken off its matches, it tracks the target where T_org does."""
+    from niuts_daemon.tracking.robust import PlaneTracker, TrackerParams
+
+    rng = np.random.default_rng(12)
+    base = speckle(rng, 200, 200, blur=2.0)
+    roi = (80, 70, 32, 32)
+    entry = _shifted(base, -0.3, 0.25)[70:102, 80:112].copy()  # the tissue 0.3 px right, 0.25 px up
+    masks = np.ones((1, 32, 32), np.uint8)
+    off = tm.entry_offsets(base, roi, entry[None], masks, 0.5)
+    assert off[0] == pytest.approx((0.3, -0.25), abs=0.06)  # ECC's interpolation bias: up to 0.05 px
+    frame = _shifted(base, 2.4, -1.7)  # the target moved: its top-left is now (82.4, 68.3)
+    for offsets, expect_err in (([(0.0, 0.0)], 0.2), ([tuple(off[0])], 0.08)):
+        tr = PlaneTracker(entry, None, TrackerParams(predict=False), offsets=offsets)
+        tr.start_at(80.0, 70.0, 0.0)
+        out = tr.step(frame, 0.1)
+        assert out.state == "tracking"
+        err = max(abs(out.pos[0] - 82.4), abs(out.pos[1] - 68.3))
+        assert (err < expect_err) if expect_err < 0.1 else (err > expect_err), (offsets, out.pos)
