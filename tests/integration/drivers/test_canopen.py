@@ -35,10 +35,13 @@ _chan = itertools.count()
 
 
 #: heartbeat timings for the tests of other behaviours, which run at normal scheduling on a loaded
-#: machine: 20 ms heartbeats, 100 ms consumer times (the defaults, 10 ms and 25/30 ms, are what
-#: test_heartbeats_at_10_ms_... runs, at real-time scheduling)
-RELAXED = {"heartbeat_ms": 20, "max_heartbeat_age_ms": 100.0}
-RELAXED_BUS = {"master_heartbeat_consumer_ms": 100}
+#: machine: 20 ms heartbeats, 200 ms consumer times, TPDOs up to 150 ms old (the defaults, 10 ms
+#: and 25/30 ms, are what test_heartbeats_at_10_ms_... runs, at real-time scheduling). At 100 ms
+#: and 60 ms, a CI run failed here with a TPDO 64 ms old; beside a busy loop, 2 runs in 4 did
+#: ("no TPDO for 64 ms", "EMCY 0x8130": the test's own loop, the master, starved)
+RELAXED = {"heartbeat_ms": 20, "max_heartbeat_age_ms": 200.0}
+RELAXED_BUS = {"master_heartbeat_consumer_ms": 200}
+RELAXED_STATUS_AGE_MS = 150.0
 
 
 def _config(channel: str, tight: bool = False, **bus_kw):
@@ -48,7 +51,7 @@ def _config(channel: str, tight: bool = False, **bus_kw):
     d["motion"]["axes"] = [
         {
             "joint": j,
-            "max_status_age_ms": 60.0,
+            "max_status_age_ms": 60.0 if tight else RELAXED_STATUS_AGE_MS,
             "drive": {
                 "backend": "cia402",
                 "bus": bus,
@@ -136,7 +139,7 @@ async def test_start_up_verifies_the_configuration_and_reaches_operation_enabled
         assert sim.node.sdo[0x607D][2].raw == int(100 * K) + 1 or sim.node.sdo[0x607D][2].raw == pytest.approx(
             100 * K, abs=1
         )
-        assert sim.node.sdo[0x1016][1].raw == (127 << 16) | 100  # the master (127) within 100 ms
+        assert sim.node.sdo[0x1016][1].raw == (127 << 16) | 200  # the master (127) within 200 ms
         assert sim.node.sdo[0x1017].raw == 20  # its own heartbeat every 20 ms
         assert sim.node.sdo[0x6007].raw == 1 and sim.node.sdo[0x605A].raw == 2
         assert sim.node.sdo[0x1800][5].raw == 10  # TPDO event timer
@@ -276,7 +279,7 @@ async def test_a_hung_cycle_stops_the_heartbeat_and_the_drive_stops_itself(room)
         await _beating(ctx, ax.activate())
         await _cycles(ctx, 0.1, each=lambda t: ax.command(min(1.0, 10 * t)))
         t_hang = time.monotonic()
-        await asyncio.sleep(0.3)  # no end_cycle: no master heartbeat
+        await asyncio.sleep(0.5)  # no end_cycle: no master heartbeat (the drive's consumer time: 200 ms)
         assert cia402.EMCY_HEARTBEAT in sim.emcy_sent
         assert sim.state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE)
         assert ax.state.value == "fault" and "0x8130" in ax.fault_reason
@@ -292,7 +295,7 @@ async def test_lost_drive_heartbeat_and_silent_tpdos_are_seen_by_the_driver(room
         await _cycles(ctx, 0.05)
         await _beating(ctx, ax.activate())
         sim.tpdo_muted = True
-        await _cycles(ctx, 0.15)
+        await _cycles(ctx, 0.4)  # TPDOs may be 150 ms old
         ok, why = ax.healthy
         assert not ok and "TPDO" in why
         assert ax.state.value == "fault" and "TPDO" in ax.fault_reason  # latched by the driver's own watch
@@ -302,7 +305,7 @@ async def test_lost_drive_heartbeat_and_silent_tpdos_are_seen_by_the_driver(room
         await _beating(ctx, ax.activate())
         assert ax.healthy[0]
         sim.mute_heartbeat()
-        await _cycles(ctx, 0.2)
+        await _cycles(ctx, 0.45)  # its heartbeat may be 200 ms old
         ok, why = ax.healthy
         assert not ok and "heartbeat" in why and ax.state.value == "fault"
     finally:
