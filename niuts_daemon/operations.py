@@ -674,7 +674,7 @@ class Operations:
             for p, t in zip(planes, tpls, strict=True)
         ]
         assert job.t0 is not None and job.rest is not None  # the build ran on a recorded clip
-        reference = {**asdict(job.rest), "t": job.t0 + job.rest.t_s}
+        reference = {**asdict(job.rest), "t": job.times[0] + job.rest.t_s}  # t_s counts from the clip's first frame
         log.warning("robust_template_built", planes=self.template_info, clip=str(job.dir), reference=reference)
         # the tracked target is the tissue under each ROI in the clip's reference frame (the
         # breathing's rest), captured at reference["t"] (CLOCK_MONOTONIC)

@@ -86,7 +86,7 @@ class PlaneTracking:
             # In the closed loop the robot moves with the target, so image positions do not follow
             # the static pre-operative path: no path prior and constant-velocity prediction here
             # (breathing-pattern prediction is done in base coordinates, by the servo).
-            params = dataclasses.replace(params, predict=False)
+            params = dataclasses.replace(params, predict=False, refine_subpixel=t.method == "robust")
             trackers.append(
                 PlaneTracker(t.image, t.mask, params, None, None, entries=t.entries(), offsets=t.entry_offsets())
             )

@@ -168,8 +168,12 @@ class PlaneTracker:
         self.h, self.w = self.image.shape
         if not self.entries:
             self.entries = [(self.image, self.mask)]
-        if self.offsets is None or len(self.offsets) != len(self.entries):
+        if self.offsets is None:
             self.offsets = [(0.0, 0.0)] * len(self.entries)
+        if len(self.offsets) != len(self.entries) or not np.all(np.isfinite(np.asarray(self.offsets, float))):
+            raise ValueError(
+                f"PlaneTracker: {len(self.offsets)} offsets for {len(self.entries)} entries, or not finite"
+            )
         self.entry = 0  # the entry that matched last
         self.last_margin = 1.0
         self.last_drop = 1.0
@@ -217,15 +221,16 @@ class PlaneTracker:
                 best = (px, py, s, sc, k)
         if best is None:
             raise RuntimeError("PlaneTracker has an empty phase bank")
-        bx, by = best[0], best[1]
+        offs = self.offsets or [(0.0, 0.0)] * len(peaks)
+        bx, by = best[0] - offs[best[4]][0], best[1] - offs[best[4]][1]  # compared at the reference point
         p = self.params
         # an entry supports the best one when its own peak lies at the same place: an entry cut at
         # another breathing phase correlates less with the tissue now (deformed, out of plane),
         # but a look-alike of one entry does not put the others' peaks on it
         self.last_support = sum(
             1
-            for px, py, s in peaks
-            if s >= p.support_min_correlation and (px - bx) ** 2 + (py - by) ** 2 <= p.agree_px**2
+            for (px, py, s), (ox, oy) in zip(peaks, offs, strict=True)
+            if s >= p.support_min_correlation and (px - ox - bx) ** 2 + (py - oy - by) ** 2 <= p.agree_px**2
         )
         return best
 
@@ -411,8 +416,16 @@ class PlaneTracker:
         # where a static look-alike beside a target dwelling at end-inhale stayed consistent
         # for the 3 frames of a re-acquisition (trusted 3 mm off, 25 mm breathing)
         fs = self.predictor.fs or 0.0
-        k = min(self.predictor.k, int(math.floor((self.hist_t[-1] - self.hist_t[0]) * fs + 1e-6)) + 1)
-        if len(self.hist_t) < 3 or k < 3:
+        if fs <= 0:
+            return None
+        # only the samples since the history's last gap (a loss): a window interpolated across
+        # it would match a straight line drawn over the loss; and at least half of history_s
+        # (a few samples only tell the velocity: at a pause, end-inhale and end-exhale alike)
+        h = np.asarray(self.hist_t)
+        gaps = np.flatnonzero(np.diff(h) > 2.5 / fs)
+        first = int(gaps[-1]) + 1 if len(gaps) else 0
+        k = min(self.predictor.k, int(math.floor((h[-1] - h[first]) * fs + 1e-6)) + 1)
+        if len(h) - first < 3 or k < max(3, (self.predictor.k + 1) // 2):
             return None
         return self.predictor.predict_path(
             np.asarray(self.hist_t), np.asarray(self.hist_xy), np.array([t - self.hist_t[-1]]), k

@@ -253,7 +253,7 @@ def build(
     well = good & (raw[:, 2] >= p.bank_min_score)  # bank entries only where T_org matched well
     bank, bank_masks = phase_bank(frames, ml, well, t_org, mask, shadow_mask & part, p)
     bank, bank_masks, ref = _consistent(frames[0], roi, bank, bank_masks, p.max_reference_px)
-    offsets = entry_offsets(frames[0], roi, bank, bank_masks, p.max_reference_px)
+    offsets = entry_offsets(frames[0], roi, bank, bank_masks, p.max_reference_px, warnings)
     d["reference"] = ref
     d["entry_offsets_px"] = np.round(offsets, 3).tolist()
     d["bank_entries"] = len(bank)
@@ -409,7 +409,7 @@ def register_offset(frame: np.ndarray, x: int, y: int, image: np.ndarray, mask: 
     return float(math.hypot(x0 + px - x, y0 + py - y)), s
 
 
-def entry_offsets(frame0, roi, bank, bank_masks, max_px: float) -> np.ndarray:
+def entry_offsets(frame0, roi, bank, bank_masks, max_px: float, warnings: list[str] | None = None) -> np.ndarray:
     """(K, 2) px: where each entry registers in the operator's frame, from the ROI's corner,
     to the continuous correlation maximum (:func:`ncc.refine`), each axis within +-max_px.
 
@@ -423,7 +423,15 @@ def entry_offsets(frame0, roi, bank, bank_masks, max_px: float) -> np.ndarray:
     for k in range(len(bank)):
         fine = refine(frame0, bank[k], bank_masks[k], float(x), float(y))
         if fine is not None:
-            out[k] = np.clip((fine[0] - x, fine[1] - y), -max_px, max_px)
+            off = np.array((fine[0] - x, fine[1] - y))
+            out[k] = np.clip(off, -max_px, max_px)
+            if warnings is not None and np.abs(off).max() > max_px:
+                warnings.append(
+                    f"bank entry {k} registers {np.round(off, 2).tolist()} px from T_org at the operator's frame: "
+                    f"its offset is clipped to +-{max_px:g} px (its matches keep the rest as a bias)"
+                )
+        elif warnings is not None:
+            warnings.append(f"bank entry {k}'s offset could not be measured at the operator's frame: none taken off")
     return out
 
 
@@ -544,4 +552,12 @@ def load(path: str | Path) -> BuiltTemplate:
         raise TemplateError(f"{path}: not a template file ({exc})") from None
     if tpl.image.shape != tpl.mask.shape:
         raise TemplateError(f"{path}: mask shape {tpl.mask.shape} != template {tpl.image.shape}")
+    o = tpl.bank_offsets
+    if o is not None and len(o) and tpl.bank is not None:  # every tracked position is shifted by one of them
+        limit = float(tpl.params.get("max_reference_px", BuildParams.max_reference_px))
+        if o.shape != (len(tpl.bank), 2) or not np.all(np.isfinite(o)) or np.abs(o).max() > limit + 1e-9:
+            raise TemplateError(
+                f"{path}: bank_offsets must be {len(tpl.bank)} finite (dx, dy) pairs within +-{limit:g} px, "
+                f"one per bank entry (got shape {o.shape}, values {np.round(o.ravel()[:4], 3).tolist()}...)"
+            )
     return tpl

@@ -528,4 +528,8 @@ def test_a_patient_the_tracker_was_not_tuned_on_is_treated_on_target(tmp_path, p
         if d is not None:
             d.close()
         room.stop()
-    off_target_check(room, done, SPOTS)
+    shift = off_target_check(room, done, SPOTS)
+    # the tissue tracked is the stone itself: the ROIs mark it at rest, where the template's
+    # reference frame is (from the room's truth, not the daemon's word; cut at end-inhale it
+    # would be up to 20 mm away)
+    assert math.dist(shift, [0.0, 0.0, 0.0]) < 3.0, shift

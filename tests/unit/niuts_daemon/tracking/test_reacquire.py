@@ -119,6 +119,10 @@ def test_a_loss_soon_after_a_re_acquisition_is_still_searched_around_the_breathi
     v = (tr.hist_xy[-1][0] - tr.hist_xy[-2][0]) * fs
     linear = tr.hist_xy[-1][0] + v * 0.8
     assert abs(f[0] - truth) < 2.0 and abs(linear - truth) > 5.0, (f, truth, linear)
-    tr.hist_t[:] = tr.hist_t[:2]  # two samples: nothing to match, no forecast
-    tr.hist_xy[:] = tr.hist_xy[:2]
+    old_t, old_xy = list(tr.hist_t), list(tr.hist_xy)
+    tr.hist_t[:] = [t - 1.0 for t in old_t[:3]] + old_t[-3:]  # 3 samples, a 1 s loss, 3 samples
+    tr.hist_xy[:] = old_xy[:3] + old_xy[-3:]
+    assert tr._forecast(t_lost) is None  # not matched across the loss; 3 samples are too few
+    tr.hist_t[:] = old_t[:2]  # two samples: nothing to match, no forecast
+    tr.hist_xy[:] = old_xy[:2]
     assert tr._forecast(t_lost) is None

@@ -127,6 +127,12 @@ def test_robust_template_masks_the_shadow_and_saves_with_a_version(tmp_path):
     old = tmp_path / "old.npz"  # written before the entries' offsets were kept: none subtracted
     np.savez(old, **{k: v for k, v in np.load(p).items() if k != "bank_offsets"})
     assert tm.load(old).entry_offsets() == [(0.0, 0.0)] * len(t.bank)
+    fields = dict(np.load(p).items())
+    for bad_offsets in (np.full((len(t.bank), 2), np.nan), np.full((len(t.bank), 2), 3.0), np.zeros(len(t.bank))):
+        bad = tmp_path / "bad_offsets.npz"  # every tracked position would be shifted by it
+        np.savez(bad, **(fields | {"bank_offsets": bad_offsets}))
+        with pytest.raises(tm.TemplateError, match="bank_offsets must be"):
+            tm.load(bad)
     bad = tmp_path / "bad.npz"
     np.savez(bad, format_version=99)
     with pytest.raises(tm.TemplateError, match="format 99"):
