@@ -25,7 +25,6 @@ import asyncio
 import collections
 import dataclasses
 import math
-import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import Future
@@ -47,6 +46,7 @@ from niuts_daemon.power_law import PredictedErrorLaw, TargetMotion, acting_error
 from niuts_daemon.robot.chain import image_to_ee
 from niuts_daemon.robot.kinematics import Kinematics
 from niuts_daemon.robot.motion import Motion
+from niuts_daemon.rt import in_thread
 from niuts_daemon.stages import (
     MotionCommand,
     PlaneGeom,
@@ -71,21 +71,6 @@ log = structlog.get_logger("cycle")
 PLAN_RECHECK_S = 1.0
 #: the planning-scan check searches this far beyond the error budget, mm (so a move over it is measured)
 PLAN_SEARCH_BEYOND_MM = 2.0
-
-
-def _in_thread(fn, *args) -> Future:
-    """``fn(*args)`` in a thread of its own (a planning-scan check: OpenCV and numpy release the
-    GIL for most of it), its result or exception in the future; the thread ends with it."""
-    fut: Future = Future()
-
-    def work() -> None:
-        try:
-            fut.set_result(fn(*args))
-        except BaseException as exc:  # noqa: BLE001 - handed to whoever reads the future
-            fut.set_exception(exc)
-
-    threading.Thread(target=work, name="planning-scan-check", daemon=True).start()
-    return fut
 
 
 __all__ = ["STAGES", "Controls", "Cycle", "CycleCounters", "CycleOutcome", "EarlyTracks"]
@@ -751,8 +736,15 @@ class Cycle:
             views.append((np.array(f.image, copy=True), box, p2b, g.spacing))
         budget = tc.limit_mm - tc.estimate_margin_mm
         target = np.asarray(est.target_mm, dtype=float).copy()
-        fut = _in_thread(
-            check_views, run.volume, views, budget + PLAN_SEARCH_BEYOND_MM, tc.planning_min_correlation, budget
+        # OpenCV and numpy release the GIL for most of the check
+        fut = in_thread(
+            "planning-scan-check",
+            check_views,
+            run.volume,
+            views,
+            budget + PLAN_SEARCH_BEYOND_MM,
+            tc.planning_min_correlation,
+            budget,
         )
         self._plan_job = (fut, run, run.check_epoch, target, run.executor.spot)
 

@@ -580,16 +580,16 @@ class Operations:
             log.warning("plan_dropped", plan=run.name, spots_done=run.executor.completed())
         self.controls.absolute = None
 
-    def load_absolute_plan(self, name: str, spots: list[dict], volume: str | None = None) -> dict:
+    def load_absolute_plan(self, name: str, spots: list[dict], volume: str | None = None, scan: Any = None) -> dict:
         """Load an absolute plan (spots in the base frame, :mod:`niuts_daemon.absolute_plan`),
         every spot checked against the configured robot (refused naming the spot and the joint;
         and unless DISARMED, as a relative plan), with its planning scan when given (refused
-        naming the file when it cannot be read)."""
+        naming the file when it cannot be read). ``scan``: the ``volume`` file already read by
+        :func:`read_planning_scan` (the control server reads it in a worker thread: tens of MB,
+        gzip'd, would stall the cycles on the event loop); else it is read here."""
         from niuts_daemon.absolute_plan import AbsoluteRun, spots_for_robot
         from niuts_daemon.planning.execute import ExecParams
         from niuts_daemon.planning.plan import PlanError
-        from niuts_daemon.planning.registration import planning_volume_problem
-        from niuts_daemon.volume.io import read_volume
 
         self._loadable()
         if (moving := self.moves.busy()) is not None:
@@ -600,15 +600,8 @@ class Operations:
             plan = spots_for_robot(name, spots, self.cfg.robot, mv.kin, mv.vmax, mv.amax, legs)
         except PlanError as exc:
             raise Refused(str(exc)) from None
-        scan = None
-        if volume:
-            try:
-                scan = read_volume(volume)
-            except Exception as exc:  # noqa: BLE001 - whatever a corrupt file raises (zlib, numpy, ...)
-                raise Refused(f"the plan's planning scan {volume!r} cannot be read: {exc}") from None
-            why = planning_volume_problem(scan)
-            if why:
-                raise Refused(f"the plan's planning scan {volume!r}: {why}")
+        if volume and scan is None:
+            scan = read_planning_scan(volume)
         self._drop_absolute()
         self.plan = None
         sc = self.cfg.service  # a late cycle's power is off by then (the stale-frame off): no more is credited
@@ -685,6 +678,22 @@ class Operations:
             "reference": reference,
             "reference_t": reference["t"],
         }
+
+
+def read_planning_scan(volume: str):
+    """An absolute plan's planning scan, read and validated (:class:`Refused` naming the file
+    and what is wrong with it). Pure file work: callable from a worker thread."""
+    from niuts_daemon.planning.registration import planning_volume_problem
+    from niuts_daemon.volume.io import read_volume
+
+    try:
+        scan = read_volume(volume)
+    except Exception as exc:  # noqa: BLE001 - whatever a corrupt file raises (zlib, numpy, ...)
+        raise Refused(f"the plan's planning scan {volume!r} cannot be read: {exc}") from None
+    why = planning_volume_problem(scan)
+    if why:
+        raise Refused(f"the plan's planning scan {volume!r}: {why}")
+    return scan
 
 
 def _params(t) -> dict:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+from concurrent.futures import Future
 
 import structlog
 
@@ -66,3 +67,20 @@ def short_switch_interval() -> float:
     old = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     return old
+
+
+def in_thread(name: str, fn, *args) -> Future:
+    """``fn(*args)`` in a thread of its own, named ``name``, its result or exception in the
+    returned future (``asyncio.wrap_future`` awaits it); the thread ends with it. For one-off
+    work off the event loop (a planning-scan check, reading a planning scan) without a pool
+    whose idle threads outlive it."""
+    fut: Future = Future()
+
+    def work() -> None:
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to whoever reads the future
+            fut.set_exception(exc)
+
+    threading.Thread(target=work, name=name, daemon=True).start()
+    return fut

@@ -35,9 +35,10 @@ from pathlib import Path
 import structlog
 
 from niuts_daemon.config import ControlConfig
-from niuts_daemon.operations import Refused
+from niuts_daemon.operations import Refused, read_planning_scan
 from niuts_daemon.operator import requests as P
 from niuts_daemon.operator.stop_socket import StopSocket, stop_socket_path
+from niuts_daemon.rt import in_thread
 
 log = structlog.get_logger("control")
 
@@ -460,7 +461,11 @@ class ControlServer:
             return await o.follow(req.on)
         if req.cmd == "plan":
             if isinstance(req, P.AbsolutePlan):
-                return o.load_absolute_plan(req.name, [s.model_dump() for s in req.spots], req.volume)
+                # the planning scan is read off the event loop: the cycles run on meanwhile
+                scan = None
+                if req.volume:
+                    scan = await asyncio.wrap_future(in_thread("planning-scan-read", read_planning_scan, req.volume))
+                return o.load_absolute_plan(req.name, [s.model_dump() for s in req.spots], req.volume, scan)
             return o.load_plan(req.name, [s.model_dump() for s in req.spots])
         if req.cmd == "plan_record":
             return o.plan_record()

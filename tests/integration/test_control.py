@@ -293,3 +293,27 @@ async def test_ctl_drives_the_daemon(tmp_path):
     await _with_service(_cfg(sock, SIM_ROOM_CONFIG), body)
     rc, _, err = await ctl("status")
     assert rc == 3 and "no daemon" in err
+
+
+async def test_an_absolute_plan_s_planning_scan_is_read_off_the_loop_and_a_corrupt_one_refused_by_name(tmp_path):
+    """The control server reads a plan's planning scan in a thread of its own (tens of MB,
+    gzip'd, would stall the cycles on the event loop); a file that cannot be read is refused,
+    naming it, and no plan is loaded (the thread ends: the suite's leak check)."""
+    sock = tmp_path / "c.sock"
+    cfg = _cfg(sock)
+    junk = tmp_path / "junk.nrrd"
+    junk.write_bytes(b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 9 9 9\nencoding: gzip\n\n\x1f\x8b garbage")
+    spot = {"focus_mm": [0.0, 0.0, 60.0], "level": 0.5, "duration_s": 0.3, "cooling_s": 0.1}
+    req = {"id": 1, "cmd": "plan", "format": "niuts-absolute-plan", "version": 1, "name": "p", "spots": [spot]}
+
+    async def body(svc):
+        c = await Client.open(sock)
+        r = await c.call({**req, "volume": str(junk)})
+        assert not r["ok"] and r["error"]["code"] == "refused", r
+        assert "junk.nrrd" in r["error"]["message"] and "cannot be read" in r["error"]["message"]
+        assert svc.ops.controls.absolute is None and svc.supervisor.mode.value == "DISARMED"
+        r = await c.call({**req, "id": 2})  # the same plan without its scan loads
+        assert r["ok"] and svc.ops.controls.absolute is not None, r
+        c.close()
+
+    await _with_service(cfg, body)
