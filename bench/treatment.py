@@ -205,6 +205,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         service,
         args.lead_ff_s,
     )
+    budget_ms = float(tomllib.loads(cfg.read_text())["service"]["cycle_budget_ms"])
     load = os.getloadavg()
     for attempt in range(3):  # a loaded machine can time out a drive's SDO at start-up
         try:
@@ -249,11 +250,15 @@ def run_case(args, amplitude: float, rate: float) -> dict:
             time.sleep(0.3)
         if t_fire is None:
             raise RuntimeError(f"could not fire: {json.dumps(case.status())[:800]}")
+        roots = {"room": case.room.pid, "daemon": case.daemon.pid}
+        cpu_before = figures.cpu_snapshot(roots)
         t_end = t_fire + args.fire_s
         while (now := time.monotonic()) < t_end:
             if case.status()["mode"] == "DISARMED":  # a fault latched on its own: the operator fires again
                 refires += case.refire()
             time.sleep(min(0.2, max(0.0, t_end - now)))
+        cpu_after = figures.cpu_snapshot(roots)
+        cpu_s = time.monotonic() - t_fire
         case.ok("stop")
         t_stop = time.monotonic()
         case.ok("record", on=False)
@@ -292,12 +297,40 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         "estimate_vs_truth": figures.estimate_vs_truth(cycles, truth, shift, window, 2.0 / rate),
         **figures.faults_and_off_reasons(records, window),
         "refires": refires,
+        "cycle": figures.stage_profile(cycles, window, budget_ms),
+        "cpu_percent_of_a_core": figures.cpu_shares(cpu_before, cpu_after, cpu_s),
         "loadavg_at_start": load,
         "cycle_ms_p99_at_end": summary.get("cycle_ms", {}).get("p99"),
     }
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     return out
+
+
+def print_profile(r: dict) -> None:
+    """Where one case's cycle time and cores went (after its row)."""
+    c = r.get("cycle") or {}
+    st = c.get("stages", {})
+
+    def q(d):
+        return "-" if not d or d.get("median") is None else f"{d['median']:.1f}/{d['p99']:.1f}"
+
+    if st:
+        print(
+            "  stages wall/cpu ms median/p99: "
+            + "; ".join(
+                f"{k} {q(v['wall_ms'])}" + (f" cpu {q(v['cpu_ms'])}" if "cpu_ms" in v else "") for k, v in st.items()
+            ),
+            flush=True,
+        )
+        late = c["late"]
+        print(
+            f"  late cycles {late['n']} of {c['cycles']}: cpu {q(late['cpu_ms'])} ms, not running {q(late['not_running_ms'])} ms,"
+            f" held up in {late['held_up_in']}",
+            flush=True,
+        )
+    shares = r.get("cpu_percent_of_a_core") or {}
+    print("  cpu % of a core: " + ", ".join(f"{k} {v}" for k, v in list(shares.items())[:10]), flush=True)
 
 
 def print_row(r: dict) -> None:
@@ -348,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         "--room-fifo",
         type=int,
         default=0,
-        help="run the room (renderer, devices) at SCHED_FIFO PRIO, below the daemon's: dedicated hardware does not wait",
+        help="run the room's devices at SCHED_FIFO PRIO (the renderer drops back to normal scheduling): dedicated hardware does not wait",
     )
     ap.add_argument("--limit-mm", type=float, default=1.5, help="the error limit the on-frames are judged by, mm")
     ap.add_argument("--dir", default="/tmp/niuts-treatment", help="work folder (one subfolder per case)")
@@ -373,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
             r = run_case(args, amp, rate)
             results.append(r)
             print_row(r)
+            print_profile(r)
     if args.json:
         write_json(
             args.json,

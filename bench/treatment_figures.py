@@ -8,7 +8,9 @@
   distance from the HIFU focus to the tracked tissue (the room's target shifted by where the
   tissue under the ROI was at the pre-operative clip's start, when the focus was on it);
 * the servo error: the same distance over every frame of the fired window, power on or off;
-* faults latched (the daemon's treatment records), per minute, and why power was off.
+* faults latched (the daemon's treatment records), per minute, and why power was off;
+* where the cycle's time went (the session recording's per-stage wall and CPU times), and
+  which processes and threads used the cores meanwhile (``/proc``).
 
 Used by ``bench/treatment.py``; tested on hand-made records in ``tests/unit/bench``.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -167,3 +170,123 @@ __all__ = [
     "faults_and_off_reasons",
     "estimate_vs_truth",
 ]
+
+
+def stage_profile(cycles: dict, window: Window, budget_ms: float) -> dict:
+    """Where the cycle's time went in the window, from the session recording's per-stage
+    columns (``stage_S_ms`` wall clock, ``cpu_S_ms`` the loop thread's CPU time): per stage the
+    wall and CPU median / p99, and, over the late cycles (longer than ``budget_ms``), how much
+    of their time the loop was not running (descheduled or waiting: wall - CPU) and the stage
+    that lost the most. A recording without the columns (an older daemon) gives {}."""
+    t = np.asarray(cycles.get("t", []), float)
+    if "cycle_ms" not in cycles or "stage_track_ms" not in cycles or t.size == 0:
+        return {}
+    sel = (t >= window[0]) & (t <= window[1])
+    out: dict = {"cycles": int(sel.sum()), "stages": {}}
+    stages = [k[len("stage_") : -len("_ms")] for k in cycles if k.startswith("stage_") and k.endswith("_ms")]
+    for st in stages:
+        wall = np.asarray(cycles[f"stage_{st}_ms"], float)[sel]
+        row = {"wall_ms": distribution(wall[np.isfinite(wall)])}
+        if f"cpu_{st}_ms" in cycles:
+            cpu = np.asarray(cycles[f"cpu_{st}_ms"], float)[sel]
+            row["cpu_ms"] = distribution(cpu[np.isfinite(cpu)])
+        out["stages"][st] = row
+    cyc = np.asarray(cycles["cycle_ms"], float)[sel]
+    late = np.isfinite(cyc) & (cyc > budget_ms)
+    worked = [st for st in stages if st != "acquire" and f"cpu_{st}_ms" in cycles]
+    lost = {
+        st: np.asarray(cycles[f"stage_{st}_ms"], float)[sel] - np.asarray(cycles[f"cpu_{st}_ms"], float)[sel]
+        for st in worked
+    }
+    cpu_all = sum(np.nan_to_num(np.asarray(cycles[f"cpu_{st}_ms"], float)[sel]) for st in worked)
+    n_late = int(late.sum())
+    out["late"] = {
+        "n": n_late,
+        "cpu_ms": distribution(np.asarray(cpu_all)[late]) if n_late else distribution(np.array([])),
+        "not_running_ms": distribution(np.asarray(cyc - cpu_all)[late]) if n_late else distribution(np.array([])),
+        # the stage whose wall - CPU was the largest, per late cycle: where the loop was held up
+        "held_up_in": {
+            st: int(n)
+            for st, n in zip(
+                worked,
+                np.bincount(
+                    np.nanargmax(np.stack([np.nan_to_num(lost[s][late], nan=-1.0) for s in worked]), axis=0),
+                    minlength=len(worked),
+                )
+                if n_late
+                else [0] * len(worked),
+                strict=True,
+            )
+            if n
+        },
+    }
+    return out
+
+
+def _proc_stat(pid: int) -> tuple[str, int] | None:
+    """(name, utime + stime in clock ticks) of a process."""
+    try:
+        s = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rest = s[s.rindex(")") + 2 :].split()
+    return s[s.index("(") + 1 : s.rindex(")")], int(rest[11]) + int(rest[12])
+
+
+def process_tree(root: int) -> list[int]:
+    """``root`` and every process descended from it (Linux /proc)."""
+    parent: dict[int, int] = {}
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                rest = (p / "stat").read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            parent[int(p.name)] = int(rest[1])
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo.extend(c for c, pp in parent.items() if pp == pid)
+    return out
+
+
+def cpu_snapshot(roots: dict[str, int]) -> dict[str, int]:
+    """CPU clock ticks used so far by every process under each named root, its threads together
+    (keyed "root" or "root:child"; Python 3.11 names no thread in /proc); compare two with
+    :func:`cpu_shares`."""
+    snap: dict[str, int] = {}
+    for label, root in roots.items():
+        for pid in process_tree(root):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            st = _proc_stat(pid)  # the process's own and its threads' time, ended threads included
+            if st is not None:
+                proc = (
+                    f"{label}:{_proc_label([a.decode(errors='replace') for a in cmd if a])}" if pid != root else label
+                )
+                snap[proc] = snap.get(proc, 0) + st[1]
+    return snap
+
+
+def _proc_label(args: list[str]) -> str:
+    """A short name for a child process from its command line (the renderer is a spawn child)."""
+    text = " ".join(args)
+    if "spawn_main" in text:
+        return "spawned worker"
+    for a in args:
+        if a.startswith(("niuts_daemon.", "simroom.")):
+            return a
+    return Path(args[0]).name if args else "?"
+
+
+def cpu_shares(before: dict, after: dict, seconds: float) -> dict[str, float]:
+    """Per process, the percent of one core used between two :func:`cpu_snapshot` (under
+    0.5 % left out), largest first; ``total`` their sum."""
+    hz = os.sysconf("SC_CLK_TCK")
+    rows = {k: 100.0 * (v - before.get(k, 0)) / hz / seconds for k, v in after.items() if seconds > 0}
+    kept = {k: round(v, 1) for k, v in sorted(rows.items(), key=lambda kv: -kv[1]) if v >= 0.5}
+    kept["total"] = round(sum(rows.values()), 1)
+    return kept

@@ -28,7 +28,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -109,6 +109,7 @@ class CycleOutcome:
     frames: tuple = ()  # the cycle's frames (references, not copies): for the session recorder
     q: tuple[float, ...] = ()  # the joints as the drives reported them
     base_from_ee: np.ndarray | None = None  # the end-effector pose at the frames' capture (places the images)
+    stage_cpu_ms: dict[str, float] = field(default_factory=dict)  # the loop thread's CPU time per stage
 
 
 @dataclass
@@ -137,7 +138,7 @@ class Controls:
 class EarlyTracks:
     """One cycle's tracks, made plane by plane as each frame arrives (before the cycle starts).
 
-    A slot holds (frame, its track, seconds spent). The cycle uses a slot only for the very
+    A slot holds (frame, its track, seconds spent, of them on the CPU). The cycle uses a slot only for the very
     frame it ends up with (:meth:`get`): after a pairing repair a plane's slot holds the newer
     frame's track. The seconds are credited to the cycle's track stage, so early work counts
     against the budget.
@@ -146,21 +147,21 @@ class EarlyTracks:
     __slots__ = ("_slots",)
 
     def __init__(self, planes: int):
-        self._slots: list[tuple[Frame, plain.PlaneTrack, float] | None] = [None] * planes
+        self._slots: list[tuple[Frame, plain.PlaneTrack, float, float] | None] = [None] * planes
 
-    def put(self, i: int, frame: Frame, track: plain.PlaneTrack, seconds: float) -> None:
-        """Plane ``i``'s frame and its track, made in ``seconds``."""
-        self._slots[i] = (frame, track, seconds)
+    def put(self, i: int, frame: Frame, track: plain.PlaneTrack, seconds: float, cpu_s: float = 0.0) -> None:
+        """Plane ``i``'s frame and its track, made in ``seconds`` (``cpu_s`` of them on the CPU)."""
+        self._slots[i] = (frame, track, seconds, cpu_s)
 
     def track_before(self, i: int) -> plain.PlaneTrack | None:
         """The track this cycle already made for plane ``i`` (the state to track on from), or None."""
         s = self._slots[i]
         return None if s is None else s[1]
 
-    def get(self, i: int, frame: Frame) -> tuple[plain.PlaneTrack, float] | None:
-        """(track, seconds) when plane ``i`` was tracked early for exactly ``frame``, else None."""
+    def get(self, i: int, frame: Frame) -> tuple[plain.PlaneTrack, float, float] | None:
+        """(track, seconds, CPU seconds) when plane ``i`` was tracked early for exactly ``frame``, else None."""
         s = self._slots[i]
-        return (s[1], s[2]) if s is not None and s[0] is frame else None
+        return (s[1], s[2], s[3]) if s is not None and s[0] is frame else None
 
 
 class Cycle:
@@ -407,9 +408,10 @@ class Cycle:
         f = await self.sources[i].next_frame()
         if mine is None or mine is not self._early or not self._can_track():
             return f
-        p = time.perf_counter()
+        p, c = time.perf_counter(), time.thread_time()
         tr = self.tracking.track(i, f, mine.track_before(i))
-        mine.put(i, f, tr, time.perf_counter() - p)
+        mine.put(i, f, tr, time.perf_counter() - p, time.thread_time() - c)
+        self._beat()
         if self._power_may_be_on():
             why = self._screen(i, tr)
             if why is not None:
@@ -436,6 +438,20 @@ class Cycle:
         off = run.offset_mm if run is not None and run.stepping else self.controls.aim_offset_mm
         return None if off is None else self._base_rot.T @ np.asarray(off, dtype=float)
 
+    def _beat(self) -> None:
+        """The alive hooks (the CAN master's heartbeat, which each hook rate-limits to its own
+        period): every 10 ms while the cycle waits for frames, and between a cycle's stages. A
+        cycle at work is not a hung one: tracking two planes, one lost and searched over the
+        whole frame, takes 10-16 ms of CPU, and with the frame's wait before it the drives'
+        heartbeat consumers (30 ms) stopped the axes on their own while the cycle was within its
+        budget (the EMCY 0x8130 of ``bench/treatment.py`` at 30 frames/s). A cycle that hangs in a
+        stage still sends nothing, and the drives stop."""
+        for hook in self.alive_hooks:
+            try:
+                hook()
+            except Exception:  # a failing bus is the cycle's to trip on, at its end
+                pass
+
     async def _alive_wait(self, aw: Awaitable[T], deadline: float, off_at: float | None = None) -> T:
         """Await ``aw`` until ``deadline`` (TimeoutError after), publishing :attr:`alive_t`
         every 10 ms meanwhile: waiting for a frame is not a hang, and the cycle watchdog, which
@@ -456,11 +472,7 @@ class Cycle:
                 step = min(0.01, left) if off_at is None else max(min(0.01, left, off_at - now), 0.0005)
                 done, _ = await asyncio.wait({fut}, timeout=step)
                 self.alive_t = time.monotonic()
-                for hook in self.alive_hooks:
-                    try:
-                        hook()
-                    except Exception:  # a failing bus is the cycle's to trip on, at its end
-                        pass
+                self._beat()
                 if done:
                     return fut.result()
         finally:
@@ -483,8 +495,9 @@ class Cycle:
         clock.ms["acquire"] = (clock.t0 - t_cap) * 1e3
         fresh, dt = await self._check_frames(frames, clock.t0)
         with clock.stage("track"):
-            early_s = await self._track(frames)
-        clock.credit("track", early_s)
+            early_s, early_cpu_s = await self._track(frames)
+        clock.credit("track", early_s, early_cpu_s)
+        self._beat()
         self._check_budget(clock)
         with clock.stage("locate"):
             joints, est = self._locate(t_cap, clock.t0)
@@ -499,6 +512,7 @@ class Cycle:
                 est, cmd = await self._servo(est, joints, t_cap, clock.t0 - t_cap, dt)
                 planned = self.controls.planned_level if run is None else 0.0  # an absolute plan's power is its own
             level = await self._power_level(est, t_cap, planned, joints, cmd, clock.t0)
+        self._beat()
         self._check_budget(clock)
         with clock.stage("safety"):
             verdict = await self._judge(clock, level, est, joints, fresh)
@@ -530,10 +544,10 @@ class Cycle:
         self._last_capture = min(caps)
         return fresh, dt
 
-    async def _track(self, frames: list[Frame]) -> float:
+    async def _track(self, frames: list[Frame]) -> tuple[float, float]:
         """Track every plane (using the early tracks made for these very frames), or cut the
-        first-frame templates. Returns the seconds of early tracking used."""
-        early_s = 0.0
+        first-frame templates. Returns the seconds of early tracking used, and of them on the CPU."""
+        early_s = early_cpu_s = 0.0
         self._frames_now = frames  # an absolute plan's check against its planning scan reads them
         if self._can_track():
             tracks = []
@@ -542,6 +556,7 @@ class Cycle:
                 if e is not None:
                     tracks.append(e[0])
                     early_s += e[1]
+                    early_cpu_s += e[2]
                 else:
                     tracks.append(self.tracking.track(i, f))
             self.tracking.commit(tracks)
@@ -554,7 +569,7 @@ class Cycle:
                 self.controls.tracking = False
             else:
                 log.info("template_acquired", planes=[f.source for f in frames], rois=self.tracking.rois)
-        return early_s
+        return early_s, early_cpu_s
 
     def _locate(self, t_cap: float, t0: float) -> tuple[JointReading, TargetEstimate]:
         """The robot pose at the frames' capture (from the drives' own reports) and the target."""
@@ -957,6 +972,7 @@ class Cycle:
             tuple(frames),
             tuple(float(x) for x in joints.q),
             self._capture_pose,
+            clock.cpu_ms,
         )
         self.latest = out
         self.alive_t = out.t_end

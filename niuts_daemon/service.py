@@ -104,7 +104,13 @@ class Service:
 
     def _outcome(self, out: CycleOutcome) -> None:
         if not out.deadline_met:  # which stage overran (or whether the cycle was only descheduled)
-            log.warning("late_cycle", seq=out.seq, cycle_ms=round(out.cycle_ms, 3), stage_ms=out.stage_ms)
+            log.warning(
+                "late_cycle",
+                seq=out.seq,
+                cycle_ms=round(out.cycle_ms, 3),
+                stage_ms={k: round(v, 3) for k, v in out.stage_ms.items()},
+                stage_cpu_ms={k: round(v, 3) for k, v in out.stage_cpu_ms.items()},
+            )
         if self.live is not None:  # first: before the plan may move its aim on to the next spot
             self.live.publish(out)
         self._window.append(out)

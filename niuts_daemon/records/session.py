@@ -14,7 +14,9 @@ Layout::
                      output last read them back; NaN: unknown, its link down), power_age_ms,
                      servo_error_mm, error_x/y/z, target_x/y/z, focus_x/y/z, true_error_mm,
                      q_0.., setpoint_0.., pose_RC (the end-effector pose at the frames' capture,
-                     4x4, row R column C: places the images), and per plane score_P, state_P, u_P, v_P
+                     4x4, row R column C: places the images), per plane score_P, state_P, u_P, v_P,
+                     and per stage S (timing.STAGES) stage_S_ms (wall clock; acquire: the frames' age
+                     at the cycle's start) and cpu_S_ms (the loop thread's CPU time in it)
     /verdicts        the reasons power was off, per cycle (a string, "" when on)
     /frames/P        (n, height, width) uint8, chunked and compressed; /frames/P_seq (the cycle), P_t (its
                      capture time, CLOCK_MONOTONIC)
@@ -34,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 import structlog
+
+from niuts_daemon.timing import STAGES
 
 log = structlog.get_logger("recording")
 
@@ -117,6 +121,11 @@ class SessionRecorder:
             pos = tr.pos if tr is not None else None
             row[f"u_{name}"] = _f(pos[0] if pos is not None else None)
             row[f"v_{name}"] = _f(pos[1] if pos is not None else None)
+        cpu = getattr(out, "stage_cpu_ms", {})
+        for st in STAGES:  # which stage overran, and whether it worked or waited (wall - CPU)
+            row[f"stage_{st}_ms"] = _f(out.stage_ms.get(st))
+            if st != "acquire":
+                row[f"cpu_{st}_ms"] = _f(cpu.get(st))
         self._rows.append((row, ",".join(out.verdict.reasons)))
         self.cycles += 1
         if out.frames and out.seq % self.frames_every == 0:

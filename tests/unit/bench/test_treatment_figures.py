@@ -94,3 +94,37 @@ def test_estimate_against_the_truth_of_the_frame_it_was_made_from():
     assert r["abs_diff_mm"]["n"] == 2  # the cycle at 1.5 s is too far from any frame
     assert r["abs_diff_mm"]["max"] == pytest.approx(0.3)
     assert r["under_mm"]["max"] == pytest.approx(0.3)  # 1.0 true, 0.7 estimated
+
+
+def test_the_stage_profile_says_which_stage_held_the_late_cycles_up():
+    n = 10
+    cycles = {
+        "t": np.arange(n, dtype=float),
+        "cycle_ms": np.array([10.0] * 8 + [40.0, 30.0]),
+        "stage_acquire_ms": np.full(n, 20.0),
+        "stage_track_ms": np.array([6.0] * 8 + [30.0, 6.0]),
+        "cpu_track_ms": np.array([6.0] * 8 + [8.0, 6.0]),  # the 9th: descheduled in tracking
+        "stage_write_ms": np.array([3.0] * 8 + [3.0, 20.0]),
+        "cpu_write_ms": np.array([1.0] * 8 + [1.0, 19.0]),  # the 10th: the write itself worked
+    }
+    p = tf.stage_profile(cycles, (0.0, 9.0), 25.0)
+    assert p["cycles"] == 10 and p["late"]["n"] == 2
+    assert p["stages"]["track"]["wall_ms"]["median"] == 6.0 and p["stages"]["track"]["cpu_ms"]["max"] == 8.0
+    assert "cpu_ms" not in p["stages"]["acquire"]
+    assert p["late"]["held_up_in"] == {"track": 1, "write": 1}
+    assert p["late"]["cpu_ms"]["max"] == 25.0 and p["late"]["not_running_ms"]["max"] == 31.0
+    assert tf.stage_profile(cycles, (100.0, 200.0), 25.0)["late"]["n"] == 0
+    assert tf.stage_profile({"t": [1.0], "cycle_ms": [1.0]}, (0.0, 2.0), 25.0) == {}  # an older recording
+
+
+def test_cpu_shares_per_process_over_the_window(monkeypatch):
+    monkeypatch.setattr(tf.os, "sysconf", lambda name: 100)
+    before = {"daemon": 100, "room": 50}
+    after = {"daemon": 300, "room": 60, "room:spawned worker": 1}
+    shares = tf.cpu_shares(before, after, 4.0)
+    assert list(shares) == ["daemon", "room", "total"]  # under 0.5 % left out, largest first
+    assert shares["daemon"] == 50.0 and shares["room"] == 2.5 and shares["total"] == 52.8
+    import os
+
+    me = tf.cpu_snapshot({"me": os.getpid()})
+    assert me["me"] > 0  # this very process, from /proc

@@ -142,6 +142,48 @@ async def test_every_stage_is_timed_and_a_slow_stage_shows_where_it_was():
         assert out.cycle_ms >= out.stage_ms["locate"]
 
 
+async def test_each_stage_s_cpu_time_tells_work_from_waiting():
+    async with Rig() as rig:
+        rig.controls.tracking = True
+        await rig.step(2)
+        rig.axes[0].read_delay_s = 0.03  # the locate stage blocks (a slow device): wall time, no CPU
+        out = await rig.step()
+        assert set(out.stage_cpu_ms) == set(STAGES) - {"acquire"}
+        assert out.stage_ms["locate"] >= 30.0 and out.stage_cpu_ms["locate"] < 10.0
+        rig.axes[0].read_delay_s = 0.0
+        track = rig.cycle.tracking.track
+
+        def busy_track(*a, **k):  # the track stage computes: its CPU time is its wall time
+            t_end = time.thread_time() + 0.03
+            while time.thread_time() < t_end:
+                pass
+            return track(*a, **k)
+
+        rig.cycle.tracking.track = busy_track
+        out = await rig.step()
+        assert out.stage_cpu_ms["track"] >= 2 * 30.0 * 0.9  # two planes, tracked early, credited
+        assert out.stage_cpu_ms["track"] <= out.stage_ms["track"] + 1.0
+
+
+async def test_the_cycle_beats_between_its_stages_not_only_while_it_waits():
+    """The alive hooks (the CAN master's heartbeat) run after the tracking and after the servo,
+    so that a cycle busy within its budget does not fall silent for the drives' heartbeat
+    consumers; a cycle that hangs in a stage still sends nothing (no hook runs inside one)."""
+    async with Rig() as rig:
+        beats: list[float] = []
+        rig.cycle.alive_hooks = [lambda: beats.append(time.monotonic())]
+        rig.controls.tracking = True
+        await rig.step(2)
+        rig.axes[0].read_delay_s = 0.05  # the locate stage hangs for 50 ms
+        beats.clear()
+        out = await rig.step()
+        inside = [t for t in beats if out.t_start <= t <= out.t_end]
+        assert inside, "no beat within the cycle"
+        # one beat after the (early) tracking, before the hung locate; the next only after it
+        gaps = sorted(t2 - t1 for t1, t2 in zip(sorted(beats), sorted(beats)[1:], strict=False))
+        assert gaps and gaps[-1] >= 0.045, "a beat came from inside the hung stage"
+
+
 async def test_without_the_watchdog_power_stays_off():
     async with Rig(watchdog=False) as rig:
         rig.consent()
