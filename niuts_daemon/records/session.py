@@ -3,10 +3,14 @@ commands, the frames of every plane, and the events (faults, mode changes, opera
 with CLOCK_MONOTONIC timestamps, in one HDF5 file (h5py) that any HDF5 tool can open.
 
 Recording never blocks the cycle: the cycle hands each outcome to :meth:`SessionRecorder.add`,
-which only appends to in-memory queues; a writer thread does the HDF5 work. The frames' queue
-is bounded: when the disk cannot keep up, frames are dropped from the recording and each
-drop is recorded (``/frames_dropped``, the cycle numbers); the per-cycle numbers are small and
-are always kept.
+which only appends to in-memory queues; a thread hands them in blocks to a writer *process*,
+which does the HDF5 work. h5py holds the interpreter lock through every call, and in a thread
+of the daemon each block's ~170 calls (a resize and a write per column) took the lock from the
+cycle's thread in 1 ms slices: the flush every 0.5 s made most of the late cycles of
+``bench/treatment.py`` (at 15 frames/s: 52 late cycles in 45 s with it, 6 without; 62 faults
+a minute against 4). The frames' queue is bounded: when the disk cannot keep up, frames are
+dropped from the recording and each drop is recorded (``/frames_dropped``, the cycle numbers);
+the per-cycle numbers are small and are always kept.
 
 Layout::
 
@@ -29,6 +33,8 @@ from __future__ import annotations
 
 import collections
 import json
+import multiprocessing
+import os
 import queue
 import threading
 import time
@@ -57,8 +63,6 @@ class SessionRecorder:
     for the writer before they are dropped."""
 
     def __init__(self, path: str | Path, cfg, queue_frames: int = 256, frames_every: int = 1):
-        import h5py
-
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.cfg = cfg
@@ -73,13 +77,32 @@ class SessionRecorder:
         self.frames_written = 0
         self._stop = threading.Event()
         self.error: str | None = None
-        self._f = h5py.File(self.path, "w")
-        self._f.attrs["config"] = cfg.model_dump_json()
-        self._f.attrs["started"] = time.time()
-        self._f.attrs["planes"] = json.dumps(self.planes)
-        self._f.attrs["joints"] = json.dumps(self.joints)
+        attrs = {
+            "config": cfg.model_dump_json(),
+            "started": time.time(),
+            "planes": json.dumps(self.planes),
+            "joints": json.dumps(self.joints),
+        }
+        # spawned, not forked: the daemon has threads (and a forked h5py is not safe)
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, theirs = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_writer_main, args=(theirs, str(self.path), attrs, self.planes), name="session-writer", daemon=True
+        )
+        self._proc.start()
+        theirs.close()
+        try:
+            ready = self._conn.recv() if self._conn.poll(self.start_timeout_s) else ("error", "no reply in time")
+        except (EOFError, OSError) as exc:
+            ready = ("error", f"the writer process ended: {exc!r}")
+        if ready[0] != "ready":  # the file cannot be created: said now, by the command that asked
+            self._end_writer()
+            raise OSError(f"{self.path}: cannot record: {ready[1]}")
         self._thread = threading.Thread(target=self._run, name="session-recorder", daemon=True)
         self._thread.start()
+
+    #: how long the writer process may take to start and create the file, s
+    start_timeout_s = 30.0
 
     # -- the cycle's side: never blocks -----------------------------------------------------
     def add(self, out, mode: str, power: tuple) -> None:
@@ -159,41 +182,126 @@ class SessionRecorder:
         self._thread.join(timeout=30)
         return self.status()
 
-    # -- the writer thread ----------------------------------------------------------------
-    #: how often the writer writes what has queued, s. h5py holds the interpreter lock through
-    #: each call: a row's ~60 columns written every cycle (two calls each, plus the lookups)
-    #: kept this thread busy three quarters of the time at 15 frames/s and took the cycle's
-    #: thread from it (py-spy on the end-to-end test's daemon); in blocks, a few calls a second.
+    # -- the thread that feeds the writer process --------------------------------------------
+    #: how often what has queued goes to the writer, s: in blocks, a few a second
     flush_s = 0.5
 
     def _run(self) -> None:
-        f = self._f
-        tables: dict[str, object] = {}
         try:
             while True:
                 stopping = self._stop.is_set()
                 self._stop.wait(self.flush_s)
+                self._replies()
                 batch = []
                 while True:
                     try:
                         batch.append(self._frames.get_nowait())
                     except queue.Empty:
                         break
-                self._write_rows(f, tables)
-                self._write_events(f, tables)
-                self._write_frames(f, tables, batch)
+                rows = [self._rows.popleft() for _ in range(len(self._rows))]
+                events = [self._events.popleft() for _ in range(len(self._events))]
+                if self.error is None and (rows or events or batch):
+                    self._conn.send(("block", rows, events, batch))
                 if stopping and self._frames.empty() and not self._rows and not self._events:
                     break
-            d = f.create_dataset("frames_dropped", data=np.asarray(self.dropped, dtype=np.int64))
-            d.attrs["why"] = "the writer could not keep up; the cycle is never held up for the recording"
-        except Exception as exc:  # a full disk, an I/O error: the recording stops, the treatment does not
-            self.error = repr(exc)
-            log.error("recording_failed", file=str(self.path), error=self.error)
+            if self.error is None:
+                self._conn.send(("close", list(self.dropped)))
+                t_end = time.monotonic() + 25.0
+                while self._replies(wait_s=max(0.0, t_end - time.monotonic())) not in ("closed", "error"):
+                    if time.monotonic() >= t_end:
+                        raise TimeoutError("the writer did not close the file within 25 s")
+        except Exception as exc:  # the writer is gone (killed, crashed): the recording stops, the treatment does not
+            if self.error is None:
+                self.error = repr(exc)
+                log.error("recording_failed", file=str(self.path), error=self.error)
         finally:
+            self._end_writer()
+
+    def _replies(self, wait_s: float = 0.0) -> str | None:
+        """Read what the writer said (frames written, an error, closed), waiting up to
+        ``wait_s`` for the first word; the last kind read (None: nothing)."""
+        kind = None
+        while self._conn.poll(wait_s):
+            wait_s = 0.0
+            msg = self._conn.recv()
+            kind = msg[0]
+            if kind in ("written", "closed"):
+                self.frames_written = msg[1]
+            elif kind == "error" and self.error is None:  # a full disk, an I/O error
+                self.error = msg[1]
+                log.error("recording_failed", file=str(self.path), error=self.error)
+            if kind in ("closed", "error"):
+                break
+        return kind
+
+    def _end_writer(self) -> None:
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+        self._proc.join(timeout=10.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=2.0)
+
+
+def _writer_main(conn, path: str, attrs: dict, planes: list[str]) -> None:
+    """The writer process: creates the file, writes each block it is sent, closes the file.
+    Below the daemon: normal scheduling (a daemon started under ``chrt`` is inherited) and nice 10."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.nice(10)
+    except (AttributeError, OSError):
+        pass
+    import h5py
+
+    try:
+        f = h5py.File(path, "w")
+        for k, v in attrs.items():
+            f.attrs[k] = v
+    except Exception as exc:
+        conn.send(("error", repr(exc)))
+        return
+    conn.send(("ready",))
+    w = _H5Writer(f, planes)
+    try:
+        while True:
             try:
+                msg = conn.recv()
+            except (EOFError, OSError):  # the daemon is gone: keep what was written
+                break
+            if msg[0] == "block":
+                w.rows(msg[1])
+                w.events(msg[2])
+                w.frames(msg[3])
+                conn.send(("written", w.frames_written))
+            elif msg[0] == "close":
+                d = f.create_dataset("frames_dropped", data=np.asarray(msg[1], dtype=np.int64))
+                d.attrs["why"] = "the writer could not keep up; the cycle is never held up for the recording"
                 f.close()
-            except Exception:
-                pass
+                conn.send(("closed", w.frames_written))
+                return
+    except Exception as exc:  # a full disk, an I/O error: the recording stops, the treatment does not
+        try:
+            conn.send(("error", repr(exc)))
+        except OSError:
+            pass
+    finally:
+        try:
+            f.close()
+        except Exception:
+            pass
+
+
+class _H5Writer:
+    """The HDF5 side of a recording (in the writer process): appends blocks of rows, events and frames."""
+
+    def __init__(self, f, planes: list[str]):
+        self.f = f
+        self.planes = planes
+        self.tables: dict[str, object] = {}
+        self.frames_written = 0
 
     @staticmethod
     def _extend(d, values) -> None:
@@ -202,12 +310,10 @@ class SessionRecorder:
         d.resize((n + len(values),) + d.shape[1:])
         d[n:] = values
 
-    def _write_rows(self, f, tables: dict) -> None:
-        rows = []
-        while self._rows:
-            rows.append(self._rows.popleft())
+    def rows(self, rows: list) -> None:
         if not rows:
             return
+        f, tables = self.f, self.tables
         keys = list(rows[0][0].keys())
         if "cycles" not in tables:
             g = f.create_group("cycles")
@@ -221,22 +327,20 @@ class SessionRecorder:
             self._extend(tables[f"cycles/{k}"], np.asarray([float(r[0][k]) for r in rows]))
         self._extend(tables["verdicts"], [r[1] for r in rows])
 
-    def _write_events(self, f, tables: dict) -> None:
-        ev = []
-        while self._events:
-            ev.append(self._events.popleft())
+    def events(self, ev: list) -> None:
         if not ev:
             return
-        if "events" not in tables:
-            tables["events"] = f.create_dataset(
+        if "events" not in self.tables:
+            self.tables["events"] = self.f.create_dataset(
                 "events", shape=(0,), maxshape=(None,), dtype=_str_dtype(), chunks=(256,)
             )
-        self._extend(tables["events"], ev)
+        self._extend(self.tables["events"], ev)
 
-    def _write_frames(self, f, tables: dict, batch: list) -> None:
+    def frames(self, batch: list) -> None:
         """The queued cycles' frames, one block per plane."""
         if not batch:
             return
+        f, tables = self.f, self.tables
         for k, name in enumerate(self.planes):
             imgs = np.stack([images[k] for _, _, images in batch])
             if f"frames/{name}" not in tables:

@@ -37,11 +37,16 @@ class BreathingPredictor:
         self.history_s = history_s
         self.t: deque[float] = deque(maxlen=int(pattern_s * fs) + 1)
         self.p: deque[np.ndarray] = deque(maxlen=int(pattern_s * fs) + 1)
+        # the resampled pattern and the analogs' match costs, valid until the next sample: a
+        # cycle forecasts several times from one state (the forecast check, the goal and its
+        # velocity, the acting error's path), and the search was a quarter of its CPU
+        self._cache: tuple | None = None
 
     def reset(self) -> None:
         """Forget the pattern (after a loss longer than ``max_gap_s``)."""
         self.t.clear()
         self.p.clear()
+        self._cache = None
 
     def add(self, t: float, p: np.ndarray) -> None:
         """A trusted position p (mm) at time t (s); out-of-order samples are ignored."""
@@ -51,6 +56,7 @@ class BreathingPredictor:
             self.reset()
         self.t.append(float(t))
         self.p.append(np.asarray(p, dtype=float))
+        self._cache = None
 
     @property
     def ready(self) -> bool:
@@ -73,8 +79,11 @@ class BreathingPredictor:
         if not self.ready:
             v = (p[-1] - p[-2]) / max(t[-1] - t[-2], 1e-6)
             return p[-1][None, :] + hs[:, None] * v[None, :]
-        grid = np.arange(t[0], t[-1] + 1e-9, 1.0 / self.fs)
-        pattern = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(p.shape[1])])
-        k = max(3, int(round(self.history_s * self.fs)))
-        recent_t = t[-4 * k :]
-        return Predictor(pattern, self.fs, self.history_s).predict_path(recent_t, p[-len(recent_t) :], hs)
+        if self._cache is None:
+            grid = np.arange(t[0], t[-1] + 1e-9, 1.0 / self.fs)
+            pattern = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(p.shape[1])])
+            k = max(3, int(round(self.history_s * self.fs)))
+            recent_t = t[-4 * k :]
+            self._cache = (Predictor(pattern, self.fs, self.history_s), recent_t, p[-len(recent_t) :], {})
+        pred, recent_t, recent_p, costs = self._cache
+        return pred.predict_path(recent_t, recent_p, hs, costs=costs)

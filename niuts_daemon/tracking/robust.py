@@ -99,12 +99,22 @@ class Predictor:
         return self.predict_path(hist_t, hist_xy, np.array([horizon_s], dtype=float))[0]
 
     def predict_path(
-        self, hist_t: np.ndarray, hist_xy: np.ndarray, horizons_s: np.ndarray, k: int | None = None
+        self,
+        hist_t: np.ndarray,
+        hist_xy: np.ndarray,
+        horizons_s: np.ndarray,
+        k: int | None = None,
+        costs: dict | None = None,
     ) -> np.ndarray:
         """Positions at each of ``horizons_s`` (N,) after the newest of the (t, xy) history,
         (N, dim): one search for the analogs (among the pattern's windows that reach the
         longest horizon), read at every horizon. One horizon gives :meth:`predict`. ``k``: match
-        this many samples of history instead of ``history_s``'s (a shorter history)."""
+        this many samples of history instead of ``history_s``'s (a shorter history).
+
+        ``costs``: a dict the caller keeps for as long as the pattern and the history stay the
+        same. The match cost of every window of the pattern does not depend on the horizons
+        (the horizons only bound which windows may be used), so it is computed once into it and
+        reused by the next call, with the same result as computing it again."""
         k = self.k if k is None else max(3, k)
         hs = np.maximum(np.asarray(horizons_s, dtype=float), 0.0)
         last = hist_xy[-1]
@@ -120,7 +130,6 @@ class Predictor:
         ts = hist_t[-1] - np.arange(k)[::-1] / self.fs
         if ts[0] < hist_t[0] - 1e-6:  # (np.interp holds the end value across that rounding)
             return linear
-        rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
         pat = self.pattern
         hf = hs * self.fs
         h0 = hf.astype(int)
@@ -128,10 +137,18 @@ class Predictor:
         n = len(pat) - k - int(h0.max()) - 1
         if n <= 0:
             return np.repeat(last[None, :], len(hs), axis=0)
-        # windows of the pattern as displacements from their newest point (vectorised)
-        idx = np.arange(n)[:, None] + np.arange(k)[None, :]
-        wins = pat[idx] - pat[idx[:, -1]][:, None, :]
-        cost = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
+        all_costs = None if costs is None else costs.get(k)
+        if all_costs is None:
+            rec = np.column_stack([np.interp(ts, hist_t, hist_xy[:, j]) for j in range(hist_xy.shape[1])]) - last
+            # every window of the pattern (those that reach horizon 0), as displacements from
+            # its newest point (vectorised); a horizon h uses the first len - k - h - 1 of them
+            n_all = len(pat) - k - 1
+            idx = np.arange(n_all)[:, None] + np.arange(k)[None, :]
+            wins = pat[idx] - pat[idx[:, -1]][:, None, :]
+            all_costs = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
+            if costs is not None:
+                costs[k] = all_costs
+        cost = all_costs[:n]
         # the few best analogs from different breaths (at least a window apart), averaged with
         # weights 1/cost: one best window alone jumps between breaths from cycle to cycle
         picks: list[int] = []

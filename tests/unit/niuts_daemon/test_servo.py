@@ -76,3 +76,35 @@ def test_predictor_restarts_after_a_long_gap():
     assert pr.ready
     pr.add(10.0, np.zeros(3))  # 8 s later: the old pattern says nothing about now
     assert not pr.ready and len(pr.t) == 1
+
+
+def test_forecasts_from_one_state_share_one_search_and_equal_a_fresh_search():
+    """The cycle forecasts several times between two samples (the check, the goal, its velocity,
+    the acting error's path): the cached analog costs give what a predictor searching anew gives,
+    in any order of horizons, and a new sample invalidates them."""
+    b = Breathing(BreathingParams((15.0, 1.5, 6.0), 4.0, 2, 0.1))
+    fs = 15.0
+    rng = np.random.default_rng(3)
+    cached = BreathingPredictor(fs)
+    samples = []
+    for k in range(int(30 * fs)):
+        t = k / fs
+        samples.append((t, b.displacement(t) + rng.normal(0, 0.05, 3)))
+        cached.add(*samples[-1])
+        if k % 37 or not cached.ready:
+            continue
+        for hs in ([0.05], [0.3, 0.02, 0.1], [0.0], [1.5, 0.5]):
+            fresh = BreathingPredictor(fs)
+            for s in samples:
+                fresh.add(*s)
+            np.testing.assert_array_equal(cached.predict_path(np.array(hs)), fresh.predict_path(np.array(hs)))
+    first = cached.predict(0.05)
+    costs = cached._cache[3] if cached._cache is not None else None
+    assert costs, "the first forecast of this state kept its analog costs"
+    kept = {k: v.copy() for k, v in costs.items()}
+    np.testing.assert_array_equal(cached.predict(0.05), first)
+    assert cached._cache is not None and cached._cache[3] is costs  # the same search, reused
+    assert all(np.array_equal(costs[k], v) for k, v in kept.items())
+    cached.add(samples[-1][0] + 1 / fs, samples[-1][1] + 1.0)  # a new sample: a new search
+    assert cached._cache is None
+    assert not np.array_equal(cached.predict(0.05), first)
