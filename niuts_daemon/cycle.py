@@ -234,7 +234,17 @@ class Cycle:
         tc = cfg.target
         # target.power_law = "predicted": the error predicted over the interval the power acts in
         self.power_law = (
-            PredictedErrorLaw(tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm)
+            PredictedErrorLaw(
+                tc.limit_mm,
+                s.frame_period_s,
+                tc.confidence,
+                tc.model_margin_mm,
+                # a write is in force until the next cycle's write or off: its frames come
+                # within the stale-frame off of this cycle's (else the trip line turns power off
+                # then), and it writes within its budget (else its stage-end check turns power
+                # off; a hung stage, the cycle watchdog), each off a write of its own
+                max_interval_s=self.stale_off_after + self.budget + cfg.hifu.write_timeout_ms / 1000.0,
+            )
             if tc.power_law == "predicted"
             else None
         )
@@ -272,8 +282,11 @@ class Cycle:
 
     def restart_servo(self) -> None:
         """Forget the servo's motion state: it restarts from the measured position (after a
-        fault is acknowledged, or when following starts)."""
+        fault is acknowledged, or when following starts), and the predicted power law its
+        measure of this loop's error moves."""
         self.servo_state = ServoState()
+        if self.power_law is not None:
+            self.power_law.restart()
 
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does

@@ -9,7 +9,10 @@ error that matters is the error over that interval. This law (``target.power_law
 
 * takes the interval the power will act in, from the frame's capture: ``h = h0 + I``, the
   frame's age at the write (its median over the recent cycles) plus the write-to-write
-  interval (its p99, at least one frame period), and ``m = ceil(h / period)`` frames;
+  interval (its p99, at least one frame period, at most ``max_interval_s``: the cycle turns the
+  output off through its trip line when no frame came ``stale_off_periods`` after the last, so
+  a write is never in force longer than that, however rare the long gaps that set the p99),
+  and ``m = ceil(h / period)`` frames;
 * measures how far the error moves in that time: each cycle, the move, the distance between
   this estimate of the error vector and the one ``m`` frames before; the ``confidence``
   quantile of the moves (the last ``window`` cycles) is the uncertainty. It holds the tracking
@@ -79,6 +82,7 @@ class PredictedErrorLaw:
     window: int = 600
     min_samples: int = 30
     adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
+    max_interval_s: float | None = None  # the longest a write stays in force (the stale-frame off and its write)
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
     _ages: collections.deque = field(init=False)
@@ -90,6 +94,10 @@ class PredictedErrorLaw:
             raise ValueError(f"bad limit {self.limit_mm!r} mm")
         if not 0.5 <= self.confidence < 1.0:
             raise ValueError(f"confidence {self.confidence!r} is outside [0.5, 1)")
+        if self.max_interval_s is not None and not (
+            math.isfinite(self.max_interval_s) and self.max_interval_s >= self.frame_period_s
+        ):
+            raise ValueError(f"max interval {self.max_interval_s!r} s is shorter than a frame period")
         if not 0.0 <= self.model_margin_mm < self.limit_mm:
             raise ValueError(f"model margin {self.model_margin_mm!r} mm leaves nothing of the {self.limit_mm} mm limit")
         self._history = collections.deque(maxlen=64)
@@ -108,8 +116,12 @@ class PredictedErrorLaw:
         age at the write plus the p99 write-to-write interval, at least one period)."""
         age = float(np.median(self._ages)) if self._ages else self.frame_period_s
         if len(self._intervals) < 10:
-            return age + 2.0 * self.frame_period_s
-        return age + max(self.frame_period_s, float(np.percentile(self._intervals, 99)))
+            interval = 2.0 * self.frame_period_s
+        else:
+            interval = max(self.frame_period_s, float(np.percentile(self._intervals, 99)))
+        if self.max_interval_s is not None:
+            interval = min(interval, self.max_interval_s)
+        return age + interval
 
     def frames_back(self) -> int:
         """The horizon in frames (at least one)."""
@@ -133,6 +145,16 @@ class PredictedErrorLaw:
                 self._moves.append(move)
             elif len(h) > 2 * m:  # how far this move is from the one before it (the persistence forecast's miss)
                 self._moves.append(abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
+
+    def restart(self) -> None:
+        """The loop restarts (a fault acknowledged, following started): forget the error's
+        history and its moves, which measured another loop (axes stopped by a drive fault while
+        the target breathed on: moves of many millimetres that held the quantile up, and power
+        off, for the whole window after the treatment went on; bench/treatment.py at 30
+        frames/s). No power again until ``min_samples`` moves of this loop are measured. The
+        timing (the frames' ages, the write intervals) is the machine's and is kept."""
+        self._history.clear()
+        self._moves.clear()
 
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the

@@ -189,11 +189,15 @@ class ModbusPowerOutput(LifecycleMixin):
                 )
             )
         self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
-        if enable and not en and lvl == raw and self._off_sent_since(t_begin):
-            # our own trip line turned the enable off between this write and its read-back (the
-            # early screen, a device's fault): the module did what it was told, last; it is off
-            log.info("power_off_by_trip_line", device=self.name, level=level)
-            self._output = (level, False)
+        if enable and (not en or lvl == 0) and lvl in (raw, 0) and self._off_sent_since(t_begin):
+            # our own trip line (the early screen, a device's fault) sent its off, the enable off
+            # then the level 0, between this write and its read-back: the module did what it was
+            # told, last, and holds no power. Its two writes may straddle ours: the enable off
+            # before our enable, the level 0 after our level, leaves level 0 with the enable on
+            # (seen at 30 frames/s in the room; the trip line's confirmation writes the enable off
+            # again). Any read-back with power in it, or with no off of ours sent, is a fault.
+            log.info("power_off_by_trip_line", device=self.name, level=level, read_back=(lvl, en))
+            self._output = (level if lvl == raw else 0.0, en)
             return
         if lvl != raw or en != enable:
             self._fault(f"read-back level {lvl} enable {en} != written level {raw} enable {enable}")

@@ -172,6 +172,25 @@ async def test_an_enable_our_trip_line_turned_off_before_the_read_back_is_that_o
         await out.set_output(0.5, True)
         assert out.output == (0.5, False) and out.state.value == "active"
         assert not module.module.powered
+        # the trip line's two writes straddling ours: its enable off before our enable, its
+        # level 0 after our level; the module holds level 0 with the enable on: no power, no fault
+        await out.set_output(0.0, False)
+        calls = 0
+
+        async def straddled(*a, **kw):
+            nonlocal calls
+            calls += 1
+            trips.append(time.monotonic())
+            module.module._set_outputs(enable=False, why="trip line")  # the trip's enable off
+            r = await real_write_coil(*a, **kw)  # our enable on
+            module.module._set_outputs(level=0, why="trip line")  # the trip's level 0
+            return r
+
+        out.client.write_coil = straddled
+        await out.set_output(0.5, True)
+        assert calls == 1 and out.output == (0.0, True) and out.state.value == "active"
+        assert not module.module.powered
+        out.client.write_coil = write_then_tripped  # an enable found off, no off of ours since
         out.off_elsewhere_t = lambda: time.monotonic() - 10.0
         with pytest.raises(DeviceError, match="does not match"):
             await out.set_output(0.5, True)

@@ -54,6 +54,40 @@ def test_the_horizon_is_the_frames_age_and_the_interval_the_power_acts_in():
     assert law.frames_back() == 2
 
 
+def test_the_interval_is_never_taken_longer_than_a_write_can_stay_in_force():
+    """Rare long gaps between writes set the p99 of the intervals; but a write stays in force at
+    most until the stale-frame off and the next cycle's budget: the horizon is capped there."""
+
+    def gappy(law: PredictedErrorLaw) -> None:
+        t = 0.0
+        for k in range(200):
+            t += 0.2 if k % 40 == 39 else P  # one write in 40 comes 200 ms after the last
+            law.observe(t, np.array([0.1, 0, 0]))
+            law.wrote(t + 0.02, t)
+
+    free, capped = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P, max_interval_s=0.09)
+    gappy(free)
+    gappy(capped)
+    assert free.horizon_s() > 0.02 + 0.15  # the p99 of the intervals is a gap's
+    assert capped.horizon_s() == pytest.approx(0.02 + 0.09, abs=1e-6)
+    assert capped.frames_back() < free.frames_back()
+    steady = PredictedErrorLaw(LIMIT, P, max_interval_s=0.09)
+    feed(steady, [[0.1, 0, 0]] * 60, latency=0.02)
+    assert steady.horizon_s() == pytest.approx(0.02 + P, abs=1e-6)  # a cap above the p99 changes nothing
+    with pytest.raises(ValueError, match="shorter than a frame period"):
+        PredictedErrorLaw(LIMIT, P, max_interval_s=P / 2)
+
+
+def test_a_restarted_loop_is_judged_on_its_own_moves_not_the_stopped_one_s():
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25, min_samples=30)
+    t = feed(law, [[0.1 + (20.0 * k * P if 20 <= k < 80 else 0.0), 0, 0] for k in range(120)])  # axes stopped, 20 mm/s
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0  # the stop's moves hold the bound up
+    law.restart()
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0  # nothing measured of the restarted loop yet
+    feed(law, [[0.1, 0, 0]] * 40, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+
+
 def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
     feed(law, [[0.2, 0.0, 0.0]] * 60)
