@@ -63,9 +63,11 @@ def room_config(
     feed_forward: bool,
     service: dict,
     lead_ff_s: float = 0.0,
+    render_fifo: int = 0,
 ) -> Path:
     """The case's room configuration: the base file with this breathing, frame rate, gain,
-    power law (``target``: keys of ``[target]``) and servo feed-forward."""
+    power law (``target``: keys of ``[target]``), servo feed-forward and the renderer's
+    scheduling (``[sim] render_fifo``)."""
     d = tomllib.loads(base.read_text())
     d["target"].update(target)
     d["servo"]["feed_forward"] = feed_forward
@@ -73,6 +75,7 @@ def room_config(
         d["servo"]["lead_s"] = lead_ff_s
     d["service"].update(service)
     d["sim"]["breathing_pp_mm"] = [amplitude_mm, amplitude_mm * 0.1, amplitude_mm * 0.4]
+    d["sim"]["render_fifo"] = render_fifo
     d["service"]["frame_rate_hz"] = rate_hz
     d["servo"]["gain"] = gain
     d["recording"]["frames_every"] = 1000  # the per-cycle numbers are what is wanted; frames cost the writer
@@ -204,6 +207,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         args.feed_forward,
         service,
         args.lead_ff_s,
+        args.render_fifo,
     )
     budget_ms = float(tomllib.loads(cfg.read_text())["service"]["cycle_budget_ms"])
     load = os.getloadavg()
@@ -282,7 +286,7 @@ def run_case(args, amplitude: float, rate: float) -> dict:
         "target": target,
         "feed_forward": args.feed_forward,
         "late_tolerance": args.late_tolerance,
-        "fifo": {"daemon": args.fifo, "room": args.room_fifo},
+        "fifo": {"daemon": args.fifo, "room": args.room_fifo, "render": args.render_fifo},
         **figures.duty_and_energy(module, window, LEVEL),
         "true_error_on_mm": figures.distribution(errs[on]),
         "on_frames_over_limit": int((errs[on] > args.limit_mm).sum()),
@@ -382,6 +386,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=0,
         help="run the room's devices at SCHED_FIFO PRIO (the renderer drops back to normal scheduling): dedicated hardware does not wait",
+    )
+    ap.add_argument(
+        "--render-fifo",
+        type=int,
+        default=0,
+        help="the room's renderer (the scanner) at SCHED_FIFO PRIO, below the daemon's (0: normal scheduling)",
     )
     ap.add_argument("--limit-mm", type=float, default=1.5, help="the error limit the on-frames are judged by, mm")
     ap.add_argument("--dir", default="/tmp/niuts-treatment", help="work folder (one subfolder per case)")

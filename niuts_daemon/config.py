@@ -515,6 +515,13 @@ class SimConfig(Model):
         description="how the room forms its frames: 'speckle-field' warps the tissue's echo, computed once, by the"
         " motion (about 4 ms a plane); 'scatterers' splats every scatterer every frame (about 9 ms a plane)",
     )
+    render_fifo: int = Field(
+        0,
+        ge=0,
+        le=99,
+        description="the renderer's SCHED_FIFO priority, below the daemon's (0: normal scheduling, whatever the room"
+        " was started with); it stands for the scanner, a machine of its own",
+    )
     noise: NoiseConfig = Field(default_factory=lambda: NoiseConfig())
     events: list[NoiseEvent] = Field(default_factory=list, description="timed noise-factor changes")
     chain_error: ChainErrorConfig = Field(

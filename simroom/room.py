@@ -252,21 +252,27 @@ class Room:
         }
 
 
-def _as_a_scanner() -> None:
+def _as_a_scanner(fifo: int = 0) -> str:
     """The renderer stands for the scanner, a machine of its own: here it is one process among
     the room's devices and the daemon on the same cores, so it must not take more than one core
     nor run above them. OpenCV's thread pool would spread each frame's remap and blur over both
     cores at once (a second thread at 15 % of a core, measured at 30 frames/s), and a renderer
     started under ``chrt -f`` (the room's devices at SCHED_FIFO) inherits the policy and, at the
-    devices' priority, holds them up for a whole frame; so it drops back to normal scheduling."""
+    devices' priority, holds them up for a whole frame; so it runs at ``[sim] render_fifo``
+    (SCHED_FIFO at that priority, below the daemon's) or, 0, at normal scheduling. Returns the
+    scheduling it got."""
     import cv2
 
     cv2.setNumThreads(1)
     try:
+        if fifo > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+            return f"fifo {fifo}"
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux, or not allowed: it runs as it was started
-        pass
+        return "other"
+    except (AttributeError, OSError) as exc:  # not Linux, or not allowed: it runs as it was started
+        return f"as started ({exc})"
 
 
 def render_worker(cfg_json: str, conn) -> None:
@@ -275,8 +281,9 @@ def render_worker(cfg_json: str, conn) -> None:
     Rendering is numpy work that holds the GIL for milliseconds at a time; in a process of
     its own it can never delay the room's answers to the daemon (a power write's read-back).
     """
-    _as_a_scanner()
-    room = Room(Config.model_validate_json(cfg_json))
+    cfg = Config.model_validate_json(cfg_json)
+    _as_a_scanner(cfg.sim.render_fifo)
+    room = Room(cfg)
     # Every layer of every speckle field before "ready": a frame must never wait for one. Built
     # lazily (those nearest home first, the rest in the idle time between requests), the frame
     # 1 s into following needed 18 layers of the lateral plane that were not there yet (the

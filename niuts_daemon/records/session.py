@@ -58,7 +58,8 @@ def _state_code(s) -> int:
 
 class SessionRecorder:
     """Records one session to an HDF5 file (layout in the module docstring): the cycle hands it
-    outcomes and events without ever blocking, a writer thread writes them. ``frames_every``:
+    outcomes and events without ever blocking, a thread hands them in blocks to the writer
+    process, which writes them. ``frames_every``:
     keep the frames of every n-th cycle; ``queue_frames``: how many cycles' frames may wait
     for the writer before they are dropped."""
 
@@ -108,6 +109,8 @@ class SessionRecorder:
     def add(self, out, mode: str, power: tuple) -> None:
         """One cycle: ``power`` is (level, enable[, age_s]) as the output last read it back
         (NaN where unknown)."""
+        if self.error is not None:  # the recording has stopped: nothing would write the rows
+            return
         est = out.estimate
         age = power[2] if len(power) > 2 else float("nan")
         row = {
@@ -162,6 +165,8 @@ class SessionRecorder:
     def event(self, _event: str, **data) -> None:
         """Record an event (a fault, a mode change, an operator command) with its data, stamped
         with CLOCK_MONOTONIC now (s); never blocks."""
+        if self.error is not None:
+            return
         self._events.append(json.dumps({"t": time.monotonic(), "event": _event, **data}, default=str))
 
     def status(self) -> dict:

@@ -56,4 +56,7 @@ async def test_a_writer_that_dies_stops_the_recording_not_the_cycle(tmp_path: Pa
         t0 = time.monotonic()
         st = rec.close()
         assert st["error"], "the dead writer is reported"
+        n = st["cycles"]
+        await rig.step()
+        assert rec.status()["cycles"] == n  # nothing queued for a recording that has stopped
         assert time.monotonic() - t0 < 5.0 and not rec._thread.is_alive()
