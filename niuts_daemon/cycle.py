@@ -234,17 +234,7 @@ class Cycle:
         tc = cfg.target
         # target.power_law = "predicted": the error predicted over the interval the power acts in
         self.power_law = (
-            PredictedErrorLaw(
-                tc.limit_mm,
-                s.frame_period_s,
-                tc.confidence,
-                tc.model_margin_mm,
-                # a write is in force until the next cycle's write or off: its frames come
-                # within the stale-frame off of this cycle's (else the trip line turns power off
-                # then), and it writes within its budget (else its stage-end check turns power
-                # off; a hung stage, the cycle watchdog), each off a write of its own
-                max_interval_s=self.stale_off_after + self.budget + cfg.hifu.write_timeout_ms / 1000.0,
-            )
+            PredictedErrorLaw(tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm)
             if tc.power_law == "predicted"
             else None
         )
@@ -323,6 +313,8 @@ class Cycle:
         if self.watchdog is not None and self._power_may_be_on() and self.watchdog.off_now(why):
             self._cut(why)
             self.off_sent_at = time.monotonic()
+            if self.power_law is not None:  # the last write was in force until now
+                self.power_law.ended(self.off_sent_at)
 
     def _cut(self, why: str) -> None:
         """Power was turned off after this cycle's verdict: what it writes and publishes is off."""

@@ -8,11 +8,14 @@ error that matters is the error over that interval. This law (``target.power_law
 "predicted"``):
 
 * takes the interval the power will act in, from the frame's capture: ``h = h0 + I``, the
-  frame's age at the write (its median over the recent cycles) plus the write-to-write
-  interval (its p99, at least one frame period, at most ``max_interval_s``: the cycle turns the
-  output off through its trip line when no frame came ``stale_off_periods`` after the last, so
-  a write is never in force longer than that, however rare the long gaps that set the p99),
-  and ``m = ceil(h / period)`` frames;
+  frame's age at the write (its median over the recent cycles) plus how long a write stays in
+  force (the p99, at least one frame period): from the write to the next write, or to the off
+  the cycle sent through its trip line before it (:meth:`ended`: late frames, a late cycle, a
+  plane's early screen). The write-to-write interval alone took the long gaps that the
+  stale-frame off ends for intervals in which the power acted (164 ms p99 at 30 frames/s: 6
+  frames of error moves, the bound over the limit, power zero 90 % of the fired time); an off
+  not reported here (the watchdog's, the guard's) only makes the measure longer. Then
+  ``m = ceil(h / period)`` frames;
 * measures how far the error moves in that time: each cycle, the move, the distance between
   this estimate of the error vector and the one ``m`` frames before; the ``confidence``
   quantile of the moves (the last ``window`` cycles) is the uncertainty. It holds the tracking
@@ -82,22 +85,18 @@ class PredictedErrorLaw:
     window: int = 600
     min_samples: int = 30
     adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
-    max_interval_s: float | None = None  # the longest a write stays in force (the stale-frame off and its write)
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
     _ages: collections.deque = field(init=False)
     _intervals: collections.deque = field(init=False)
     _last_write: float | None = field(default=None, init=False)
+    _in_force: bool = field(default=False, init=False)  # the last write is still what the output holds
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.limit_mm) and self.limit_mm > 0):
             raise ValueError(f"bad limit {self.limit_mm!r} mm")
         if not 0.5 <= self.confidence < 1.0:
             raise ValueError(f"confidence {self.confidence!r} is outside [0.5, 1)")
-        if self.max_interval_s is not None and not (
-            math.isfinite(self.max_interval_s) and self.max_interval_s >= self.frame_period_s
-        ):
-            raise ValueError(f"max interval {self.max_interval_s!r} s is shorter than a frame period")
         if not 0.0 <= self.model_margin_mm < self.limit_mm:
             raise ValueError(f"model margin {self.model_margin_mm!r} mm leaves nothing of the {self.limit_mm} mm limit")
         self._history = collections.deque(maxlen=64)
@@ -119,8 +118,6 @@ class PredictedErrorLaw:
             interval = 2.0 * self.frame_period_s
         else:
             interval = max(self.frame_period_s, float(np.percentile(self._intervals, 99)))
-        if self.max_interval_s is not None:
-            interval = min(interval, self.max_interval_s)
         return age + interval
 
     def frames_back(self) -> int:
@@ -146,6 +143,13 @@ class PredictedErrorLaw:
             elif len(h) > 2 * m:  # how far this move is from the one before it (the persistence forecast's miss)
                 self._moves.append(abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
 
+    def ended(self, t: float) -> None:
+        """The output was turned off at t, ahead of the next write (the cycle's trip line): the
+        last write was in force until then."""
+        if self._in_force and self._last_write is not None and t >= self._last_write:
+            self._intervals.append(max(t - self._last_write, 0.0))
+            self._in_force = False
+
     def restart(self) -> None:
         """The loop restarts (a fault acknowledged, following started): forget the error's
         history and its moves, which measured another loop (axes stopped by a drive fault while
@@ -159,9 +163,9 @@ class PredictedErrorLaw:
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
         write-to-write interval and the frame's age at the write are measured."""
-        if self._last_write is not None and t > self._last_write:
+        if self._in_force and self._last_write is not None and t > self._last_write:
             self._intervals.append(t - self._last_write)
-        self._last_write = t
+        self._last_write, self._in_force = t, True
         if t_cap is not None and t >= t_cap:
             self._ages.append(t - t_cap)
 

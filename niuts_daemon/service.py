@@ -28,6 +28,7 @@ from niuts_daemon.cycle import Controls, Cycle, CycleOutcome
 from niuts_daemon.errors import NiutsError
 from niuts_daemon.operator.readback import power_row, power_status
 from niuts_daemon.robot import kinematics
+from niuts_daemon.rt import in_thread
 from niuts_daemon.stats import summarize
 from safety.supervisor import Supervisor
 from safety.watchdog import CycleWatchdog
@@ -120,8 +121,9 @@ class Service:
                 self.session_recorder.add(out, self.supervisor.mode.value, power_row(self.power))
             except Exception as exc:  # the recording stops; the treatment does not
                 log.error("recording_failed", error=repr(exc))
-                self.session_recorder.error = repr(exc)
-                self.session_recorder = None
+                rec, self.session_recorder = self.session_recorder, None
+                rec.error = repr(exc)
+                in_thread("recording-close", rec.close)  # its thread and writer end, the file is closed
         if self._on_outcome is not None:
             self._on_outcome(out)
 

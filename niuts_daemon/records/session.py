@@ -185,11 +185,16 @@ class SessionRecorder:
         up to 30 s for it); returns the final :meth:`status`."""
         self._stop.set()
         self._thread.join(timeout=30)
+        if self._thread.is_alive() and self.error is None:  # a writer that hangs (a stalled disk)
+            self.error = "the recording's writer did not finish within 30 s: the file may be incomplete"
+            log.error("recording_failed", file=str(self.path), error=self.error)
         return self.status()
 
     # -- the thread that feeds the writer process --------------------------------------------
     #: how often what has queued goes to the writer, s: in blocks, a few a second
     flush_s = 0.5
+    #: cycles' frames per message to the writer (two 400 x 300 planes: about 2 MB, a millisecond to pickle)
+    frames_per_send = 8
 
     def _run(self) -> None:
         try:
@@ -205,8 +210,13 @@ class SessionRecorder:
                         break
                 rows = [self._rows.popleft() for _ in range(len(self._rows))]
                 events = [self._events.popleft() for _ in range(len(self._events))]
-                if self.error is None and (rows or events or batch):
-                    self._conn.send(("block", rows, events, batch))
+                if self.error is None and (rows or events):
+                    self._conn.send(("block", rows, events, []))
+                # the frames a few at a time: pickling a backlog of them in one message would
+                # hold the interpreter lock for tens of milliseconds
+                for k in range(0, len(batch), self.frames_per_send):
+                    if self.error is None:
+                        self._conn.send(("block", [], [], batch[k : k + self.frames_per_send]))
                 if stopping and self._frames.empty() and not self._rows and not self._events:
                     break
             if self.error is None:
@@ -244,21 +254,37 @@ class SessionRecorder:
             self._conn.close()
         except OSError:
             pass
-        self._proc.join(timeout=10.0)
+        self._proc.join(timeout=5.0)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(timeout=2.0)
 
 
+#: after a SIGTERM, how long the writer waits for the daemon's close before it closes the file, s
+TERM_GRACE_S = 5.0
+
+
 def _writer_main(conn, path: str, attrs: dict, planes: list[str]) -> None:
     """The writer process: creates the file, writes each block it is sent, closes the file.
-    Below the daemon: normal scheduling (a daemon started under ``chrt`` is inherited) and nice 10."""
+    Below the daemon: normal scheduling (a daemon started under ``chrt`` is inherited) and nice 10.
+
+    It ends with the daemon's close, or when the daemon's end of the pipe closes. A signal to
+    the whole service (systemd's SIGTERM at stop, a terminal's SIGINT or SIGHUP) must not end it
+    first: the daemon's orderly stop still sends the last rows and the close. SIGINT and SIGHUP
+    are ignored; after a SIGTERM (also multiprocessing's own at the daemon's exit) it closes the
+    file within ``TERM_GRACE_S`` if the daemon has not by then."""
+    import signal
+
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.nice(10)
     except (AttributeError, OSError):
         pass
+    term_at: list[float] = []
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: term_at.append(time.monotonic()))
     import h5py
 
     try:
@@ -272,7 +298,11 @@ def _writer_main(conn, path: str, attrs: dict, planes: list[str]) -> None:
     w = _H5Writer(f, planes)
     try:
         while True:
+            if term_at and time.monotonic() - term_at[0] > TERM_GRACE_S:
+                break  # told to stop, and the daemon did not close in time: keep what was written
             try:
+                if not conn.poll(0.2):
+                    continue
                 msg = conn.recv()
             except (EOFError, OSError):  # the daemon is gone: keep what was written
                 break

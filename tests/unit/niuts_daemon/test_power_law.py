@@ -54,28 +54,30 @@ def test_the_horizon_is_the_frames_age_and_the_interval_the_power_acts_in():
     assert law.frames_back() == 2
 
 
-def test_the_interval_is_never_taken_longer_than_a_write_can_stay_in_force():
-    """Rare long gaps between writes set the p99 of the intervals; but a write stays in force at
-    most until the stale-frame off and the next cycle's budget: the horizon is capped there."""
+def test_the_interval_is_how_long_a_write_stayed_in_force_not_the_gap_to_the_next():
+    """Rare long gaps between writes set the p99 of the write-to-write intervals; but when the
+    cycle turned the output off ahead of the next write (late frames: the trip line), the write
+    was in force only until that off, and that is the interval the power acted in."""
 
-    def gappy(law: PredictedErrorLaw) -> None:
+    def gappy(law: PredictedErrorLaw, off_after: float | None) -> None:
         t = 0.0
         for k in range(200):
-            t += 0.2 if k % 40 == 39 else P  # one write in 40 comes 200 ms after the last
+            gap = k % 40 == 39  # one write in 40 comes 200 ms after the last
+            if gap and off_after is not None:
+                law.ended(t + 0.02 + off_after)  # the stale-frame off, 47 ms after the write
+            t += 0.2 if gap else P
             law.observe(t, np.array([0.1, 0, 0]))
             law.wrote(t + 0.02, t)
 
-    free, capped = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P, max_interval_s=0.09)
-    gappy(free)
-    gappy(capped)
+    free, ended = PredictedErrorLaw(LIMIT, P), PredictedErrorLaw(LIMIT, P)
+    gappy(free, None)
+    gappy(ended, 0.047)
     assert free.horizon_s() > 0.02 + 0.15  # the p99 of the intervals is a gap's
-    assert capped.horizon_s() == pytest.approx(0.02 + 0.09, abs=1e-6)
-    assert capped.frames_back() < free.frames_back()
-    steady = PredictedErrorLaw(LIMIT, P, max_interval_s=0.09)
-    feed(steady, [[0.1, 0, 0]] * 60, latency=0.02)
-    assert steady.horizon_s() == pytest.approx(0.02 + P, abs=1e-6)  # a cap above the p99 changes nothing
-    with pytest.raises(ValueError, match="shorter than a frame period"):
-        PredictedErrorLaw(LIMIT, P, max_interval_s=P / 2)
+    assert ended.horizon_s() == pytest.approx(0.02 + 0.047, abs=2e-3)
+    assert ended.frames_back() < free.frames_back()
+    ended.ended(ended._last_write + 0.01)
+    ended.ended(ended._last_write + 0.5)  # a second off ends nothing: the write had already ended
+    assert max(ended._intervals) == pytest.approx(0.047, abs=1e-6)
 
 
 def test_a_restarted_loop_is_judged_on_its_own_moves_not_the_stopped_one_s():

@@ -60,3 +60,26 @@ async def test_a_writer_that_dies_stops_the_recording_not_the_cycle(tmp_path: Pa
         await rig.step()
         assert rec.status()["cycles"] == n  # nothing queued for a recording that has stopped
         assert time.monotonic() - t0 < 5.0 and not rec._thread.is_alive()
+
+
+async def test_a_stop_signal_to_the_whole_service_does_not_end_the_writer_before_the_close(tmp_path: Path):
+    """systemd's stop sends SIGTERM to every process of the service at once, a terminal sends
+    SIGINT or SIGHUP to its process group: the daemon's orderly stop still writes the last
+    rows and closes the file, so the writer outlives the signal until then."""
+    import signal
+
+    async with Rig() as rig:
+        rec = SessionRecorder(tmp_path / "s.h5", rig.cfg)
+        rig.controls.tracking = True
+        rig.cycle.on_outcome = lambda out: rec.add(out, rig.supervisor.mode.value, rig.power.output)
+        await rig.step(3)
+        pid = rec._proc.pid
+        assert pid is not None
+        for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
+            os.kill(pid, sig)
+        time.sleep(0.3)
+        assert rec._proc.is_alive()
+        await rig.step(4)  # the last cycles, after the signal
+        st = rec.close()
+    assert st["error"] is None and st["cycles"] == 7
+    assert len(read_session(tmp_path / "s.h5")["cycles"]["seq"]) == 7
