@@ -392,6 +392,15 @@ async def test_contact_loss_drops_correlation_and_power_goes_off_in_that_cycle(m
     async def contact_loss(s: Service):
         await _fire(s)
         await asyncio.sleep(0.3)
+        # the power law's level follows the breathing (the acting-error cap is zero while the
+        # target moves fast): lose contact while the output is on, as read back, or there is no
+        # off to time (a loaded machine's CI run lost contact during such a pause)
+        t_end = time.monotonic() + 5.0
+        while not (s.power.output[1] and s.power.output[0] > 0):
+            assert time.monotonic() < t_end, (
+                f"power never on to lose: {s.cycle.latest and s.cycle.latest.verdict.reasons}"
+            )
+            await asyncio.sleep(0.002)
         for j in injectors:
             j.set("noise")  # the anatomy is gone from both planes
         await asyncio.sleep(0.5)
@@ -400,7 +409,7 @@ async def test_contact_loss_drops_correlation_and_power_goes_off_in_that_cycle(m
             j.set(None)
         await asyncio.sleep(0.5)
 
-    assert await run_service(svc, 3.0, contact_loss) == 0
+    assert await run_service(svc, 8.0, contact_loss) == 0
     t_inj = seen["t_inj"]
     saw = next(o for o in outs if o.t_start >= t_inj)
     assert {"correlation_low", "tracking_not_trusted"} & set(saw.verdict.reasons), saw.verdict.reasons
