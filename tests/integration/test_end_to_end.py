@@ -44,6 +44,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _complete_lines(text: str) -> list[dict]:
+    """The JSON lines of a log the room is still appending to: a last line without its newline
+    is one being written (a CI run read half of one), not a record yet."""
+    lines = text.split("\n")
+    return [json.loads(x) for x in lines[:-1] if x.strip()]
+
+
 class Room:
     def __init__(
         self, workdir: Path, streaming_port: int | None = None, patient: bool = True, config: Path = ROOM_CONFIG
@@ -78,10 +85,10 @@ class Room:
             assert "error" not in r, r
 
     def module_log(self) -> list[dict]:
-        return [json.loads(x) for x in Path(self.info["module_log"]).read_text().splitlines()]
+        return _complete_lines(Path(self.info["module_log"]).read_text())
 
     def truth(self) -> list[dict]:
-        return [json.loads(x) for x in Path(self.info["truth"]).read_text().splitlines()]
+        return _complete_lines(Path(self.info["truth"]).read_text())
 
     def power_on_at(self, t: float) -> bool:
         before = [e for e in self.module_log() if e["t"] <= t]
