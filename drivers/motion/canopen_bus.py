@@ -54,11 +54,8 @@ class CanBus:
         async with self._lock:
             if not self.connected:
                 self._exec = ThreadPoolExecutor(1, thread_name_prefix=f"canbus-{self.cfg.channel}")
-                c = self.cfg
                 try:
-                    await self.run(
-                        self.network.connect, interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options
-                    )
+                    await self.run(self._connect)
                 except Exception as exc:
                     self._exec.shutdown(wait=False)
                     self._exec = None
@@ -67,6 +64,25 @@ class CanBus:
                 log.info("can_bus_open", bus=self.name)
             self._users += 1
         return self
+
+    def _connect(self) -> None:
+        """Open the interface (in the bus's thread). An slcan adapter is opened as
+        :class:`~drivers.motion.slcan.BulkSlcanBus`: python-can's own reads it a byte a call and
+        polls it every millisecond while it is quiet, a thread that wants the interpreter lock
+        a thousand times a second beside the control cycle."""
+        c = self.cfg
+        if c.interface == "slcan":
+            from drivers.motion.slcan import BulkSlcanBus
+
+            self.network.bus = BulkSlcanBus(channel=c.channel, bitrate=c.bitrate, **c.options)
+            try:
+                self.network.connect()
+            except Exception:
+                self.network.bus.shutdown()
+                self.network.bus = None
+                raise
+            return
+        self.network.connect(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options)
 
     def end_cycle(self) -> None:
         """Once per control cycle, after the setpoints: SYNC (the drives take their targets)
