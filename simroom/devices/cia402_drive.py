@@ -41,6 +41,8 @@ from simroom.devices.realtime import raise_threads
 EDS = cia402.EDS_PATH
 
 _FMT = {1: "?", 2: "b", 3: "h", 4: "i", 5: "B", 6: "H", 7: "I"}  # CANopen data type -> struct
+#: the objects whose value the drive computes on every read (:meth:`SimCia402Drive._on_read`)
+_LIVE = frozenset({0x6041, 0x6064, 0x6061, 0x603F, 0x1001, 0x60F4})
 
 
 def _fmt(od: ODVariable) -> str:
@@ -101,6 +103,7 @@ class SimCia402Drive:
         self._rpdo_cob: int | None = None
         self.emcy_sent: list[int] = []
         self.misreport: dict[tuple[int, int], int] = {}  # knob: (index, sub) -> the value SDO reads return
+        self._od_cache: dict[tuple[int, int], int] = {}  # (index, sub) -> value: see _sdo
         if max_speed:
             self.node.sdo[0x607F].raw = max_speed
         if max_accel:
@@ -123,15 +126,33 @@ class SimCia402Drive:
 
     def _sdo(self, index: int, subindex: int | None = None) -> int:
         """The integer value of object ``index`` (a variable), or of its ``subindex`` (an array or
-        record), read through the node's own SDO server (so the read callbacks apply)."""
-        obj = self.node.sdo[index]
-        if subindex is None:
-            if not isinstance(obj, SdoVariable):
-                raise TypeError(f"0x{index:04X} is an array or record: name the sub-index")
-            return _raw_int(obj)
-        if isinstance(obj, SdoVariable):
-            raise TypeError(f"0x{index:04X} is a variable: it has no sub-index {subindex}")
-        return _raw_int(obj[subindex])
+        record), read through the node's own SDO server (so the read callbacks apply).
+
+        The drive's loop reads a dozen objects every 2 ms tick; through the SDO server that was
+        8 % of a core a drive, beside the daemon. Objects the read callbacks do not compute
+        (its configuration) are kept decoded after the first read, and every write puts its new
+        value there (:meth:`_on_write`, which the node calls before it stores the data), both
+        under the drive's lock, so a read never keeps a value a write has replaced."""
+        key = (index, 0 if subindex is None else subindex)
+        if key in self.misreport:
+            return self.misreport[key]
+        with self._lock:
+            v = self._od_cache.get(key)
+            if v is not None:
+                return v
+            obj = self.node.sdo[index]
+            if subindex is None:
+                if not isinstance(obj, SdoVariable):
+                    raise TypeError(f"0x{index:04X} is an array or record: name the sub-index")
+                var = obj
+            elif isinstance(obj, SdoVariable):
+                raise TypeError(f"0x{index:04X} is a variable: it has no sub-index {subindex}")
+            else:
+                var = obj[subindex]
+            v = _raw_int(var)
+            if index not in _LIVE and var.od.data_type in _FMT:
+                self._od_cache[key] = v
+            return v
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> SimCia402Drive:
@@ -223,6 +244,11 @@ class SimCia402Drive:
         return None
 
     def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
+        with self._lock:  # the node stores the data after this call: what _sdo reads from now on
+            if od.data_type in _FMT and len(data) == struct.calcsize(_fmt(od)):
+                self._od_cache[(index, subindex)] = struct.unpack(_fmt(od), data)[0]
+            else:
+                self._od_cache.pop((index, subindex), None)
         if self._unplugged:
             return
         if od.data_type not in _FMT:

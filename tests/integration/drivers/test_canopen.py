@@ -323,6 +323,26 @@ async def test_a_drive_that_does_not_keep_its_configuration_is_refused(room):
     await ax.close()
 
 
+def test_the_drive_reads_its_configuration_as_the_last_write_left_it(room):
+    """The simulated drive keeps its configuration objects decoded (its loop reads them every
+    tick): a write from the master's side, by SDO over the bus, is what it reads next."""
+    sim = room.add(3)
+    master = canopen.Network()
+    master.connect(interface="virtual", channel=room.channel)
+    try:
+        node = master.add_node(3, str(cia402.EDS_PATH))
+        before = sim._sdo(0x607F)  # read once: kept
+        node.sdo[0x607F].raw = before + 1234
+        assert sim._sdo(0x607F) == before + 1234
+        node.sdo[0x607D][2].raw = 4321  # a record's sub-index
+        assert sim._sdo(0x607D, 2) == 4321
+        sim.misreport[(0x607F, 0)] = 7  # the test knob still wins over what is kept
+        assert sim._sdo(0x607F) == 7 and node.sdo[0x607F].raw == 7
+        assert sim._sdo(0x6064) == sim.position  # a live object is computed on every read
+    finally:
+        master.disconnect()
+
+
 async def test_no_drive_on_the_bus_is_a_clear_error(room):
     cfg = _config(room.channel)
     ctx = DeviceContext()
