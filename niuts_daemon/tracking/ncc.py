@@ -51,8 +51,6 @@ class PreparedTemplate:
         self.dft_shape = (cv2.getOptimalDFTSize(H), cv2.getOptimalDFTSize(W))
         self._spec_t = self._spectrum(tp)
         self._spec_m = None if self.full_mask else self._spectrum(m)
-        self._pad = np.zeros(self.dft_shape, np.float32)
-        self._pad2 = np.zeros(self.dft_shape, np.float32)
 
     def _spectrum(self, a: np.ndarray) -> np.ndarray:
         pad = np.zeros(self.dft_shape, np.float32)
@@ -65,29 +63,34 @@ class PreparedTemplate:
         out = cv2.dft(prod, flags=cv2.DFT_INVERSE | cv2.DFT_SCALE | cv2.DFT_REAL_OUTPUT, nonzeroRows=self.out_shape[0])
         return out[: self.out_shape[0], : self.out_shape[1]]
 
-    def scores(self, region: np.ndarray) -> np.ndarray:
-        """The NCC map (float32, out_shape) of the template over a region of region_shape."""
+    def spectra(self, region: np.ndarray) -> RegionSpectra:
+        """The region's own DFTs (of F and of F^2), which every template prepared for this
+        region and DFT size shares: a phase bank's entries each need only their inverse DFTs."""
         if region.shape != self.region_shape:
             raise ValueError(f"region shape {region.shape} != prepared {self.region_shape}")
         H, W = self.region_shape
-        pad = self._pad
-        f = pad[:H, :W]
+        f = np.zeros(self.dft_shape, np.float32)
         # NCC ignores offsets: centring on 128 keeps the float32 sums of squares well conditioned
-        np.subtract(region, np.float32(128.0), out=f, dtype=np.float32)
-        spec_f = cv2.dft(pad, nonzeroRows=H)
-        num = self._corr(spec_f, self._spec_t)
+        np.subtract(region, np.float32(128.0), out=f[:H, :W], dtype=np.float32)
+        return RegionSpectra(self.region_shape, self.dft_shape, f, cv2.dft(f, nonzeroRows=H))
+
+    def scores(self, region: np.ndarray, spectra: RegionSpectra | None = None) -> np.ndarray:
+        """The NCC map (float32, out_shape) of the template over a region of region_shape;
+        ``spectra``: that region's, from :meth:`spectra` of any template prepared alike."""
+        if spectra is None or spectra.region_shape != self.region_shape or spectra.dft_shape != self.dft_shape:
+            spectra = self.spectra(region)
+        num = self._corr(spectra.spec_f, self._spec_t)
         h, w = self.h, self.w
         if self.full_mask:
-            s1, s2 = cv2.integral2(f, sdepth=cv2.CV_64F)
+            s1, s2 = spectra.integrals()
             sum1 = (s1[h:, w:] - s1[:-h, w:] - s1[h:, :-w] + s1[:-h, :-w]).astype(np.float32)
             sum2 = (s2[h:, w:] - s2[:-h, w:] - s2[h:, :-w] + s2[:-h, :-w]).astype(np.float32)
         else:
-            pad2, spec_m = self._pad2, self._spec_m
+            spec_m = self._spec_m
             if spec_m is None:  # set in __init__ whenever the mask is not full
                 raise RuntimeError("PreparedTemplate with a partial mask has no mask spectrum")
-            np.multiply(f, f, out=pad2[:H, :W])
-            sum1 = self._corr(spec_f, spec_m)
-            sum2 = self._corr(cv2.dft(pad2, nonzeroRows=H), spec_m)
+            sum1 = self._corr(spectra.spec_f, spec_m)
+            sum2 = self._corr(spectra.squared(), spec_m)
         var = sum2 - sum1 * sum1 * np.float32(1.0 / self.n)
         bad = var <= np.float32(MIN_VARIANCE * self.n)
         np.maximum(var, np.float32(MIN_VARIANCE * self.n), out=var)
@@ -95,6 +98,32 @@ class PreparedTemplate:
         r[bad] = -1.0
         np.clip(r, -1.0, 1.0, out=r)
         return r
+
+
+class RegionSpectra:
+    """One search region, centred on 128 and zero-padded to a DFT size, with its spectrum; the
+    spectrum of its square and its integral images are made when a template first asks."""
+
+    def __init__(self, region_shape, dft_shape, padded: np.ndarray, spec_f: np.ndarray):
+        self.region_shape = tuple(region_shape)
+        self.dft_shape = tuple(dft_shape)
+        self.padded = padded
+        self.spec_f = spec_f
+        self._spec_f2: np.ndarray | None = None
+        self._integrals: tuple[np.ndarray, np.ndarray] | None = None
+
+    def squared(self) -> np.ndarray:
+        """The spectrum of F^2 (a partial mask's local sums of squares)."""
+        if self._spec_f2 is None:
+            self._spec_f2 = cv2.dft(self.padded * self.padded, nonzeroRows=self.region_shape[0])
+        return self._spec_f2
+
+    def integrals(self) -> tuple[np.ndarray, np.ndarray]:
+        """The integral images of F and F^2 (a full mask's local sums)."""
+        if self._integrals is None:
+            H, W = self.region_shape
+            self._integrals = cv2.integral2(self.padded[:H, :W], sdepth=cv2.CV_64F)
+        return self._integrals
 
 
 def clip_box(

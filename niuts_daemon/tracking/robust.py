@@ -230,8 +230,12 @@ class PlaneTracker:
         look-alike rarely resembles the target at more than one breathing phase."""
         peaks = []
         best = None
+        spectra = None  # the region's DFTs, shared by every entry (one template size, one region)
         for k in range(len(self.bank)):
-            sc = prepared(k, region.shape).scores(region)
+            pt = prepared(k, region.shape)
+            if spectra is None:
+                spectra = pt.spectra(region)
+            sc = pt.scores(region, spectra)
             px, py, s = peak(sc)
             peaks.append((px, py, s))
             if best is None or s > best[2]:
@@ -319,8 +323,12 @@ class PlaneTracker:
             yy, xx = np.mgrid[0 : small.shape[0] - self.h // 2 + 1, 0 : small.shape[1] - self.w // 2 + 1]
             near = (2 * xx - reach[0]) ** 2 + (2 * yy - reach[1]) ** 2 <= reach[2] ** 2
         best = None
+        spectra = None
         for k in range(len(self.bank)):
-            sc = raw = self._prepared_coarse(k, small.shape).scores(small)
+            pt = self._prepared_coarse(k, small.shape)
+            if spectra is None:
+                spectra = pt.spectra(small)
+            sc = raw = pt.scores(small, spectra)
             if near is not None and near.shape == raw.shape:
                 sc = np.where(near, raw, -1.0).astype(np.float32)
             if self.box is not None:  # only where the target can be: on its pre-operative path
