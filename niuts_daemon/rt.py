@@ -69,6 +69,23 @@ def short_switch_interval() -> float:
     return old
 
 
+def opencv_on_the_loop_thread() -> int:
+    """OpenCV's work in the cycle on the calling thread alone (``cv2.setNumThreads(1)``);
+    returns the former thread count.
+
+    The cycle's OpenCV calls are small (a 64 px template, a +-40 px window, the ECC refinement
+    of one match): split over worker threads they cost more (the refinement 0.40 ms with two
+    threads, 0.31 ms with one, on this 2-core machine). And under systemd the workers are
+    started with reset-on-fork, at normal scheduling below the SCHED_FIFO loop that waits for
+    them: on a busy machine the loop would wait for threads that wait for a CPU. (The template
+    build runs in a process of its own, with OpenCV's own default.)"""
+    import cv2
+
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    return old
+
+
 def in_thread(name: str, fn, *args) -> Future:
     """``fn(*args)`` in a thread of its own, named ``name``, its result or exception in the
     returned future (``asyncio.wrap_future`` awaits it); the thread ends with it. For one-off

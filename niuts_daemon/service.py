@@ -156,6 +156,7 @@ class Service:
 
         self.rt_threads = rt.raise_threads()  # the watchdog and CAN listener above the loop, not below it
         rt.short_switch_interval()  # and they get the interpreter lock within 1 ms when they need it
+        rt.opencv_on_the_loop_thread()
         await self._start_guard()
         for dev in (*self.axes, self.focus):  # a drive or focus-link fault turns power off now, not at the next frame
             dev.set_fault_handler(self._device_fault)
