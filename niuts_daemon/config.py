@@ -181,6 +181,13 @@ class TargetConfig(Model):
         lt=1.0,
         description="predicted law: the quantile of the error's moves over the horizon taken as uncertainty",
     )
+    uncertainty_span_s: float = Field(
+        5.0,
+        ge=0,
+        le=60.0,
+        description="predicted law: its uncertainty is measured over at least this long after the loop (re)starts "
+        "before it gives power, s: a breath, so that the quantile has seen the breath's fast phase",
+    )
     model_margin_mm: float = Field(
         0.5,
         ge=0,

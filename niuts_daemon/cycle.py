@@ -234,7 +234,9 @@ class Cycle:
         tc = cfg.target
         # target.power_law = "predicted": the error predicted over the interval the power acts in
         self.power_law = (
-            PredictedErrorLaw(tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm)
+            PredictedErrorLaw(
+                tc.limit_mm, s.frame_period_s, tc.confidence, tc.model_margin_mm, min_span_s=tc.uncertainty_span_s
+            )
             if tc.power_law == "predicted"
             else None
         )

@@ -30,7 +30,8 @@ error that matters is the error over that interval. This law (``target.power_law
   the ground truth by ``bench/treatment.py``;
 * and gives the plan's level while ``error + uncertainty + margin`` is within
   ``full_fraction`` of the limit, linearly down to zero at the limit, zero beyond, and zero
-  while it cannot tell: fewer than ``min_samples`` measurements, fewer than ``2 m + 1``
+  while it cannot tell: fewer than ``min_samples`` measurements or measurements over less than
+  ``min_span_s`` since the loop (re)started (a breath), fewer than ``2 m + 1``
   consecutive estimates since a gap (a loss, a re-acquisition), or no estimate. The error is the largest of
   the combined estimate's and each plane's own view: planes that disagree count against power.
 
@@ -84,12 +85,17 @@ class PredictedErrorLaw:
     full_fraction: float = 0.5
     window: int = 600
     min_samples: int = 30
+    #: the moves must span this long (s) since the loop (re)started: a breath, so that their
+    #: quantile has seen the breath's fast phase and not only the rest it restarted in
+    min_span_s: float = 0.0
     adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
     _ages: collections.deque = field(init=False)
     _intervals: collections.deque = field(init=False)
     _last_write: float | None = field(default=None, init=False)
+    _moves_since: float | None = field(default=None, init=False)  # capture time of the first move kept
+    _moves_until: float | None = field(default=None, init=False)  # and of the last
     _in_force: bool = field(default=False, init=False)  # the last write is still what the output holds
 
     def __post_init__(self) -> None:
@@ -97,6 +103,8 @@ class PredictedErrorLaw:
             raise ValueError(f"bad limit {self.limit_mm!r} mm")
         if not 0.5 <= self.confidence < 1.0:
             raise ValueError(f"confidence {self.confidence!r} is outside [0.5, 1)")
+        if not (math.isfinite(self.min_span_s) and self.min_span_s >= 0):
+            raise ValueError(f"bad span {self.min_span_s!r} s")
         if not 0.0 <= self.model_margin_mm < self.limit_mm:
             raise ValueError(f"model margin {self.model_margin_mm!r} mm leaves nothing of the {self.limit_mm} mm limit")
         self._history = collections.deque(maxlen=64)
@@ -139,9 +147,15 @@ class PredictedErrorLaw:
         if len(h) > m:
             move = float(np.linalg.norm(e - h[-1 - m][1]))
             if not self.adaptive:
-                self._moves.append(move)
+                self._add_move(t_cap, move)
             elif len(h) > 2 * m:  # how far this move is from the one before it (the persistence forecast's miss)
-                self._moves.append(abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
+                self._add_move(t_cap, abs(move - float(np.linalg.norm(h[-1 - m][1] - h[-1 - 2 * m][1]))))
+
+    def _add_move(self, t_cap: float, move: float) -> None:
+        self._moves.append(move)
+        if self._moves_since is None:
+            self._moves_since = t_cap
+        self._moves_until = t_cap
 
     def ended(self, t: float) -> None:
         """The output was turned off at t, ahead of the next write (the cycle's trip line): the
@@ -155,10 +169,13 @@ class PredictedErrorLaw:
         history and its moves, which measured another loop (axes stopped by a drive fault while
         the target breathed on: moves of many millimetres that held the quantile up, and power
         off, for the whole window after the treatment went on; bench/treatment.py at 30
-        frames/s). No power again until ``min_samples`` moves of this loop are measured. The
-        timing (the frames' ages, the write intervals) is the machine's and is kept."""
+        frames/s). No power again until ``min_samples`` moves of this loop are measured, over at
+        least ``min_span_s`` (a breath: a loop restarted in the breath's rest would otherwise be
+        judged on the rest's small moves alone). The timing (the frames' ages, the write
+        intervals) is the machine's and is kept."""
         self._history.clear()
         self._moves.clear()
+        self._moves_since = self._moves_until = None
 
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
@@ -171,11 +188,17 @@ class PredictedErrorLaw:
 
     def uncertainty_mm(self) -> float | None:
         """How far the error may move over the horizon, with the required confidence; None
-        until there are ``min_samples`` measurements. Adaptive: the last move over the horizon
+        until there are ``min_samples`` measurements over ``min_span_s``. Adaptive: the last move over the horizon
         plus the ``confidence`` quantile of how much a move differs from the one before it (a
         breath's rest needs little margin, its fast phase much). Otherwise the quantile of all
         moves."""
         if len(self._moves) < self.min_samples:
+            return None
+        if self.min_span_s > 0 and (
+            self._moves_since is None
+            or self._moves_until is None
+            or self._moves_until - self._moves_since < self.min_span_s
+        ):
             return None
         q = float(np.quantile(self._moves, self.confidence))
         if not self.adaptive:

@@ -62,9 +62,11 @@ async def test_a_stale_frame_wait_within_the_late_tolerance_only_withholds_power
 
 
 async def test_the_predicted_power_law_decides_the_level_and_screens_with_its_own_limit():
-    async with Rig(config(target={"power_law": "predicted"})) as rig:
+    # the span of moves the law waits for after a (re)start (a breath) is the law's own test's
+    async with Rig(config(target={"power_law": "predicted", "uncertainty_span_s": 0.0})) as rig:
         law = rig.cycle.power_law
         assert isinstance(law, PredictedErrorLaw)
+        assert law.min_span_s == 0.0
         rig.consent()
         out = await rig.step(5)
         assert out.verdict.level == 0.0, "no power before the law has its samples"

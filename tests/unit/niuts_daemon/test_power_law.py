@@ -90,6 +90,23 @@ def test_a_restarted_loop_is_judged_on_its_own_moves_not_the_stopped_one_s():
     assert law.level(0.5, est([0.1, 0, 0])) == 0.5
 
 
+def test_a_restarted_loop_waits_for_moves_over_a_breath_not_only_for_their_number():
+    """Restarted in the breath's rest, 30 moves (1 s at 30 frames/s) are the rest's small ones:
+    the quantile would not have seen the fast phase. With min_span_s the law waits that long."""
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25, min_samples=30, min_span_s=4.0)
+    t = feed(law, [[0.1, 0, 0]] * 60)  # 2 s: enough moves, not enough time
+    assert law.uncertainty_mm() is None and law.level(0.5, est([0.1, 0, 0])) == 0.0
+    t = feed(law, [[0.1, 0, 0]] * 70, t0=t + P)  # 4.3 s in all
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+    law.restart()
+    t = feed(law, [[0.1, 0, 0]] * 60, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0  # the span counts again from the restart
+    feed(law, [[0.1, 0, 0]] * 70, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+    with pytest.raises(ValueError):
+        PredictedErrorLaw(LIMIT, P, min_span_s=float("nan"))
+
+
 def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
     feed(law, [[0.2, 0.0, 0.0]] * 60)
