@@ -388,7 +388,16 @@ def _drop_none(d):
     return d
 
 
+#: how long a device's thread waits, at most, for the interpreter lock that the room's frame loop
+#: holds: a simulated device stands for hardware with a processor of its own. At Python's
+#: default 5 ms, 4 device threads beside a busy loop ran up to 26 ms late (p99 15 ms;
+#: ``bench/device_wake.py``): the drives' 10 ms heartbeats reached the daemon 25-29 ms old and
+#: the SCL drive missed its 14.5 ms reply deadline. At 0.5 ms: p99 1.9 ms, max 4.9 ms.
+ROOM_SWITCH_INTERVAL_S = 0.0005
+
+
 async def serve(cfg: Config, workdir: Path, faults: list[dict]) -> int:
+    sys.setswitchinterval(ROOM_SWITCH_INTERVAL_S)
     room = HardwareRoom(cfg, workdir, faults)
     info = await room.start()
     print(json.dumps(info), flush=True)
