@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import os
 import sys
 import time
@@ -40,6 +41,13 @@ from niuts_daemon.service import Service
 from niuts_daemon.stats import summarize, write_json
 from simroom.room import Room, noise_at
 from simroom.speckle import SpeckleFieldScanner
+
+# the /proc helpers are the treatment bench's (bench/ is not on sys.path: load them by path)
+_spec = importlib.util.spec_from_file_location(
+    "treatment_figures", Path(__file__).resolve().parent / "treatment_figures.py"
+)
+figures = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(figures)
 
 RENDERERS = ("scatterers", "speckle-field")
 
@@ -84,31 +92,11 @@ def render_times(cfgs: dict[str, Config], n: int) -> dict[str, dict]:
     return out
 
 
-def _proc_stat(pid: int) -> tuple[int, float] | None:
-    """(parent pid, CPU seconds) of a process from /proc, None when it is gone."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) "
-    return int(fields[1]), (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def descendants_cpu_s() -> float:
     """CPU seconds so far of every process below this one (the room and its renderer)."""
-    stats = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and (st := _proc_stat(int(d.name))) is not None:
-            stats[int(d.name)] = st
-    mine, total, frontier = set(), 0.0, [os.getpid()]
-    while frontier:
-        parent = frontier.pop()
-        for pid, (ppid, cpu) in stats.items():
-            if ppid == parent and pid not in mine:
-                mine.add(pid)
-                total += cpu
-                frontier.append(pid)
-    return total
+    me = os.getpid()
+    ticks = sum(st[1] for pid in figures.process_tree(me) if pid != me and (st := figures.proc_stat(pid)) is not None)
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def latencies(cfg, seconds: float, warmup_s: float) -> dict:

@@ -196,7 +196,11 @@ def run_case(args, amplitude: float, rate: float) -> dict:
     service = {"late_tolerance": args.late_tolerance}
     target = {"power_law": args.power_law}
     if args.power_law == "predicted":
-        target.update(confidence=args.confidence, model_margin_mm=args.model_margin_mm)
+        target.update(
+            confidence=args.confidence,
+            model_margin_mm=args.model_margin_mm,
+            uncertainty_span_s=args.uncertainty_span_s,
+        )
     cfg = room_config(
         Path(args.config),
         amplitude,
@@ -370,6 +374,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--power-law", choices=("margin", "predicted"), default="margin", help="target.power_law")
     ap.add_argument("--confidence", type=float, default=0.9, help="predicted law: the residual quantile")
     ap.add_argument("--model-margin-mm", type=float, default=0.5, help="predicted law: the margin no residual shows")
+    ap.add_argument(
+        "--uncertainty-span-s",
+        type=float,
+        default=5.0,
+        help="predicted law: no power after a (re)start until its moves span this long, s (the daemon's default 5)",
+    )
     ap.add_argument(
         "--feed-forward", action="store_true", help="servo.feed_forward: the predicted velocity fed forward"
     )

@@ -223,7 +223,7 @@ def stage_profile(cycles: dict, window: Window, budget_ms: float) -> dict:
     return out
 
 
-def _proc_stat(pid: int) -> tuple[str, int] | None:
+def proc_stat(pid: int) -> tuple[str, int] | None:
     """(name, utime + stime in clock ticks) of a process."""
     try:
         s = Path(f"/proc/{pid}/stat").read_text()
@@ -262,7 +262,7 @@ def cpu_snapshot(roots: dict[str, int]) -> dict[str, int]:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
             except OSError:
                 continue
-            st = _proc_stat(pid)  # the process's own and its threads' time, ended threads included
+            st = proc_stat(pid)  # the process's own and its threads' time, ended threads included
             if st is not None:
                 proc = (
                     f"{label}:{_proc_label([a.decode(errors='replace') for a in cmd if a])}" if pid != root else label

@@ -60,6 +60,26 @@ def test_unmasked_scores_equal_opencv():
     np.testing.assert_allclose(sc, cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED), atol=2e-5)
 
 
+def test_a_bank_sharing_the_regions_dfts_scores_as_each_entry_alone():
+    """The phase bank's entries share the search region's DFTs (one template size, one region):
+    every entry's map, masked or not, is the one it makes from the region on its own; a
+    region's spectra prepared for another size are not taken."""
+    rng = np.random.default_rng(3)
+    img = speckle(rng, 144, 144)
+    entries = []
+    for k in range(5):
+        tpl = img[30 + k : 94 + k, 40:104].copy()
+        mask = None if k == 0 else (rng.random(tpl.shape) < 0.8).astype(np.uint8)
+        entries.append(PreparedTemplate(tpl, mask, img.shape))
+    shared = entries[0].spectra(img)
+    for p in entries:
+        np.testing.assert_array_equal(p.scores(img, shared), p.scores(img))
+    other = PreparedTemplate(img[10:42, 10:42].copy(), None, (100, 100))
+    np.testing.assert_array_equal(other.scores(img[:100, :100], shared), other.scores(img[:100, :100]))
+    with pytest.raises(ValueError, match="region shape"):
+        entries[0].spectra(img[:100, :100])
+
+
 def test_constant_regions_are_minus_one_never_nan():
     rng = np.random.default_rng(2)
     img = speckle(rng, 100, 100)
