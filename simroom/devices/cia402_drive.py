@@ -244,11 +244,14 @@ class SimCia402Drive:
         return None
 
     def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
+        self._act_on_write(index, subindex, od, data)  # raising, it refuses the write: nothing is stored
         with self._lock:  # the node stores the data after this call: what _sdo reads from now on
             if od.data_type in _FMT and len(data) == struct.calcsize(_fmt(od)):
                 self._od_cache[(index, subindex)] = struct.unpack(_fmt(od), data)[0]
             else:
                 self._od_cache.pop((index, subindex), None)
+
+    def _act_on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
         if self._unplugged:
             return
         if od.data_type not in _FMT:
