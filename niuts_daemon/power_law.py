@@ -94,8 +94,8 @@ class PredictedErrorLaw:
     _ages: collections.deque = field(init=False)
     _intervals: collections.deque = field(init=False)
     _last_write: float | None = field(default=None, init=False)
-    _moves_since: float | None = field(default=None, init=False)  # capture time of the first move kept
-    _moves_until: float | None = field(default=None, init=False)  # and of the last
+    _moves_until: float | None = field(default=None, init=False)  # capture time of the last move kept
+    _moves_span_s: float = field(default=0.0, init=False)  # time the moves watched: consecutive frames only
     _in_force: bool = field(default=False, init=False)  # the last write is still what the output holds
 
     def __post_init__(self) -> None:
@@ -153,8 +153,9 @@ class PredictedErrorLaw:
 
     def _add_move(self, t_cap: float, move: float) -> None:
         self._moves.append(move)
-        if self._moves_since is None:
-            self._moves_since = t_cap
+        last = self._moves_until
+        if last is not None and last < t_cap <= last + 3.0 * self.frame_period_s:
+            self._moves_span_s += t_cap - last  # a loss between two moves is time nobody watched: not counted
         self._moves_until = t_cap
 
     def ended(self, t: float) -> None:
@@ -175,7 +176,8 @@ class PredictedErrorLaw:
         intervals) is the machine's and is kept."""
         self._history.clear()
         self._moves.clear()
-        self._moves_since = self._moves_until = None
+        self._moves_until = None
+        self._moves_span_s = 0.0
 
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
@@ -194,11 +196,7 @@ class PredictedErrorLaw:
         moves."""
         if len(self._moves) < self.min_samples:
             return None
-        if self.min_span_s > 0 and (
-            self._moves_since is None
-            or self._moves_until is None
-            or self._moves_until - self._moves_since < self.min_span_s
-        ):
+        if self._moves_span_s < self.min_span_s:
             return None
         q = float(np.quantile(self._moves, self.confidence))
         if not self.adaptive:

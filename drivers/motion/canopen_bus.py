@@ -74,12 +74,15 @@ class CanBus:
         if c.interface == "slcan":
             from drivers.motion.slcan import BulkSlcanBus
 
-            self.network.bus = BulkSlcanBus(channel=c.channel, bitrate=c.bitrate, **c.options)
+            bus = self.network.bus = BulkSlcanBus(channel=c.channel, bitrate=c.bitrate, **c.options)
             try:
                 self.network.connect()
             except Exception:
-                self.network.bus.shutdown()
                 self.network.bus = None
+                try:
+                    bus.shutdown()
+                except Exception as exc:  # the connect's error is the one to report
+                    log.warning("can_bus_close_failed", bus=self.name, error=str(exc))
                 raise
             return
         self.network.connect(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options)

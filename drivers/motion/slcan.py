@@ -29,12 +29,14 @@ class BulkSlcanBus(slcanBus):
     """python-can's slcan interface, reading the port in bulk and blocking while it is quiet."""
 
     def __init__(self, channel, *args, **kwargs):
-        self._fd: int | None = None  # set after the port is open (slcanBus.__init__ writes to it first)
+        self._poll: select.poll | None = None  # set after the port is open (slcanBus.__init__ writes to it first)
         super().__init__(channel, *args, **kwargs)
         try:
-            self._fd = int(self.serialPortOrig.fileno())
+            fd = int(self.serialPortOrig.fileno())
         except (AttributeError, OSError, ValueError, TypeError, NotImplementedError):
-            self._fd = None
+            return
+        self._poll = select.poll()  # poll, not select: any descriptor number (select stops at 1024)
+        self._poll.register(fd, select.POLLIN | select.POLLPRI)
 
     def _take_line(self) -> str | None:
         """The first complete line in the buffer, with its terminator (None: none yet)."""
@@ -57,18 +59,19 @@ class BulkSlcanBus(slcanBus):
                     return line
                 waiting = port.in_waiting
                 if waiting:
-                    self._buffer.extend(port.read(waiting))
-                    continue
+                    got = port.read(waiting)
+                    if got:
+                        self._buffer.extend(got)
+                        continue
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return None
-                if self._fd is None:  # no descriptor to wait on: the port's own (short) timeout
+                if self._poll is None:  # no descriptor to wait on: the port's own (short) timeout
                     byte = port.read(1)
                     if byte:
                         self._buffer.extend(byte)
                     continue
-                ready, _, _ = select.select([self._fd], [], [], left)
-                if not ready:
+                if not self._poll.poll(-1 if left is None else max(1, round(left * 1000))):
                     return None
                 got = port.read(max(1, port.in_waiting))
                 if not got:  # readable with nothing to read: the other end hung up

@@ -76,7 +76,8 @@ class PreparedTemplate:
 
     def scores(self, region: np.ndarray, spectra: RegionSpectra | None = None) -> np.ndarray:
         """The NCC map (float32, out_shape) of the template over a region of region_shape;
-        ``spectra``: that region's, from :meth:`spectra` of any template prepared alike."""
+        ``spectra``: that region's, from :meth:`spectra` of any template prepared alike (the
+        caller's promise: spectra of another region of the same shape would be taken as these)."""
         if spectra is None or spectra.region_shape != self.region_shape or spectra.dft_shape != self.dft_shape:
             spectra = self.spectra(region)
         num = self._corr(spectra.spec_f, self._spec_t)

@@ -334,7 +334,8 @@ def test_the_drive_reads_its_configuration_as_the_last_write_left_it(room):
         before = sim._sdo(0x607F)  # read once: kept
         node.sdo[0x607F].raw = before + 1234
         assert sim._sdo(0x607F) == before + 1234
-        node.sdo[0x607D][2].raw = 4321  # a record's sub-index
+        sim._sdo(0x607D, 2)  # a record's sub-index, read (kept), then written
+        node.sdo[0x607D][2].raw = 4321
         assert sim._sdo(0x607D, 2) == 4321
         sim.misreport[(0x607F, 0)] = 7  # the test knob still wins over what is kept
         assert sim._sdo(0x607F) == 7 and node.sdo[0x607F].raw == 7

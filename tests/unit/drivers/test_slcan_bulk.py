@@ -86,3 +86,20 @@ def test_a_quiet_port_is_waited_on_not_polled(adapter):
     m = bus.recv(1.0)
     assert m is not None and m.arbitration_id == 0x000
     assert len(calls) <= 2  # the frame in one read (two if the pty delivered it in two parts)
+
+
+def test_a_port_without_a_descriptor_is_read_in_its_own_timeout():
+    """pyserial's URL handlers (here loop://, which echoes what the bus writes) have no file
+    descriptor to wait on: the bus reads them as python-can does, and the frames still come."""
+    bus = BulkSlcanBus(channel="loop://", sleep_after_open=0)
+    try:
+        assert bus._poll is None
+        bus.serialPortOrig.write(b"t1232AABB\r")
+        got = None
+        for _ in range(10):  # the echoed open and bit-rate commands come first, as lines that are no frame
+            got = bus.recv(0.2)
+            if got is not None:
+                break
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\xaa\xbb"
+    finally:
+        bus.shutdown()

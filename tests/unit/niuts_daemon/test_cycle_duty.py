@@ -61,6 +61,15 @@ async def test_a_stale_frame_wait_within_the_late_tolerance_only_withholds_power
         assert "stale_frames" in rig.supervisor.faults
 
 
+async def test_the_predicted_law_waits_a_breath_after_a_start_by_default():
+    async with Rig(config(target={"power_law": "predicted"})) as rig:
+        law = rig.cycle.power_law
+        assert isinstance(law, PredictedErrorLaw)
+        assert law.min_span_s == rig.cfg.target.uncertainty_span_s == 5.0
+    async with Rig(config(target={"power_law": "predicted", "uncertainty_span_s": 2.5})) as rig:
+        assert rig.cycle.power_law.min_span_s == 2.5
+
+
 async def test_the_predicted_power_law_decides_the_level_and_screens_with_its_own_limit():
     # the span of moves the law waits for after a (re)start (a breath) is the law's own test's
     async with Rig(config(target={"power_law": "predicted", "uncertainty_span_s": 0.0})) as rig:

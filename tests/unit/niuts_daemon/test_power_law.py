@@ -107,6 +107,20 @@ def test_a_restarted_loop_waits_for_moves_over_a_breath_not_only_for_their_numbe
         PredictedErrorLaw(LIMIT, P, min_span_s=float("nan"))
 
 
+def test_a_tracking_loss_is_not_counted_in_the_span_it_did_not_watch():
+    """1.3 s of moves at rest, a 4 s loss, then tracking again: the 4 s were not watched, so
+    the span is still short of a breath and the law gives nothing (found by a review)."""
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25, min_samples=30, min_span_s=4.0)
+    t = feed(law, [[0.1, 0, 0]] * 40)
+    t = feed(law, [None] * 120, t0=t + P)
+    t = feed(law, [[0.1, 0, 0]] * 10, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0
+    t = feed(law, [[0.1, 0, 0]] * 30, t0=t + 5.0)  # a jump of the capture clock: not watched either
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0
+    feed(law, [[0.1, 0, 0]] * 90, t0=t + P)  # 4 s watched in all
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5
+
+
 def test_a_steady_small_error_gets_full_power_and_a_large_one_none():
     law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25)
     feed(law, [[0.2, 0.0, 0.0]] * 60)
