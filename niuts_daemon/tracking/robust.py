@@ -143,9 +143,11 @@ class Predictor:
             # every window of the pattern (those that reach horizon 0), as displacements from
             # its newest point (vectorised); a horizon h uses the first len - k - h - 1 of them
             n_all = len(pat) - k - 1
-            idx = np.arange(n_all)[:, None] + np.arange(k)[None, :]
-            wins = pat[idx] - pat[idx[:, -1]][:, None, :]
-            all_costs = ((wins - rec[None]) ** 2).sum(axis=(1, 2))
+            all_costs = np.zeros(n_all)
+            for j in range(pat.shape[1]):  # per axis, on views of the pattern (no copy of its windows)
+                wins = np.lib.stride_tricks.sliding_window_view(pat[: n_all + k - 1, j], k)  # (n_all, k)
+                dev = wins - (pat[k - 1 : n_all + k - 1, j][:, None] + rec[None, :, j])
+                all_costs += np.einsum("ij,ij->i", dev, dev)
             if costs is not None:
                 costs[k] = all_costs
         cost = all_costs[:n]
