@@ -184,11 +184,12 @@ class PlaneScanner:
         plane); in 60 frames of both default planes 84 of 14.4 million pixels came out one grey
         level apart from ``20 log10(env / ref)`` (rounding at the truncation), none more."""
         dr = self.DYNAMIC_RANGE_DB
+        ref = self.ref if self.ref is not None else 1.0  # finish() measures it before the first frame
         a = np.float32(20.0 / math.log(10.0) * 255.0 / dr)
-        b = np.float32((-20.0 * math.log10(self.ref) + 0.55 * dr) * 255.0 / dr)
-        out = cv2.log(env)
-        out *= a
-        out += b
+        b = np.float32((-20.0 * math.log10(ref) + 0.55 * dr) * 255.0 / dr)
+        out: np.ndarray = np.asarray(cv2.log(env), dtype=np.float32)
+        np.multiply(out, a, out=out)
+        np.add(out, b, out=out)
         return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
     def _psf(self, grid: np.ndarray) -> np.ndarray:
