@@ -240,6 +240,7 @@ class Cycle:
             if tc.power_law == "predicted"
             else None
         )
+        self._fault_seen_t: float | None = None  # the first cycle's capture that saw a fault latched
         # the aimed point's measured velocity: power is judged on the error over the interval it acts in
         self.target_motion = TargetMotion(3.5 * self.period, min_samples=3, min_spacing_s=0.5 * self.period)
         self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
@@ -272,13 +273,21 @@ class Cycle:
         """What the planes are tracked with: ``robust`` templates or the ``first frame``'s ROI."""
         return self.tracking.kind
 
-    def restart_servo(self) -> None:
+    def restart_servo(self, keep_moves: bool = False) -> None:
         """Forget the servo's motion state: it restarts from the measured position (after a
         fault is acknowledged, or when following starts), and the predicted power law its
-        measure of this loop's error moves."""
+        measure of another loop's error moves. ``keep_moves`` (a fault acknowledged, following
+        resumed): the moves measured before the first cycle that saw a fault latched (less two
+        frame periods) are this loop's and are kept; the rest are the stopped loop's. Without it
+        (following starts) none are kept."""
         self.servo_state = ServoState()
         if self.power_law is not None:
-            self.power_law.restart()
+            if not keep_moves:
+                self.power_law.restart()
+            else:
+                t = self._fault_seen_t
+                self.power_law.restart(keep_before=math.inf if t is None else t - 2.0 * self.period)
+        self._fault_seen_t = None
 
     def warm_up(self) -> None:
         """Run every pure stage once on synthetic data, so that the first real cycle does
@@ -813,6 +822,8 @@ class Cycle:
         acting = self._acting_error(est, t_cap, t0, joints, cmd) if tc.acting_error else None
         try:
             if self.power_law is not None:  # the error predicted over the interval this write acts in
+                if self.supervisor.faults and self._fault_seen_t is None:
+                    self._fault_seen_t = t_cap  # moves from here on measure a loop a fault stopped
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(planned, est)
             else:  # the estimate may be off by the margin: zero power that much before the limit

@@ -251,7 +251,7 @@ class RunningService(Protocol):
         """Reset every faulted device that can be (re-enabling drives while following); what
         could not be, as "name: why" lines."""
 
-    def restart_servo(self) -> None:
+    def restart_servo(self, keep_moves: bool = False) -> None:
         """The servo restarts from the measured position at the next cycle."""
 
     @property
@@ -528,7 +528,7 @@ class Operations:
         """Clear latched faults (never re-energises) and bring faulted devices back."""
         cleared = self.supervisor.acknowledge(who=who)
         problems = await self.svc.reset_faulted_devices()
-        self.svc.restart_servo()
+        self.svc.restart_servo(keep_moves=True)  # the loop as it ran up to the fault is still this loop
         return {"cleared": cleared, "devices_not_recovered": problems}
 
     async def follow(self, on: bool) -> dict:
@@ -545,7 +545,7 @@ class Operations:
             stuck = await self.svc.activate_axes()
             if stuck is not None:
                 raise Refused(f"{stuck[0]} is {stuck[1].value}: acknowledge first")
-            self.svc.restart_servo()
+            self.svc.restart_servo(keep_moves=self.controls.following)  # resumed: the same loop; started: a new one
         self.controls.following = on
         return {"following": on}
 

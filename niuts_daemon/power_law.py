@@ -91,11 +91,16 @@ class PredictedErrorLaw:
     adaptive: bool = False  # True: the recent move plus how much the move changes (tried: less duty, see above)
     _history: collections.deque = field(init=False)  # (t_cap, error vector) since the last gap
     _moves: collections.deque = field(init=False)
+    _move_t: collections.deque = field(init=False)  # each move's capture time
     _ages: collections.deque = field(init=False)
     _intervals: collections.deque = field(init=False)
     _last_write: float | None = field(default=None, init=False)
     _moves_until: float | None = field(default=None, init=False)  # capture time of the last move kept
     _moves_span_s: float = field(default=0.0, init=False)  # time the moves watched: consecutive frames only
+    _fresh: int = field(default=0, init=False)  # moves since the last restart
+    #: after a restart that kept the moves measured before a fault, this many of the restarted
+    #: loop's own are needed too (all ``min_samples`` after one that kept none)
+    min_fresh: int = 10
     _in_force: bool = field(default=False, init=False)  # the last write is still what the output holds
 
     def __post_init__(self) -> None:
@@ -109,6 +114,7 @@ class PredictedErrorLaw:
             raise ValueError(f"model margin {self.model_margin_mm!r} mm leaves nothing of the {self.limit_mm} mm limit")
         self._history = collections.deque(maxlen=64)
         self._moves = collections.deque(maxlen=self.window)
+        self._move_t = collections.deque(maxlen=self.window)
         self._ages = collections.deque(maxlen=self.window)
         self._intervals = collections.deque(maxlen=self.window)
 
@@ -153,6 +159,8 @@ class PredictedErrorLaw:
 
     def _add_move(self, t_cap: float, move: float) -> None:
         self._moves.append(move)
+        self._move_t.append(t_cap)
+        self._fresh += 1
         last = self._moves_until
         if last is not None and last < t_cap <= last + 3.0 * self.frame_period_s:
             self._moves_span_s += t_cap - last  # a loss between two moves is time nobody watched: not counted
@@ -165,19 +173,33 @@ class PredictedErrorLaw:
             self._intervals.append(max(t - self._last_write, 0.0))
             self._in_force = False
 
-    def restart(self) -> None:
+    def restart(self, keep_before: float | None = None) -> None:
         """The loop restarts (a fault acknowledged, following started): forget the error's
-        history and its moves, which measured another loop (axes stopped by a drive fault while
+        history, and the moves that measured another loop (axes stopped by a drive fault while
         the target breathed on: moves of many millimetres that held the quantile up, and power
         off, for the whole window after the treatment went on; bench/treatment.py at 30
-        frames/s). No power again until ``min_samples`` moves of this loop are measured, over at
-        least ``min_span_s`` (a breath: a loop restarted in the breath's rest would otherwise be
-        judged on the rest's small moves alone). The timing (the frames' ages, the write
-        intervals) is the machine's and is kept."""
+        frames/s). ``keep_before``: the moves captured before it measured this loop and are
+        kept (a fault acknowledged: the loop as it ran up to the fault); None: none are (the
+        loop starts following). No power again until ``min_samples`` moves are measured over
+        at least ``min_span_s`` (a breath: a loop restarted in the breath's rest would
+        otherwise be judged on the rest's small moves alone), ``min_fresh`` of them (all
+        ``min_samples`` when none were kept) since this restart. The timing (the frames' ages,
+        the write intervals) is the machine's and is kept."""
         self._history.clear()
-        self._moves.clear()
-        self._moves_until = None
-        self._moves_span_s = 0.0
+        if keep_before is None:
+            self._moves.clear()
+            self._move_t.clear()
+        else:
+            while self._move_t and self._move_t[-1] >= keep_before:
+                self._move_t.pop()
+                self._moves.pop()
+        span, last = 0.0, None  # the time the kept moves watched
+        for t in self._move_t:
+            if last is not None and last < t <= last + 3.0 * self.frame_period_s:
+                span += t - last
+            last = t
+        self._moves_span_s, self._moves_until = span, last
+        self._fresh = 0
 
     def wrote(self, t: float, t_cap: float | None = None) -> None:
         """The cycle wrote the power output at t (for the frame captured at ``t_cap``): the
@@ -194,7 +216,7 @@ class PredictedErrorLaw:
         plus the ``confidence`` quantile of how much a move differs from the one before it (a
         breath's rest needs little margin, its fast phase much). Otherwise the quantile of all
         moves."""
-        if len(self._moves) < self.min_samples:
+        if len(self._moves) < self.min_samples or self._fresh < min(self.min_fresh, self.min_samples):
             return None
         if self._moves_span_s < self.min_span_s:
             return None

@@ -541,9 +541,10 @@ class Service:
                 problems.append(f"{dev.name}: {exc}")
         return problems
 
-    def restart_servo(self) -> None:
-        """The servo restarts from the measured position at the next cycle."""
-        self.cycle.restart_servo()
+    def restart_servo(self, keep_moves: bool = False) -> None:
+        """The servo restarts from the measured position at the next cycle (``keep_moves``: see
+        :meth:`Cycle.restart_servo`)."""
+        self.cycle.restart_servo(keep_moves)
 
     @property
     def template_kind(self) -> str:

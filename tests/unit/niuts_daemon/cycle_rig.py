@@ -196,8 +196,8 @@ class RigService:
                     await a.activate()
         return []
 
-    def restart_servo(self) -> None:
-        self.rig.cycle.restart_servo()
+    def restart_servo(self, keep_moves: bool = False) -> None:
+        self.rig.cycle.restart_servo(keep_moves)
 
     @property
     def template_kind(self) -> str:

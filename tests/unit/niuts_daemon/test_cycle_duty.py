@@ -3,6 +3,7 @@ tolerance, the predicted-error power law and the servo feed-forward. Each is off
 
 from __future__ import annotations
 
+import asyncio
 import tomllib
 from typing import Any
 
@@ -11,7 +12,7 @@ import numpy as np
 from niuts_daemon.config import Config, parse_config
 from niuts_daemon.power_law import PredictedErrorLaw
 from tests.paths import DEFAULT_CONFIG
-from tests.unit.niuts_daemon.cycle_rig import Rig
+from tests.unit.niuts_daemon.cycle_rig import Rig, operations_on
 
 
 def config(**sections: dict[str, Any]) -> Config:
@@ -68,6 +69,28 @@ async def test_the_predicted_law_waits_a_breath_after_a_start_by_default():
         assert law.min_span_s == rig.cfg.target.uncertainty_span_s == 5.0
     async with Rig(config(target={"power_law": "predicted", "uncertainty_span_s": 2.5})) as rig:
         assert rig.cycle.power_law.min_span_s == 2.5
+
+
+async def test_an_acknowledged_fault_keeps_the_loops_moves_from_before_the_first_cycle_that_saw_it():
+    async with Rig(config(target={"power_law": "predicted", "uncertainty_span_s": 0.0})) as rig:
+        law = rig.cycle.power_law
+        assert isinstance(law, PredictedErrorLaw)
+        rig.consent()
+        for _ in range(30):  # frames a period apart, as the scanner sends them
+            await rig.step()
+            await asyncio.sleep(rig.cycle.period)
+        before = list(law._move_t)
+        assert before, "the cycle measures the error's moves"
+        rig.supervisor.fault("drive_fault", "test")
+        await rig.step(5)  # cycles that see the fault latched
+        t_seen = rig.cycle._fault_seen_t
+        assert t_seen is not None and t_seen > before[-1]
+        await operations_on(rig).acknowledge("test")
+        kept = list(law._move_t)
+        assert len(kept) >= 10 and kept == [t for t in before if t < t_seen - 2 * rig.cycle.period]
+        assert rig.cycle._fault_seen_t is None
+        rig.cycle.restart_servo()  # following starts: none kept
+        assert not law._move_t
 
 
 async def test_the_predicted_power_law_decides_the_level_and_screens_with_its_own_limit():

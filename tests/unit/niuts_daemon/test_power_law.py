@@ -107,6 +107,26 @@ def test_a_restarted_loop_waits_for_moves_over_a_breath_not_only_for_their_numbe
         PredictedErrorLaw(LIMIT, P, min_span_s=float("nan"))
 
 
+def test_an_acknowledged_fault_keeps_the_moves_measured_before_it_and_drops_the_stopped_loops():
+    """A fault at 6 s: the axes stop, the target breathes on (moves of 20 mm/s). Acknowledged,
+    the loop as it ran up to the fault is still this loop: its moves (a breath's worth) are
+    kept and the stopped loop's are dropped, so power comes back after min_fresh moves, not a
+    whole new span; kept none (following starts), the span is waited for again."""
+    law = PredictedErrorLaw(LIMIT, P, model_margin_mm=0.25, min_samples=30, min_span_s=4.0)
+    t = feed(law, [[0.1, 0, 0]] * 180)  # 6 s of the loop following well
+    t_fault = t + P
+    t = feed(law, [[0.1 + 20.0 * k * P, 0, 0] for k in range(60)], t0=t_fault)  # the stopped loop
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0
+    law.restart(keep_before=t_fault)
+    assert law.uncertainty_mm() is None  # nothing of the restarted loop yet
+    t = feed(law, [[0.1, 0, 0]] * (law.min_fresh + 3), t0=t + P)  # its first frames (2 go to the horizon)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.5  # the kept breath and the fresh moves: power
+    assert law.bound_mm(est([0.1, 0, 0])) < 0.5  # the stopped loop's 20 mm/s moves are not in it
+    law.restart()  # following starts again: nothing kept
+    feed(law, [[0.1, 0, 0]] * 40, t0=t + P)
+    assert law.level(0.5, est([0.1, 0, 0])) == 0.0  # 40 moves, 1.3 s: short of the span
+
+
 def test_a_tracking_loss_is_not_counted_in_the_span_it_did_not_watch():
     """1.3 s of moves at rest, a 4 s loss, then tracking again: the 4 s were not watched, so
     the span is still short of a breath and the law gives nothing (found by a review)."""
