@@ -10,7 +10,7 @@ cycle in every millisecond of its frame.
 
 :class:`BulkSlcanBus` is the same adapter protocol (python-can's encoder, parser, open/close
 and bit-rate commands, unchanged) with one method replaced: a reply is read with whatever the
-port holds in one call, and a quiet port is waited on in ``select`` for the caller's whole
+port holds in one call, and a quiet port is waited on in ``poll`` for the caller's whole
 timeout. Lines are ended by CR (a frame, an OK) or BEL (the adapter's error), as in
 python-can. Ports without a file descriptor (pyserial's ``loop://`` and other URL handlers)
 are read as python-can reads them, in the port's own timeout.
@@ -34,6 +34,9 @@ class BulkSlcanBus(slcanBus):
         try:
             fd = int(self.serialPortOrig.fileno())
         except (AttributeError, OSError, ValueError, TypeError, NotImplementedError):
+            # pyserial's URL handlers (loop://, socket://, ...) have no descriptor, or raise
+            # io.UnsupportedOperation: no poll; _read then waits in the port's own timeout, as
+            # python-can does (tested with loop://)
             return
         self._poll = select.poll()  # poll, not select: any descriptor number (select stops at 1024)
         self._poll.register(fd, select.POLLIN | select.POLLPRI)
