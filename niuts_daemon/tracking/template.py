@@ -237,7 +237,7 @@ def build(
             )
         warnings.append(
             f"ROI {roi} straddles tissues that move differently (shear): its parts move {internal:.1f} px "
-            f"apart over a breath (limit {p.max_internal_px:g} px); built on the part holding the ROI's "
+            f"apart over {'a breath' if b.found else 'the recording'} (limit {p.max_internal_px:g} px); built on the part holding the ROI's "
             f"centre ({int(part.sum())} of {w * h} pixels)"
         )
         if not part.all():  # step 1 again on that part alone: the whole followed the other tissue

@@ -214,6 +214,10 @@ def clean_trajectory(
     return xy, good
 
 
+SHEAR_SIGMAS = 4.0  # two blocks' slopes must differ by more than this many standard errors to be a shear
+PART_SIGMAS = 2.0  # ... and, given a shear, a block whose slope differs from the centre's by this many is masked
+
+
 def _blocks(w: int, h: int, grid: int) -> tuple[int, int, list[tuple[int, int]]]:
     """Block size and top-left offsets of a grid x grid cover of a w x h template (centre block
     at index grid*grid // 2)."""
@@ -233,9 +237,11 @@ def block_motion(
     cover of overlapping half-size blocks. Each block is registered frame to frame (+-3 px
     around where the whole's trajectory puts it); its step relative to the whole's is
     regressed (with an intercept, for a constant registration bias) on the whole's step along
-    the principal direction (a linear shear makes the two proportional), and a slope times the
-    excursion is a separation; steps that hardly vary give no slope. Steps, not accumulated
-    offsets, keep registration drift out. A block touching an acoustic shadow (widened by the
+    the principal direction (a linear shear makes the two proportional), and a difference of
+    two slopes times the excursion is a separation. The ROI has a shear only when two blocks
+    separate beyond ``SHEAR_SIGMAS`` standard errors (:func:`_separation`: registration noise
+    is not shear); the separations from the centre are as measured. Steps that hardly vary
+    give no slope. Steps, not accumulated offsets, keep registration drift out. A block touching an acoustic shadow (widened by the
     blur and the search) is skipped in that frame: a shadow's edge stands still while the
     tissue moves, and step 2, not this check, deals with it."""
     bw, bh, offs = _blocks(w, h, grid)
@@ -272,6 +278,7 @@ def block_motion(
                 rows[q].append((sdir[i] - sdir[i - 1], x0 + px - cx, y0 + py - cy))
         shadow_prev = shadow
     slopes = np.full((len(offs), 2), np.nan)
+    errors = np.full((len(offs), 2), np.nan)  # each slope's standard error, per axis
     for q, rq in enumerate(rows):
         a = np.asarray(rq)
         if len(a) < 20:
@@ -280,15 +287,42 @@ def block_motion(
         # with an intercept, a constant per-step registration bias is not mistaken for a slope;
         # steps that hardly vary (a stepper's constant speed) cannot tell the two apart at all
         if float(st.std()) > 0.5 * float(np.sqrt((a[:, 0] ** 2).mean())):
-            slopes[q] = ((a[:, 1:] - a[:, 1:].mean(axis=0)) * st[:, None]).sum(axis=0) / float((st**2).sum())
+            dev = a[:, 1:] - a[:, 1:].mean(axis=0)
+            sxx = float((st**2).sum())
+            slopes[q] = (dev * st[:, None]).sum(axis=0) / sxx
+            resid = dev - st[:, None] * slopes[q]
+            errors[q] = np.sqrt((resid**2).sum(axis=0) / (len(a) - 2) / sxx)
     excursion = float(np.ptp(sdir))
-    centre = slopes[len(offs) // 2]
-    from_centre = np.hypot(*(slopes - centre).T) * excursion
-    ok = slopes[np.all(np.isfinite(slopes), axis=1)]
+    # each block's separation from the centre block, on a lower bar: once the ROI has a shear,
+    # a block that may move apart is masked (the template loses pixels, not its reference: on
+    # an interface, a part grown by the blocks within 4 errors of the centre was a band along
+    # it, trusted 4.8 mm off)
+    c = len(offs) // 2
+    from_centre = excursion * np.array(
+        [_separation(slopes[q], errors[q], slopes[c], errors[c], PART_SIGMAS) for q in range(len(offs))]
+    )
+    ok = [q for q in range(len(offs)) if np.all(np.isfinite(slopes[q]))]
     if len(ok) < 2:
         return 0.0, from_centre
-    spread = max(float(np.hypot(*(ok[i] - ok[j]))) for i in range(len(ok)) for j in range(i + 1, len(ok)))
+    spread = max(_separation(slopes[i], errors[i], slopes[j], errors[j]) for n, i in enumerate(ok) for j in ok[n + 1 :])
     return spread * excursion, from_centre
+
+
+def _separation(a: np.ndarray, ea: np.ndarray, b: np.ndarray, eb: np.ndarray, k: float = SHEAR_SIGMAS) -> float:
+    """How far two blocks' slopes differ (a length), or 0 when the difference is within ``k``
+    standard errors of it (``hypot`` of the per-axis differences in standard errors): a
+    difference their registration noise explains is no shear.
+
+    A slope times the excursion is a separation, so a slope's noise is multiplied by the
+    excursion too: on a freehand sweep (145 px) two wire-echo blocks whose slopes differ by
+    0.2 +- 0.06 read as 29 px of shear in a rigid wire, while a sliding wall's blocks differ by
+    10 to 30 standard errors. NaN where either slope was not measured."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    se = np.hypot(ea, eb)
+    if not np.all(np.isfinite(d)):
+        return math.nan
+    z = float(np.hypot(*(d / np.maximum(se, 1e-12))))
+    return float(np.hypot(*d)) if z > k else 0.0
 
 
 def centre_part(w: int, h: int, from_centre: np.ndarray, limit_px: float, grid: int = 3) -> np.ndarray:

@@ -350,6 +350,35 @@ def test_an_roi_over_a_sliding_boundary_is_built_on_the_part_holding_its_centre(
         tm.build(frames, ts, on, tm.BuildParams(min_part=0.6))
 
 
+def test_a_rigid_echo_swept_far_is_no_shear_however_its_shape_varies():
+    """A wire echo swept 160 px back and forth (a freehand sweep: the speed varies), its width
+    changing from frame to frame as the beam's angle does: its blocks' registration is noisy,
+    and their slopes' noise times the long excursion read as 4 px of shear (a warning, on a
+    rigid wire) before slopes had to differ beyond their standard errors. On the fCal sweeps
+    the same noise masked the background off wire echoes (up to 29 px "apart")."""
+    rng = np.random.default_rng(3)
+    n, yy, xx = 150, *np.mgrid[0:300, 0:400]
+    xs = 40 + 80 * (1 - np.cos(np.cumsum(rng.uniform(0.02, 0.12, n))))
+    ys = 150 + 6 * np.sin(np.linspace(0, 3, n))
+    frames = []
+    for x, y in zip(xs, ys, strict=True):
+        blob = 200 * np.exp(-(((xx - x) / (6.0 * rng.uniform(0.7, 1.4))) ** 2 + ((yy - y) / 2.5) ** 2))
+        frames.append(np.clip(blob + rng.normal(6, 3, blob.shape) * (1 + blob / 40), 0, 255).astype(np.uint8))
+    t = tm.build(frames, np.arange(n) / 12.8, (int(round(xs[0])) - 12, int(round(ys[0])) - 12, 24, 24))
+    assert t.diagnostics["internal_motion_px"] < tm.BuildParams().max_internal_px
+    assert t.diagnostics["shear_masked_pixels"] == 0
+    assert not any("shear" in w for w in t.diagnostics["warnings"])
+
+
+def test_slopes_that_differ_within_their_noise_are_no_separation():
+    a, b = np.array([0.29, 0.03]), np.array([0.09, 0.06])
+    noisy = np.array([0.05, 0.03])
+    assert tj._separation(a, noisy, b, noisy) == 0.0  # 2.8 standard errors apart
+    sharp = noisy / 10
+    assert tj._separation(a, sharp, b, sharp) == pytest.approx(np.hypot(0.2, 0.03))
+    assert np.isnan(tj._separation(a, noisy, np.array([np.nan, 0.0]), noisy))
+
+
 def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
     frames, ts = _sequence()  # the texture moves 12 px right at end-inhale; the frame is 300 px wide
     t = tm.build(frames, ts, (255, 100, 40, 40))  # out of the image in about 40 % of the frames: built
