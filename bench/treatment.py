@@ -281,7 +281,9 @@ def run_case(args, amplitude: float, rate: float) -> dict:
     errs, on = figures.true_errors(truth, shift, window)
     from niuts_daemon.records.session import read_session
 
-    cycles = read_session(rec)["cycles"]
+    session = read_session(rec)
+    cycles = session["cycles"]
+    from_records = figures.faults_and_off_reasons(records, window)
     out = {
         "case": name,
         "breathing_pp_mm": amplitude,
@@ -303,7 +305,11 @@ def run_case(args, amplitude: float, rate: float) -> dict:
             ]
         ),
         "estimate_vs_truth": figures.estimate_vs_truth(cycles, truth, shift, window, 2.0 / rate),
-        **figures.faults_and_off_reasons(records, window),
+        **from_records,
+        # why power was off, from every cycle's verdict (the record's power lines name only the
+        # reason an off started with); the record's own figure is kept beside it
+        **figures.off_reasons_from_cycles(cycles, session["verdicts"], window),
+        "record_off_s_by_reason": from_records["off_s_by_reason"],
         "refires": refires,
         "cycle": figures.stage_profile(cycles, window, budget_ms),
         "cpu_percent_of_a_core": figures.cpu_shares(cpu_before, cpu_after, cpu_s),
@@ -352,7 +358,7 @@ def print_row(r: dict) -> None:
         f"| {r['breathing_pp_mm']:g} mm | {r['frame_rate_hz']:g} | {100 * r['duty']:.1f} | {100 * r['energy_ratio']:.1f} "
         f"| {f(e['median'])} | {f(e['p99'])} | {f(e['max'])} | {r['on_frames_over_limit']} "
         f"| {f(r['servo_error_true_mm']['median'])} | {f(r['servo_error_true_mm']['p99'])} "
-        f"| {r['faults_per_min']:.2f} | {', '.join(f'{k} {v:.1f}s' for k, v in list(r['off_s_by_reason'].items())[:3])} |",
+        f"| {r['faults_per_min']:.2f} | {', '.join(f'{k} {v:.1f}s' for k, v in list(r['off_s_by_cause'].items())[:3])} |",
         flush=True,
     )
 
@@ -417,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--fire-s, --amplitudes and --rates must be positive")
     print(
         "| breathing | fps | duty % | energy % | true err on median mm | p99 mm | max mm | on frames > limit "
-        "| servo err median mm | p99 mm | faults / min | off (top reasons) |"
+        "| servo err median mm | p99 mm | faults / min | off (top causes) |"
     )
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     results = []

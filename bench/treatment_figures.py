@@ -136,6 +136,41 @@ def faults_and_off_reasons(records: Sequence[dict], window: Window) -> dict:
     }
 
 
+def off_reasons_from_cycles(cycles: dict, verdicts: Sequence[str], window: Window) -> dict:
+    """The time power was off in the window, from the session recording's own cycles (each
+    cycle's written power and its verdict, held until the next cycle): per reason (an off
+    cycle counts for each of its reasons) and per cause (each off cycle once, under the first
+    of: a latched fault, not irradiating, then the verdict's first reason), so the causes add
+    up to the off time. The treatment record cannot say this: it logs a power change only when
+    the level or the enable changes, so an off that starts off, or whose reasons change while
+    it stays off, keeps the reason it started with."""
+    t0, t1 = window
+    t = np.asarray(cycles["t"], dtype=float)
+    on = (np.asarray(cycles["power_enable"]) > 0) & (np.asarray(cycles["power_level"]) > 0)
+    if len(verdicts) != len(t):
+        raise ValueError(f"{len(verdicts)} verdicts for {len(t)} cycles")
+    by_reason: dict[str, float] = {}
+    by_cause: dict[str, float] = {}
+    off_s = 0.0
+    for k in range(len(t)):
+        a = max(t[k], t0)
+        b = min(t[k + 1] if k + 1 < len(t) else t1, t1)
+        if b <= a or on[k]:
+            continue
+        names = [r.split(":")[0] for r in (verdicts[k] or "").split(",") if r] or ["(none given)"]
+        dt = float(b - a)
+        off_s += dt
+        for n in dict.fromkeys(names):
+            by_reason[n] = by_reason.get(n, 0.0) + dt
+        cause = next((c for c in ("fault_latched", "not_irradiating") if c in names), names[0])
+        by_cause[cause] = by_cause.get(cause, 0.0) + dt
+
+    def ranked(d: dict[str, float]) -> dict[str, float]:
+        return dict(sorted(d.items(), key=lambda kv: -kv[1]))
+
+    return {"off_s": float(off_s), "off_s_by_reason": ranked(by_reason), "off_s_by_cause": ranked(by_cause)}
+
+
 def estimate_vs_truth(
     cycles: dict[str, np.ndarray], truth: Sequence[dict], shift: np.ndarray, window: Window, max_age_s: float
 ) -> dict:
@@ -168,6 +203,7 @@ __all__ = [
     "true_errors",
     "distribution",
     "faults_and_off_reasons",
+    "off_reasons_from_cycles",
     "estimate_vs_truth",
 ]
 

@@ -231,6 +231,7 @@ class Cycle:
         self._recent_err: collections.deque[float | None] = collections.deque(
             maxlen=max(0, cfg.target.settle_cycles - 1)
         )
+        self._withheld: tuple[str, ...] = ()  # the power stage's reasons for no power this cycle (the verdict's)
         tc = cfg.target
         # target.power_law = "predicted": the error predicted over the interval the power acts in
         self.power_law = (
@@ -820,19 +821,29 @@ class Cycle:
         calibration); no power while that is unknown or too large."""
         tc = self.cfg.target
         acting = self._acting_error(est, t_cap, t0, joints, cmd) if tc.acting_error else None
+        withheld: list[str] = []  # why a planned level became no power: the verdict names it
         try:
             if self.power_law is not None:  # the error predicted over the interval this write acts in
                 if self.supervisor.faults and self._fault_seen_t is None:
                     self._fault_seen_t = t_cap  # moves from here on measure a loop a fault stopped
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(planned, est)
+                if planned > 0 and level == 0.0:
+                    unknown = self.power_law.bound_mm(est) is None
+                    withheld.append("error_bound_unknown" if unknown else "error_bound_over_limit")
             else:  # the estimate may be off by the margin: zero power that much before the limit
                 level = power_request(planned, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err))
+                if planned > 0 and level == 0.0:
+                    withheld.append("servo_error_near_limit")
             if tc.acting_error:  # zero model_margin_mm before the limit, full up to half of that
-                level = min(level, ramp(planned, acting, tc.limit_mm - tc.model_margin_mm))
+                capped = ramp(planned, acting, tc.limit_mm - tc.model_margin_mm)
+                if planned > 0 and capped == 0.0:
+                    withheld.append("acting_error_unknown" if acting is None else "acting_error_over_limit")
+                level = min(level, capped)
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))
             level = 0.0
+        self._withheld = tuple(withheld)
         self._recent_err.append(est.worst_error_mm)
         return level
 
@@ -899,6 +910,7 @@ class Cycle:
                 and self.watchdog.ready
                 and (self.guard is None or self.guard.ready),
                 latched_faults=tuple(self.supervisor.faults),
+                withheld=self._withheld,
             )
         )
         self._cuts = []  # from here to the publication: what forces this cycle's write off

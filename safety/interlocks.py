@@ -26,6 +26,9 @@ class InterlockInputs:
     drives_ok: bool
     off_path_ready: bool  # the cycle watchdog runs and holds its own connection to the output
     latched_faults: tuple[str, ...]
+    # why the power stage asked for no power though the plan has a level (the power law's
+    # reasons: error_bound_unknown, acting_error_over_limit, ...); () names it no_power_requested
+    withheld: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,7 +54,10 @@ def evaluate(i: InterlockInputs) -> Verdict:
     if not i.irradiating:
         r.append("not_irradiating")
     if not (math.isfinite(i.requested_level) and 0.0 < i.requested_level <= 1.0):
-        r.append("no_power_requested" if i.requested_level == 0.0 else "level_out_of_range")
+        if i.requested_level == 0.0:
+            r.extend(i.withheld or ("no_power_requested",))
+        else:
+            r.append("level_out_of_range")
     if not i.planes_trusted or not all(i.planes_trusted):
         r.append("tracking_not_trusted")
     if not (math.isfinite(i.min_correlation) and i.min_correlation >= i.correlation_threshold):

@@ -87,6 +87,40 @@ def test_faults_per_minute_and_off_time_per_reason():
     assert r["off_s_by_reason"] == {"servo_error": pytest.approx(30.0), "not_irradiating": pytest.approx(5.0)}
 
 
+def test_off_time_per_reason_and_cause_from_every_cycles_verdict():
+    """Power off from the start (no record line: the record's first state is off), the power
+    law's reason changing while it stays off, then a fault: each cycle counts, the causes add up
+    to the off time, and a latched fault is the cause however the verdict orders its reasons."""
+    cycles = {
+        "t": np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]),
+        "power_enable": np.array([0, 0, 1, 1, 0, 0, 0]),
+        "power_level": np.array([0.0, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0]),
+    }
+    verdicts = [
+        "error_bound_unknown",
+        "error_bound_over_limit,servo_error_over_limit",
+        "",
+        "",
+        "not_irradiating,no_power_requested,fault_latched",
+        "not_irradiating,no_power_requested",
+        "tracking_not_trusted: lost",
+    ]
+    r = tf.off_reasons_from_cycles(cycles, verdicts, (0.5, 6.5))
+    assert r["off_s"] == pytest.approx(0.5 + 1 + 1 + 1 + 0.5)
+    assert r["off_s_by_cause"] == {
+        "fault_latched": pytest.approx(1.0),
+        "not_irradiating": pytest.approx(1.0),
+        "error_bound_unknown": pytest.approx(0.5),
+        "error_bound_over_limit": pytest.approx(1.0),
+        "tracking_not_trusted": pytest.approx(0.5),
+    }
+    assert sum(r["off_s_by_cause"].values()) == pytest.approx(r["off_s"])
+    assert r["off_s_by_reason"]["no_power_requested"] == pytest.approx(2.0)
+    assert r["off_s_by_reason"]["servo_error_over_limit"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="verdicts for"):
+        tf.off_reasons_from_cycles(cycles, verdicts[:3], (0.0, 1.0))
+
+
 def test_estimate_against_the_truth_of_the_frame_it_was_made_from():
     truth = _truth([(0.0, (0, 0, 0), (0, 0, 0), 0, False), (1.0, (0, 0, 0), (1, 0, 0), 0, False)])
     cycles = {"t": np.array([0.02, 1.02, 1.5]), "servo_error_mm": np.array([0.1, 0.7, 0.2])}

@@ -288,5 +288,5 @@ async def test_power_is_judged_on_the_error_while_it_acts_not_on_the_frame_alone
         x.setpoint = x._pos = x._pos + 1.5  # the drive is somewhere else now
         out = await rig.step(age_s=0.03)  # frames captured 30 ms ago, before it moved
         assert out.estimate.trusted and out.estimate.error_norm < 0.45  # the margin law alone: full power
-        assert out.verdict.level == 0.0 and out.verdict.reasons == ("no_power_requested",), out.verdict.reasons
+        assert out.verdict.level == 0.0 and out.verdict.reasons == ("acting_error_over_limit",), out.verdict.reasons
         assert not rig.supervisor.faults

@@ -102,6 +102,8 @@ async def test_the_predicted_power_law_decides_the_level_and_screens_with_its_ow
         rig.consent()
         out = await rig.step(5)
         assert out.verdict.level == 0.0, "no power before the law has its samples"
+        # the verdict says it is the law, not the plan, that gives no power
+        assert "error_bound_unknown" in out.verdict.reasons and "no_power_requested" not in out.verdict.reasons
         for _ in range(law.min_samples + 10):
             out = await rig.step()
             if out.verdict.enable:

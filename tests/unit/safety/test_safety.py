@@ -54,6 +54,15 @@ def test_all_good_allows_the_requested_level():
     assert v.allowed and v.level == 0.5 and v.enable
 
 
+def test_no_power_from_the_power_stage_is_named_by_its_reasons():
+    none_asked = evaluate(InterlockInputs(**{**GOOD, "requested_level": 0.0}))
+    assert none_asked.reasons == ("no_power_requested",) and not none_asked.enable
+    law = evaluate(InterlockInputs(**{**GOOD, "requested_level": 0.0, "withheld": ("error_bound_unknown",)}))
+    assert law.reasons == ("error_bound_unknown",) and law.level == 0.0 and not law.enable
+    # reasons for a zero the power stage did not give are no reason for power
+    assert evaluate(InterlockInputs(**{**GOOD, "withheld": ("error_bound_unknown",)})).allowed
+
+
 floats = st.floats(allow_nan=True, allow_infinity=True)
 
 
