@@ -136,12 +136,27 @@ def faults_and_off_reasons(records: Sequence[dict], window: Window) -> dict:
     }
 
 
+#: the verdict's reasons that say the power stage asked for no power (safety.interlocks.evaluate):
+#: mostly the consequence of another reason of the same cycle, which is then its cause
+POWER_STAGE_REASONS = frozenset(
+    {
+        "no_power_requested",
+        "level_out_of_range",
+        "error_bound_unknown",
+        "error_bound_over_limit",
+        "servo_error_near_limit",
+        "acting_error_unknown",
+        "acting_error_over_limit",
+    }
+)
+
+
 def off_reasons_from_cycles(cycles: dict, verdicts: Sequence[str], window: Window) -> dict:
     """The time power was off in the window, from the session recording's own cycles (each
     cycle's written power and its verdict, held until the next cycle): per reason (an off
     cycle counts for each of its reasons) and per cause (each off cycle once, under the first
-    of: a latched fault, not irradiating, then the verdict's first reason), so the causes add
-    up to the off time. The treatment record cannot say this: it logs a power change only when
+    of: a latched fault, not irradiating, the verdict's first reason that is not the power
+    stage's, its first), so the causes add up to the off time. The treatment record cannot say this: it logs a power change only when
     the level or the enable changes, so an off that starts off, or whose reasons change while
     it stays off, keeps the reason it started with."""
     t0, t1 = window
@@ -162,7 +177,9 @@ def off_reasons_from_cycles(cycles: dict, verdicts: Sequence[str], window: Windo
         off_s += dt
         for n in dict.fromkeys(names):
             by_reason[n] = by_reason.get(n, 0.0) + dt
-        cause = next((c for c in ("fault_latched", "not_irradiating") if c in names), names[0])
+        cause = next((c for c in ("fault_latched", "not_irradiating") if c in names), None)
+        if cause is None:  # what the power stage's zero follows from (a lost target has no error bound)
+            cause = next((n for n in names if n not in POWER_STAGE_REASONS), names[0])
         by_cause[cause] = by_cause.get(cause, 0.0) + dt
 
     def ranked(d: dict[str, float]) -> dict[str, float]:

@@ -90,7 +90,8 @@ def test_faults_per_minute_and_off_time_per_reason():
 def test_off_time_per_reason_and_cause_from_every_cycles_verdict():
     """Power off from the start (no record line: the record's first state is off), the power
     law's reason changing while it stays off, then a fault: each cycle counts, the causes add up
-    to the off time, and a latched fault is the cause however the verdict orders its reasons."""
+    to the off time, and a latched fault is the cause however the verdict orders its reasons, as
+    a lost target is of the power law's zero."""
     cycles = {
         "t": np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]),
         "power_enable": np.array([0, 0, 1, 1, 0, 0, 0]),
@@ -103,7 +104,7 @@ def test_off_time_per_reason_and_cause_from_every_cycles_verdict():
         "",
         "not_irradiating,no_power_requested,fault_latched",
         "not_irradiating,no_power_requested",
-        "tracking_not_trusted: lost",
+        "error_bound_unknown,tracking_not_trusted: lost",
     ]
     r = tf.off_reasons_from_cycles(cycles, verdicts, (0.5, 6.5))
     assert r["off_s"] == pytest.approx(0.5 + 1 + 1 + 1 + 0.5)
@@ -111,7 +112,7 @@ def test_off_time_per_reason_and_cause_from_every_cycles_verdict():
         "fault_latched": pytest.approx(1.0),
         "not_irradiating": pytest.approx(1.0),
         "error_bound_unknown": pytest.approx(0.5),
-        "error_bound_over_limit": pytest.approx(1.0),
+        "servo_error_over_limit": pytest.approx(1.0),  # the law's bound is over because the error is
         "tracking_not_trusted": pytest.approx(0.5),
     }
     assert sum(r["off_s_by_cause"].values()) == pytest.approx(r["off_s"])
