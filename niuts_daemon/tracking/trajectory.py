@@ -233,21 +233,23 @@ def block_motion(
     """How far the ROI's parts move relative to the whole over a breath.
 
     Returns (the largest separation of two blocks, px peak-to-peak, and each block's
-    separation from the centre block, NaN where not measured), over a ``grid`` x ``grid``
-    cover of overlapping half-size blocks. Each block is registered frame to frame (+-3 px
+    separation from the centre block: 0 within ``PART_SIGMAS`` standard errors of it, NaN
+    where not measured), over a ``grid`` x ``grid`` cover of overlapping half-size blocks. Each block is registered frame to frame (+-3 px
     around where the whole's trajectory puts it); its step relative to the whole's is
     regressed (with an intercept, for a constant registration bias) on the whole's step along
     the principal direction (a linear shear makes the two proportional), and a difference of
     two slopes times the excursion is a separation. The ROI has a shear only when two blocks
     separate beyond ``SHEAR_SIGMAS`` standard errors (:func:`_separation`: registration noise
-    is not shear); the separations from the centre are as measured. Steps that hardly vary
-    give no slope. Steps, not accumulated offsets, keep registration drift out. A block touching an acoustic shadow (widened by the
+    is not shear), each pair judged on the difference of its two blocks' steps in the frames
+    both were registered in; a block is then apart from the centre beyond ``PART_SIGMAS``
+    (a lower bar: see the code). Steps that hardly vary give no slope. Steps, not accumulated
+    offsets, keep registration drift out. A block touching an acoustic shadow (widened by the
     blur and the search) is skipped in that frame: a shadow's edge stands still while the
     tissue moves, and step 2, not this check, deals with it."""
     bw, bh, offs = _blocks(w, h, grid)
     sdir = principal(ml)
     r = 3
-    rows: list[list[tuple[float, float, float]]] = [[] for _ in offs]
+    rows: list[list[tuple[int, float, float, float]]] = [[] for _ in offs]  # (frame, whole's step, dx, dy)
     shadow_prev = None
     for i in range(1, len(frames)):
         img = frames[i]
@@ -275,54 +277,87 @@ def block_motion(
             region = img[y0 : y0 + 2 * r + bh, x0 : x0 + 2 * r + bw].astype(np.float32)
             px, py, score = peak(cv2.matchTemplate(region, prev, cv2.TM_CCOEFF_NORMED))
             if score >= 0.5:
-                rows[q].append((sdir[i] - sdir[i - 1], x0 + px - cx, y0 + py - cy))
+                rows[q].append((i, sdir[i] - sdir[i - 1], x0 + px - cx, y0 + py - cy))
         shadow_prev = shadow
-    slopes = np.full((len(offs), 2), np.nan)
-    errors = np.full((len(offs), 2), np.nan)  # each slope's standard error, per axis
-    for q, rq in enumerate(rows):
-        a = np.asarray(rq)
-        if len(a) < 20:
-            continue
-        st = a[:, 0] - a[:, 0].mean()
-        # with an intercept, a constant per-step registration bias is not mistaken for a slope;
-        # steps that hardly vary (a stepper's constant speed) cannot tell the two apart at all
-        if float(st.std()) > 0.5 * float(np.sqrt((a[:, 0] ** 2).mean())):
-            dev = a[:, 1:] - a[:, 1:].mean(axis=0)
-            sxx = float((st**2).sum())
-            slopes[q] = (dev * st[:, None]).sum(axis=0) / sxx
-            resid = dev - st[:, None] * slopes[q]
-            errors[q] = np.sqrt((resid**2).sum(axis=0) / (len(a) - 2) / sxx)
+    measured = [len(rq) >= 20 and _slope(np.asarray(rq)[:, 1:]) is not None for rq in rows]
     excursion = float(np.ptp(sdir))
+    by_frame = [{int(r[0]): r[1:] for r in rq} for rq in rows]
+
+    def apart(i: int, j: int, k: float) -> float:
+        if not (measured[i] and measured[j]):
+            return math.nan
+        return _pair_separation(by_frame[i], by_frame[j], k) * excursion
+
     # each block's separation from the centre block, on a lower bar: once the ROI has a shear,
     # a block that may move apart is masked (the template loses pixels, not its reference: on
     # an interface, a part grown by the blocks within 4 errors of the centre was a band along
     # it, trusted 4.8 mm off)
     c = len(offs) // 2
-    from_centre = excursion * np.array(
-        [_separation(slopes[q], errors[q], slopes[c], errors[c], PART_SIGMAS) for q in range(len(offs))]
+    fits = [_slope(np.asarray(rq)[:, 1:]) if measured[q] else None for q, rq in enumerate(rows)]
+    fc = fits[c]
+    from_centre = np.array(
+        [
+            math.nan
+            if f is None or fc is None
+            else excursion * _separation(f[0] - fc[0], np.hypot(f[1], fc[1]), PART_SIGMAS)
+            for f in fits
+        ]
     )
-    ok = [q for q in range(len(offs)) if np.all(np.isfinite(slopes[q]))]
-    if len(ok) < 2:
-        return 0.0, from_centre
-    spread = max(_separation(slopes[i], errors[i], slopes[j], errors[j]) for n, i in enumerate(ok) for j in ok[n + 1 :])
-    return spread * excursion, from_centre
+    ok = [q for q in range(len(offs)) if measured[q]]
+    seps = [apart(i, j, SHEAR_SIGMAS) for n, i in enumerate(ok) for j in ok[n + 1 :]]
+    seps = [v for v in seps if math.isfinite(v)]
+    return (max(seps) if seps else 0.0), from_centre
 
 
-def _separation(a: np.ndarray, ea: np.ndarray, b: np.ndarray, eb: np.ndarray, k: float = SHEAR_SIGMAS) -> float:
-    """How far two blocks' slopes differ (a length), or 0 when the difference is within ``k``
-    standard errors of it (``hypot`` of the per-axis differences in standard errors): a
-    difference their registration noise explains is no shear.
+def _slope(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """The regression of rows ``a`` (N, 3: the whole's step, then the x and y it is regressed
+    against) on the step, with an intercept: (slope per axis, its standard error, N), or None
+    for under 20 rows or steps that hardly vary (a stepper's constant speed cannot tell a
+    slope from a constant per-step registration bias)."""
+    if len(a) < 20:
+        return None
+    st = a[:, 0] - a[:, 0].mean()
+    if not float(st.std()) > 0.5 * float(np.sqrt((a[:, 0] ** 2).mean())):
+        return None
+    dev = a[:, 1:] - a[:, 1:].mean(axis=0)
+    sxx = float((st**2).sum())
+    slope = (dev * st[:, None]).sum(axis=0) / sxx
+    resid = dev - st[:, None] * slope
+    return slope, np.sqrt((resid**2).sum(axis=0) / (len(a) - 2) / sxx), len(a)
+
+
+def _pair_separation(a: dict[int, tuple], b: dict[int, tuple], k: float) -> float:
+    """How far two blocks' slopes differ, from the difference of their steps in the frames
+    both were registered in (the whole's own tracking noise, which every block's step is
+    measured against, cancels in it, so it does not widen the error): the slope of that
+    difference (:func:`_separation`), NaN where it cannot be measured."""
+    common = sorted(a.keys() & b.keys())
+    rows = np.array([(a[i][0], a[i][1] - b[i][1], a[i][2] - b[i][2]) for i in common], dtype=float)
+    fit = _slope(rows.reshape(-1, 3))
+    if fit is None:
+        return math.nan
+    return _separation(fit[0], fit[1], k)
+
+
+def _separation(d: np.ndarray, se: np.ndarray, k: float = SHEAR_SIGMAS) -> float:
+    """The length of a slope difference ``d`` (per axis), or 0 when it is within ``k``
+    standard errors ``se`` of it (``hypot`` of the per-axis differences in standard errors): a
+    difference the registration's noise explains is no shear. An error that is not finite
+    cannot clear it: the difference then counts as measured.
 
     A slope times the excursion is a separation, so a slope's noise is multiplied by the
     excursion too: on a freehand sweep (145 px) two wire-echo blocks whose slopes differ by
     0.2 +- 0.06 read as 29 px of shear in a rigid wire, while a sliding wall's blocks differ by
-    10 to 30 standard errors. NaN where either slope was not measured."""
-    d = np.asarray(a, float) - np.asarray(b, float)
-    se = np.hypot(ea, eb)
+    10 to 30 standard errors. NaN where the difference is not finite."""
+    d = np.asarray(d, float)
+    se = np.asarray(se, float)
     if not np.all(np.isfinite(d)):
         return math.nan
+    length = float(np.hypot(*d))
+    if not np.all(np.isfinite(se)):
+        return length
     z = float(np.hypot(*(d / np.maximum(se, 1e-12))))
-    return float(np.hypot(*d)) if z > k else 0.0
+    return length if z > k else 0.0
 
 
 def centre_part(w: int, h: int, from_centre: np.ndarray, limit_px: float, grid: int = 3) -> np.ndarray:

@@ -371,12 +371,29 @@ def test_a_rigid_echo_swept_far_is_no_shear_however_its_shape_varies():
 
 
 def test_slopes_that_differ_within_their_noise_are_no_separation():
-    a, b = np.array([0.29, 0.03]), np.array([0.09, 0.06])
-    noisy = np.array([0.05, 0.03])
-    assert tj._separation(a, noisy, b, noisy) == 0.0  # 2.8 standard errors apart
-    sharp = noisy / 10
-    assert tj._separation(a, sharp, b, sharp) == pytest.approx(np.hypot(0.2, 0.03))
-    assert np.isnan(tj._separation(a, noisy, np.array([np.nan, 0.0]), noisy))
+    d, noisy = np.array([0.2, -0.03]), np.array([0.07, 0.04])
+    assert tj._separation(d, noisy) == 0.0  # 2.96 standard errors apart
+    assert tj._separation(d, noisy / 10) == pytest.approx(np.hypot(0.2, 0.03))
+    assert tj._separation(d, np.array([np.nan, 0.04])) == pytest.approx(np.hypot(0.2, 0.03))  # no error: counts
+    assert np.isnan(tj._separation(np.array([np.nan, 0.0]), noisy))
+
+
+def test_a_pair_of_blocks_is_judged_on_the_difference_of_their_steps():
+    """Both blocks' steps carry the whole's tracking noise (each is measured against it): it
+    cancels in their difference, so a small real shear stands out of it, where each block's
+    own errors, added, would hide it."""
+    rng = np.random.default_rng(1)
+    n = 200
+    step = rng.normal(0.0, 1.0, n)
+    common = rng.normal(0.0, 0.5, (n, 2))  # the whole's noise, in every block's step
+    a = {i: (step[i], 0.05 * step[i] + common[i, 0] + rng.normal(0, 0.02), common[i, 1]) for i in range(n)}
+    b = {i: (step[i], common[i, 0] + rng.normal(0, 0.02), common[i, 1]) for i in range(n)}
+    assert tj._pair_separation(a, b, tj.SHEAR_SIGMAS) == pytest.approx(0.05, abs=0.01)
+    fa = tj._slope(np.array([a[i] for i in range(n)]))
+    fb = tj._slope(np.array([b[i] for i in range(n)]))
+    assert fa is not None and fb is not None
+    assert tj._separation(fa[0] - fb[0], np.hypot(fa[1], fb[1])) == 0.0  # the blocks' own errors hide it
+    assert np.isnan(tj._pair_separation({i: a[i] for i in range(15)}, b, tj.SHEAR_SIGMAS))  # too few frames in common
 
 
 def test_only_a_target_out_of_the_image_in_most_frames_is_refused():
