@@ -153,17 +153,20 @@ POWER_STAGE_REASONS = frozenset(
 
 def off_reasons_from_cycles(cycles: dict, verdicts: Sequence[str], window: Window) -> dict:
     """The time power was off in the window, from the session recording's own cycles (each
-    cycle's written power and its verdict, held until the next cycle): per reason (an off
+    cycle's power as the output read it back after its write, NaN (unknown) counting as off,
+    and its verdict, held until the next cycle; the last until the window's end): per reason (an off
     cycle counts for each of its reasons) and per cause (each off cycle once, under the first
     of: a latched fault, not irradiating, the verdict's first reason that is not the power
     stage's, its first), so the causes add up to the off time. The treatment record cannot say this: it logs a power change only when
     the level or the enable changes, so an off that starts off, or whose reasons change while
     it stays off, keeps the reason it started with."""
     t0, t1 = window
-    t = np.asarray(cycles["t"], dtype=float)
-    on = (np.asarray(cycles["power_enable"]) > 0) & (np.asarray(cycles["power_level"]) > 0)
-    if len(verdicts) != len(t):
-        raise ValueError(f"{len(verdicts)} verdicts for {len(t)} cycles")
+    t = np.asarray(cycles.get("t", ()), dtype=float)
+    on = (np.asarray(cycles.get("power_enable", ())) > 0) & (np.asarray(cycles.get("power_level", ())) > 0)
+    if not verdicts and len(t):  # a session file without them: the off time, with no reason
+        verdicts = ["(no verdict recorded)"] * len(t)
+    if len(verdicts) != len(t) or len(on) != len(t):
+        raise ValueError(f"{len(verdicts)} verdicts and {len(on)} power readings for {len(t)} cycles")
     by_reason: dict[str, float] = {}
     by_cause: dict[str, float] = {}
     off_s = 0.0

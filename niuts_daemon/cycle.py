@@ -829,16 +829,20 @@ class Cycle:
                 self.power_law.observe(t_cap, est.error_mm)
                 level = self.power_law.level(planned, est)
                 if planned > 0 and level == 0.0:
-                    unknown = self.power_law.bound_mm(est) is None
-                    withheld.append("error_bound_unknown" if unknown else "error_bound_over_limit")
+                    bound = self.power_law.bound_mm(est)
+                    known = bound is not None and math.isfinite(bound)
+                    withheld.append("error_bound_over_limit" if known else "error_bound_unknown")
             else:  # the estimate may be off by the margin: zero power that much before the limit
                 level = power_request(planned, est, tc.limit_mm - tc.estimate_margin_mm, recent=tuple(self._recent_err))
                 if planned > 0 and level == 0.0:
-                    withheld.append("servo_error_near_limit")
+                    e = est.worst_error_mm
+                    known = e is not None and math.isfinite(e) and None not in self._recent_err
+                    withheld.append("servo_error_near_limit" if known else "servo_error_unknown")
             if tc.acting_error:  # zero model_margin_mm before the limit, full up to half of that
                 capped = ramp(planned, acting, tc.limit_mm - tc.model_margin_mm)
                 if planned > 0 and capped == 0.0:
-                    withheld.append("acting_error_unknown" if acting is None else "acting_error_over_limit")
+                    known = acting is not None and math.isfinite(acting)
+                    withheld.append("acting_error_over_limit" if known else "acting_error_unknown")
                 level = min(level, capped)
         except ValueError as exc:  # a bad plan is rejected, never clamped
             await self._trip("bad_plan", str(exc))

@@ -27,7 +27,8 @@ class InterlockInputs:
     off_path_ready: bool  # the cycle watchdog runs and holds its own connection to the output
     latched_faults: tuple[str, ...]
     # why the power stage asked for no power though the plan has a level (the power law's
-    # reasons: error_bound_unknown, acting_error_over_limit, ...); () names it no_power_requested
+    # reasons: error_bound_unknown, acting_error_over_limit, ...); () names it no_power_requested;
+    # given with a level, they are a contradiction and forbid it
     withheld: tuple[str, ...] = ()
 
 
@@ -58,6 +59,8 @@ def evaluate(i: InterlockInputs) -> Verdict:
             r.extend(i.withheld or ("no_power_requested",))
         else:
             r.append("level_out_of_range")
+    elif i.withheld:  # the power stage names a reason for no power yet asks for some: in doubt, none
+        r.extend(i.withheld)
     if not i.planes_trusted or not all(i.planes_trusted):
         r.append("tracking_not_trusted")
     if not (math.isfinite(i.min_correlation) and i.min_correlation >= i.correlation_threshold):

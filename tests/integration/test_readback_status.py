@@ -104,8 +104,11 @@ async def test_a_pulled_cable_shows_unknown_in_status_watch_and_the_recording(mo
         await asyncio.sleep(0.3)
         seen["after"] = s.ops.status()
         seen["file"] = (await s.set_recording(False))["recording"]["file"]
+        s.stop_event.set()  # done: no need to wait out the duration
 
-    assert await run_service(svc, 3.0, during) == 0
+    # a long enough duration that a loaded machine's slow detection is not cut short by the
+    # service's own shutdown closing the recording first (CI once saw {"recording": None})
+    assert await run_service(svc, 30.0, during) == 0
     await asyncio.get_running_loop().shutdown_default_executor()  # the recorder's open and close threads
     before, after = seen["before"], seen["after"]
     assert before["state"] == "off" and before["enable"] is False and before["age_s"] < 0.5, before

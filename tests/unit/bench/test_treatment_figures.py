@@ -118,8 +118,11 @@ def test_off_time_per_reason_and_cause_from_every_cycles_verdict():
     assert sum(r["off_s_by_cause"].values()) == pytest.approx(r["off_s"])
     assert r["off_s_by_reason"]["no_power_requested"] == pytest.approx(2.0)
     assert r["off_s_by_reason"]["servo_error_over_limit"] == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="verdicts for"):
+    with pytest.raises(ValueError, match="verdicts and"):
         tf.off_reasons_from_cycles(cycles, verdicts[:3], (0.0, 1.0))
+    unnamed = tf.off_reasons_from_cycles(cycles, [], (0.5, 6.5))  # an older session file
+    assert unnamed["off_s_by_cause"] == {"(no verdict recorded)": pytest.approx(r["off_s"])}
+    assert tf.off_reasons_from_cycles({}, [], (0.0, 1.0))["off_s"] == 0.0
 
 
 def test_estimate_against_the_truth_of_the_frame_it_was_made_from():

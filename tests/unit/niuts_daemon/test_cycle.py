@@ -42,10 +42,11 @@ async def test_no_frame_within_the_stale_limit_latches_and_turns_power_off():
     async with Rig() as rig:
         await rig.powered()
         trips_before = len(rig.line.trips)
-        t0 = time.monotonic()
+        # the limit runs from the last frames' arrival (the last cycle's start), not from this wait
+        last = rig.cycle.latest.t_start if rig.cycle.latest is not None else time.monotonic()
         assert await rig.cycle.once() is None  # nobody pushes a frame
-        waited = time.monotonic() - t0
-        assert waited >= rig.cycle.stale_after
+        waited = time.monotonic() - last
+        assert waited >= rig.cycle.stale_after - 0.002  # (asyncio may wake a timer its clock's resolution early)
         assert "stale_frames" in rig.supervisor.faults and not rig.power.powered
         assert rig.power.safe_offs >= 1 and len(rig.line.trips) > trips_before  # off through the trip line first
         out = await rig.step()

@@ -59,8 +59,9 @@ def test_no_power_from_the_power_stage_is_named_by_its_reasons():
     assert none_asked.reasons == ("no_power_requested",) and not none_asked.enable
     law = evaluate(InterlockInputs(**{**GOOD, "requested_level": 0.0, "withheld": ("error_bound_unknown",)}))
     assert law.reasons == ("error_bound_unknown",) and law.level == 0.0 and not law.enable
-    # reasons for a zero the power stage did not give are no reason for power
-    assert evaluate(InterlockInputs(**{**GOOD, "withheld": ("error_bound_unknown",)})).allowed
+    # a reason for no power beside a level is a contradiction between stages: no power
+    both = evaluate(InterlockInputs(**{**GOOD, "withheld": ("error_bound_unknown",)}))
+    assert both.reasons == ("error_bound_unknown",) and not both.enable and both.level == 0.0
 
 
 floats = st.floats(allow_nan=True, allow_infinity=True)
