@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from safety.interlocks import POWER_STAGE_REASONS
+
 Window = tuple[float, float]
 
 
@@ -136,28 +138,14 @@ def faults_and_off_reasons(records: Sequence[dict], window: Window) -> dict:
     }
 
 
-#: the verdict's reasons that say the power stage asked for no power (safety.interlocks.evaluate):
-#: mostly the consequence of another reason of the same cycle, which is then its cause
-POWER_STAGE_REASONS = frozenset(
-    {
-        "no_power_requested",
-        "level_out_of_range",
-        "error_bound_unknown",
-        "error_bound_over_limit",
-        "servo_error_near_limit",
-        "acting_error_unknown",
-        "acting_error_over_limit",
-    }
-)
-
-
 def off_reasons_from_cycles(cycles: dict, verdicts: Sequence[str], window: Window) -> dict:
     """The time power was off in the window, from the session recording's own cycles (each
     cycle's power as the output read it back after its write, NaN (unknown) counting as off,
-    and its verdict, held until the next cycle; the last until the window's end): per reason (an off
-    cycle counts for each of its reasons) and per cause (each off cycle once, under the first
-    of: a latched fault, not irradiating, the verdict's first reason that is not the power
-    stage's, its first), so the causes add up to the off time. The treatment record cannot say this: it logs a power change only when
+    and its verdict, held until the next cycle; the last until the window's end): per reason
+    (an off cycle counts for each of its reasons) and per cause (each off cycle once, under the
+    first of: a latched fault, not irradiating, the verdict's first reason that is not the
+    power stage's (``safety.interlocks.POWER_STAGE_REASONS``), its first), so the causes add up
+    to the off time. The treatment record cannot say this: it logs a power change only when
     the level or the enable changes, so an off that starts off, or whose reasons change while
     it stays off, keeps the reason it started with."""
     t0, t1 = window

@@ -32,6 +32,23 @@ class InterlockInputs:
     withheld: tuple[str, ...] = ()
 
 
+#: the reasons that say the power stage asked for no power: no plan level, a level out of
+#: range, or the power stage's own (``InterlockInputs.withheld``: the power law's, the acting
+#: error's); mostly what another reason of the same cycle leads to (a lost target has no bound)
+POWER_STAGE_REASONS = frozenset(
+    {
+        "no_power_requested",
+        "level_out_of_range",
+        "error_bound_unknown",
+        "error_bound_over_limit",
+        "servo_error_unknown",
+        "servo_error_near_limit",
+        "acting_error_unknown",
+        "acting_error_over_limit",
+    }
+)
+
+
 @dataclass(frozen=True, slots=True)
 class Verdict:
     """What the power output may do this cycle."""

@@ -235,9 +235,10 @@ def build(
                 f"over a breath, and the part that moves with its centre is only {part.mean() * 100:.0f} % "
                 "of it (a sliding interface, not a target): draw the ROI on one tissue"
             )
+        over = "a breath" if b.found else "the recording"
         warnings.append(
             f"ROI {roi} straddles tissues that move differently (shear): its parts move {internal:.1f} px "
-            f"apart over {'a breath' if b.found else 'the recording'} (limit {p.max_internal_px:g} px); built on the part holding the ROI's "
+            f"apart over {over} (limit {p.max_internal_px:g} px); built on the part holding the ROI's "
             f"centre ({int(part.sum())} of {w * h} pixels)"
         )
         if not part.all():  # step 1 again on that part alone: the whole followed the other tissue

@@ -234,8 +234,9 @@ def block_motion(
 
     Returns (the largest separation of two blocks, px peak-to-peak, and each block's
     separation from the centre block: 0 within ``PART_SIGMAS`` standard errors of it, NaN
-    where not measured), over a ``grid`` x ``grid`` cover of overlapping half-size blocks. Each block is registered frame to frame (+-3 px
-    around where the whole's trajectory puts it); its step relative to the whole's is
+    where not measured), over a ``grid`` x ``grid`` cover of overlapping half-size blocks.
+    Each block is registered frame to frame (+-3 px around where the whole's trajectory puts
+    it); its step relative to the whole's is
     regressed (with an intercept, for a constant registration bias) on the whole's step along
     the principal direction (a linear shear makes the two proportional), and a difference of
     two slopes times the excursion is a separation. The ROI has a shear only when two blocks
@@ -279,7 +280,8 @@ def block_motion(
             if score >= 0.5:
                 rows[q].append((i, sdir[i] - sdir[i - 1], x0 + px - cx, y0 + py - cy))
         shadow_prev = shadow
-    measured = [len(rq) >= 20 and _slope(np.asarray(rq)[:, 1:]) is not None for rq in rows]
+    fits = [_slope(np.asarray(rq, dtype=float).reshape(-1, 4)[:, 1:]) for rq in rows]
+    measured = [f is not None for f in fits]
     excursion = float(np.ptp(sdir))
     by_frame = [{int(r[0]): r[1:] for r in rq} for rq in rows]
 
@@ -292,9 +294,7 @@ def block_motion(
     # a block that may move apart is masked (the template loses pixels, not its reference: on
     # an interface, a part grown by the blocks within 4 errors of the centre was a band along
     # it, trusted 4.8 mm off)
-    c = len(offs) // 2
-    fits = [_slope(np.asarray(rq)[:, 1:]) if measured[q] else None for q, rq in enumerate(rows)]
-    fc = fits[c]
+    fc = fits[len(offs) // 2]
     from_centre = np.array(
         [
             math.nan
@@ -309,9 +309,9 @@ def block_motion(
     return (max(seps) if seps else 0.0), from_centre
 
 
-def _slope(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+def _slope(a: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """The regression of rows ``a`` (N, 3: the whole's step, then the x and y it is regressed
-    against) on the step, with an intercept: (slope per axis, its standard error, N), or None
+    against) on the step, with an intercept: (slope per axis, its standard error), or None
     for under 20 rows or steps that hardly vary (a stepper's constant speed cannot tell a
     slope from a constant per-step registration bias)."""
     if len(a) < 20:
@@ -323,7 +323,7 @@ def _slope(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
     sxx = float((st**2).sum())
     slope = (dev * st[:, None]).sum(axis=0) / sxx
     resid = dev - st[:, None] * slope
-    return slope, np.sqrt((resid**2).sum(axis=0) / (len(a) - 2) / sxx), len(a)
+    return slope, np.sqrt((resid**2).sum(axis=0) / (len(a) - 2) / sxx)
 
 
 def _pair_separation(a: dict[int, tuple], b: dict[int, tuple], k: float) -> float:

@@ -166,3 +166,11 @@ def test_cpu_shares_per_process_over_the_window(monkeypatch):
 
     me = tf.cpu_snapshot({"me": os.getpid()})
     assert me["me"] > 0  # this very process, from /proc
+
+
+def test_every_reason_the_power_stage_gives_yields_to_the_reason_it_follows_from():
+    cycles = {"t": np.array([0.0, 1.0]), "power_enable": np.zeros(2), "power_level": np.zeros(2)}
+    for reason in tf.POWER_STAGE_REASONS:
+        r = tf.off_reasons_from_cycles(cycles, [f"{reason},tracking_not_trusted"] * 2, (0.0, 2.0))
+        assert r["off_s_by_cause"] == {"tracking_not_trusted": pytest.approx(2.0)}, reason
+    assert "servo_error_unknown" in tf.POWER_STAGE_REASONS  # the margin law's, for an unknown error
