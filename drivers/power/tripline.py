@@ -92,7 +92,9 @@ class TripLine:
         off = WriteSingleCoilRequest(address=cfg.enable_coil, bits=[False], dev_id=cfg.device_id)
         self._off = bytearray(self._framer.buildFrame(off))
         self.trips = 0  # enable-off requests sent by trip()
-        self.t_trip: float | None = None  # the last one's send, CLOCK_MONOTONIC
+        # the last safe-state write this line sent (an enable off, or safe_off's level 0),
+        # CLOCK_MONOTONIC: the main output's read-back that finds no power after it is that off
+        self.t_trip: float | None = None
 
     @property
     def connected(self) -> bool:
@@ -171,6 +173,7 @@ class TripLine:
                     "level 0",
                     WriteSingleRegisterRequest(address=c.level_register, registers=[0], dev_id=c.device_id),
                     6,
+                    off_write=True,
                 )
                 try:
                     self._request(
@@ -193,8 +196,12 @@ class TripLine:
             self.drop(str(exc))
             return False
 
-    def _request(self, what: str, pdu, fc: int, value: int = 0) -> None:
-        """One request (after whatever is in flight), and its reply checked."""
+    def _request(self, what: str, pdu, fc: int, value: int = 0, off_write: bool = False) -> None:
+        """One request (after whatever is in flight), and its reply checked; ``off_write``: a
+        write of the safe state, booked in :attr:`t_trip` as it is sent. The level 0 of a safe
+        off (a confirmation's too) can land between the main output's level and its enable,
+        after a trip sent before that write began (seen at 30 frames/s in the room: a
+        ``power_output`` fault on a module that held level 0)."""
         while True:
             self._settle()
             with self._send_lock:
@@ -204,6 +211,8 @@ class TripLine:
                 if self._inflight is not None:  # a trip from another thread slipped in
                     continue
                 pdu.transaction_id = tid = self._next_tid()
+                if off_write:  # booked before the send: the module may act on it before send returns
+                    self.t_trip = time.monotonic()
                 if not self._send_locked(s, self._framer.buildFrame(pdu), what):
                     raise DeviceError(self.name, f"{what}: not sent")
                 self._inflight = (tid, what, fc, value)
