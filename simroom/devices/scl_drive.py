@@ -7,7 +7,8 @@ buffer), ``IE`` (immediate encoder position, signed decimal steps), ``SC`` (stat
 digits), ``AL`` (alarm code, 4 hex digits), ``AR`` (alarm reset). Replies end in CR: ``%``
 (done), ``*`` (buffered), ``?N`` (refused), ``XX=value`` for queries.
 
-Axis dynamics: trapezoidal moves at ``VE``/``AC`` within the drive's own limits. Fault knobs
+Axis dynamics: trapezoidal moves at ``VE``/``AC`` within the drive's own limits; a move
+commanded while one runs starts at the speed the motor has (:func:`move_segments`). Fault knobs
 (:attr:`mode`): ``"ok"``, ``"silent"`` (no replies), ``"garbage"`` (random bytes),
 ``"truncated"`` (half a reply, no CR), ``"slow"`` (each reply ``slow_s`` late),
 ``"wrong_form"`` (ASCII replies of the wrong form: ``IE=12.5E3``, ``#`` for an acknowledgement); and
@@ -33,6 +34,36 @@ from drivers.motion.scl import (  # the status bits, as the driver reads them
 from simroom.devices.pty import PtyDevice
 
 
+def move_segments(distance: float, v0: float, vmax: float, amax: float) -> list[tuple[float, float]]:
+    """A move of ``distance`` that starts at velocity ``v0`` and ends at rest, at speeds up to
+    ``vmax`` and accelerations of ``amax``: (duration, acceleration) segments. Heading away, or
+    too fast to stop within the distance: brake to rest first, then a move from rest."""
+    if vmax <= 0 or amax <= 0:
+        return []
+    segments: list[tuple[float, float]] = []
+    if v0 and (distance * v0 < 0 or v0 * v0 / (2 * amax) > abs(distance)):
+        t_stop = abs(v0) / amax
+        segments.append((t_stop, -math.copysign(amax, v0)))
+        distance -= v0 * t_stop / 2
+        v0 = 0.0
+    if distance == 0:
+        return segments
+    s = math.copysign(1.0, distance)
+    dist, u = abs(distance), abs(v0)
+    if u > vmax:  # slower first (within the distance: stopping from u fits, so from vmax does)
+        t_slow = (u - vmax) / amax
+        segments.append((t_slow, -s * amax))
+        dist -= (u + vmax) / 2 * t_slow
+        u = vmax
+    peak = math.sqrt(amax * dist + u * u / 2)  # accelerate from u to the peak, then brake to rest
+    if peak <= vmax:
+        segments += [((peak - u) / amax, s * amax), (peak / amax, -s * amax)]
+    else:
+        cruise = (dist - (vmax * vmax - u * u) / (2 * amax) - vmax * vmax / (2 * amax)) / vmax
+        segments += [((vmax - u) / amax, s * amax), (cruise, 0.0), (vmax / amax, -s * amax)]
+    return [(d, a) for d, a in segments if d > 0]
+
+
 class SimSclDrive(PtyDevice):
     """An SCL servo drive on :attr:`path`: the command subset the driver uses, trapezoidal moves, fault knobs."""
 
@@ -49,6 +80,8 @@ class SimSclDrive(PtyDevice):
         self._lock = threading.Lock()
         self._from = float(position_steps)
         self._to = float(position_steps)
+        self._v0 = 0.0
+        self._segments: list[tuple[float, float]] = []
         self._t0 = time.monotonic()
         self.commands: list[str] = []
 
@@ -63,34 +96,36 @@ class SimSclDrive(PtyDevice):
             self.enabled = False
 
     # -- dynamics -----------------------------------------------------------------------
+    def _limits(self) -> tuple[float, float]:
+        """Speed (steps/s) and acceleration (steps/s^2): VE and AC within the drive's own limits."""
+        return min(self.ve, self.max_rps) * self.eg, min(self.ac, self.max_acc) * self.eg
+
+    def _state(self, now: float) -> tuple[float, float, bool]:
+        """Position (steps), velocity (steps/s) along the current move, and whether it is moving."""
+        p, v, t = self._from, self._v0, now - self._t0
+        for duration, acc in self._segments:
+            if t < duration:
+                return p + v * t + 0.5 * acc * t * t, v + acc * t, True
+            p, v, t = p + v * duration + 0.5 * acc * duration * duration, v + acc * duration, t - duration
+        return self._to, 0.0, False
+
     def _profile(self, now: float) -> tuple[float, bool]:
-        """Position (steps) along the current trapezoidal move, and whether it is moving."""
-        d = self._to - self._from
-        v = min(self.ve, self.max_rps) * self.eg
-        a = min(self.ac, self.max_acc) * self.eg
-        dist = abs(d)
-        if dist == 0:
-            return self._to, False
-        t = now - self._t0
-        t_acc = v / a
-        if dist < v * t_acc:  # triangular
-            t_acc = math.sqrt(dist / a)
-            v = a * t_acc
-        d_acc = 0.5 * a * t_acc**2
-        t_total = 2 * t_acc + (dist - 2 * d_acc) / v
-        if t >= t_total:
-            return self._to, False
-        if t < t_acc:
-            s = 0.5 * a * t * t
-        elif t < t_total - t_acc:
-            s = d_acc + v * (t - t_acc)
-        else:
-            s = dist - 0.5 * a * (t_total - t) ** 2
-        return self._from + math.copysign(s, d), True
+        """Position (steps) along the current move, and whether it is moving."""
+        pos, _v, moving = self._state(now)
+        return pos, moving
+
+    def _move(self, now: float, target: float) -> None:
+        """Start a move to ``target`` from where the motor is, at the speed it has: a motor cannot
+        drop its speed at once, so a new move while one runs blends into it (it brakes first
+        when it is heading away or too fast to stop in time), trapezoidal at VE/AC."""
+        pos, vel, _moving = self._state(now)
+        self._from, self._v0, self._t0, self._to = pos, vel, now, target
+        self._segments = move_segments(target - pos, vel, *self._limits())
 
     def _freeze(self) -> None:
         pos, _ = self._profile(time.monotonic())
         self._from = self._to = pos
+        self._v0, self._segments = 0.0, []
         self._t0 = time.monotonic()
 
     @property
@@ -136,7 +171,7 @@ class SimSclDrive(PtyDevice):
             if cmd == "FP":
                 if not self.enabled:
                     return "?7"
-                self._from, self._to, self._t0 = pos, float(self._di), now
+                self._move(now, float(self._di))
                 return "*"
             if cmd == "SK":
                 self._freeze()
