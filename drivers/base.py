@@ -55,6 +55,9 @@ class Frame:
 FaultHandler = Callable[["Device", str], None]
 #: a thread-safe request to turn power off now, with the reason (the cycle watchdog's)
 OffRequest = Callable[[str], None]
+#: on the event loop, a driver's late reply (kind, detail): True when it only withholds power
+#: (the daemon's late tolerance), False when the driver must fault
+LatePolicy = Callable[[str, str], bool]
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,15 @@ class MotorAxis(Device, Protocol):
     def heartbeat_overdue(self, now: float) -> str | None:
         """Thread-safe: why power must go off now because the drive's own heartbeat is overdue,
         or None (always None for a drive without a heartbeat)."""
+
+    def set_late_policy(self, policy: LatePolicy | None) -> None:
+        """Have ``policy(kind, detail)`` decide whether a late reply of the drive only withholds
+        power (True) or faults the axis (False; also without a policy)."""
+
+    @property
+    def in_doubt(self) -> str:
+        """Why the axis's reports cannot back power right now, "" when they can (a tolerated
+        late reply, until the drive answers in time again)."""
 
 
 @runtime_checkable

@@ -181,6 +181,17 @@ class FakeAxis(FakeDevice):
         """A fake drive has no heartbeat: never overdue."""
         return None
 
+    def set_late_policy(self, policy: Callable[[str, str], bool] | None) -> None:
+        """Kept for tests to call, as a driver calls it for a late reply (the fake is never late)."""
+        self.late_policy = policy
+
+    doubt = ""  # a test sets it: the axis in doubt (a tolerated late reply)
+
+    @property
+    def in_doubt(self) -> str:
+        """What a test set in :attr:`doubt`."""
+        return self.doubt
+
     def actual(self) -> tuple[float, float]:
         """(position, the time it was reported: now)."""
         if self.read_delay_s:

@@ -82,8 +82,9 @@ class ServiceConfig(Model):
         0,
         ge=0,
         le=100,
-        description="late cycles or stale-frame waits within late_window_s that only withhold power (off at once, "
-        "kept off until a cycle is on time) instead of latching a fault; 0: every one latches (niuts_daemon.lateness)",
+        description="late cycles, stale-frame waits or late drive replies (the SCL axis) within late_window_s that "
+        "only withhold power (off at once, kept off until a cycle is on time and the drive answers in time again) "
+        "instead of latching a fault; 0: every one latches (niuts_daemon.lateness)",
     )
     late_window_s: float = Field(10.0, gt=0, le=3600.0, description="the window late_tolerance counts in, s")
     treatment_records: str | None = Field(

@@ -353,6 +353,19 @@ class Cycle:
             self.servo_state = ServoState()
         log.warning("late_withheld", kind=kind, detail=detail)
 
+    def tolerate_late(self, kind: str, detail: str) -> bool:
+        """A driver's late reply (on the loop, between the cycle's awaits): within
+        ``service.late_tolerance`` (the same window as the late cycles and frames) power goes
+        off now through the trip line and this cycle's write is off (its cut); the verdicts
+        stay off while the axis is in doubt (``drive_reply_late``). True then; False when it
+        must latch: the driver faults the axis, which latches ``drive_fault``."""
+        if self.lateness.latches(time.monotonic()):
+            return False
+        self._off_now(kind)
+        self._cut(kind)
+        log.warning("late_withheld", kind=kind, detail=detail)
+        return True
+
     # -- acquire ------------------------------------------------------------------------
     async def _acquire(self) -> list[Frame] | None:
         """Every plane's next frame, paired by capture time; None (and a fault) when none came."""
@@ -910,6 +923,9 @@ class Cycle:
                 drives_ok=joints.ok
                 and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
+                drives_in_doubt=any(
+                    a.in_doubt for a in self.axes
+                ),  # read now: a doubt since the joints' reading counts
                 off_path_ready=self.watchdog is not None
                 and self.watchdog.ready
                 and (self.guard is None or self.guard.ready),

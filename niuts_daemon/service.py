@@ -271,6 +271,7 @@ class Service:
         self.watchdog.start()
         for dev in self.axes:  # a driver that hears of a fault in its own thread turns power off through the watchdog
             dev.set_fast_off(self.watchdog.request_off)
+            dev.set_late_policy(self.cycle.tolerate_late)  # a late reply: service.late_tolerance, as a late cycle
             self.watchdog.checks.append(dev.heartbeat_overdue)
 
     def _power_written(self, level: float, enable: bool, reasons: tuple[str, ...]) -> None:

@@ -30,6 +30,7 @@ class InterlockInputs:
     # reasons: error_bound_unknown, acting_error_over_limit, ...); () names it no_power_requested;
     # given with a level, they are a contradiction and forbid it
     withheld: tuple[str, ...] = ()
+    drives_in_doubt: bool = False  # an axis's late reply was tolerated and it has not answered in time since
 
 
 #: the reasons that say the power stage asked for no power: no plan level, a level out of
@@ -90,6 +91,8 @@ def evaluate(i: InterlockInputs) -> Verdict:
         r.append("deadline_missed")
     if not i.drives_ok:
         r.append("drive_not_ok")
+    if i.drives_in_doubt:
+        r.append("drive_reply_late")
     if not i.off_path_ready:
         r.append("watchdog_not_ready")
     if i.latched_faults:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from drivers.base import AxisSpec, OffRequest
+from drivers.base import AxisSpec, LatePolicy, OffRequest
 from drivers.errors import DeviceError
 from drivers.lifecycle import LifecycleMixin
 
@@ -17,10 +17,25 @@ class AxisBase(LifecycleMixin):
     #: fault, with the reason: the cycle watchdog's connection writes the safe state at once,
     #: without waiting for the event loop (which may be in the middle of a cycle)
     _fast_off: OffRequest | None = None
+    #: called on the event loop when a reply is late (kind, detail): True when the daemon
+    #: tolerates it (power off, no latch; the axis is in doubt until its reports are in time
+    #: again), False when it must fault. None: every late reply faults
+    _late_policy: LatePolicy | None = None
+    _doubt: str = ""
 
     def set_fast_off(self, off: OffRequest | None) -> None:
         """Have ``off(reason)`` called from the driver's listener thread the moment it hears of a fault."""
         self._fast_off = off
+
+    def set_late_policy(self, policy: LatePolicy | None) -> None:
+        """Have ``policy(kind, detail)`` say whether a late reply only withholds power (True)."""
+        self._late_policy = policy
+
+    @property
+    def in_doubt(self) -> str:
+        """Why the axis's reports cannot back power right now ("" when they can): a late reply
+        it tolerates, until the line is in step and a report came in time."""
+        return self._doubt
 
     def heartbeat_overdue(self, now: float) -> str | None:
         """Default: a drive without a heartbeat of its own is never overdue."""

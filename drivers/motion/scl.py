@@ -20,7 +20,10 @@ command and the longest reply it allows take on the line at the configured baud 
 :data:`TURNAROUND_S` (or ``reply_timeout_ms`` where it is set). A poll task reads position and
 status with ``poll_ms`` of idle line between two polls and sends the newest setpoint as a move
 when it changed. Silence, a malformed or truncated reply, a late reply, a refused command, a
-drive fault or alarm: the axis faults, with the reason (:class:`SclError` for a reply of the
+drive fault or alarm: the axis faults, with the reason. A late reply the daemon's late policy
+tolerates (``service.late_tolerance``, counted with the late cycles and frames: the adapter's
+USB latency, a descheduled host) only puts the axis in doubt, power off, while the line waits
+for that reply and drops it (:meth:`SerialLine.resync`); a reply that never comes still faults (:class:`SclError` for a reply of the
 wrong form, :class:`~drivers.errors.DeviceTimeout` for silence); so does anything else that
 ends the poll task, and a read error of the port removes its reader (no busy loop).
 
@@ -95,6 +98,9 @@ class SerialLine:
             raise DeviceError(name, f"cannot open serial port {port}: {exc}") from exc
         self._buf = bytearray()
         self._waiter: asyncio.Future | None = None
+        # a request timed out and its reply may still come: the next line nobody waits for is it
+        self._late_pending = False
+        self._late_came: asyncio.Event = asyncio.Event()
         self._lock = asyncio.Lock()
         self._loop = asyncio.get_running_loop()
         self._loop.add_reader(self.ser.fileno(), self._readable)
@@ -115,7 +121,10 @@ class SerialLine:
             self._buf = bytearray(rest)
             if self._waiter is not None and not self._waiter.done():
                 self._waiter.set_result(line)
-            # a reply nobody waits for (after a timeout) is dropped
+            elif self._late_pending:  # the late reply of a request that timed out: dropped
+                self._late_pending = False
+                self._late_came.set()
+            # any other reply nobody waits for is dropped
 
     async def request(self, cmd: str, reply_chars: int = REPLY_INT, floor_s: float = 0.0) -> str:
         """Send one command and return its reply line (DeviceTimeout when none comes in time;
@@ -127,6 +136,7 @@ class SerialLine:
             if self.read_error is not None:
                 raise self.read_error
             self._buf.clear()
+            self._late_pending = False
             waiter = self._waiter = self._loop.create_future()
             try:
                 try:
@@ -140,6 +150,7 @@ class SerialLine:
                 self._waiter = None
             if not waiter.done():
                 waiter.cancel()
+                self._late_pending, self._late_came = True, asyncio.Event()
                 partial = bytes(self._buf)
                 what = f" (got {partial!r} without CR)" if partial else ""
                 raise DeviceTimeout(self.name, f"no reply to {cmd!r} within {timeout * 1e3:.1f} ms{what}")
@@ -148,6 +159,22 @@ class SerialLine:
             return line.decode("ascii")
         except UnicodeDecodeError as exc:
             raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from exc
+
+    async def resync(self, limit_s: float) -> bool:
+        """After a request that timed out: wait up to ``limit_s`` for its late reply (a line
+        ending in CR) and drop it. True when it came (or none was pending): the line is in
+        step again and the next request's reply is its own, not this one. False: silence."""
+        async with self._lock:
+            if self.read_error is not None:
+                raise self.read_error
+            if not self._late_pending:
+                return True
+            try:
+                async with asyncio.timeout(max(limit_s, 0.0)):
+                    await self._late_came.wait()
+            except TimeoutError:
+                return False
+            return True
 
     def _remove_reader(self) -> None:
         try:
@@ -248,12 +275,21 @@ class SclAxis(AxisBase):
         period = self.cfg.poll_ms / 1000.0
         try:
             while True:
-                if self._state is DeviceState.ACTIVE and self._setpoint is not None and self._setpoint != self._sent:
-                    target = self._setpoint
-                    await self._expect(f"DI{target}", floor_s=0.0)
-                    await self._expect("FP", floor_s=0.0)
-                    self._sent = target
-                await self._read_state(floor_s=0.0)
+                try:
+                    if (
+                        self._state is DeviceState.ACTIVE
+                        and self._setpoint is not None
+                        and self._setpoint != self._sent
+                    ):
+                        target = self._setpoint
+                        await self._expect(f"DI{target}", floor_s=0.0)
+                        await self._expect("FP", floor_s=0.0)
+                        self._sent = target
+                    await self._read_state(floor_s=0.0)
+                except DeviceTimeout as exc:
+                    await self._late_reply(exc)  # tolerated: resynced, poll again (the move is sent again)
+                    continue
+                self._doubt = ""  # a whole poll answered in time after the late one
                 await asyncio.sleep(period)
         except DeviceError as exc:
             self._fault(str(exc))
@@ -264,6 +300,22 @@ class SclAxis(AxisBase):
             await self._line().request("MD", REPLY_ACK)
         except DeviceError:
             pass
+
+    async def _late_reply(self, exc: DeviceTimeout) -> None:
+        """A reply of the poll that did not come in time. Without a late policy, or when the
+        policy says this one latches: the axis faults (``exc`` is raised). Tolerated: the axis
+        is in doubt (power is off and stays off while it is), the line waits for the late reply
+        for as long as the last position may still be used (``max_status_age``), drops it, and
+        the poll starts over (a move is sent again: DI/FP are absolute). No reply within that:
+        silence, the axis faults."""
+        policy = self._late_policy
+        if policy is None or not policy("drive_reply_late", str(exc)):
+            raise exc
+        self._doubt = str(exc)
+        age = time.monotonic() - self.t_status if self.t_status is not None else self.max_age
+        left = self.max_age - age
+        if not await self._line().resync(left):
+            raise DeviceTimeout(self.name, f"{exc}; nor later: no reply within {max(left, 0.0) * 1e3:.0f} ms more")
 
     async def activate(self) -> None:
         """Enable the motor holding its present position."""

@@ -11,7 +11,8 @@ Axis dynamics: trapezoidal moves at ``VE``/``AC`` within the drive's own limits;
 commanded while one runs starts at the speed the motor has (:func:`move_segments`). Fault knobs
 (:attr:`mode`): ``"ok"``, ``"silent"`` (no replies), ``"garbage"`` (random bytes),
 ``"truncated"`` (half a reply, no CR), ``"slow"`` (each reply ``slow_s`` late),
-``"wrong_form"`` (ASCII replies of the wrong form: ``IE=12.5E3``, ``#`` for an acknowledgement); and
+``"wrong_form"`` (ASCII replies of the wrong form: ``IE=12.5E3``, ``#`` for an acknowledgement);
+:attr:`late_next` (that many replies ``slow_s`` late, then on time again); and
 :meth:`alarm` (a drive fault: disabled, status bit 0x0004, alarm code set).
 """
 
@@ -71,6 +72,7 @@ class SimSclDrive(PtyDevice):
         super().__init__()
         self.mode = "ok"
         self.slow_s = 0.3
+        self.late_next = 0  # this many of the next replies come slow_s late (then on time again)
         self.enabled = False
         self.alarm_code = 0
         self.eg = 20000
@@ -216,6 +218,9 @@ class SimSclDrive(PtyDevice):
                 if mode == "silent":
                     continue
                 if mode == "slow":
+                    time.sleep(self.slow_s)
+                elif self.late_next > 0:
+                    self.late_next -= 1
                     time.sleep(self.slow_s)
                 if mode == "garbage":
                     out = bytes(random.randrange(256) for _ in range(6)) + b"\r"

@@ -91,6 +91,56 @@ async def test_each_fault_knob_faults_the_axis_with_the_reason(drive, mode, reas
         await ax.close()
 
 
+async def test_a_late_reply_the_policy_tolerates_puts_the_axis_in_doubt_and_the_line_back_in_step(drive):
+    """The daemon's late tolerance (``service.late_tolerance``) takes a late reply for a late
+    event, not a fault: the axis is in doubt (power off) while the line waits for that reply
+    and drops it, so the next command's reply is its own; then it polls and moves as before."""
+    ax = _axis(drive.path)
+    asked: list[tuple[str, str]] = []
+    doubts: list[str] = []
+
+    def policy(kind: str, detail: str) -> bool:
+        asked.append((kind, detail))
+        return True
+
+    ax.set_late_policy(policy)
+    await ax.connect()
+    try:
+        await ax.activate()
+        drive.slow_s, drive.late_next = 0.04, 1  # past every poll timeout (<= 21.8 ms), within the 100 ms age
+        for _ in range(60):
+            doubts.append(ax.in_doubt)
+            await asyncio.sleep(0.005)
+        assert len(asked) == 1 and asked[0][0] == "drive_reply_late" and "no reply to" in asked[0][1], asked
+        assert any("no reply to" in d for d in doubts) and ax.in_doubt == "", doubts
+        assert ax.state.value == "active" and ax.healthy == (True, "")
+        ax.command(10.0)  # degrees; the replies are in step: DI/FP acknowledged, IE read
+        await asyncio.sleep(0.5)
+        assert ax.actual()[0] == pytest.approx(10.0, abs=0.01) and ax.state.value == "active"
+    finally:
+        await ax.close()
+
+
+@pytest.mark.parametrize("tolerate, mode", [(False, "ok"), (True, "silent")])
+async def test_a_late_reply_faults_when_the_policy_says_so_or_when_it_never_comes(drive, tolerate, mode):
+    """A policy that says this one latches (a pattern of lateness): the axis faults as without
+    one. A tolerated reply that never comes within the position's age limit: silence, a fault."""
+    ax = _axis(drive.path)
+    ax.set_late_policy(lambda kind, detail: tolerate)
+    await ax.connect()
+    try:
+        await ax.activate()
+        drive.slow_s, drive.late_next = 0.04, 1
+        drive.mode = mode
+        await asyncio.sleep(0.4)
+        assert ax.state.value == "fault" and "no reply to" in ax.fault_reason, ax.fault_reason
+        if tolerate:
+            assert "nor later" in ax.fault_reason, ax.fault_reason
+    finally:
+        drive.mode = "ok"
+        await ax.close()
+
+
 @pytest.mark.parametrize("mode", ["garbage", "wrong_form"])
 async def test_a_reply_of_the_wrong_form_is_a_named_error_that_faults_the_axis_at_once(drive, mode):
     # the fault handler is what turns power off in the service (the trip line, then the verified write)

@@ -122,3 +122,33 @@ async def test_feed_forward_follows_with_a_command_every_cycle():
             out = await rig.step()
             assert out.command.setpoint is not None and np.all(np.isfinite(out.command.setpoint))
         assert not rig.supervisor.faults
+
+
+async def test_a_drives_late_reply_within_the_late_tolerance_turns_this_write_off_and_holds_power_off_while_in_doubt():
+    """The SCL axis asks the cycle (its late policy) when a reply is late. Within the late
+    tolerance: the write of the cycle it happened in is off (it came between the verdict and
+    the write: the power write in flight), no fault latches, and power stays off while the axis is in
+    doubt; then it comes back on, never re-armed. The next late event within the window latches."""
+    async with Rig(config(service={"late_tolerance": 1, "late_window_s": 60.0})) as rig:
+        await rig.powered()
+        axis = rig.axes[0]
+        power = rig.power
+        real_set_output = power.set_output
+        answers: list[bool] = []
+
+        async def late_during_the_write(level: float, enable: bool) -> None:  # the poll's timeout fires meanwhile
+            answers.append(rig.cycle.tolerate_late("drive_reply_late", "axis:X: no reply to 'IE' within 21.8 ms"))
+            axis.doubt = "no reply to 'IE' within 21.8 ms"
+            power.set_output = real_set_output
+            await real_set_output(level, enable)
+
+        power.set_output = late_during_the_write
+        out = await rig.step()
+        assert answers == [True] and not rig.supervisor.faults
+        assert not out.verdict.enable and rig.power.output == (0.0, False), out.verdict
+        out = await rig.step()  # still in doubt: off, by its own reason
+        assert "drive_reply_late" in out.verdict.reasons and not rig.power.powered
+        axis.doubt = ""  # the line is in step and a poll answered in time
+        out = await rig.step()
+        assert out.verdict.enable and rig.power.powered, out.verdict.reasons
+        assert rig.cycle.tolerate_late("drive_reply_late", "again") is False  # the second within the window latches
