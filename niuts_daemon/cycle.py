@@ -245,6 +245,9 @@ class Cycle:
         # the aimed point's measured velocity: power is judged on the error over the interval it acts in
         self.target_motion = TargetMotion(3.5 * self.period, min_samples=3, min_spacing_s=0.5 * self.period)
         self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
+        self.late_replies = 0  # drives' late replies tolerated (tolerate_late), since start
+        self._late_replies_read = 0  # ... as the last joints' reading saw them
+        self._late_off: asyncio.Task | None = None  # a late reply's verified off, without a trip line
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -319,14 +322,17 @@ class Cycle:
     def _power_may_be_on(self) -> bool:
         return self._last_power[1] or self._last_power[0] > 0
 
-    def _off_now(self, why: str) -> None:
+    def _off_now(self, why: str) -> bool:
         """While power may be on: the safe state out at once through the watchdog's trip line
-        (one send from this thread), ahead of the cycle's own verified write."""
+        (one send from this thread), ahead of the cycle's own verified write. True when it
+        went out (False: no power, or no line of its own)."""
         if self.watchdog is not None and self._power_may_be_on() and self.watchdog.off_now(why):
             self._cut(why)
             self.off_sent_at = time.monotonic()
             if self.power_law is not None:  # the last write was in force until now
                 self.power_law.ended(self.off_sent_at)
+            return True
+        return False
 
     def _cut(self, why: str) -> None:
         """Power was turned off after this cycle's verdict: what it writes and publishes is off."""
@@ -361,7 +367,11 @@ class Cycle:
         must latch: the driver faults the axis, which latches ``drive_fault``."""
         if self.lateness.latches(time.monotonic()):
             return False
-        self._off_now(kind)
+        self.late_replies += 1  # a doubt after this cycle's joints' reading is one too (the verdict compares)
+        if not self._off_now(kind) and self._power_may_be_on():  # no trip line of its own: the verified off
+            self._late_off = asyncio.get_running_loop().create_task(
+                self.power.safe_off(), name="power off (late reply)"
+            )
         self._cut(kind)
         log.warning("late_withheld", kind=kind, detail=detail)
         return True
@@ -604,6 +614,7 @@ class Cycle:
     def _locate(self, t_cap: float, t0: float) -> tuple[JointReading, TargetEstimate]:
         """The robot pose at the frames' capture (from the drives' own reports) and the target."""
         joints = self.joints.read(t0)
+        self._late_replies_read = self.late_replies  # the late replies these reports had seen
         base_from_ee = self.kin.forward(self.joints.at(t_cap, joints.q))
         self._base_rot = base_from_ee[:3, :3]
         self._capture_pose = base_from_ee  # published with the outcome: it places the images
@@ -923,9 +934,8 @@ class Cycle:
                 drives_ok=joints.ok
                 and all(a.state is DeviceState.ACTIVE for a in self.axes)  # healthy and enabled
                 and (self.focus is None or self.focus.state is DeviceState.ACTIVE),  # and the focus link up
-                drives_in_doubt=any(
-                    a.in_doubt for a in self.axes
-                ),  # read now: a doubt since the joints' reading counts
+                # in doubt now, or a late reply tolerated since the joints were read (in doubt then, maybe not now)
+                drives_in_doubt=any(a.in_doubt for a in self.axes) or self.late_replies != self._late_replies_read,
                 off_path_ready=self.watchdog is not None
                 and self.watchdog.ready
                 and (self.guard is None or self.guard.ready),

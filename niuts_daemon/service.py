@@ -71,9 +71,11 @@ class Service:
         self.focus: FocusDriver = built.focus
         self._loop: asyncio.AbstractEventLoop | None = None  # the service's loop, once started
         self.watchdog = self._make_watchdog()  # its thread starts with the service
-        if hasattr(self.power, "off_elsewhere_t"):  # an enable read back off after its trip line's off is that off
+        # an enable read back off after its trip line's enable off is that off; a level 0 after its level 0
+        if hasattr(self.power, "off_elsewhere_t") and hasattr(self.power, "level0_elsewhere_t"):
             wd = self.watchdog
             self.power.off_elsewhere_t = lambda: wd.last_trip_t
+            self.power.level0_elsewhere_t = lambda: wd.last_level0_t
         self.cycle = Cycle(
             cfg,
             self.sources,

@@ -26,11 +26,11 @@ class InterlockInputs:
     drives_ok: bool
     off_path_ready: bool  # the cycle watchdog runs and holds its own connection to the output
     latched_faults: tuple[str, ...]
+    drives_in_doubt: bool  # an axis's late reply was tolerated and it has not answered in time since
     # why the power stage asked for no power though the plan has a level (the power law's
     # reasons: error_bound_unknown, acting_error_over_limit, ...); () names it no_power_requested;
     # given with a level, they are a contradiction and forbid it
     withheld: tuple[str, ...] = ()
-    drives_in_doubt: bool = False  # an axis's late reply was tolerated and it has not answered in time since
 
 
 #: the reasons that say the power stage asked for no power: no plan level, a level out of

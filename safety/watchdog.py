@@ -149,10 +149,17 @@ class CycleWatchdog:
 
     @property
     def last_trip_t(self) -> float | None:
-        """When this watchdog's own line last sent a safe-state write (an enable off, or a safe
-        off's level 0; CLOCK_MONOTONIC), None if never; any thread (one attribute read each)."""
+        """When this watchdog's own line last sent an enable off (CLOCK_MONOTONIC), None if never;
+        any thread (one attribute read each)."""
         line = self._line
         return getattr(line, "t_trip", None) if line is not None else None
+
+    @property
+    def last_level0_t(self) -> float | None:
+        """When this watchdog's own line last sent a safe off's level 0 (CLOCK_MONOTONIC), None
+        if never; any thread."""
+        line = self._line
+        return getattr(line, "t_level0", None) if line is not None else None
 
     @property
     def ready(self) -> bool:

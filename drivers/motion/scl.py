@@ -20,12 +20,16 @@ command and the longest reply it allows take on the line at the configured baud 
 :data:`TURNAROUND_S` (or ``reply_timeout_ms`` where it is set). A poll task reads position and
 status with ``poll_ms`` of idle line between two polls and sends the newest setpoint as a move
 when it changed. Silence, a malformed or truncated reply, a late reply, a refused command, a
-drive fault or alarm: the axis faults, with the reason. A late reply the daemon's late policy
-tolerates (``service.late_tolerance``, counted with the late cycles and frames: the adapter's
-USB latency, a descheduled host) only puts the axis in doubt, power off, while the line waits
-for that reply and drops it (:meth:`SerialLine.resync`); a reply that never comes still faults (:class:`SclError` for a reply of the
+drive fault or alarm: the axis faults, with the reason (:class:`SclError` for a reply of the
 wrong form, :class:`~drivers.errors.DeviceTimeout` for silence); so does anything else that
 ends the poll task, and a read error of the port removes its reader (no busy loop).
+
+A late reply that the daemon's late policy tolerates (``service.late_tolerance``, counted with
+the late cycles and frames: a USB-serial adapter's latency timer, a descheduled host) only
+puts the axis in doubt, power off, while the line waits for that reply, checks that its form
+fits the command that timed out, and drops it (:meth:`SerialLine.resync`); any request waits
+for a pending late reply first, so no reply is taken for another's. A reply that never comes
+within the position's age limit is silence, and faults.
 
 The poll's exchanges have exactly these timeouts; the commands outside it (connect, enable,
 disable, reset) at least :data:`COMMAND_FLOOR_S`. Timing at 9600 baud (8N1: 10 bits, 1.04 ms a
@@ -43,6 +47,7 @@ from __future__ import annotations
 import asyncio
 import re
 import time
+from dataclasses import dataclass
 
 import serial
 import structlog
@@ -83,6 +88,15 @@ class SclError(DeviceProtocolError):
     """The drive refused a command or answered wrongly (silence is a :class:`DeviceTimeout`)."""
 
 
+@dataclass(frozen=True, slots=True)
+class _LateReply:
+    """A request that timed out: its command, whether it is a query, and its reply when it comes."""
+
+    cmd: str
+    query: bool
+    came: asyncio.Future
+
+
 class SerialLine:
     """CR-terminated request/reply over a pyserial port on the event loop. ``timeout_s`` fixes
     every reply's timeout; None: each request's own, from the baud rate (:func:`reply_timeout_s`)."""
@@ -98,9 +112,8 @@ class SerialLine:
             raise DeviceError(name, f"cannot open serial port {port}: {exc}") from exc
         self._buf = bytearray()
         self._waiter: asyncio.Future | None = None
-        # a request timed out and its reply may still come: the next line nobody waits for is it
-        self._late_pending = False
-        self._late_came: asyncio.Event = asyncio.Event()
+        # a request that timed out, whose reply may still come: the next line is that reply
+        self._late: _LateReply | None = None
         self._lock = asyncio.Lock()
         self._loop = asyncio.get_running_loop()
         self._loop.add_reader(self.ser.fileno(), self._readable)
@@ -113,17 +126,17 @@ class SerialLine:
             # the loop would call this again at once, for ever
             self.read_error = DeviceError(self.name, f"serial read failed: {exc}")
             self._remove_reader()
-            if self._waiter is not None and not self._waiter.done():
-                self._waiter.set_exception(self.read_error)
+            for f in (self._waiter, self._late.came if self._late is not None else None):
+                if f is not None and not f.done():
+                    f.set_exception(self.read_error)
             return
         while b"\r" in self._buf:
             line, _, rest = bytes(self._buf).partition(b"\r")
             self._buf = bytearray(rest)
             if self._waiter is not None and not self._waiter.done():
                 self._waiter.set_result(line)
-            elif self._late_pending:  # the late reply of a request that timed out: dropped
-                self._late_pending = False
-                self._late_came.set()
+            elif self._late is not None and not self._late.came.done():  # the late reply: checked, dropped
+                self._late.came.set_result(line)
             # any other reply nobody waits for is dropped
 
     async def request(self, cmd: str, reply_chars: int = REPLY_INT, floor_s: float = 0.0) -> str:
@@ -135,8 +148,12 @@ class SerialLine:
         async with self._lock:
             if self.read_error is not None:
                 raise self.read_error
+            if self._late is not None and not await self._take_late(timeout):
+                late, self._late = self._late, None  # given up: the next request goes out
+                raise DeviceTimeout(
+                    self.name, f"{cmd!r} not sent: the reply to {late.cmd!r} that timed out has not come either"
+                )
             self._buf.clear()
-            self._late_pending = False
             waiter = self._waiter = self._loop.create_future()
             try:
                 try:
@@ -150,7 +167,7 @@ class SerialLine:
                 self._waiter = None
             if not waiter.done():
                 waiter.cancel()
-                self._late_pending, self._late_came = True, asyncio.Event()
+                self._late = _LateReply(cmd, reply_chars != REPLY_ACK, self._loop.create_future())
                 partial = bytes(self._buf)
                 what = f" (got {partial!r} without CR)" if partial else ""
                 raise DeviceTimeout(self.name, f"no reply to {cmd!r} within {timeout * 1e3:.1f} ms{what}")
@@ -161,20 +178,37 @@ class SerialLine:
             raise SclError(self.name, f"reply {line!r} to {cmd!r} is not ASCII") from exc
 
     async def resync(self, limit_s: float) -> bool:
-        """After a request that timed out: wait up to ``limit_s`` for its late reply (a line
-        ending in CR) and drop it. True when it came (or none was pending): the line is in
-        step again and the next request's reply is its own, not this one. False: silence."""
+        """After a request that timed out: wait up to ``limit_s`` for its late reply and drop
+        it, once its form fits that request (a query's ``XX=``, an acknowledgement's ``%``,
+        ``*`` or ``?N``; else DeviceProtocolError: the line is out of step). True when it came
+        (or none was pending): the next request's reply is its own. False: silence."""
         async with self._lock:
             if self.read_error is not None:
                 raise self.read_error
-            if not self._late_pending:
-                return True
-            try:
-                async with asyncio.timeout(max(limit_s, 0.0)):
-                    await self._late_came.wait()
-            except TimeoutError:
-                return False
-            return True
+            return self._late is None or await self._take_late(limit_s)
+
+    def forget_late(self) -> None:
+        """Stop waiting for a late reply (the axis faulted: its reset starts the line over)."""
+        self._late = None
+
+    async def _take_late(self, limit_s: float) -> bool:
+        """(Lock held) the pending late reply within ``limit_s``: True, checked and dropped;
+        False when it has not come. A reply the reader took in the same loop turn as the timer
+        is a reply (asyncio.wait, as in :meth:`request`)."""
+        late = self._late
+        assert late is not None
+        await asyncio.wait({late.came}, timeout=max(limit_s, 0.0))
+        if not late.came.done():
+            return False
+        self._late = None
+        line = late.came.result()  # the port's read error, if it failed meanwhile
+        text = line.decode("ascii", "replace")
+        fits = text.startswith(f"{late.cmd[:2]}=") if late.query else (text in ("%", "*") or text.startswith("?"))
+        if not fits:
+            raise DeviceProtocolError(
+                self.name, f"late reply {line!r} does not fit {late.cmd!r}: the line is out of step"
+            )
+        return True
 
     def _remove_reader(self) -> None:
         try:
@@ -242,9 +276,12 @@ class SclAxis(AxisBase):
         pos = int(await self._query("IE", _INT, floor_s))
         sc = int(await self._query("SC", _HEX4, floor_s), 16)
         self.position, self.status, self.t_status = pos / self.k, sc, time.monotonic()
-        if sc & (SC_FAULT | SC_ALARM):
-            al = await self._query("AL", _HEX4)
-            raise SclError(self.name, f"drive fault: status 0x{sc:04X}, alarm code 0x{al}")
+        if sc & (SC_FAULT | SC_ALARM):  # a fault whatever the alarm query does (its timeout is no late reply)
+            try:
+                code = "0x" + await self._query("AL", _HEX4)
+            except DeviceError as exc:
+                code = f"unread ({exc})"
+            raise SclError(self.name, f"drive fault: status 0x{sc:04X}, alarm code {code}")
         if self._state is DeviceState.ACTIVE and not sc & SC_ENABLED:
             raise SclError(self.name, f"drive disabled itself (status 0x{sc:04X})")
 
@@ -297,6 +334,7 @@ class SclAxis(AxisBase):
             log.error("poll_failed", device=self.name, error=repr(exc))
             self._fault(f"poll task failed: {exc!r}")
         try:  # best effort: stop the axis (it may be the line that failed)
+            self._line().forget_late()
             await self._line().request("MD", REPLY_ACK)
         except DeviceError:
             pass

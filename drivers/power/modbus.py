@@ -59,6 +59,8 @@ class ModbusPowerOutput(LifecycleMixin):
         # when another connection of ours (the cycle watchdog's trip line) last sent the enable
         # off, CLOCK_MONOTONIC: an enable that reads back off after such an off is that off
         self.off_elsewhere_t: Callable[[], float | None] | None = None
+        # ... and its last level 0: a level read back 0 after such a write is that off
+        self.level0_elsewhere_t: Callable[[], float | None] | None = None
 
     @property
     def output(self) -> tuple[float, bool]:
@@ -188,14 +190,23 @@ class ModbusPowerOutput(LifecycleMixin):
                     "read back enable", lambda: cl.read_coils(c.enable_coil, count=1, device_id=c.device_id), "bits"
                 )
             )
-        self._read_back = (lvl / c.level_full_scale, en, time.monotonic())
-        if enable and (not en or lvl == 0) and lvl in (raw, 0) and self._off_sent_since(t_begin):
+        t_end = time.monotonic()
+        self._read_back = (lvl / c.level_full_scale, en, t_end)
+        if (
+            enable
+            and (not en or lvl == 0)
+            and lvl in (raw, 0)
+            and (en or self._sent_within(self.off_elsewhere_t, t_begin, t_end))
+            and (lvl == raw or self._sent_within(self.level0_elsewhere_t, t_begin, t_end))
+        ):
             # our own trip line (the early screen, a device's fault) sent its off, the enable off
-            # then the level 0, between this write and its read-back: the module did what it was
-            # told, last, and holds no power. Its two writes may straddle ours: the enable off
-            # before our enable, the level 0 after our level, leaves level 0 with the enable on
-            # (seen at 30 frames/s in the room; the trip line's confirmation writes the enable off
-            # again). Any read-back with power in it, or with no off of ours sent, is a fault.
+            # then the level 0, between this write's start and its read-back: the module did what
+            # it was told, last, and holds no power. Each part found off must be one our line
+            # sent within that window: an enable read back off, its enable off; a level read back
+            # 0, its level 0. Its two writes may straddle ours: the enable off before our enable,
+            # the level 0 after our level, leaves level 0 with the enable on (seen at 30 frames/s
+            # in the room; the trip line's confirmation writes the enable off again). Any
+            # read-back with power in it, or with a part off that no off of ours explains, is a fault.
             log.info("power_off_by_trip_line", device=self.name, level=level, read_back=(lvl, en))
             self._output = (level if lvl == raw else 0.0, en)
             return
@@ -206,10 +217,10 @@ class ModbusPowerOutput(LifecycleMixin):
             )
         self._output = (level, enable)
 
-    def _off_sent_since(self, t: float) -> bool:
-        f = self.off_elsewhere_t
-        t_off = f() if f is not None else None
-        return t_off is not None and t_off >= t
+    @staticmethod
+    def _sent_within(when: Callable[[], float | None] | None, t0: float, t1: float) -> bool:
+        t = when() if when is not None else None
+        return t is not None and t0 <= t <= t1
 
     async def set_output(self, level: float, enable: bool) -> None:
         """Write level and enable, read both back; a failure faults the output."""

@@ -92,9 +92,11 @@ class TripLine:
         off = WriteSingleCoilRequest(address=cfg.enable_coil, bits=[False], dev_id=cfg.device_id)
         self._off = bytearray(self._framer.buildFrame(off))
         self.trips = 0  # enable-off requests sent by trip()
-        # the last safe-state write this line sent (an enable off, or safe_off's level 0),
-        # CLOCK_MONOTONIC: the main output's read-back that finds no power after it is that off
+        # CLOCK_MONOTONIC of the last enable off this line sent (a trip, a safe off's), and of
+        # the last level 0 (a safe off's, its confirmation's): the main output's read-back that
+        # finds that part of it after its own write began knows it for our off
         self.t_trip: float | None = None
+        self.t_level0: float | None = None
 
     @property
     def connected(self) -> bool:
@@ -173,7 +175,7 @@ class TripLine:
                     "level 0",
                     WriteSingleRegisterRequest(address=c.level_register, registers=[0], dev_id=c.device_id),
                     6,
-                    off_write=True,
+                    level0=True,
                 )
                 try:
                     self._request(
@@ -196,12 +198,12 @@ class TripLine:
             self.drop(str(exc))
             return False
 
-    def _request(self, what: str, pdu, fc: int, value: int = 0, off_write: bool = False) -> None:
-        """One request (after whatever is in flight), and its reply checked; ``off_write``: a
-        write of the safe state, booked in :attr:`t_trip` as it is sent. The level 0 of a safe
-        off (a confirmation's too) can land between the main output's level and its enable,
-        after a trip sent before that write began (seen at 30 frames/s in the room: a
-        ``power_output`` fault on a module that held level 0)."""
+    def _request(self, what: str, pdu, fc: int, value: int = 0, level0: bool = False) -> None:
+        """One request (after whatever is in flight), and its reply checked; ``level0``: the
+        safe off's level 0, booked in :attr:`t_level0` once sent. It can land between the main
+        output's level and its enable, after that safe off's enable off went out before the
+        main write began (seen at 30 frames/s in the room: a ``power_output`` fault on a
+        module that held level 0 with the enable on)."""
         while True:
             self._settle()
             with self._send_lock:
@@ -211,10 +213,10 @@ class TripLine:
                 if self._inflight is not None:  # a trip from another thread slipped in
                     continue
                 pdu.transaction_id = tid = self._next_tid()
-                if off_write:  # booked before the send: the module may act on it before send returns
-                    self.t_trip = time.monotonic()
                 if not self._send_locked(s, self._framer.buildFrame(pdu), what):
                     raise DeviceError(self.name, f"{what}: not sent")
+                if level0:  # only once sent: a booked off that never went out would excuse a lie
+                    self.t_level0 = time.monotonic()
                 self._inflight = (tid, what, fc, value)
                 break
         self._settle()

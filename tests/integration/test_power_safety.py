@@ -467,7 +467,7 @@ def test_the_trip_lines_level_0_is_booked_as_an_off_of_ours():
     """A safe off is the enable off, then the level 0. The level 0 of a confirmation can land
     between the main output's level and its enable, after that safe off's enable off went out
     before the main write began: the main output's read-back then finds level 0 with the
-    enable on, no power, and must know it for our off (``t_trip``), not a module that lies
+    enable on, no power, and must know it for our off (``t_level0``), not a module that lies
     (a ``power_output`` fault latched at 30 frames/s in the room, 1-2 a minute)."""
 
     async def scenario():
@@ -482,8 +482,8 @@ def test_the_trip_lines_level_0_is_booked_as_an_off_of_ours():
             off = m.log[n:]
             enable_off = next(e["t"] for e in off if not e["enable"])
             level_0 = next(e["t"] for e in off if e["level"] == 0)
-            assert enable_off < level_0
-            assert enable_off < line.t_trip <= level_0  # the level 0's send, not the enable off's
+            assert enable_off < level_0 and line.t_trip is not None and line.t_level0 is not None
+            assert enable_off < line.t_level0 and line.t_trip <= line.t_level0  # each booked once sent, apart
         finally:
             await asyncio.to_thread(line.close)
             await main.close()

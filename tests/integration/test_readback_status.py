@@ -171,7 +171,9 @@ async def test_an_enable_our_trip_line_turned_off_before_the_read_back_is_that_o
             return r
 
         out.client.write_coil = write_then_tripped
+        level0s: list[float] = []
         out.off_elsewhere_t = lambda: trips[-1] if trips else None
+        out.level0_elsewhere_t = lambda: level0s[-1] if level0s else None
         await out.set_output(0.5, True)
         assert out.output == (0.5, False) and out.state.value == "active"
         assert not module.module.powered
@@ -187,6 +189,7 @@ async def test_an_enable_our_trip_line_turned_off_before_the_read_back_is_that_o
             module.module._set_outputs(enable=False, why="trip line")  # the trip's enable off
             r = await real_write_coil(*a, **kw)  # our enable on
             module.module._set_outputs(level=0, why="trip line")  # the trip's level 0
+            level0s.append(time.monotonic())
             return r
 
         out.client.write_coil = straddled
@@ -195,6 +198,33 @@ async def test_an_enable_our_trip_line_turned_off_before_the_read_back_is_that_o
         assert not module.module.powered
         out.client.write_coil = write_then_tripped  # an enable found off, no off of ours since
         out.off_elsewhere_t = lambda: time.monotonic() - 10.0
+        with pytest.raises(DeviceError, match="does not match"):
+            await out.set_output(0.5, True)
+        assert out.state.value == "fault"
+    finally:
+        await out.close()
+
+
+async def test_a_level_found_0_that_no_level_0_of_ours_explains_is_a_fault(module):
+    """Only our enable off went out while the write was in flight, yet the level reads back 0
+    with the enable on: the module did not keep our level, whatever our line did to the
+    enable. Each part found off must be one our trip line sent."""
+    out = ModbusPowerOutput(ModbusPowerBackend(host="127.0.0.1", port=module.port))
+    await out.connect()
+    try:
+        await out.activate()
+        trips: list[float] = []
+        out.off_elsewhere_t = lambda: trips[-1] if trips else None
+        out.level0_elsewhere_t = lambda: None
+        real_write_coil = out.client.write_coil
+
+        async def level_lost(*a, **kw):
+            trips.append(time.monotonic())  # our enable off, sent meanwhile
+            r = await real_write_coil(*a, **kw)
+            module.module._set_outputs(level=0, why="a module that dropped the level")
+            return r
+
+        out.client.write_coil = level_lost
         with pytest.raises(DeviceError, match="does not match"):
             await out.set_output(0.5, True)
         assert out.state.value == "fault"

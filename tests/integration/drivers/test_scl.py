@@ -8,7 +8,8 @@ import tomllib
 
 import pytest
 
-from drivers.motion.scl import _INT, REPLY_HEX4, REPLY_INT, SclAxis, SclError, reply_timeout_s
+from drivers.errors import DeviceProtocolError, DeviceTimeout
+from drivers.motion.scl import _INT, REPLY_HEX4, REPLY_INT, SclAxis, SclError, SerialLine, reply_timeout_s
 from drivers.registry import DeviceContext
 from niuts_daemon.config import parse_config
 from niuts_daemon.devices import axis_spec
@@ -119,6 +120,41 @@ async def test_a_late_reply_the_policy_tolerates_puts_the_axis_in_doubt_and_the_
         assert ax.actual()[0] == pytest.approx(10.0, abs=0.01) and ax.state.value == "active"
     finally:
         await ax.close()
+
+
+async def test_a_request_while_a_late_reply_is_pending_waits_for_it_and_gets_its_own(drive):
+    """Acknowledgements all look alike (``%``), so no request may take a late reply for its
+    own: the next request (the poll's, or an enable or disable waiting for the line) first
+    waits for the late one and drops it."""
+    line = SerialLine("scl", drive.path, 9600, None)
+    try:
+        drive.slow_s, drive.late_next = 0.04, 1
+        with pytest.raises(DeviceTimeout, match="no reply to 'IE'"):
+            await line.request("IE", REPLY_INT)
+        reply = await line.request("SC", REPLY_HEX4, floor_s=0.1)
+        assert reply.startswith("SC="), reply  # not the late "IE=0"
+    finally:
+        line.close()
+
+
+async def test_a_late_reply_that_does_not_fit_its_command_is_a_line_out_of_step():
+    """The late reply is checked against the command that timed out: a query's ``XX=``, an
+    acknowledgement's ``%``/``*``/``?N``. Anything else says the line is out of step."""
+    import os
+
+    master, slave = os.openpty()
+    line = SerialLine("scl", os.ttyname(slave), 9600, 0.01)
+    try:
+        with pytest.raises(DeviceTimeout):
+            await line.request("IE", REPLY_INT)  # nobody answers within 10 ms
+        os.write(master, b"%\r")  # an acknowledgement, where IE's reply must be IE=...
+        with pytest.raises(DeviceProtocolError, match="does not fit 'IE'"):
+            await line.resync(0.5)
+        assert await line.resync(0.0)  # nothing pending any more
+    finally:
+        line.close()
+        os.close(master)
+        os.close(slave)
 
 
 @pytest.mark.parametrize("tolerate, mode", [(False, "ok"), (True, "silent")])

@@ -152,3 +152,20 @@ async def test_a_drives_late_reply_within_the_late_tolerance_turns_this_write_of
         out = await rig.step()
         assert out.verdict.enable and rig.power.powered, out.verdict.reasons
         assert rig.cycle.tolerate_late("drive_reply_late", "again") is False  # the second within the window latches
+
+
+async def test_a_late_reply_between_cycles_turns_power_off_at_once_without_a_trip_line():
+    """Where the watchdog has no line of its own (a Modbus RTU output, the simulated one), the
+    off cannot go through it: the late reply's off is the output's own verified safe off, at
+    once, not the next cycle's write."""
+    async with Rig(config(service={"late_tolerance": 1})) as rig:
+        await rig.powered()
+        rig.watchdog.off_now = lambda why: False  # no line of its own
+        assert rig.cycle.tolerate_late("drive_reply_late", "axis:X: no reply to 'IE' within 21.8 ms")
+        for _ in range(100):
+            if not rig.power.powered:
+                break
+            await asyncio.sleep(0.001)
+        assert rig.power.output == (0.0, False) and not rig.supervisor.faults
+        out = await rig.step()  # the axis answers in time again (nothing keeps it in doubt): back on, never re-armed
+        assert out.verdict.enable and rig.power.powered, out.verdict.reasons

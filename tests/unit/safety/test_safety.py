@@ -25,6 +25,7 @@ GOOD = dict(
     drives_ok=True,
     off_path_ready=True,
     latched_faults=(),
+    drives_in_doubt=False,
 )
 
 
@@ -46,6 +47,7 @@ def conditions_hold(i: InterlockInputs) -> bool:
         and i.drives_ok
         and i.off_path_ready
         and not i.latched_faults
+        and not i.drives_in_doubt
     )
 
 
@@ -78,11 +80,14 @@ floats = st.floats(allow_nan=True, allow_infinity=True)
     drives=st.booleans(),
     wd=st.booleans(),
     faults=st.lists(st.sampled_from(["stale_frames", "drive_fault"]), max_size=2),
+    doubt=st.booleans(),
 )
 def test_power_is_on_only_when_every_condition_holds(
-    irradiating, level, trusted, corr, err, fresh, met, drives, wd, faults
+    irradiating, level, trusted, corr, err, fresh, met, drives, wd, faults, doubt
 ):
-    i = InterlockInputs(irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, wd, tuple(faults))
+    i = InterlockInputs(
+        irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, wd, tuple(faults), doubt
+    )
     v = evaluate(i)
     if conditions_hold(i):
         assert v.level == level and v.enable and not v.reasons
@@ -93,10 +98,23 @@ def test_power_is_on_only_when_every_condition_holds(
 def test_every_failed_condition_is_named():
     v = evaluate(
         InterlockInputs(
-            **{**GOOD, "frames_fresh": False, "drives_ok": False, "servo_error_mm": 1.6, "off_path_ready": False}
+            **{
+                **GOOD,
+                "frames_fresh": False,
+                "drives_ok": False,
+                "servo_error_mm": 1.6,
+                "off_path_ready": False,
+                "drives_in_doubt": True,
+            }
         )
     )
-    assert set(v.reasons) == {"frames_stale", "drive_not_ok", "servo_error_over_limit", "watchdog_not_ready"}
+    assert set(v.reasons) == {
+        "frames_stale",
+        "drive_not_ok",
+        "servo_error_over_limit",
+        "watchdog_not_ready",
+        "drive_reply_late",
+    }
 
 
 class SupervisorMachine(RuleBasedStateMachine):
@@ -185,16 +203,29 @@ class InterlockMachine(SupervisorMachine):
         met=st.booleans(),
         drives=st.booleans(),
         wd=st.booleans(),
+        doubt=st.booleans(),
     )
-    def cycle(self, level, trusted, corr, err, fresh, met, drives, wd):
+    def cycle(self, level, trusted, corr, err, fresh, met, drives, wd, doubt):
         i = InterlockInputs(
-            self.s.irradiating, level, tuple(trusted), corr, 0.6, err, 1.5, fresh, met, drives, wd, tuple(self.s.faults)
+            self.s.irradiating,
+            level,
+            tuple(trusted),
+            corr,
+            0.6,
+            err,
+            1.5,
+            fresh,
+            met,
+            drives,
+            wd,
+            tuple(self.s.faults),
+            doubt,
         )
         v = evaluate(i)
         if v.level > 0 or v.enable:
             assert self.s.mode is Mode.IRRADIATING and not self.s.faults
             assert 0 < level <= 1 and trusted and all(trusted) and corr >= 0.6
-            assert err is not None and err <= 1.5 and fresh and met and drives and wd
+            assert err is not None and err <= 1.5 and fresh and met and drives and wd and not doubt
             assert v.level == level and not v.reasons
         else:
             assert v.level == 0.0 and not v.enable and v.reasons
