@@ -83,9 +83,10 @@ def room_config(
     return out
 
 
-def _sched(prio: int) -> list[str]:
-    """The command prefix for SCHED_FIFO at ``prio`` (0: normal scheduling)."""
-    return ["chrt", "-f", str(prio)] if prio > 0 else []
+def _sched(prio: int, reset_on_fork: bool = False) -> list[str]:
+    """The command prefix for SCHED_FIFO at ``prio`` (0: normal scheduling); ``reset_on_fork``:
+    its children start at normal scheduling (systemd's ``CPUSchedulingResetOnFork=yes``)."""
+    return ["chrt", "-f", *(["-R"] if reset_on_fork else []), str(prio)] if prio > 0 else []
 
 
 class Case:
@@ -113,7 +114,10 @@ class Case:
     def _start_daemon(self) -> None:
         work = self.work
         self.daemon = subprocess.Popen(
-            _sched(self.fifo) + [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", self.info["config"]],
+            # as systemd/niuts.service runs it: FIFO with reset-on-fork (without it the session
+            # writer's process spent its start-up at the loop's priority: a silent cycle of 80 ms)
+            _sched(self.fifo, reset_on_fork=True)
+            + [sys.executable, "-m", "niuts_daemon.cli", "run", "--config", self.info["config"]],
             cwd=REPO,
             stdout=subprocess.DEVNULL,
             stderr=open(work / "daemon.log", "w"),
@@ -395,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
         "--fifo",
         type=int,
         default=0,
-        help="run the daemon at SCHED_FIFO PRIO, as systemd/niuts.service does (0: normal)",
+        help="run the daemon at SCHED_FIFO PRIO with reset-on-fork, as systemd/niuts.service does (0: normal)",
     )
     ap.add_argument(
         "--room-fifo",
