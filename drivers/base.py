@@ -70,6 +70,7 @@ class AxisSpec:
     max_speed: float  # mm/s or deg/s
     period_s: float  # the control cycle's period (the frame period), s
     max_status_age_s: float  # an actual position older than this is a fault, s
+    max_accel: float | None = None  # the acceleration the servo allows itself on this joint (None: no limit)
 
 
 @dataclass(frozen=True)

@@ -714,6 +714,25 @@ class Config(Model):
             raise ValueError("motion.axes: " + "; ".join(problems))
         return self
 
+    @model_validator(mode="after")
+    def _drives_follow_their_servo(self) -> Config:
+        # cyclic synchronous position turns each period's change of the servo's velocity into a
+        # step: a drive limited below the servo's acceleration lags it into a following error
+        joints = {j.name: j for j in self.robot.joints}
+        slow = []
+        for a in self.motion.axes:
+            j = joints.get(a.joint)
+            acc = getattr(a.drive, "max_accel", None)
+            if a.drive.backend == "cia402" and acc is not None and j is not None and j.max_accel is not None:
+                if acc < j.max_accel:
+                    slow.append(f"{a.joint}: the drive's max_accel {acc:g} is below the servo's {j.max_accel:g}")
+        if slow:
+            raise ValueError(
+                "motion.axes[].drive.max_accel: the drive cannot follow its servo (robot.joints[].max_accel) "
+                "without a following error: " + "; ".join(slow)
+            )
+        return self
+
 
 def _backend_tags(model: type[BaseModel]) -> dict[str, frozenset[str]]:
     """The keys that hold a device's backend (``source``, ``drive``, ...) and their backends' names.

@@ -41,6 +41,7 @@ def axis_spec(cfg: Config, axis: AxisConfig) -> AxisSpec:
         max_speed=j.max_speed,
         period_s=cfg.service.frame_period_s,
         max_status_age_s=axis.max_status_age_ms / 1000.0,
+        max_accel=j.max_accel,
     )
 
 

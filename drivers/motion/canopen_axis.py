@@ -50,6 +50,12 @@ EDS = cia402.EDS_PATH
 PROFILE_402 = 402
 #: CiA 301: an EMCY carries the error code (2 bytes), the error register (1) and 5 bytes of the maker's
 EMCY_BYTES = 8
+#: the drive's acceleration limit over the servo's own, by default (``max_accel`` unset). The
+#: servo changes each setpoint's velocity by up to max_accel x period; cyclic synchronous
+#: position makes that a step, which a drive held to the same limit follows only by lagging:
+#: a catch-up at the servo's limits lagged 1.6 mm at 30 frames/s and 2.0 mm at 15 (the
+#: following error window is 2 mm), 0.5 and 1.0 mm with twice the limit (simulated, 2 ms ticks)
+DRIVE_ACCEL_HEADROOM = 2.0
 
 
 class EmcyFormatError(DeviceProtocolError):
@@ -265,6 +271,7 @@ class Cia402Axis(AxisBase):
         if devtype & 0xFFFF != PROFILE_402:
             raise DeviceError(self.name, f"device type 0x{devtype:08X} is not a CiA 402 drive")
         vmax = c.max_speed if c.max_speed is not None else self.spec.max_speed
+        amax = c.max_accel if c.max_accel is not None else DRIVE_ACCEL_HEADROOM * (self.spec.max_accel or 250.0)
         per_ms = self.period_s * 1000.0
         settings = [
             ((0x6060, None), cia402.MODE_CSP, "modes of operation"),
@@ -273,7 +280,7 @@ class Cia402Axis(AxisBase):
             ((0x607D, 1), int(math.floor(self.spec.min * k)), "software position limit min"),
             ((0x607D, 2), int(math.ceil(self.spec.max * k)), "software position limit max"),
             ((0x607F, None), int(round(vmax * k)), "max profile velocity"),
-            ((0x6083, None), int(round(c.max_accel * k)), "profile acceleration"),
+            ((0x6083, None), int(round(amax * k)), "profile acceleration"),
             ((0x6065, None), int(round(c.following_error_window * k)), "following error window"),
             ((0x6066, None), c.following_error_time_ms, "following error time out"),
             ((0x1017, None), c.heartbeat_ms, "producer heartbeat time"),

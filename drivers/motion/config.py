@@ -67,7 +67,12 @@ class Cia402AxisBackend(Model):
     max_speed: float | None = Field(
         None, gt=0, description="drive's max profile velocity (0x607F), units/s; default the joint's max_speed"
     )
-    max_accel: float = Field(500.0, gt=0, description="drive's acceleration limit (0x6083), units/s^2")
+    max_accel: float | None = Field(
+        None,
+        gt=0,
+        description="drive's acceleration limit (0x6083), units/s^2; default twice the joint's max_accel (the "
+        "servo's own; 500 without one): the drive follows the servo's fastest change with room to spare",
+    )
     comm_loss_option: int = Field(
         1, ge=1, le=3, description="0x6007 on a lost heartbeat: 1 fault, 2 disable voltage, 3 quick stop"
     )

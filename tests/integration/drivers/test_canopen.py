@@ -16,7 +16,7 @@ import pytest
 from drivers.motion import cia402
 from drivers.motion.canopen_axis import Cia402Axis
 from drivers.registry import DeviceContext
-from niuts_daemon.config import parse_config
+from niuts_daemon.config import ConfigError, parse_config
 from niuts_daemon.devices import axis_spec
 from niuts_daemon.errors import DeviceError
 from niuts_daemon.robot import five_dof
@@ -152,6 +152,31 @@ async def test_start_up_verifies_the_configuration_and_reaches_operation_enabled
     finally:
         await ax.close()
     assert sim.state is not cia402.State.OPERATION_ENABLED  # closing disabled the drive
+
+
+async def test_the_drives_acceleration_limit_leaves_the_servo_room_to_spare(room):
+    """Unset, the drive's acceleration limit (0x6083) is twice the servo's own (the joint's
+    max_accel): a drive held to the servo's limit follows a catch-up only by lagging (1.6-2.0
+    mm, against a 2 mm following error window). Set, it is what is set."""
+    cfg = _config(room.channel)
+    d = cfg.model_dump(mode="json")
+    d["robot"]["joints"][1]["max_accel"] = 400.0
+    room.add(3)
+    axis = next(a for a in parse_config(d).motion.axes if a.joint == "J2")
+    ax = _build(Cia402Axis, parse_config(d), axis, DeviceContext())
+    await ax.connect()
+    try:
+        assert room.drives[3].node.sdo[0x6083].raw == round(800.0 * K)
+    finally:
+        await ax.close()
+
+
+def test_a_drive_slower_than_its_servo_is_refused():
+    d = _config("x").model_dump(mode="json")
+    d["robot"]["joints"][0]["max_accel"] = 500.0
+    d["motion"]["axes"][0]["drive"]["max_accel"] = 300.0
+    with pytest.raises(ConfigError, match="J1: the drive's max_accel 300 is below the servo's 500"):
+        parse_config(d)
 
 
 async def test_follows_a_trajectory_by_pdo_within_its_speed_limit(room):
