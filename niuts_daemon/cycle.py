@@ -523,6 +523,26 @@ class Cycle:
                 except (asyncio.CancelledError, Exception):
                     pass
 
+    async def _beating(self, aw: Awaitable[T]) -> T:
+        """Await ``aw``, the alive hooks every 5 ms meanwhile (the verified power write: four
+        round trips to the output module, whose answers the cycle waits for, not a hang; a
+        module slow by 30 ms let the drives' heartbeat consumers stop the axes, EMCY 0x8130,
+        twice in a 10-minute treatment at 30 frames/s). Its own timeout bounds the wait."""
+        fut = asyncio.ensure_future(aw)
+        try:
+            while True:
+                done, _ = await asyncio.wait({fut}, timeout=0.005)
+                self._beat()
+                if done:
+                    return fut.result()
+        finally:
+            if not fut.done():
+                fut.cancel()
+                try:
+                    await fut
+                except (asyncio.CancelledError, Exception):
+                    pass
+
     # -- one cycle ----------------------------------------------------------------------
     async def once(self) -> CycleOutcome | None:
         """Wait for the next frame(s) and run one cycle. None when no frames came."""
@@ -1050,7 +1070,7 @@ class Cycle:
             log.warning("power_change", level=verdict.level, enable=verdict.enable, reasons=list(verdict.reasons))
         try:
             async with asyncio.timeout(self.cfg.hifu.write_timeout_ms / 1000.0):
-                await self.power.set_output(verdict.level, verdict.enable)
+                await self._beating(self.power.set_output(verdict.level, verdict.enable))
         except Exception as exc:  # TimeoutError, a DeviceError, or a driver's bug: a fault, never a dead cycle
             why = str(exc) if isinstance(exc, (DeviceError, TimeoutError)) else f"{self.power.name}: {exc!r}"
             await self._trip("power_output", why or "write timed out")

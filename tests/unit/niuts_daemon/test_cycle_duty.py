@@ -4,6 +4,7 @@ tolerance, the predicted-error power law and the servo feed-forward. Each is off
 from __future__ import annotations
 
 import asyncio
+import time
 import tomllib
 from typing import Any
 
@@ -169,3 +170,32 @@ async def test_a_late_reply_between_cycles_turns_power_off_at_once_without_a_tri
         assert rig.power.output == (0.0, False) and not rig.supervisor.faults
         out = await rig.step()  # the axis answers in time again (nothing keeps it in doubt): back on, never re-armed
         assert out.verdict.enable and rig.power.powered, out.verdict.reasons
+
+
+async def test_the_master_heartbeat_goes_on_while_the_cycle_waits_for_the_power_write():
+    """The verified write waits for the output module's answers: the cycle is alive, so its
+    alive hooks (the CAN master's heartbeat) beat meanwhile, as while it waits for frames. A
+    module slow by 30 ms had the drives' consumers stop the axes (EMCY 0x8130). A write that
+    outlasts its timeout still faults."""
+    async with Rig(config(hifu={"write_timeout_ms": 500.0})) as rig:
+        await rig.powered()
+        beats: list[float] = []
+        rig.cycle.alive_hooks = [lambda: beats.append(time.monotonic())]
+        writes: list[tuple[float, float]] = []
+        real = rig.power.set_output
+
+        async def slow_write(level: float, enable: bool) -> None:  # a module that answers 100 ms late
+            t = time.monotonic()
+            await asyncio.sleep(0.1)
+            await real(level, enable)
+            writes.append((t, time.monotonic()))
+
+        rig.power.set_output = slow_write
+        out = await rig.step()
+        assert out.verdict.enable and not rig.supervisor.faults and len(writes) == 1
+        t0, t1 = writes[0]
+        assert len([t for t in beats if t0 < t < t1]) >= 2, (beats, writes)  # none without the beating wait
+        rig.power.set_output = real
+        rig.power.write_delay_s = 1.0  # past its timeout: a fault, as before
+        await rig.step()
+        assert "power_output" in rig.supervisor.faults
