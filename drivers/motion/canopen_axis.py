@@ -338,12 +338,12 @@ class Cia402Axis(AxisBase):
                 while (state := self._drive_state()) is not goal:
                     if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                         code = self.emcy[-1][0] if self.emcy else None
-                        raise DeviceError(
-                            self.name,
-                            f"drive is in {state.value}"
-                            + (f" (EMCY 0x{code:04X})" if code else "")
-                            + ": acknowledge the fault first",
-                        )
+                        why = f"drive is in {state.value}" + (f" (EMCY 0x{code:04X})" if code else "")
+                        if self._state is not DeviceState.FAULT:
+                            # a drive that faulted while the axis did not know (an EMCY during
+                            # its reset): the axis faults, so that an acknowledge resets the drive
+                            self._fault(why)
+                        raise DeviceError(self.name, why + ": acknowledge the fault first")
                     cmd = path.get(state)
                     self._status_changed.clear()
                     if cmd is not None:
@@ -417,6 +417,9 @@ class Cia402Axis(AxisBase):
         self.emcy.clear()
         self.fault_reason = None
         self._set_state(DeviceState.INACTIVE)
+        if self._drive_state() in (State.FAULT, State.FAULT_REACTION_ACTIVE):  # faulted again meanwhile
+            self._fault(f"drive faulted again during its reset ({self._drive_state().value})")
+            raise DeviceError(self.name, "the drive faulted again during its reset: acknowledge again")
 
     async def deactivate(self) -> None:
         """Walk the power state machine back to Switched On (disabled, holding)."""

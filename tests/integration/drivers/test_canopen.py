@@ -209,6 +209,29 @@ async def test_follows_a_trajectory_by_pdo_within_its_speed_limit(room):
         await ax.close()
 
 
+async def test_a_drive_found_in_fault_by_the_enable_faults_the_axis_so_an_acknowledge_resets_it(room):
+    """The drive faulted while the axis did not know: its EMCY came while the axis was still in
+    FAULT during its reset (heartbeat consumers firing in a stall), and the axis came back
+    INACTIVE with the drive in FAULT. The enable then refused ('acknowledge the fault first')
+    while nothing was latched to acknowledge: following could never resume. Now the enable
+    faults the axis, and the acknowledge's reset brings it back."""
+    ctx, ax = await _axis(room)
+    try:
+        await _cycles(ctx, 0.05)
+        ax._emcy_in_loop = lambda code, desc, register: None  # the EMCY lost in the reset's window
+        room.drives[3].inject_fault(cia402.EMCY_OVERCURRENT)
+        await _cycles(ctx, 0.1)
+        assert ax.state.value == "inactive"
+        with pytest.raises(DeviceError, match="acknowledge the fault first"):
+            await _beating(ctx, ax.activate())
+        assert ax.state.value == "fault" and "drive is in fault" in ax.fault_reason
+        await _beating(ctx, ax.reset_fault())
+        await _beating(ctx, ax.activate())
+        assert ax.state.value == "active" and ax.healthy[0]
+    finally:
+        await ax.close()
+
+
 async def test_drive_fault_and_emcy_fault_the_axis_until_reset(room):
     ctx, ax = await _axis(room)
     try:
