@@ -164,6 +164,16 @@ class EarlyTracks:
         return (s[1], s[2], s[3]) if s is not None and s[0] is frame else None
 
 
+async def _cancelled(fut: asyncio.Future) -> None:
+    """Cancel ``fut`` if it is still running and wait for it to end (whatever it raises)."""
+    if not fut.done():
+        fut.cancel()
+        try:
+            await fut
+        except (asyncio.CancelledError, Exception):
+            pass
+
+
 class Cycle:
     """Runs the cycle over the given devices. Construct (complete), then ``await run(stop)``.
 
@@ -247,7 +257,7 @@ class Cycle:
         self.lateness = LateTolerance(s.late_tolerance, s.late_window_s)  # service.late_tolerance
         self.late_replies = 0  # drives' late replies tolerated (tolerate_late), since start
         self._late_replies_read = 0  # ... as the last joints' reading saw them
-        self._late_off: asyncio.Task | None = None  # a late reply's verified off, without a trip line
+        self._background: set[asyncio.Task] = set()  # e.g. a late reply's verified off, without a trip line
         self.last_deadline_met = True
         self.latest: CycleOutcome | None = None
         self.counters = CycleCounters()
@@ -369,9 +379,7 @@ class Cycle:
             return False
         self.late_replies += 1  # a doubt after this cycle's joints' reading is one too (the verdict compares)
         if not self._off_now(kind) and self._power_may_be_on():  # no trip line of its own: the verified off
-            self._late_off = asyncio.get_running_loop().create_task(
-                self.power.safe_off(), name="power off (late reply)"
-            )
+            self._in_background(self.power.safe_off(), "power off (late reply)")
         self._cut(kind)
         log.warning("late_withheld", kind=kind, detail=detail)
         return True
@@ -516,12 +524,13 @@ class Cycle:
                 if done:
                     return fut.result()
         finally:
-            if not fut.done():
-                fut.cancel()
-                try:
-                    await fut
-                except (asyncio.CancelledError, Exception):
-                    pass
+            await _cancelled(fut)
+
+    def _in_background(self, coro, name: str) -> None:
+        """``coro`` as a task the cycle holds until it ends (the loop keeps only weak ones)."""
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
 
     async def _beating(self, aw: Awaitable[T]) -> T:
         """Await ``aw``, the alive hooks every 5 ms meanwhile (the verified power write: four
@@ -536,12 +545,7 @@ class Cycle:
                 if done:
                     return fut.result()
         finally:
-            if not fut.done():
-                fut.cancel()
-                try:
-                    await fut
-                except (asyncio.CancelledError, Exception):
-                    pass
+            await _cancelled(fut)
 
     # -- one cycle ----------------------------------------------------------------------
     async def once(self) -> CycleOutcome | None:

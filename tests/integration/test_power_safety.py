@@ -5,6 +5,7 @@ the process that drives it), the cycle watchdog, and faults seen by the cycle.""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import subprocess
 import sys
@@ -47,6 +48,20 @@ async def _module_and_active_output() -> tuple[SimModbusModule, ModbusPowerOutpu
     await main.connect()
     await main.activate()
     return sim, main
+
+
+@contextlib.asynccontextmanager
+async def _module_output_and_trip_line():
+    """A simulated module, the main output on it (active) and a trip line of its own; all closed after."""
+    sim, main = await _module_and_active_output()
+    line = TripLine(_line(sim.port))
+    await asyncio.to_thread(line.connect)
+    try:
+        yield sim, main, line
+    finally:
+        await asyncio.to_thread(line.close)
+        await main.close()
+        await sim.stop()
 
 
 async def test_connect_sets_the_host_watchdog_and_every_write_is_read_back(module):
@@ -434,11 +449,8 @@ def test_the_trip_line_turns_power_off_from_any_thread_with_one_request():
     level 0 and reads both back."""
 
     async def scenario():
-        sim, main = await _module_and_active_output()
-        m = sim.module
-        line = TripLine(_line(sim.port))
-        await asyncio.to_thread(line.connect)
-        try:
+        async with _module_output_and_trip_line() as (sim, main, line):
+            m = sim.module
             await main.set_output(0.5, True)
             assert m.powered
             t0 = time.monotonic()
@@ -455,10 +467,6 @@ def test_the_trip_line_turns_power_off_from_any_thread_with_one_request():
             assert off and off[0]["t"] - t0 < 0.05
             assert await asyncio.to_thread(line.safe_off)
             assert m.level == 0 and not m.enable and line.connected
-        finally:
-            await asyncio.to_thread(line.close)
-            await main.close()
-            await sim.stop()
 
     asyncio.run(scenario())
 
@@ -471,11 +479,8 @@ def test_the_trip_lines_level_0_is_booked_as_an_off_of_ours():
     (a ``power_output`` fault latched at 30 frames/s in the room, 1-2 a minute)."""
 
     async def scenario():
-        sim, main = await _module_and_active_output()
-        m = sim.module
-        line = TripLine(_line(sim.port))
-        await asyncio.to_thread(line.connect)
-        try:
+        async with _module_output_and_trip_line() as (sim, main, line):
+            m = sim.module
             await main.set_output(0.5, True)
             n = len(m.log)
             assert await asyncio.to_thread(line.safe_off)
@@ -484,10 +489,6 @@ def test_the_trip_lines_level_0_is_booked_as_an_off_of_ours():
             level_0 = next(e["t"] for e in off if e["level"] == 0)
             assert enable_off < level_0 and line.t_trip is not None and line.t_level0 is not None
             assert enable_off < line.t_level0 and line.t_trip <= line.t_level0  # each booked once sent, apart
-        finally:
-            await asyncio.to_thread(line.close)
-            await main.close()
-            await sim.stop()
 
     asyncio.run(scenario())
 

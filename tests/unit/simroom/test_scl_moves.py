@@ -3,8 +3,6 @@ motor has (a motor cannot stop at once), within VE/AC, and ends at rest on the t
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from simroom.devices.scl_drive import SimSclDrive, move_segments
@@ -58,6 +56,7 @@ def test_a_new_move_while_moving_keeps_the_motors_speed():
     assert v3 == pytest.approx(3000.0 - 30000.0 * 0.01)
 
 
-def test_no_limits_no_motion():
-    assert move_segments(100.0, 0.0, 0.0, 1000.0) == []
-    assert math.isfinite(sum(d for d, _ in move_segments(1e-9, 0.0, 1.0, 1.0)))
+def test_no_speed_or_acceleration_plans_no_move_and_a_tiny_move_still_lands():
+    assert move_segments(100.0, 0.0, 0.0, 1000.0) == [] and move_segments(100.0, 0.0, 10.0, 0.0) == []
+    p, v, _top = _run(1e-9, 0.0, 1.0, 1.0)
+    assert p == pytest.approx(1e-9, abs=1e-15) and v == pytest.approx(0.0, abs=1e-9)
